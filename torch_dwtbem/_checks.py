@@ -1,0 +1,116 @@
+"""Shape, dtype and device validation for public entry points.
+
+Every public function validates its inputs here and raises :class:`ShapeError` (a
+``ValueError``) with a message of the form ``"points: expected (B, N, 2), got (4, 10, 3)"``.
+Validation never uses ``assert`` (stripped by ``python -O``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+__all__ = [
+    "ShapeError",
+    "check_shape",
+    "check_finite",
+    "check_mask",
+    "check_power_of_two_divisible",
+    "as_float_tensor",
+]
+
+
+class ShapeError(ValueError):
+    """A tensor argument has the wrong rank, size, dtype or values."""
+
+
+def _fmt(dims: Sequence[str | int]) -> str:
+    return "(" + ", ".join(str(d) for d in dims) + ")"
+
+
+def check_shape(
+    x: torch.Tensor, dims: Sequence[str | int], name: str, *, bind: dict | None = None
+) -> dict:
+    """Check ``x`` against symbolic dims; return the bound symbols.
+
+    ``dims`` holds ints (exact sizes), strings (symbols, bound on first use and checked for
+    equality afterwards; ``bind`` may pre-bind some), ``"*"`` (any number of leading dims,
+    only first) or ``"d"``-style symbols with a set of choices written ``"2|3"``.
+
+    Example:
+        >>> sizes = check_shape(torch.zeros(4, 10, 2), ["B", "N", 2], "points")
+        >>> sizes["B"], sizes["N"]
+        (4, 10)
+    """
+    if not isinstance(x, torch.Tensor):
+        raise ShapeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    bound = dict(bind or {})
+    shape = tuple(x.shape)
+    dims = list(dims)
+    wildcard = bool(dims) and dims[0] == "*"
+    tail = dims[1:] if wildcard else dims
+    if (wildcard and len(shape) < len(tail)) or (not wildcard and len(shape) != len(tail)):
+        raise ShapeError(f"{name}: expected {_fmt(dims)}, got {_fmt(shape)}")
+    actual = shape[len(shape) - len(tail):]
+    for want, got in zip(tail, actual, strict=True):
+        ok = True
+        if isinstance(want, int):
+            ok = want == got
+        elif "|" in want:
+            ok = got in {int(v) for v in want.split("|")}
+        elif want in bound:
+            ok = bound[want] == got
+        else:
+            bound[want] = got
+        if not ok:
+            expected = [bound.get(d, d) if isinstance(d, str) and d != "*" else d for d in dims]
+            raise ShapeError(f"{name}: expected {_fmt(expected)}, got {_fmt(shape)}")
+    return bound
+
+
+def check_finite(x: torch.Tensor, name: str) -> None:
+    """Raise ShapeError if ``x`` holds NaN or inf."""
+    if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+        raise ShapeError(f"{name}: expected finite values, got NaN or inf")
+
+
+def check_mask(mask: torch.Tensor | None, shape: Sequence[int], name: str) -> torch.Tensor | None:
+    """Validate an observation mask of exactly ``shape``; return it as bool (None passes)."""
+    if mask is None:
+        return None
+    if not isinstance(mask, torch.Tensor):
+        mask = torch.as_tensor(mask)
+    if tuple(mask.shape) != tuple(shape):
+        raise ShapeError(f"{name}: expected {_fmt(shape)}, got {_fmt(tuple(mask.shape))}")
+    if mask.dtype != torch.bool:
+        if mask.is_floating_point() and not bool(torch.isfinite(mask).all()):
+            raise ShapeError(f"{name}: expected finite values, got NaN or inf")
+        mask = mask > 0.5 if mask.is_floating_point() else mask != 0
+    return mask
+
+
+def check_power_of_two_divisible(n: int, levels: int, name: str) -> None:
+    """Raise ShapeError unless levels >= 1 and n is divisible by 2**levels."""
+    if not isinstance(levels, int) or isinstance(levels, bool) or levels < 1:
+        raise ShapeError(f"levels: expected an int >= 1, got {levels!r}")
+    if n % (2**levels) != 0:
+        raise ShapeError(
+            f"{name}: expected a length divisible by 2**levels = {2**levels}, got {n}"
+        )
+
+
+def as_float_tensor(x, name: str, *, like: torch.Tensor | None = None) -> torch.Tensor:
+    """Convert array-likes to a floating tensor (float64 unless ``like``/input says otherwise)."""
+    if isinstance(x, torch.Tensor):
+        t = x
+    else:
+        try:
+            t = torch.as_tensor(x)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise ShapeError(f"{name}: expected a tensor or array, got {type(x).__name__}") from exc
+    if like is not None:
+        return t.to(device=like.device, dtype=like.dtype)
+    if not t.is_floating_point():
+        t = t.to(torch.float64)
+    return t
