@@ -27,5 +27,5 @@ def test_check_shape_binds_and_reports():
         check_shape(torch.zeros(4, 10, 3), ["B", "N", 2], "points")
     with pytest.raises(ShapeError, match="x: expected a torch.Tensor, got list"):
         check_shape([1, 2], ["N"], "x")
-    with pytest.raises(ShapeError, match=r"d: expected \(N, 2\|3\), got \(5, 4\)"):
+    with pytest.raises(ShapeError, match=r"d: expected \(5, 2\|3\), got \(5, 4\)"):
         check_shape(torch.zeros(5, 4), ["N", "2|3"], "d")
