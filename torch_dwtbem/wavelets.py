@@ -51,9 +51,9 @@ __all__ = [
 Path = Literal["auto", "conv", "slice", "matrix"]
 _PATHS = ("auto", "conv", "slice", "matrix")
 _S = math.sqrt(0.5)
-# "auto" on CPU uses the matrix path while batch * N * N stays below this (about 0.1 ms of
-# matmul on one core); above it the O(N) slicing path wins.
-_MATRIX_MAX_WORK = 1 << 21
+# "auto" on CPU uses the matrix path while numel * N stays below this (about 1M multiply-adds,
+# tens of microseconds); above it the O(N) slicing path wins (measured on a 2-core CPU).
+_MATRIX_MAX_WORK = 1 << 20
 _MATRIX_MAX_N = 1024
 
 
@@ -159,13 +159,16 @@ def _resolve_path(path: str, device: torch.device, work: int, n: int, dim: int) 
 
 
 def _dwt1d_slice(x: Tensor, levels: int) -> list[Tensor]:
+    # Unscaled block sums/differences, scaled once per output: fewer ops, and the in-place
+    # scaling of fresh temporaries avoids large allocations (about 5x faster for big batches).
     details = []
     a = x
-    for _ in range(levels):
-        even, odd = a[..., 0::2], a[..., 1::2]
-        details.append((even - odd) * _S)
-        a = (even + odd) * _S
-    details.append(a)
+    for j in range(1, levels + 1):
+        v = a.unflatten(-1, (-1, 2))
+        even, odd = v[..., 0], v[..., 1]
+        details.append((even - odd).mul_(2.0 ** (-j / 2)))
+        a = even + odd
+    details.append(a.mul_(2.0 ** (-levels / 2)))
     return details[::-1]
 
 
@@ -191,7 +194,7 @@ def _dwt1d_matrix(x: Tensor, levels: int) -> list[Tensor]:
 def _idwt1d_slice(coeffs) -> Tensor:
     a = coeffs[0]
     for d in coeffs[1:]:
-        a = torch.stack(((a + d) * _S, (a - d) * _S), dim=-1).flatten(-2)
+        a = torch.stack((a + d, a - d), dim=-1).flatten(-2).mul_(_S)
     return a
 
 
@@ -214,15 +217,15 @@ def _idwt1d_matrix(coeffs) -> Tensor:
 
 
 def _dwt2d_slice(x: Tensor, levels: int) -> list:
+    # As in 1D: unscaled sums/differences (each 2D level scales by exactly 1/2).
     out = []
     a = x
     for _ in range(levels):
         top, bottom = a[..., 0::2, :], a[..., 1::2, :]
-        s, t = (top + bottom) * _S, (top - bottom) * _S  # lo / hi along rows
-        a = (s[..., 0::2] + s[..., 1::2]) * _S
-        out.append(Detail2d((t[..., 0::2] + t[..., 1::2]) * _S,
-                            (s[..., 0::2] - s[..., 1::2]) * _S,
-                            (t[..., 0::2] - t[..., 1::2]) * _S))
+        s, t = top + bottom, top - bottom  # lo / hi along rows, unscaled
+        se, so, te, to = s[..., 0::2], s[..., 1::2], t[..., 0::2], t[..., 1::2]
+        out.append(Detail2d((te + to).mul_(0.5), (se - so).mul_(0.5), (te - to).mul_(0.5)))
+        a = (se + so).mul_(0.5)
     out.append(a)
     return out[::-1]
 
@@ -243,11 +246,10 @@ def _dwt2d_conv(x: Tensor, levels: int, weight: Tensor) -> list:
 def _idwt2d_slice(coeffs) -> Tensor:
     a = coeffs[0]
     for ch, cv, cd in coeffs[1:]:
-        s_even, s_odd = (a + cv) * _S, (a - cv) * _S  # rows-lowpass band, columns split
-        t_even, t_odd = (ch + cd) * _S, (ch - cd) * _S
-        s = torch.stack((s_even, s_odd), dim=-1).flatten(-2)
-        t = torch.stack((t_even, t_odd), dim=-1).flatten(-2)
-        a = torch.stack(((s + t) * _S, (s - t) * _S), dim=-2).flatten(-3, -2)
+        # rows-lowpass (s) and rows-highpass (t) bands with their columns merged, unscaled
+        s = torch.stack((a + cv, a - cv), dim=-1).flatten(-2)
+        t = torch.stack((ch + cd, ch - cd), dim=-1).flatten(-2)
+        a = torch.stack((s + t, s - t), dim=-2).flatten(-3, -2).mul_(0.5)
     return a
 
 
