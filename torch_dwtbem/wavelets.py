@@ -103,6 +103,14 @@ def _cached_filters(kind: int, dtype: torch.dtype, device: torch.device) -> Tens
     return w
 
 
+def _pick_weight(weight: Tensor | None, kind: int, x: Tensor) -> Tensor:
+    # A module's buffer is used when it matches the input; otherwise exact filters in the
+    # input's dtype (casting a float32 buffer up to float64 would lose precision).
+    if weight is not None and weight.dtype == x.dtype and weight.device == x.device:
+        return weight
+    return _cached_filters(kind, x.dtype, x.device)
+
+
 def _analysis_matrix(n: int, levels: int, dtype: torch.dtype, device: torch.device) -> Tensor:
     """Orthogonal (n, n) matrix M with ``cat(wavedec(x)) = x @ M`` (cached)."""
     key = (n, levels, dtype, device)
@@ -281,7 +289,7 @@ def _dwt1d(x, levels, path: str, weight: Tensor | None) -> list[Tensor]:
     elif p == "matrix":
         out = _dwt1d_matrix(x, levels)
     else:
-        w = _cached_filters(1, x.dtype, x.device) if weight is None else weight.to(x)
+        w = _pick_weight(weight, 1, x)
         out = _dwt1d_conv(x, levels, w)
     _check_output_finite(x, out[0], "x")
     return out
@@ -353,7 +361,7 @@ def _idwt1d(coeffs, path: str, weight: Tensor | None) -> Tensor:
     elif p == "matrix":
         x = _idwt1d_matrix(coeffs)
     else:
-        w = _cached_filters(1, a.dtype, a.device) if weight is None else weight.to(a)
+        w = _pick_weight(weight, 1, a)
         x = _idwt1d_conv(coeffs, w)
     if not math.isfinite(float(x.detach().sum())):
         for i, c in enumerate(coeffs):
@@ -396,7 +404,7 @@ def _dwt2d(x, levels, path: str, weight: Tensor | None) -> list:
     if p == "slice":
         out = _dwt2d_slice(x, levels)
     else:
-        wt = _cached_filters(2, x.dtype, x.device) if weight is None else weight.to(x)
+        wt = _pick_weight(weight, 2, x)
         out = _dwt2d_conv(x, levels, wt)
     _check_output_finite(x, out[0], "x")
     return out
@@ -459,7 +467,7 @@ def _idwt2d(coeffs, path: str, weight: Tensor | None) -> Tensor:
     if p == "slice":
         x = _idwt2d_slice(coeffs)
     else:
-        wt = _cached_filters(2, a.dtype, a.device) if weight is None else weight.to(a)
+        wt = _pick_weight(weight, 2, a)
         x = _idwt2d_conv(coeffs, wt)
     if not math.isfinite(float(x.detach().sum())):
         check_finite(a, "coeffs[0]")
@@ -580,6 +588,10 @@ def propagate_mask2d(mask: Tensor, levels: int, *, dtype: torch.dtype | None = N
 
 
 class _HaarBase(nn.Module):
+    """Holds the conv filters as the buffer ``weight``; it is used when it matches the input's
+    dtype and device (e.g. after ``.to(torch.float64)``), otherwise exact filters are built in
+    the input's dtype, so a float64 input never sees float32-rounded filters."""
+
     weight: Tensor
 
     def __init__(self, dim: int, path: str, allowed) -> None:
