@@ -1,0 +1,476 @@
+"""Online Poisson's ratio from observed motion (method.md section 7).
+
+Between control steps k and k+1 the observed boundary displacement ``du_k`` and the measured
+gripper displacement ``dp_k`` satisfy ``dp_k ~ A_k(nu) du_k`` (or ``s A_k(nu) du_k`` with an
+unknown gain ``s`` when ``estimate_scale``: silhouette feedback under-predicts gripper motion,
+method.md section 9). Over a sliding window, per scene::
+
+    nu_hat = argmin_{nu in bounds}  sum_k ||dp_k - s A_k(nu) du_k||^2 / sum_k ||dp_k||^2
+                                    + beta (nu - prior)^2
+
+The data term is normalised by the window's ``sum ||dp_k||^2`` so that ``beta`` is
+dimensionless (px, mm and m give the same weighting); without a prior this does not change
+the minimiser. ``s`` is solved in closed form for every nu (variable projection).
+
+:func:`estimate_nu` is the pure function; :class:`PoissonEstimator` keeps the window, skips
+steps with too little motion and writes the estimate into a BEM's learnable nu.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Literal, NamedTuple
+
+import torch
+from torch import Tensor, nn
+
+from ._checks import ShapeError, check_finite
+
+__all__ = ["NuEstimate", "PoissonEstimator", "estimate_nu"]
+
+Method = Literal["golden", "gauss_newton"]
+_INV_PHI = (math.sqrt(5.0) - 1.0) / 2.0
+
+
+class NuEstimate(NamedTuple):
+    """Result of :func:`estimate_nu`.
+
+    Attributes:
+        nu: (B,) estimated Poisson's ratio.
+        scale: (B,) gain s in ``dp ~ s A(nu) du`` (1 unless estimated).
+        objective: (B,) the minimised objective (normalised data term + prior).
+        steps: (B,) number of window steps that carried weight.
+    """
+
+    nu: Tensor
+    scale: Tensor
+    objective: Tensor
+    steps: Tensor
+
+
+def _jacobian(fn, nu: Tensor) -> Tensor:
+    return fn.jacobian(nu) if hasattr(fn, "jacobian") else fn(nu)
+
+
+def _flat(x, name: str, batch: int | None) -> Tensor:
+    if not isinstance(x, Tensor):
+        raise ShapeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    if x.dim() < 2 or (batch is not None and x.shape[0] != batch):
+        want = "(B, n)" if batch is None else f"({batch}, n)"
+        raise ShapeError(f"{name}: expected {want}, got {tuple(x.shape)}")
+    check_finite(x, name)
+    return x.reshape(x.shape[0], -1)
+
+
+class _Problem:
+    """Window data for one estimate: Jacobian sources, motions, per-step weights (K, B)."""
+
+    def __init__(self, fns, dus, dps, weights, prior, beta, estimate_scale):
+        self.fns, self.dus, self.dps, self.w = fns, dus, dps, weights
+        self.prior, self.beta, self.estimate_scale = prior, beta, estimate_scale
+        norm = sum(w * (dp**2).sum(-1) for w, dp in zip(weights, dps, strict=True))
+        self.norm = norm.clamp_min(torch.finfo(norm.dtype).tiny)
+
+    def _predictions(self, nu: Tensor) -> list[Tensor]:
+        out = []
+        for fn, du, dp in zip(self.fns, self.dus, self.dps, strict=True):
+            a = _jacobian(fn, nu)
+            if a.dim() != 3 or a.shape[0] != du.shape[0] or a.shape[1:] != (
+                dp.shape[1], du.shape[1]
+            ):
+                raise ShapeError(
+                    f"jacobian: expected ({du.shape[0]}, {dp.shape[1]}, {du.shape[1]}), "
+                    f"got {tuple(a.shape)}"
+                )
+            out.append((a @ du[..., None]).squeeze(-1))
+        return out
+
+    def scale_of(self, preds: list[Tensor]) -> Tensor:
+        if not self.estimate_scale:
+            return torch.ones_like(self.norm)
+        num = sum(w * (p * dp).sum(-1) for w, p, dp in zip(self.w, preds, self.dps, strict=True))
+        den = sum(w * (p**2).sum(-1) for w, p in zip(self.w, preds, strict=True))
+        return num / den.clamp_min(torch.finfo(den.dtype).tiny)
+
+    def residuals(self, nu: Tensor) -> tuple[Tensor, Tensor]:
+        """Stacked weighted residuals (B, R) whose squared norm is the objective; and s."""
+        preds = self._predictions(nu)
+        s = self.scale_of(preds)
+        root = torch.sqrt(self.norm)
+        parts = [
+            torch.sqrt(w)[:, None] * (dp - s[:, None] * p) / root[:, None]
+            for w, p, dp in zip(self.w, preds, self.dps, strict=True)
+        ]
+        if self.beta > 0:
+            parts.append((math.sqrt(self.beta) * (nu - self.prior))[:, None])
+        return torch.cat(parts, -1), s
+
+    def objective(self, nu: Tensor) -> Tensor:
+        r, _ = self.residuals(nu)
+        return (r**2).sum(-1)
+
+
+def _golden(problem: _Problem, lo: Tensor, hi: Tensor, iterations: int, grid: int) -> Tensor:
+    """Vectorised bounded 1-D search: a coarse grid, then golden section around its best."""
+    ts = torch.linspace(0.0, 1.0, grid, dtype=lo.dtype, device=lo.device)
+    nus = lo[None] + (hi - lo)[None] * ts[:, None]  # (G, B)
+    vals = torch.stack([problem.objective(nu) for nu in nus])
+    best = vals.argmin(0)
+    a = nus.gather(0, (best - 1).clamp_min(0)[None])[0]
+    b = nus.gather(0, (best + 1).clamp_max(grid - 1)[None])[0]
+    c = b - _INV_PHI * (b - a)
+    d = a + _INV_PHI * (b - a)
+    fc, fd = problem.objective(c), problem.objective(d)
+    for _ in range(iterations):
+        left = fc < fd  # minimum in [a, d]
+        b = torch.where(left, d, b)
+        a = torch.where(left, a, c)
+        new = torch.where(left, b - _INV_PHI * (b - a), a + _INV_PHI * (b - a))
+        fnew = problem.objective(new)
+        d, fd, c, fc = (
+            torch.where(left, c, new), torch.where(left, fc, fnew),
+            torch.where(left, new, d), torch.where(left, fnew, fd),
+        )
+    x = 0.5 * (a + b)
+    # the search interval never loses the grid's best point by more than the bracket
+    cand = torch.stack([x, nus.gather(0, best[None])[0]])
+    fx = torch.stack([problem.objective(x), vals.min(0).values])
+    return cand.gather(0, fx.argmin(0)[None])[0]
+
+
+def _gauss_newton(problem: _Problem, nu0: Tensor, lo: Tensor, hi: Tensor, iterations: int):
+    """Gauss-Newton on raw = logit(2 nu) through autograd, with step halving, per scene."""
+    eps = 1e-6
+    lo_c = lo.clamp_min(eps)
+    hi_c = hi.clamp_max(0.5 - eps)
+
+    def raw_of(nu):
+        return torch.logit(2.0 * nu.clamp(lo_c, hi_c))
+
+    raw = raw_of(nu0).detach()
+    with torch.enable_grad():
+        for _ in range(iterations):
+            x = raw.clone().requires_grad_(True)
+            r, _ = problem.residuals(0.5 * torch.sigmoid(x))
+            v = torch.zeros_like(r, requires_grad=True)
+            (g,) = torch.autograd.grad(r, x, v, create_graph=True)
+            (jac,) = torch.autograd.grad(g, v, torch.ones_like(g))  # (B, R) = dr/draw
+            r, jac = r.detach(), jac.detach()
+            f0 = (r**2).sum(-1)
+            grad = (jac * r).sum(-1)
+            hess = (jac**2).sum(-1)
+            step = -grad / hess.clamp_min(1e-30)
+            step = step.clamp(-3.0, 3.0)
+            accepted = torch.zeros_like(f0, dtype=torch.bool)
+            new_raw = raw.clone()
+            for _halve in range(6):
+                trial = raw_of(0.5 * torch.sigmoid(raw + step))
+                ft = problem.objective(0.5 * torch.sigmoid(trial))
+                ok = (ft <= f0) & ~accepted
+                new_raw = torch.where(ok, trial, new_raw)
+                accepted = accepted | ok
+                step = 0.5 * step
+            if bool((new_raw - raw).abs().max() < 1e-10):
+                raw = new_raw
+                break
+            raw = new_raw
+    return (0.5 * torch.sigmoid(raw)).clamp(lo, hi)
+
+
+def estimate_nu(
+    jacobian_fn: Callable[[Tensor], Tensor] | Sequence,
+    du_list: Sequence[Tensor],
+    dp_list: Sequence[Tensor],
+    *,
+    weights: Sequence[Tensor] | Tensor | None = None,
+    bounds: tuple[float, float] = (0.0, 0.4999),
+    prior: float | Tensor | None = None,
+    beta: float = 0.0,
+    estimate_scale: bool = False,
+    method: Method = "golden",
+    iterations: int = 24,
+    initial: float | Tensor = 0.4,
+) -> NuEstimate:
+    """Least-squares Poisson's ratio per scene from K observed motion pairs.
+
+    Args:
+        jacobian_fn: nu (B,) -> A (B, M*d, N*d), differentiable in nu (a callable or an object
+            with ``.jacobian(nu)``, e.g. ``bem.precompute(...)``), or a sequence of K of them
+            (one per step; the Jacobian changes with the shape).
+        du_list: K tensors (B, N*d) (or (B, N, d)) of observed boundary displacements.
+        dp_list: K tensors (B, M*d) (or (B, M, d)) of measured gripper displacements.
+        weights: K tensors (B,) (or a (K, B) tensor) of non-negative step weights (0 = skip);
+            None = ones.
+        bounds: search interval of nu.
+        prior: nu_prior (float or (B,)); None = ``initial``.
+        beta: dimensionless prior weight (the data term is normalised, module docstring).
+        estimate_scale: fit the gain s in ``dp ~ s A(nu) du`` jointly (closed form per nu).
+        method: ``"golden"`` (9-point grid + golden section, ~``iterations`` + 10 objective
+            evaluations, global on the bounds) or ``"gauss_newton"`` (from ``initial``,
+            through autograd on raw = logit(2 nu), local).
+        iterations: golden-section or Gauss-Newton iterations.
+        initial: start of Gauss-Newton and the default prior (float or (B,)).
+
+    Returns:
+        :class:`NuEstimate`.
+
+    Raises:
+        ShapeError: mismatched lengths or shapes, non-finite motions, bad bounds.
+
+    Example:
+        >>> a0, a1 = torch.randn(2, 6, 8, dtype=torch.float64), torch.randn(2, 6, 8)
+        >>> def fn(nu):
+        ...     return a0 + (nu / (1 - nu))[:, None, None] * a1.to(a0)
+        >>> du = [torch.randn(2, 8, dtype=torch.float64) for _ in range(3)]
+        >>> true = torch.tensor([0.3, 0.45], dtype=torch.float64)
+        >>> dp = [(fn(true) @ u[..., None])[..., 0] for u in du]
+        >>> estimate_nu(fn, du, dp).nu.sub(true).abs().max().item() < 1e-4
+        True
+    """
+    k = len(du_list)
+    if k == 0 or len(dp_list) != k:
+        raise ShapeError(
+            f"dp_list: expected as many steps as du_list (>= 1), got {len(dp_list)} and {k}"
+        )
+    if callable(jacobian_fn) or hasattr(jacobian_fn, "jacobian"):
+        fns = [jacobian_fn] * k
+    else:
+        fns = list(jacobian_fn)
+        if len(fns) != k:
+            raise ShapeError(f"jacobian_fn: expected {k} Jacobian sources, got {len(fns)}")
+    dus = [_flat(du, f"du_list[{i}]", None) for i, du in enumerate(du_list)]
+    b = dus[0].shape[0]
+    dus = [_flat(du, f"du_list[{i}]", b) for i, du in enumerate(dus)]
+    dps = [_flat(dp, f"dp_list[{i}]", b).to(dus[0]) for i, dp in enumerate(dp_list)]
+    like = dus[0]
+    if not like.is_floating_point():
+        raise ShapeError(f"du_list[0]: expected a floating tensor, got {like.dtype}")
+    if weights is None:
+        ws = [torch.ones(b, dtype=like.dtype, device=like.device) for _ in range(k)]
+    else:
+        ws = [torch.as_tensor(w).to(like) for w in weights]
+        if len(ws) != k or any(w.shape != (b,) for w in ws):
+            raise ShapeError(f"weights: expected {k} tensors of shape ({b},)")
+        if any(bool((w < 0).any()) or not bool(torch.isfinite(w).all()) for w in ws):
+            raise ShapeError("weights: expected finite non-negative weights")
+    lo_f, hi_f = float(bounds[0]), float(bounds[1])
+    if not (0.0 <= lo_f < hi_f < 0.5):
+        raise ShapeError(f"bounds: expected 0 <= low < high < 0.5, got {bounds}")
+    lo = torch.full((b,), lo_f, dtype=like.dtype, device=like.device)
+    hi = torch.full((b,), hi_f, dtype=like.dtype, device=like.device)
+    init = torch.as_tensor(initial).to(like).expand(b).clone()
+    pri = init if prior is None else torch.as_tensor(prior).to(like).expand(b).clone()
+    if beta < 0:
+        raise ShapeError(f"beta: expected >= 0, got {beta}")
+    problem = _Problem(fns, dus, dps, ws, pri, float(beta), estimate_scale)
+    with torch.no_grad():
+        if method == "golden":
+            nu = _golden(problem, lo, hi, iterations, grid=9)
+        elif method == "gauss_newton":
+            nu = None
+        else:
+            raise ShapeError(f"method: expected 'golden' or 'gauss_newton', got {method!r}")
+    if nu is None:
+        nu = _gauss_newton(problem, init, lo, hi, iterations)
+    with torch.no_grad():
+        r, s = problem.residuals(nu)
+    steps = sum((w > 0).to(torch.int64) for w in ws)
+    return NuEstimate(nu.detach(), s.detach(), (r**2).sum(-1).detach(), steps)
+
+
+# ----------------------------------------------------------------------------------------
+# writing into a BEM
+
+
+def _find_nu_slot(module: nn.Module):
+    """Locate where a module (or one of its submodules) keeps nu.
+
+    Returns ("set", submodule) for a ``set_nu`` method, or ("raw", tensor) for a parameter or
+    buffer ``raw`` with ``submodule.nu == 0.5 * sigmoid(raw)``.
+    """
+    for sub in module.modules():
+        if callable(getattr(sub, "set_nu", None)):
+            return "set", sub
+        try:
+            nu = getattr(sub, "nu", None)
+        except Exception:  # a property that cannot be evaluated here
+            nu = None
+        if not isinstance(nu, Tensor):
+            continue
+        tensors = list(sub.named_parameters(recurse=False)) + list(sub.named_buffers(recurse=False))
+        for _name, t in tensors:
+            if t.shape == nu.shape and t.is_floating_point() and torch.allclose(
+                0.5 * torch.sigmoid(t.detach()), nu.detach(), atol=1e-6, rtol=1e-6
+            ):
+                return "raw", t
+    raise TypeError(
+        f"bem: expected a module holding nu as a raw tensor with nu = 0.5 * sigmoid(raw) "
+        f"(and a .nu property) or a set_nu method, got {type(module).__name__}"
+    )
+
+
+def _current_nu(module: nn.Module) -> Tensor:
+    kind, slot = _find_nu_slot(module)
+    if kind == "set":
+        return torch.as_tensor(slot.nu).detach()
+    return (0.5 * torch.sigmoid(slot.detach())).clone()
+
+
+def _write_nu(module: nn.Module, nu: Tensor) -> None:
+    kind, slot = _find_nu_slot(module)
+    if kind == "set":
+        slot.set_nu(nu)
+        return
+    value = nu.mean() if slot.dim() == 0 else nu
+    if slot.dim() > 0 and tuple(slot.shape) != tuple(nu.shape):
+        raise ShapeError(
+            f"bem: expected a scalar or ({nu.shape[0]},) nu parameter, got {tuple(slot.shape)}"
+        )
+    eps = 1e-7
+    raw = torch.logit(2.0 * value.to(slot).clamp(eps, 0.5 - eps))
+    with torch.no_grad():
+        slot.copy_(raw)
+
+
+class PoissonEstimator:
+    """Sliding-window online estimate of Poisson's ratio (method.md section 7).
+
+    Each :meth:`update` adds one step (Jacobian source, du, dp); a scene's step is skipped
+    when its motion is too small (``||du|| < min_motion`` or ``||dp|| < min_motion``, or
+    ``||dp||`` below ``min_relative_motion`` times the largest ``||dp||`` in its window). Each
+    scene keeps its last ``window`` accepted steps. The estimate (per scene, (B,)) is written
+    into ``bem``'s learnable nu: a scalar parameter gets the mean over scenes, a (B,) one
+    each scene's. Scenes without accepted steps keep their previous value.
+
+    Args:
+        bem: module holding nu (the BEM, or any module containing it), or None.
+        window: steps per scene.
+        min_motion: absolute motion threshold (units of du and dp).
+        min_relative_motion: relative threshold on ``||dp||``.
+        prior: nu_prior; None = the initial nu (the BEM's at construction, else ``initial``).
+        beta: dimensionless prior weight (see :func:`estimate_nu`).
+        bounds: search interval.
+        method: ``"golden"`` or ``"gauss_newton"`` (from the previous estimate).
+        iterations: see :func:`estimate_nu`.
+        estimate_scale: also estimate the gain s in ``dp ~ s A(nu) du`` (:attr:`scale`).
+        initial: starting nu when there is no BEM.
+
+    Example:
+        >>> a0, a1 = torch.randn(1, 4, 6, dtype=torch.float64), torch.randn(1, 4, 6)
+        >>> fn = lambda nu: a0 + (nu / (1 - nu)).reshape(-1, 1, 1) * a1.to(a0)
+        >>> est = PoissonEstimator(window=4)
+        >>> for _ in range(3):
+        ...     du = torch.randn(1, 6, dtype=torch.float64)
+        ...     nu = est.update(fn, du, (fn(torch.tensor([0.33])) @ du[..., None])[..., 0])
+        >>> round(est.nu.item(), 4)
+        0.33
+    """
+
+    def __init__(
+        self,
+        bem: nn.Module | None = None,
+        *,
+        window: int = 8,
+        min_motion: float = 1e-9,
+        min_relative_motion: float = 0.05,
+        prior: float | Tensor | None = None,
+        beta: float = 0.0,
+        bounds: tuple[float, float] = (0.0, 0.4999),
+        method: Method = "golden",
+        iterations: int = 24,
+        estimate_scale: bool = False,
+        initial: float = 0.4,
+    ) -> None:
+        if not isinstance(window, int) or window < 1:
+            raise ShapeError(f"window: expected an int >= 1, got {window!r}")
+        if method not in ("golden", "gauss_newton"):
+            raise ShapeError(f"method: expected 'golden' or 'gauss_newton', got {method!r}")
+        if min_motion < 0 or min_relative_motion < 0 or beta < 0:
+            raise ShapeError("min_motion, min_relative_motion, beta: expected >= 0")
+        self.bem = bem
+        self.window, self.min_motion, self.min_relative_motion = window, min_motion, \
+            min_relative_motion
+        self.beta, self.bounds, self.method = float(beta), bounds, method
+        self.iterations, self.estimate_scale = iterations, estimate_scale
+        self._initial = _current_nu(bem) if bem is not None else torch.tensor(float(initial))
+        self._prior = prior
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the window, the history and the estimate (the BEM's nu is left as is)."""
+        self._entries: list[list] = []  # [source, du (B, n), dp (B, m), weight (B,)]
+        self.history: list[dict] = []
+        self._nu: Tensor | None = None
+        self._scale: Tensor | None = None
+
+    @property
+    def nu(self) -> Tensor:
+        """(B,) latest estimate (the initial nu, broadcast, before any accepted step)."""
+        if self._nu is None:
+            return self._initial.reshape(-1).clone()
+        return self._nu
+
+    @property
+    def scale(self) -> Tensor | None:
+        """(B,) latest gain estimate when ``estimate_scale``, else None."""
+        return self._scale if self.estimate_scale else None
+
+    def update(self, parts, du: Tensor, dp: Tensor) -> Tensor:
+        """Add one step and re-estimate.
+
+        Args:
+            parts: Jacobian source for this step (``JacobianParts`` with ``.jacobian(nu)``, or
+                a callable nu (B,) -> A (B, M*d, N*d)).
+            du: (B, N*d) or (B, N, d) observed boundary displacement of the step.
+            dp: (B, M*d) or (B, M, d) measured gripper displacement of the step.
+
+        Returns:
+            (B,) the current estimate (also written into the BEM).
+        """
+        du = _flat(du, "du", None)
+        dp = _flat(dp, "dp", du.shape[0]).to(du)
+        b = du.shape[0]
+        if self._entries and self._entries[0][1].shape[0] != b:
+            raise ShapeError(
+                f"du: expected batch {self._entries[0][1].shape[0]} (as before; reset() to "
+                f"change it), got {b}"
+            )
+        ndu, ndp = du.norm(dim=-1), dp.norm(dim=-1)
+        largest = torch.stack([e[2].norm(dim=-1) * (e[3] > 0) for e in self._entries]
+                              + [ndp]).amax(0)
+        ok = (ndu >= self.min_motion) & (ndp >= self.min_motion) & (
+            ndp >= self.min_relative_motion * largest
+        ) & (ndu > 0) & (ndp > 0)
+        used = ok.clone()
+        if bool(ok.any()):
+            self._entries.append([parts, du.detach(), dp.detach(), ok.to(du.dtype)])
+            # keep each scene's newest `window` accepted steps; drop entries nobody uses
+            count = torch.zeros(b, dtype=torch.int64, device=du.device)
+            for e in reversed(self._entries):
+                count = count + (e[3] > 0).to(torch.int64)
+                e[3] = e[3] * (count <= self.window).to(du.dtype)
+            self._entries = [e for e in self._entries if bool((e[3] > 0).any())]
+        prev = self.nu.to(du).expand(b).clone()
+        if self._entries:
+            have = sum((e[3] > 0).to(torch.int64) for e in self._entries) > 0
+            prior = self._initial.to(du).expand(b) if self._prior is None else self._prior
+            res = estimate_nu(
+                [e[0] for e in self._entries], [e[1] for e in self._entries],
+                [e[2] for e in self._entries], weights=[e[3] for e in self._entries],
+                bounds=self.bounds, prior=prior, beta=self.beta,
+                estimate_scale=self.estimate_scale, method=self.method,
+                iterations=self.iterations, initial=prev,
+            )
+            nu = torch.where(have, res.nu, prev)
+            scale = torch.where(have, res.scale, torch.ones_like(res.scale))
+            self._nu, self._scale = nu, scale
+            objective, steps = res.objective, res.steps
+        else:
+            nu, objective = prev, torch.zeros_like(prev)
+            steps = torch.zeros(b, dtype=torch.int64, device=du.device)
+        if self.bem is not None and self._nu is not None:
+            _write_nu(self.bem, self._nu)
+        self.history.append(dict(nu=nu.clone(), used=used, steps=steps, objective=objective,
+                                 scale=None if self._scale is None else self._scale.clone()))
+        return nu
