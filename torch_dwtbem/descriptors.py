@@ -127,10 +127,10 @@ class WaveletShape:
             raise ShapeError(f"signal.mask: expected {mshape}, got {got}")
         mask = mask.to(values.device)
         if surface:
-            coeffs = _dwt2d(values, levels, path, None)
+            coeffs = _dwt2d(values, levels, path, None, "signal.values")
             masks = propagate_mask2d(mask, levels, dtype=values.dtype)
         else:
-            coeffs = _dwt1d(values, levels, path, None)
+            coeffs = _dwt1d(values, levels, path, None, "signal.values")
             masks = propagate_mask1d(mask, levels, dtype=values.dtype)
         return cls(signal, levels, coeffs, masks)
 

@@ -275,13 +275,13 @@ def _idwt2d_conv(coeffs, weight: Tensor) -> Tensor:
 # ---------------------------------------------------------------- public functions
 
 
-def _dwt1d(x, levels, path: str, weight: Tensor | None) -> list[Tensor]:
-    x = _as_input(x, "x")
+def _dwt1d(x, levels, path: str, weight: Tensor | None, name: str = "x") -> list[Tensor]:
+    x = _as_input(x, name)
     if x.ndim < 1:
-        raise ShapeError(f"x: expected (..., N), got {tuple(x.shape)}")
+        raise ShapeError(f"{name}: expected (..., N), got {tuple(x.shape)}")
     levels = _as_levels(levels)
     n = x.shape[-1]
-    check_power_of_two_divisible(n, levels, "x")
+    check_power_of_two_divisible(n, levels, name)
     _check_path(path)
     p = _resolve_path(path, x.device, x.numel() * n, n, 1)
     if p == "slice":
@@ -291,7 +291,7 @@ def _dwt1d(x, levels, path: str, weight: Tensor | None) -> list[Tensor]:
     else:
         w = _pick_weight(weight, 1, x)
         out = _dwt1d_conv(x, levels, w)
-    _check_output_finite(x, out[0], "x")
+    _check_output_finite(x, out[0], name)
     return out
 
 
@@ -391,14 +391,14 @@ def haar_idwt1d(coeffs: list[Tensor], *, path: Path = "auto") -> Tensor:
     return _idwt1d(coeffs, path, None)
 
 
-def _dwt2d(x, levels, path: str, weight: Tensor | None) -> list:
-    x = _as_input(x, "x")
+def _dwt2d(x, levels, path: str, weight: Tensor | None, name: str = "x") -> list:
+    x = _as_input(x, name)
     if x.ndim < 2:
-        raise ShapeError(f"x: expected (..., H, W), got {tuple(x.shape)}")
+        raise ShapeError(f"{name}: expected (..., H, W), got {tuple(x.shape)}")
     levels = _as_levels(levels)
     h, w = x.shape[-2:]
-    check_power_of_two_divisible(h, levels, "x (height)")
-    check_power_of_two_divisible(w, levels, "x (width)")
+    check_power_of_two_divisible(h, levels, f"{name} (height)")
+    check_power_of_two_divisible(w, levels, f"{name} (width)")
     _check_path(path, ("auto", "conv", "slice"))
     p = _resolve_path(path, x.device, 0, 0, 2)
     if p == "slice":
@@ -406,7 +406,7 @@ def _dwt2d(x, levels, path: str, weight: Tensor | None) -> list:
     else:
         wt = _pick_weight(weight, 2, x)
         out = _dwt2d_conv(x, levels, wt)
-    _check_output_finite(x, out[0], "x")
+    _check_output_finite(x, out[0], name)
     return out
 
 
