@@ -34,10 +34,13 @@ Conventions (all documented choices, **(design)** where method.md leaves them op
   observed sample). Surfaces: unobserved grid cells are filled by a discrete harmonic
   (Laplace) interpolation with the observed cells as Dirichlet data, solved by batched
   conjugate gradients; it is defined for holes of any size and reproduces planar and bilinear
-  surfaces exactly (``xy`` is discretely harmonic). Filled samples stay ``False`` in the mask.
+  surfaces exactly over holes enclosed by observed cells (``xy`` is discretely harmonic). At
+  the grid border the fill has zero normal difference (free boundary), so a hole touching the
+  border is extrapolated flat-ish, the 2D analogue of an open curve holding its end value.
+  Filled samples stay ``False`` in the mask.
 - **Completeness.** ``completeness`` is the observed fraction of the signal's own domain:
-  observed arc length / total arc length of the input polyline (1D), observed area / total area
-  of the (filled) grid (2D). method.md asks for eta relative to the *target's* domain:
+  observed arc length / total arc length of the input polyline (1D), the observed fraction of
+  grid cells (2D: hidden cells' true positions are unknown). method.md asks for eta relative to the *target's* domain:
   :meth:`ShapeSignal.completeness_relative_to` weighs this signal's sample mask by the
   target's per-sample length (area) elements; :meth:`ShapeSignal.relative_to` returns a copy
   whose ``completeness`` is that ratio.
@@ -586,7 +589,8 @@ class ShapeSignal:
 
         Returns:
             ShapeSignal with values (B, 3, H, W), mask (B, H, W), completeness (B,) = observed
-            area / total area of the filled grid.
+            fraction of the grid's cells (use :meth:`completeness_relative_to` for the
+            target's area-weighted ratio).
 
         Raises:
             ShapeError: wrong shapes, H or W < 2, non-finite observed cells, empty masks.
@@ -611,11 +615,9 @@ class ShapeSignal:
                              f"got none in batch element(s) {bad}")
         clean = torch.where(m.unsqueeze(-1), grid, torch.zeros_like(grid))
         values = fill_missing_grid(clean.permute(0, 3, 1, 2), m)
-        w = _area_weights(values)
-        den = w.flatten(1).sum(1)
-        num = (w * m.to(w.dtype)).flatten(1).sum(1)
-        completeness = torch.where(den > 0, num / torch.where(den > 0, den, 1.0),
-                                   m.to(w.dtype).flatten(1).mean(1))
+        # the hidden cells' true positions are unknown (the fill may compress them), so the
+        # own-domain measure is the grid's: the observed cell fraction
+        completeness = m.to(values.dtype).flatten(1).mean(1)
         return cls(values, m, completeness, "surface")
 
     @classmethod
