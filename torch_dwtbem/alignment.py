@@ -551,7 +551,8 @@ class Alignment:
             ``aligned`` and ``target``, weighted by the observed fraction of both.
         residual: (B,) weighted RMS distance between aligned and target samples (px or m).
         aligned: ShapeSignal, the current signal resampled (fractional cyclic shift for
-            contours) and moved into the target's frame; its mask shifted the same way.
+            contours) and moved into the target's frame; its mask shifted the same way and
+            its completeness recomputed relative to the target's domain.
     """
 
     shift: Tensor
@@ -694,6 +695,8 @@ def align(
                           / both.reshape(both.shape[0], -1).sum(-1))
     completeness = mask.reshape(mask.shape[0], -1).to(values.dtype).mean(-1)
     aligned = _replace(current, values=out, mask=mask, completeness=completeness)
+    if callable(getattr(aligned, "completeness_relative_to", None)):
+        aligned = _replace(aligned, completeness=aligned.completeness_relative_to(target))
     return Alignment(
         shift=tr.shift, angle=tr.angle, rotation=tr.rotation, scale=tr.scale,
         translation=tr.translation, ncc=score, residual=residual, aligned=aligned,
