@@ -1,0 +1,536 @@
+"""dVRK PSM kinematics, velocity control and CRTK arms, against an independent DH model."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import tolerance
+
+from torch_dwtbem import ShapeError
+from torch_dwtbem.robot import (
+    PSM,
+    DVRKArmAdapter,
+    SimulatedPSM,
+    default_psm_urdf,
+    psm_base_pose_for,
+    psm_nominal_joints,
+    rotation_log,
+    stream_twist,
+    twist_base_to_world,
+    twist_world_to_base,
+)
+
+# ---- independent reference: the modified-DH table of shared/design/robots.md, plain numpy --
+# (type, alpha, a, d, offset), i-1_T_i = Rx(alpha) Tx(a) Rz(theta) Tz(d)
+DH = [
+    ("R", 1.5708, 0.0, 0.0, 1.5708),
+    ("R", -1.5708, 0.0, 0.0, -1.5708),
+    ("P", 1.5708, 0.0, 0.0, -0.4318),
+    ("R", 0.0, 0.0, 0.4162, 0.0),
+    ("R", -1.5708, 0.0, 0.0, -1.5708),
+    ("R", -1.5708, 0.0091, 0.0, -1.5708),
+]
+LIMITS = np.array([[-1.588, 1.588], [-0.925025, 0.925025], [0.0, 0.24],
+                   [-4.53786, 4.53786], [-1.39626, 1.39626], [-1.39626, 1.39626]])
+TOOLTIP = np.array([[0, -1, 0, 0], [0, 0, 1, 0], [-1, 0, 0, 0], [0, 0, 0, 1]], dtype=float)
+
+
+def _rx(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1.0]])
+
+
+def _rz(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+
+
+def _t(x=0.0, z=0.0):
+    T = np.eye(4)
+    T[0, 3], T[2, 3] = x, z
+    return T
+
+
+def dh_frames(q):
+    """DH frames 1..6 and the tool tip, (7, 4, 4), for one configuration."""
+    T, out = np.eye(4), []
+    for (kind, alpha, a, d, off), qi in zip(DH, q, strict=True):
+        theta, dd = (qi + off, d) if kind == "R" else (0.0, d + qi + off)
+        T = T @ _rx(alpha) @ _t(x=a) @ _rz(theta) @ _t(z=dd)
+        out.append(T)
+    out.append(T @ TOOLTIP)
+    return np.stack(out)
+
+
+@pytest.fixture(scope="module")
+def psm():
+    return PSM.from_urdf()
+
+
+def random_q(n, margin=0.0, gen=None, insertion=None):
+    gen = gen or torch.Generator().manual_seed(1)
+    lo = torch.tensor(LIMITS[:, 0]) + margin
+    hi = torch.tensor(LIMITS[:, 1]) - margin
+    q = lo + (hi - lo) * torch.rand(n, 6, generator=gen, dtype=torch.float64)
+    if insertion is not None:
+        q[:, 2] = insertion[0] + (insertion[1] - insertion[0]) * torch.rand(
+            n, generator=gen, dtype=torch.float64)
+    return q
+
+
+# ---- model -------------------------------------------------------------------------------
+
+
+def test_urdf_files_and_limits(psm, repo):
+    assert default_psm_urdf().read_bytes() == (repo / "robots" / "dvrk_psm.urdf").read_bytes()
+    assert psm.joint_names == ("yaw", "pitch", "insertion", "roll", "wrist_pitch", "wrist_yaw")
+    np.testing.assert_array_equal(psm.lower.numpy(), LIMITS[:, 0])
+    np.testing.assert_array_equal(psm.upper.numpy(), LIMITS[:, 1])
+    np.testing.assert_array_equal(psm.effort_limits.numpy(),
+                                  [3.316, 3.316, 9.878, 0.33, 0.25, 0.20])
+    assert psm.jaw_limits == (-0.698132, 1.39626)
+    # the jaw is a side branch: not among the chain's joints
+    assert "psm_jaw" not in psm.pk_chain.get_joint_parameter_names()
+
+
+def test_fk_equals_dh_table(psm):
+    q = random_q(1000)
+    T = psm.forward_kinematics(q).numpy()
+    ref = np.stack([dh_frames(qi)[-1] for qi in q.numpy()])
+    assert np.abs(T[:, :3, 3] - ref[:, :3, 3]).max() < 1e-9
+    assert np.abs(T[:, :3, :3] - ref[:, :3, :3]).max() < 1e-9
+    # every intermediate DH frame too: joint frame i (after joint i's motion, before the
+    # URDF's fixed offset) times Rz(offset) Tz(d) (revolute) or Tz(offset + d) is DH frame i
+    frames, _ = psm.joint_frames(q[:50])
+    fixed = [(_rz(off) @ _t(z=d)) if kind == "R" else _t(z=off + d)
+             for kind, _, _, d, off in DH]
+    got = np.einsum("bnij,njk->bnik", frames.numpy(), np.stack(fixed))
+    ref_f = np.stack([dh_frames(qi)[:6] for qi in q[:50].numpy()])
+    assert np.abs(got - ref_f).max() < 1e-9
+
+
+def test_fk_equals_float64_pk_chain(psm):
+    q = random_q(200)
+    pk_T = psm.pk_chain.forward_kinematics(q).get_matrix()
+    assert (psm.forward_kinematics(q) - pk_T).abs().max() < 1e-12
+    assert (psm.jacobian(q) - psm.pk_chain.jacobian(q)).abs().max() < 1e-12
+
+
+def test_pk_urdf_parser_is_float32_limited(psm):
+    """The reason for the float64 rebuild: pk's own URDF parse is off by ~1e-7 m."""
+    import pytorch_kinematics as pk
+
+    chain = pk.build_serial_chain_from_urdf(default_psm_urdf().read_bytes(), "psm_tool_tip")
+    chain = chain.to(dtype=torch.float64)
+    q = random_q(100)
+    err = (chain.forward_kinematics(q).get_matrix() - psm.forward_kinematics(q)).abs().max()
+    assert err > 1e-9
+
+
+def test_jacobian_equals_finite_differences(psm):
+    q = random_q(40, margin=1e-3)
+    J = psm.jacobian(q)
+    h = 1e-6
+    cols = []
+    for i in range(6):
+        e = torch.zeros(6, dtype=torch.float64)
+        e[i] = h
+        Tp, Tm = psm.forward_kinematics(q + e), psm.forward_kinematics(q - e)
+        v = (Tp[:, :3, 3] - Tm[:, :3, 3]) / (2 * h)
+        w = rotation_log(Tp[:, :3, :3] @ Tm[:, :3, :3].transpose(1, 2)) / (2 * h)
+        cols.append(torch.cat([v, w], 1))
+    fd = torch.stack(cols, 2)
+    assert (J - fd).abs().max() < 1e-7
+
+
+def test_fk_gradcheck(psm):
+    q = random_q(2, margin=0.1).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda x: psm.forward_kinematics(x)[:, :3, :], (q,))
+
+
+def test_rcm_shaft_through_base_origin(psm):
+    q = random_q(1000)
+    frames, _ = psm.joint_frames(q)
+    # the shaft: the roll axis (z of the roll joint frame), through the wrist point (the
+    # origin of the wrist-pitch joint frame = DH frame 4)
+    p, z = frames[:, 4, :3, 3], frames[:, 3, :3, 2]
+    dist = torch.linalg.cross(p, z, dim=1).norm(dim=1)  # distance of the origin from the line
+    assert dist.max() < 1e-12
+    # the wrist point sits (insertion - 0.0156) m along the insertion axis from the RCM
+    along = (p * frames[:, 2, :3, 2]).sum(1)
+    np.testing.assert_allclose(along, q[:, 2] - 0.0156, atol=1e-12)
+
+
+def test_zero_configuration(psm):
+    """robots.md: at q = 0 the tip is at z = +0.0065 m. True for the tool tip (the wrist point,
+    frames 4/5, is at 0.4318 - 0.4162 = 0.0156; the tip is a6 = 0.0091 further)."""
+    frames, tip = psm.joint_frames(torch.zeros(1, 6, dtype=torch.float64))
+    assert abs(float(tip[0, 2, 3]) - 0.0065) < 1e-9
+    assert float(tip[0, :2, 3].norm()) < 1e-6  # 1.5708 != pi/2 tilts the shaft by ~7e-6 rad
+    assert abs(float(frames[0, 4, 2, 3]) - 0.0156) < 1e-9
+    np.testing.assert_allclose(tip[0].numpy(), dh_frames(np.zeros(6))[-1], atol=1e-15)
+
+
+def test_batch_equals_loop(psm):
+    q = random_q(5)
+    T, J = psm.forward_kinematics(q), psm.jacobian(q)
+    tw = torch.randn(5, 6, dtype=torch.float64) * 0.01
+    qn = psm.servo_cv(q, tw, 0.01)
+    for i in range(5):
+        torch.testing.assert_close(psm.forward_kinematics(q[i:i + 1])[0], T[i], rtol=0,
+                                   atol=1e-15)
+        torch.testing.assert_close(psm.jacobian(q[i:i + 1])[0], J[i], rtol=0, atol=1e-15)
+        torch.testing.assert_close(psm.servo_cv(q[i:i + 1], tw[i:i + 1], 0.01)[0], qn[i],
+                                   rtol=1e-12, atol=1e-13)
+
+
+def test_to_dtype_roundtrip(dtype):
+    psm = PSM.from_urdf()
+    q = random_q(10)
+    ref = psm.forward_kinematics(q)
+    psm.to(dtype)
+    assert psm.lower.dtype == dtype and psm.pk_chain.dtype == dtype
+    T = psm.forward_kinematics(q.to(dtype))
+    assert T.dtype == dtype
+    torch.testing.assert_close(T, ref.to(dtype), **tolerance(dtype, 10))
+    J = psm.pk_chain.jacobian(q.to(dtype))
+    torch.testing.assert_close(J, psm.jacobian(q.to(dtype)), **tolerance(dtype, 10))
+    psm.to(torch.float64)
+    assert (psm.forward_kinematics(q) - ref).abs().max() < 1e-15  # master copy kept
+    assert psm.double().float().dtype == torch.float32
+
+
+def test_device(device):
+    psm = PSM.from_urdf().to(device)
+    q = random_q(3).to(device)
+    T = psm.forward_kinematics(q)
+    assert T.device.type == device.type
+    qn = psm.servo_cv(q, torch.zeros(3, 6, dtype=torch.float64, device=device), 0.01)
+    assert qn.device.type == device.type
+
+
+# ---- velocity control ---------------------------------------------------------------------
+
+
+def _achieved_twist(psm, q, q_next, dt):
+    T0, T1 = psm.forward_kinematics(q), psm.forward_kinematics(q_next)
+    v = (T1[:, :3, 3] - T0[:, :3, 3]) / dt
+    w = rotation_log(T1[:, :3, :3] @ T0[:, :3, :3].transpose(1, 2)) / dt
+    return torch.cat([v, w], 1)
+
+
+def test_servo_cv_tracks_twist(psm):
+    gen = torch.Generator().manual_seed(3)
+    q = random_q(200, margin=0.2, gen=gen, insertion=(0.08, 0.2))
+    d = torch.randn(200, 6, generator=gen, dtype=torch.float64)
+    twist = torch.cat([0.01 * d[:, :3] / d[:, :3].norm(dim=1, keepdim=True),
+                       0.1 * d[:, 3:] / d[:, 3:].norm(dim=1, keepdim=True)], 1)
+    dt = 1e-3
+    res = psm.joint_velocity(q, twist, dt)
+    assert bool((res.scale == 1).all()) and not bool(res.locked.any())
+    assert bool((res.damping == 0).all())
+    got = _achieved_twist(psm, q, psm.servo_cv(q, twist, dt), dt)
+    rel_v = (got[:, :3] - twist[:, :3]).norm(dim=1) / twist[:, :3].norm(dim=1)
+    rel_w = (got[:, 3:] - twist[:, 3:]).norm(dim=1) / twist[:, 3:].norm(dim=1)
+    assert rel_v.max() < 0.01 and rel_w.max() < 0.01
+
+
+@pytest.mark.parametrize("insertion", [0.0, 0.0065, 0.0156, 0.02])
+def test_servo_cv_near_singularity(psm, insertion):
+    gen = torch.Generator().manual_seed(4)
+    q = random_q(64, margin=0.05, gen=gen)
+    q[:, 2] = insertion
+    twist = torch.randn(64, 6, generator=gen, dtype=torch.float64) * torch.tensor(
+        [0.05] * 3 + [1.0] * 3, dtype=torch.float64)
+    res = psm.joint_velocity(q, twist, 1e-3)
+    assert bool(torch.isfinite(res.qdot).all())
+    assert bool((res.qdot.abs() <= psm.velocity_limits * (1 + 1e-12)).all())
+    # without joint speed limits the damping alone keeps joint speeds bounded
+    free = psm.joint_velocity(q, twist, 1e-3, max_joint_velocity=math.inf)
+    assert bool(torch.isfinite(free.qdot).all())
+    assert bool((free.damping > 0).all())
+    assert float(free.qdot.abs().max()) < 100.0
+    qn = psm.servo_cv(q, twist, 1e-3)
+    assert bool(((qn >= psm.lower) & (qn <= psm.upper)).all())
+
+
+def test_servo_cv_limits_enforced_random_walk(psm):
+    gen = torch.Generator().manual_seed(5)
+    q = random_q(16, gen=gen)
+    scale = torch.tensor([0.05] * 3 + [2.0] * 3, dtype=torch.float64)
+    lo, hi = psm.lower, psm.upper
+    hits = torch.zeros(6, dtype=torch.bool)
+    for _ in range(1000):
+        twist = torch.randn(16, 6, generator=gen, dtype=torch.float64) * scale
+        q = psm.servo_cv(q, twist, 0.02)
+        assert bool(torch.isfinite(q).all())
+        assert bool(((q >= lo) & (q <= hi)).all())
+        hits |= ((q == lo) | (q == hi)).any(0)
+    assert bool(hits.any())  # the walk really pressed against limits
+
+
+def test_joint_limit_locking(psm):
+    q = torch.tensor([[0.2, 0.1, 0.1, 0.3, 1.39626, 0.2]], dtype=torch.float64)
+    J = psm.jacobian(q)
+    qdot = torch.tensor([[0.1, -0.1, 0.01, 0.2, 0.5, 0.3]], dtype=torch.float64)
+    twist = (J @ qdot[..., None]).squeeze(-1)  # pushes wrist_pitch past its upper limit
+    res = psm.joint_velocity(q, twist, 0.01)
+    assert bool(res.locked[0, 4]) and float(res.qdot[0, 4]) == 0.0
+    # the other joints still move, and the pitch limit holds
+    qn = psm.servo_cv(q, twist, 0.01)
+    assert float(qn[0, 4]) == 1.39626
+    assert float((qn - q)[0, [0, 1, 3]].abs().min()) > 0
+    # a joint about to cross lands exactly on its limit
+    q2 = q.clone()
+    q2[0, 4] = 1.39626 - 1e-3
+    qn2 = psm.servo_cv(q2, twist, 0.01)
+    assert float(qn2[0, 4]) == pytest.approx(1.39626, abs=1e-15)
+
+
+def test_velocity_limits(psm):
+    q = random_q(8, margin=0.2, insertion=(0.08, 0.2))
+    twist = torch.randn(8, 6, dtype=torch.float64)
+    res = psm.joint_velocity(q, twist, 1e-3, max_joint_velocity=0.5)
+    assert float(res.qdot.abs().max()) <= 0.5 + 1e-12
+    # direction kept: the scaled solution is the unscaled one times a factor
+    free = psm.joint_velocity(q, twist, 1e-3, max_joint_velocity=math.inf)
+    torch.testing.assert_close(res.qdot, free.qdot * res.scale[:, None])
+    tw = torch.tensor([[0.3, 0.0, 0.0, 0.0, 0.0, 4.0]], dtype=torch.float64)
+    qq = q[:1]
+    qn = psm.servo_cv(qq, tw, 1e-3, max_linear_speed=0.01, max_angular_speed=0.1,
+                      max_joint_velocity=math.inf)
+    got = _achieved_twist(psm, qq, qn, 1e-3)
+    assert float(got[0, :3].norm()) == pytest.approx(0.01, rel=0.01)
+    assert float(got[0, 3:].norm()) == pytest.approx(0.1, rel=0.01)
+
+
+def test_servo_cv_float32():
+    psm = PSM.from_urdf().to(torch.float32)
+    q = random_q(4, margin=0.2, insertion=(0.08, 0.2)).float()
+    twist = torch.tensor([[0.01, 0, 0, 0, 0, 0.1]] * 4, dtype=torch.float32)
+    qn = psm.servo_cv(q, twist, 0.01)
+    assert qn.dtype == torch.float32 and bool(torch.isfinite(qn).all())
+    ref = PSM.from_urdf().servo_cv(q.double(), twist.double(), 0.01)
+    torch.testing.assert_close(qn.double(), ref, rtol=1e-4, atol=1e-5)
+
+
+def test_inverse_kinematics(psm):
+    q_target = random_q(6, margin=0.3, insertion=(0.08, 0.2))
+    q0 = q_target + 0.05 * torch.randn(6, 6, dtype=torch.float64)
+    pose = psm.forward_kinematics(q_target)
+    q = psm.inverse_kinematics(pose, q0)
+    T = psm.forward_kinematics(q)
+    assert (T - pose).abs().max() < 1e-9
+
+
+# ---- bad input ----------------------------------------------------------------------------
+
+
+def test_bad_input(psm, repo):
+    with pytest.raises(ShapeError, match=r"q: expected \(2, 6\), got \(2, 5\)"):
+        psm.forward_kinematics(torch.zeros(2, 5, dtype=torch.float64))
+    with pytest.raises(ShapeError, match=r"q: expected \(B, 6\), got \(6\)"):
+        psm.jacobian(torch.zeros(6, dtype=torch.float64))
+    bad = torch.zeros(2, 6, dtype=torch.float64)
+    bad[1, 3] = float("nan")
+    with pytest.raises(ShapeError, match="finite"):
+        psm.forward_kinematics(bad)
+    with pytest.raises(ShapeError, match=r"twist: expected \(2, 6\)"):
+        psm.servo_cv(torch.zeros(2, 6, dtype=torch.float64), torch.zeros(2, 5), 0.01)
+    with pytest.raises(ShapeError, match=r"twist: expected \(2, 6\)"):
+        psm.servo_cv(torch.zeros(2, 6, dtype=torch.float64), torch.zeros(3, 6), 0.01)
+    with pytest.raises(ShapeError, match="twist: expected finite"):
+        psm.servo_cv(torch.zeros(1, 6, dtype=torch.float64),
+                     torch.full((1, 6), float("inf")), 0.01)
+    with pytest.raises(ValueError, match="dt"):
+        psm.servo_cv(torch.zeros(1, 6, dtype=torch.float64), torch.zeros(1, 6), 0.0)
+    text = (repo / "robots" / "dvrk_psm.urdf").read_text()
+    with pytest.raises(ValueError, match="missing .*psm_roll"):
+        PSM(text.replace('"psm_roll"', '"psm_spin"'))
+    with pytest.raises(ValueError, match="end link"):
+        PSM(text, end_link="nowhere")
+    with pytest.raises(ValueError, match="XML"):
+        PSM(b"<robot><joint")
+    with pytest.raises(FileNotFoundError):
+        PSM.from_urdf(repo / "robots" / "no_such.urdf")
+
+
+# ---- placement and frames -----------------------------------------------------------------
+
+
+def test_base_pose_placement(psm):
+    tips = torch.tensor([[0.05, -0.02, 0.01], [0.0, 0.1, -0.03]], dtype=torch.float64)
+    approach = torch.tensor([[0.0, 0.0, -1.0], [0.3, -0.2, -1.0]], dtype=torch.float64)
+    T_wb = psm_base_pose_for(tips, psm=psm, insertion=0.12, approach=approach, roll=0.4)
+    R = T_wb[:, :3, :3]
+    torch.testing.assert_close(R @ R.transpose(1, 2), torch.eye(3, dtype=torch.float64)
+                               .expand(2, 3, 3), rtol=0, atol=1e-14)
+    assert bool((torch.linalg.det(R) > 0.999).all())
+    q = psm_nominal_joints(0.12)[None].expand(2, 6)
+    frames, tip_b = psm.joint_frames(q)
+    tip_w = (T_wb @ tip_b)[:, :3, 3]
+    torch.testing.assert_close(tip_w, tips, rtol=0, atol=1e-14)
+    # the insertion axis (RCM -> tip) in the world is the approach direction
+    a = approach / approach.norm(dim=1, keepdim=True)
+    torch.testing.assert_close(R @ frames[:, 2, :3, 2:3], a[..., None], rtol=0, atol=1e-14)
+    # and the tip lies on it up to the ~4e-7 m the 1.5708 (not pi/2) angles leave
+    shaft_w = tip_w - T_wb[:, :3, 3]
+    shaft_w = shaft_w / shaft_w.norm(dim=1, keepdim=True)
+    torch.testing.assert_close(shaft_w, a, rtol=0, atol=1e-6)
+    single = psm_base_pose_for(tips[0], psm=psm, approach=approach[0], roll=0.4)
+    torch.testing.assert_close(single, T_wb[0])
+    up = psm_base_pose_for(tips[0], psm=psm, approach=(0.0, 0.0, 1.0))  # antiparallel case
+    assert abs(float(torch.linalg.det(up[:3, :3])) - 1) < 1e-12
+
+
+def test_world_twist_drives_tip_in_world(psm):
+    tip = torch.tensor([0.02, 0.03, 0.0], dtype=torch.float64)
+    T_wb = psm_base_pose_for(tip, psm=psm, approach=(0.2, 0.1, -1.0), roll=1.0)
+    q = psm_nominal_joints(0.12)[None] + 0.05
+    tw_world = torch.tensor([[0.01, -0.005, 0.003, 0.05, 0.0, -0.08]], dtype=torch.float64)
+    tw_base = twist_world_to_base(tw_world, T_wb)
+    torch.testing.assert_close(twist_base_to_world(tw_base, T_wb), tw_world)
+    dt = 1e-3
+    qn = psm.servo_cv(q, tw_base, dt)
+    Tw0 = T_wb @ psm.forward_kinematics(q)[0]
+    Tw1 = T_wb @ psm.forward_kinematics(qn)[0]
+    v = (Tw1[:3, 3] - Tw0[:3, 3]) / dt
+    w = rotation_log(Tw1[:3, :3] @ Tw0[:3, :3].T) / dt
+    torch.testing.assert_close(torch.cat([v, w]), tw_world[0], rtol=0.01, atol=1e-5)
+    with pytest.raises(ShapeError, match="twist"):
+        twist_world_to_base(torch.zeros(2, 3), T_wb)
+
+
+# ---- CRTK arms ----------------------------------------------------------------------------
+
+
+def test_simulated_psm(psm):
+    q0 = psm_nominal_joints(0.1) + torch.tensor([0.1, -0.1, 0.0, 0.2, 0.1, 0.0],
+                                                dtype=torch.float64)
+    arm = SimulatedPSM(psm, q0, rate=500.0)
+    assert arm.enable() and arm.home()
+    arm.move_jp(q0).wait()
+    pos, vel, eff, t0 = arm.measured_js()
+    assert pos.shape == (6,) and vel.shape == (6,) and eff.shape == (6,)
+    torch.testing.assert_close(pos, q0)
+    pose, _ = arm.measured_cp()
+    torch.testing.assert_close(pose, psm.forward_kinematics(q0[None])[0])
+    twist = torch.tensor([0.005, 0.0, -0.002, 0.0, 0.05, 0.0], dtype=torch.float64)
+    for _ in range(10):
+        stream_twist(arm, twist, 1.0 / arm.rate)
+    _, t1 = arm.measured_jp()
+    assert t1 == pytest.approx(t0 + 10 / 500.0)
+    cv, _ = arm.measured_cv()
+    torch.testing.assert_close(cv, twist, rtol=0.01, atol=1e-5)
+    pose1, _ = arm.measured_cp()
+    torch.testing.assert_close(pose1[:3, 3] - pose[:3, 3], twist[:3] * 10 / 500.0,
+                               rtol=0.01, atol=1e-7)
+    # body Jacobian = spatial rotated into the tool frame
+    Js, Jb = arm.spatial.jacobian(), arm.body.jacobian()
+    R = pose1[:3, :3]
+    torch.testing.assert_close(Jb[:3], R.T @ Js[:3])
+    torch.testing.assert_close(Jb[3:], R.T @ Js[3:])
+    # servo_jp clamps to the joint limits; servo_jr is relative
+    arm.servo_jp(torch.tensor([5.0, 0.0, 0.5, 0.0, 0.0, 0.0], dtype=torch.float64))
+    q, _ = arm.measured_jp()
+    assert float(q[0]) == 1.588 and float(q[2]) == 0.24
+    arm.servo_jr(torch.tensor([-0.1, 0, -0.1, 0, 0, 0], dtype=torch.float64))
+    q2, _ = arm.measured_jp()
+    torch.testing.assert_close(q2 - q, torch.tensor([-0.1, 0, -0.1, 0, 0, 0],
+                                                    dtype=torch.float64))
+    # servo_cp through IK
+    arm.move_jp(q0)
+    target = psm.forward_kinematics(q0[None] + 0.02)[0]
+    arm.servo_cp(target)
+    got, _ = arm.measured_cp()
+    assert (got - target).abs().max() < 1e-9
+    arm.jaw.open()
+    assert float(arm.jaw.measured_jp()[0]) > 0
+    arm.jaw.close()
+    assert float(arm.jaw.measured_jp()[0]) == 0.0
+
+
+def test_simulated_psm_batched(psm):
+    q0 = random_q(3, margin=0.3, insertion=(0.08, 0.2))
+    arm = SimulatedPSM(psm, q0)
+    pose, _ = arm.measured_cp()
+    assert pose.shape == (3, 4, 4) and arm.spatial.jacobian().shape == (3, 6, 6)
+    twist = torch.randn(3, 6, dtype=torch.float64) * 0.01
+    q1 = stream_twist(arm, twist, 1e-3)
+    torch.testing.assert_close(q1, psm.servo_cv(q0, twist, 1e-3))
+    with pytest.raises(ShapeError, match="twist"):
+        stream_twist(arm, torch.zeros(6, dtype=torch.float64), 1e-3)
+
+
+class FakeDVRKArm:
+    """Stands in for a dVRK Python client arm: numpy in, (numpy, t) out."""
+
+    def __init__(self, q):
+        self.q = np.asarray(q, dtype=float)
+        self.sent = []
+        self.t = 0.0
+        self.jaw = self
+
+    def measured_jp(self):
+        return self.q.copy(), self.t
+
+    def measured_js(self):
+        return self.q.copy(), np.zeros(6), np.zeros(6), self.t
+
+    def servo_jp(self, q):
+        assert isinstance(q, np.ndarray)
+        self.sent.append(q)
+        self.q = q.copy()
+        self.t += 0.001
+
+    def move_jp(self, q):
+        self.q = np.asarray(q).copy()
+        return self
+
+    def wait(self, *a, **k):
+        return True
+
+    def enable(self, *a):
+        return True
+
+    def home(self, *a):
+        return True
+
+    def open(self, *a):
+        self.opened = True
+
+    def close(self):
+        self.opened = False
+
+
+def test_dvrk_adapter_with_fake_arm(psm):
+    q0 = psm_nominal_joints(0.1).numpy() + 0.05
+    fake = FakeDVRKArm(q0)
+    arm = DVRKArmAdapter(fake, psm)
+    assert arm.enable() and arm.home()
+    assert arm.move_jp(torch.as_tensor(q0)).wait()
+    q, t = arm.measured_jp()
+    assert q.shape == (6,) and t == 0.0
+    pose, _ = arm.measured_cp()
+    torch.testing.assert_close(pose, psm.forward_kinematics(torch.as_tensor(q0)[None])[0])
+    twist = torch.tensor([0.01, 0, 0, 0, 0, 0.1], dtype=torch.float64)
+    q1 = stream_twist(arm, twist, 1e-3)
+    assert len(fake.sent) == 1
+    np.testing.assert_allclose(fake.sent[0], q1.numpy())
+    torch.testing.assert_close(q1, psm.servo_cv(torch.as_tensor(q0)[None], twist[None],
+                                                1e-3)[0])
+    arm.servo_cp(psm.forward_kinematics(torch.as_tensor(q0 + 0.01)[None])[0])
+    np.testing.assert_allclose(fake.q, q0 + 0.01, atol=1e-8)
+    arm.jaw.open()
+    assert fake.opened
+    arm.jaw.close()
+    assert not fake.opened
+    assert arm.spatial.jacobian().shape == (6, 6)
+    # batched over a list of arms
+    arms = DVRKArmAdapter([FakeDVRKArm(q0), FakeDVRKArm(q0 - 0.02)], psm)
+    assert arms.measured_jp()[0].shape == (2, 6)
+    with pytest.raises(TypeError, match="expected an object with"):
+        DVRKArmAdapter(object(), psm)

@@ -1,0 +1,1167 @@
+"""Robot kinematics over pytorch-kinematics: the dVRK PSM, velocity control, CRTK-named arms.
+
+The model is built from a URDF. pytorch-kinematics parses joint origins in float32, which puts
+the tool tip ~3e-7 m off; this module therefore reads the origins itself in float64
+(``xml.etree``), keeps a float64 master copy, and
+
+* evaluates forward kinematics and the geometric Jacobian with its own batched torch kernel
+  (six joint transforms and a few matmuls: small per-call overhead), and
+* offers :attr:`RobotKinematics.pk_chain`, a pytorch-kinematics ``SerialChain`` whose frames are
+  rebuilt from the float64 origins, used as an independent cross-check in the tests.
+
+Joint order of :class:`PSM` (dVRK convention): yaw, pitch, insertion, roll, wrist_pitch,
+wrist_yaw. The base frame is the remote centre of motion (RCM); the tool shaft passes through
+its origin for every configuration (inherent in the kinematics, nothing is enforced).
+
+Twists are 6-vectors ``(v, w)``, linear first: ``v`` the velocity of the tool-tip point and
+``w`` the angular velocity, both expressed in the base frame (the Jacobian's convention).
+
+Example:
+    >>> psm = PSM.from_urdf()
+    >>> q = torch.tensor([[0.1, -0.2, 0.12, 0.3, 0.1, -0.1]], dtype=torch.float64)
+    >>> psm.forward_kinematics(q).shape, psm.jacobian(q).shape
+    (torch.Size([1, 4, 4]), torch.Size([1, 6, 6]))
+    >>> twist = torch.tensor([[0.01, 0.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    >>> psm.servo_cv(q, twist, 1e-3).shape
+    torch.Size([1, 6])
+"""
+
+from __future__ import annotations
+
+import math
+import pathlib
+import xml.etree.ElementTree as ET
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from ._checks import ShapeError, as_float_tensor, check_finite, check_shape
+
+__all__ = [
+    "PSM_JOINT_NAMES",
+    "UrdfJoint",
+    "parse_urdf",
+    "default_psm_urdf",
+    "RobotKinematics",
+    "PSM",
+    "JointVelocity",
+    "SimulatedPSM",
+    "DVRKArmAdapter",
+    "stream_twist",
+    "psm_nominal_joints",
+    "psm_base_pose_for",
+    "twist_world_to_base",
+    "twist_base_to_world",
+    "rotation_log",
+]
+
+PSM_JOINT_NAMES = ("yaw", "pitch", "insertion", "roll", "wrist_pitch", "wrist_yaw")
+
+
+# --------------------------------------------------------------------------------------------
+# URDF parsing (float64)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class UrdfJoint:
+    """One URDF joint, origins in float64.
+
+    ``origin`` is the (4, 4) parent-to-joint transform ``Trans(xyz) Rz(y) Ry(p) Rx(r)``.
+    """
+
+    name: str
+    type: str
+    parent: str
+    child: str
+    origin: np.ndarray
+    axis: np.ndarray
+    lower: float
+    upper: float
+    effort: float
+    velocity: float
+
+
+def _rpy_matrix(r: float, p: float, y: float) -> np.ndarray:
+    """URDF fixed-axis roll-pitch-yaw: Rz(y) Ry(p) Rx(r), float64."""
+    cr, sr, cp, sp, cy, sy = (math.cos(r), math.sin(r), math.cos(p), math.sin(p),
+                              math.cos(y), math.sin(y))
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    return rz @ ry @ rx
+
+
+def _floats(text: str | None, n: int, default: float, what: str) -> list[float]:
+    if text is None:
+        return [default] * n
+    vals = [float(v) for v in text.split()]
+    if len(vals) != n:
+        raise ValueError(f"urdf: {what}: expected {n} numbers, got {text!r}")
+    return vals
+
+
+def parse_urdf(urdf: bytes | str) -> tuple[str, dict[str, UrdfJoint]]:
+    """Parse a URDF's joints with float64 origins.
+
+    Args:
+        urdf: the XML document as bytes or str.
+
+    Returns:
+        (robot name, {joint name: UrdfJoint}) in document order.
+
+    Raises:
+        ValueError: malformed XML or joint elements.
+    """
+    try:
+        root = ET.fromstring(urdf)
+    except ET.ParseError as exc:
+        raise ValueError(f"urdf: not valid XML ({exc})") from exc
+    if root.tag != "robot":
+        raise ValueError(f"urdf: expected a <robot> root element, got <{root.tag}>")
+    joints: dict[str, UrdfJoint] = {}
+    for el in root.findall("joint"):
+        name = el.get("name")
+        jtype = el.get("type")
+        parent, child = el.find("parent"), el.find("child")
+        if name is None or jtype is None or parent is None or child is None:
+            raise ValueError("urdf: a <joint> lacks name, type, parent or child")
+        origin = el.find("origin")
+        xyz = _floats(None if origin is None else origin.get("xyz"), 3, 0.0, f"{name} xyz")
+        rpy = _floats(None if origin is None else origin.get("rpy"), 3, 0.0, f"{name} rpy")
+        T = np.eye(4)
+        T[:3, :3] = _rpy_matrix(*rpy)
+        T[:3, 3] = xyz
+        axis_el = el.find("axis")
+        axis = np.array(_floats(None if axis_el is None else axis_el.get("xyz"), 3, 0.0, "axis"))
+        if axis_el is None:
+            axis = np.array([1.0, 0.0, 0.0])  # the URDF default axis
+        if jtype != "fixed":
+            norm = float(np.linalg.norm(axis))
+            if norm == 0.0:
+                raise ValueError(f"urdf: joint {name!r} has a zero axis")
+            axis = axis / norm
+        lim = el.find("limit")
+        lo = float(lim.get("lower", "-inf")) if lim is not None else -math.inf
+        hi = float(lim.get("upper", "inf")) if lim is not None else math.inf
+        if jtype == "continuous":
+            lo, hi = -math.inf, math.inf
+        eff = float(lim.get("effort", "inf")) if lim is not None else math.inf
+        vel = float(lim.get("velocity", "inf")) if lim is not None else math.inf
+        joints[name] = UrdfJoint(name, jtype, parent.get("link"), child.get("link"), T, axis,
+                                 lo, hi, eff, vel)
+    return root.get("name", ""), joints
+
+
+def default_psm_urdf() -> pathlib.Path:
+    """Path of the shipped PSM URDF: the package copy first, then the repository's robots/."""
+    here = pathlib.Path(__file__).resolve().parent
+    for cand in (here / "data" / "dvrk_psm.urdf", here.parent / "robots" / "dvrk_psm.urdf"):
+        if cand.is_file():
+            return cand
+    raise FileNotFoundError("dvrk_psm.urdf: not found in torch_dwtbem/data or robots/")
+
+
+# --------------------------------------------------------------------------------------------
+# small SO(3) helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _skew(w: torch.Tensor) -> torch.Tensor:
+    """(..., 3) -> (..., 3, 3) cross-product matrix."""
+    z = torch.zeros_like(w[..., 0])
+    return torch.stack([
+        torch.stack([z, -w[..., 2], w[..., 1]], -1),
+        torch.stack([w[..., 2], z, -w[..., 0]], -1),
+        torch.stack([-w[..., 1], w[..., 0], z], -1),
+    ], -2)
+
+
+def rotation_log(R: torch.Tensor) -> torch.Tensor:
+    """Rotation vector (axis * angle) of rotation matrices.
+
+    Args:
+        R: (..., 3, 3) rotation matrices.
+
+    Returns:
+        (..., 3) rotation vectors, angle in [0, pi]. Accurate for angles up to ~pi - 1e-6
+        (near pi the axis comes from the symmetric part).
+    """
+    w = 0.5 * torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                           R[..., 1, 0] - R[..., 0, 1]], -1)
+    s = w.norm(dim=-1)
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    theta = torch.atan2(s, c)
+    small = s < 1e-12
+    factor = torch.where(small, torch.ones_like(s), theta / torch.where(small, torch.ones_like(s),
+                                                                         s))
+    out = w * factor[..., None]
+    # near pi the antisymmetric part vanishes: take the axis from (R + I) / 2 = a a^T
+    near_pi = (c < -0.999) & (s < 1e-3)
+    if bool(near_pi.any()):
+        B = 0.5 * (R + torch.eye(3, dtype=R.dtype, device=R.device))
+        diag = torch.diagonal(B, dim1=-2, dim2=-1)
+        k = diag.argmax(-1, keepdim=True)
+        col = torch.gather(B, -1, k[..., None].expand(*B.shape[:-1], 1)).squeeze(-1)
+        axis = col / col.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+        # sign so that the antisymmetric part agrees (it is tiny but not zero)
+        sign = torch.where((axis * w).sum(-1) < 0, -1.0, 1.0).to(R.dtype)
+        out = torch.where(near_pi[..., None], axis * (theta * sign)[..., None], out)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# kinematics
+# --------------------------------------------------------------------------------------------
+
+
+class JointVelocity(NamedTuple):
+    """Result of :meth:`RobotKinematics.joint_velocity`.
+
+    qdot (B, n) joint velocities; sigma_min (B,) smallest singular value of the scaled free
+    Jacobian; damping (B,) the damping lambda used; locked (B, n) bool, joints held at a limit;
+    scale (B,) factor (<= 1) applied to meet the joint velocity limits.
+    """
+
+    qdot: torch.Tensor
+    sigma_min: torch.Tensor
+    damping: torch.Tensor
+    locked: torch.Tensor
+    scale: torch.Tensor
+
+
+class RobotKinematics(nn.Module):
+    """Serial-chain kinematics from a URDF: float64-accurate FK, Jacobian and DLS velocity IK.
+
+    Built from a URDF (bytes or str), the chain from the root link to ``end_link``; fixed joints
+    are folded into the moving joints' static offsets. ``joint_names`` (URDF names) fixes the
+    order of ``q``'s columns and must list exactly the chain's moving joints.
+
+    The model is an ``nn.Module`` without parameters: ``.to(dtype/device)``, ``.double()`` ...
+    set the dtype/device of :attr:`lower`, :attr:`upper`, :attr:`pk_chain` and of non-tensor
+    inputs. Tensor inputs are evaluated in their own dtype/device, with constants made from
+    the float64 master copy (so ``.to(float32).to(float64)`` loses nothing).
+
+    Args:
+        urdf: URDF document (bytes or str).
+        end_link: name of the link whose frame is the end effector.
+        joint_names: URDF names of the moving joints in ``q`` order (None: chain order).
+        short_names: names reported by :attr:`joint_names` (default: the URDF names).
+    """
+
+    def __init__(self, urdf: bytes | str, end_link: str, joint_names: Sequence[str] | None = None,
+                 *, short_names: Sequence[str] | None = None):
+        super().__init__()
+        if isinstance(urdf, str):
+            urdf = urdf.encode()
+        self._urdf = bytes(urdf)
+        self.robot_name, joints = parse_urdf(self._urdf)
+        by_child = {j.child: j for j in joints.values()}
+        links = {j.child for j in joints.values()} | {j.parent for j in joints.values()}
+        if end_link not in links:
+            raise ValueError(f"urdf: end link {end_link!r} not found; links: {sorted(links)}")
+        path: list[UrdfJoint] = []
+        link = end_link
+        while link in by_child:
+            j = by_child[link]
+            path.append(j)
+            link = j.parent
+            if len(path) > len(joints):
+                raise ValueError("urdf: the joint graph has a cycle")
+        path.reverse()
+        self.root_link, self.end_link = link, end_link
+        moving = [j for j in path if j.type != "fixed"]
+        for j in moving:
+            if j.type not in ("revolute", "prismatic", "continuous"):
+                raise ValueError(f"urdf: joint {j.name!r} has unsupported type {j.type!r}")
+        chain_names = [j.name for j in moving]
+        if joint_names is None:
+            joint_names = chain_names
+        joint_names = list(joint_names)
+        missing = [n for n in joint_names if n not in chain_names]
+        if missing:
+            where = "URDF" if any(n not in joints for n in missing) else "chain to " + end_link
+            raise ValueError(f"urdf: expected joints {joint_names}, missing from the {where}: "
+                             f"{missing} (chain has {chain_names})")
+        if joint_names != chain_names:
+            raise ValueError(f"urdf: expected the chain's moving joints {joint_names} in this "
+                             f"order, got {chain_names}")
+        self.urdf_joint_names = tuple(joint_names)
+        self.joint_names = tuple(short_names) if short_names is not None else tuple(joint_names)
+        if len(self.joint_names) != len(joint_names):
+            raise ValueError("short_names: expected one name per joint")
+        # fold fixed joints: static[i] precedes motion i, static[n] follows the last motion
+        static, acc = [], np.eye(4)
+        for j in path:
+            acc = acc @ j.origin
+            if j.type != "fixed":
+                static.append(acc)
+                acc = np.eye(4)
+        static.append(acc)
+        self._master = {
+            "static": np.stack(static),
+            "axes": np.stack([j.axis for j in moving]) if moving else np.zeros((0, 3)),
+            "prismatic": np.array([j.type == "prismatic" for j in moving], dtype=float),
+            "lower": np.array([j.lower for j in moving]),
+            "upper": np.array([j.upper for j in moving]),
+            "velocity": np.array([j.velocity for j in moving]),
+            "effort": np.array([j.effort for j in moving]),
+        }
+        self._urdf_joints = joints
+        self._dtype = torch.float64
+        self._device = torch.device("cpu")
+        self._cache: dict[tuple, dict[str, torch.Tensor]] = {}
+        self._pk = None
+
+    # ---- dtype / device ------------------------------------------------------------------
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self._dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self._device
+
+    def _apply(self, fn, recurse=True):
+        probe = fn(torch.zeros((), dtype=self._dtype, device=self._device))
+        self._dtype, self._device = probe.dtype, probe.device
+        self._pk = None
+        return super()._apply(fn, recurse)
+
+    def constants(self, dtype: torch.dtype | None = None,
+                  device: torch.device | str | None = None) -> dict[str, torch.Tensor]:
+        """The model's tensors (static offsets (n+1, 4, 4), axes (n, 3), limits (n,)...)."""
+        dtype = dtype or self._dtype
+        device = torch.device(device) if device is not None else self._device
+        key = (dtype, device)
+        if key not in self._cache:
+            self._cache[key] = {k: torch.as_tensor(v, dtype=dtype, device=device)
+                                for k, v in self._master.items()}
+        return self._cache[key]
+
+    @property
+    def lower(self) -> torch.Tensor:
+        """(n,) lower joint limits [rad or m] in the model's dtype/device."""
+        return self.constants()["lower"]
+
+    @property
+    def upper(self) -> torch.Tensor:
+        """(n,) upper joint limits."""
+        return self.constants()["upper"]
+
+    @property
+    def velocity_limits(self) -> torch.Tensor:
+        """(n,) joint speed limits from the URDF."""
+        return self.constants()["velocity"]
+
+    @property
+    def effort_limits(self) -> torch.Tensor:
+        """(n,) effort limits from the URDF [N m or N]."""
+        return self.constants()["effort"]
+
+    @property
+    def pk_chain(self):
+        """pytorch-kinematics ``SerialChain`` with frames rebuilt from the float64 origins."""
+        if self._pk is None:
+            self._pk = self._build_pk_chain(self._dtype, self._device)
+        return self._pk
+
+    def _build_pk_chain(self, dtype, device):
+        import pytorch_kinematics as pk
+        import pytorch_kinematics.transforms as tf
+
+        chain = pk.build_chain_from_urdf(self._urdf)  # structure only; origins replaced below
+
+        def patch(frame):
+            j = self._urdf_joints.get(frame.joint.name)
+            if j is not None:
+                m = torch.as_tensor(j.origin, dtype=torch.float64)
+                frame.joint.offset = tf.Transform3d(matrix=m, dtype=torch.float64)
+                frame.joint.axis = torch.as_tensor(j.axis, dtype=torch.float64)
+            frame.link.offset = None  # URDF links carry no frame offset (inertial/visual only)
+            for c in frame.children:
+                patch(c)
+
+        patch(chain._root)
+        serial = pk.SerialChain(chain, self.end_link, "", dtype=torch.float64)
+        return serial.to(dtype=dtype, device=device)
+
+    def extra_repr(self) -> str:
+        return (f"robot={self.robot_name!r}, joints={list(self.joint_names)}, "
+                f"end_link={self.end_link!r}, dtype={self._dtype}, device={self._device}")
+
+    # ---- validation ----------------------------------------------------------------------
+    def _check_q(self, q, name: str = "q") -> torch.Tensor:
+        if not isinstance(q, torch.Tensor):
+            q = as_float_tensor(q, name).to(self._dtype).to(self._device)
+        elif not q.is_floating_point():
+            q = q.to(self._dtype)
+        check_shape(q, ["B", self.n_joints], name)
+        check_finite(q, name)
+        return q
+
+    # ---- kinematics ----------------------------------------------------------------------
+    def joint_frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frames after each joint's motion and the end-effector frame.
+
+        Args:
+            q: (B, n) joint positions.
+
+        Returns:
+            frames (B, n, 4, 4) (frame i holds joint i's axis, base coordinates) and
+            tip (B, 4, 4).
+        """
+        q = self._check_q(q)
+        return self._frames(q)
+
+    def _frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        c = self.constants(q.dtype, q.device)
+        B, n = q.shape
+        axes, pris = c["axes"], c["prismatic"]
+        ang = q * (1.0 - pris)
+        K = _skew(axes)  # (n, 3, 3)
+        s, co = torch.sin(ang)[..., None, None], torch.cos(ang)[..., None, None]
+        eye3 = torch.eye(3, dtype=q.dtype, device=q.device)
+        Rm = eye3 + s * K + (1.0 - co) * (K @ K)  # (B, n, 3, 3) Rodrigues
+        tm = axes * (q * pris)[..., None]  # (B, n, 3)
+        M = torch.zeros(B, n, 4, 4, dtype=q.dtype, device=q.device)
+        M[..., :3, :3] = Rm
+        M[..., :3, 3] = tm
+        M[..., 3, 3] = 1.0
+        local = c["static"][:n] @ M  # (B, n, 4, 4)
+        frames = []
+        T = local[:, 0]
+        frames.append(T)
+        for i in range(1, n):
+            T = T @ local[:, i]
+            frames.append(T)
+        tip = T @ c["static"][n]
+        return torch.stack(frames, 1), tip
+
+    def forward_kinematics(self, q: torch.Tensor) -> torch.Tensor:
+        """End-effector pose in the base frame.
+
+        Args:
+            q: (B, n) joint positions.
+
+        Returns:
+            (B, 4, 4) homogeneous transforms.
+
+        Raises:
+            ShapeError: wrong shape or non-finite values.
+        """
+        q = self._check_q(q)
+        return self._frames(q)[1]
+
+    def _jacobian(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        c = self.constants(q.dtype, q.device)
+        frames, tip = self._frames(q)
+        z = (frames[..., :3, :3] @ c["axes"][..., None]).squeeze(-1)  # (B, n, 3)
+        dp = tip[:, None, :3, 3] - frames[..., :3, 3]
+        pris = c["prismatic"].bool()[:, None]
+        lin = torch.where(pris, z, torch.linalg.cross(z, dp, dim=-1))
+        ang = torch.where(pris, torch.zeros_like(z), z)
+        return torch.cat([lin, ang], -1).transpose(1, 2), tip
+
+    def jacobian(self, q: torch.Tensor, *, return_pose: bool = False):
+        """Geometric Jacobian at the end-effector origin, base frame, linear rows first.
+
+        Args:
+            q: (B, n) joint positions.
+            return_pose: also return the (B, 4, 4) end-effector pose.
+
+        Returns:
+            J (B, 6, n) with ``twist = J @ qdot``; or (J, pose).
+        """
+        q = self._check_q(q)
+        J, tip = self._jacobian(q)
+        return (J, tip) if return_pose else J
+
+    # ---- velocity control ----------------------------------------------------------------
+    def joint_velocity(
+        self,
+        q: torch.Tensor,
+        twist: torch.Tensor,
+        dt: float,
+        *,
+        damping: float = 0.05,
+        singular_threshold: float = 0.08,
+        length_scale: float = 0.1,
+        max_joint_velocity: float | torch.Tensor | None = None,
+        max_linear_speed: float | None = None,
+        max_angular_speed: float | None = None,
+    ) -> JointVelocity:
+        """Joint velocities for an end-effector twist: damped least squares with limits.
+
+        The Jacobian is made dimensionless by ``length_scale`` (linear rows divided by it,
+        prismatic columns multiplied by it). Damping is adaptive: lambda^2 =
+        damping^2 (1 - (sigma_min / singular_threshold)^2) when the smallest singular value
+        falls below the threshold, else 0 (exact inverse). Joints that would cross a limit
+        within ``dt`` are given the velocity that lands them on it (zero if already there and
+        pushed outward) and the others re-solve for the remaining twist; repeated until no
+        joint crosses. The twist is first clipped to the Cartesian speed limits, then all joint
+        velocities are scaled by one factor to meet the joint speed limits (direction kept).
+
+        Args:
+            q: (B, n) joint positions.
+            twist: (B, 6) commanded end-effector twist (v, w), base frame.
+            dt: control period [s] (> 0).
+            damping: largest damping lambda (dimensionless, scaled units).
+            singular_threshold: sigma_min below which damping starts.
+            length_scale: characteristic length [m] for the scaling.
+            max_joint_velocity: float or (n,) tensor; None uses the URDF velocity limits;
+                ``math.inf`` disables.
+            max_linear_speed: [m/s] limit on |v| (None: none).
+            max_angular_speed: [rad/s] limit on |w| (None: none).
+
+        Returns:
+            :class:`JointVelocity`.
+
+        Raises:
+            ShapeError: bad shapes or non-finite inputs; ValueError: bad options.
+        """
+        q = self._check_q(q)
+        if not isinstance(twist, torch.Tensor):
+            twist = as_float_tensor(twist, "twist")
+        twist = twist.to(dtype=q.dtype, device=q.device)
+        check_shape(twist, [q.shape[0], 6], "twist")
+        check_finite(twist, "twist")
+        dt = float(dt)
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt: expected a positive finite period, got {dt}")
+        for name, val in (("damping", damping), ("singular_threshold", singular_threshold),
+                          ("length_scale", length_scale)):
+            if not (math.isfinite(val) and val > 0):
+                raise ValueError(f"{name}: expected a positive finite number, got {val}")
+        c = self.constants(q.dtype, q.device)
+        B, n = q.shape
+        v, w = twist[:, :3], twist[:, 3:]
+        if max_linear_speed is not None:
+            nv = v.norm(dim=1, keepdim=True)
+            v = v * torch.clamp(max_linear_speed / nv.clamp_min(1e-300), max=1.0)
+        if max_angular_speed is not None:
+            nw = w.norm(dim=1, keepdim=True)
+            w = w * torch.clamp(max_angular_speed / nw.clamp_min(1e-300), max=1.0)
+        L = length_scale
+        x = torch.cat([v / L, w], 1)  # scaled twist (B, 6)
+        J, _ = self._jacobian(q)
+        col = torch.where(c["prismatic"].bool(), L, 1.0).to(q.dtype)  # (n,) joint scaling D
+        row = torch.tensor([1 / L] * 3 + [1.0] * 3, dtype=q.dtype, device=q.device)
+        Js = row[:, None] * J * col  # (B, 6, n)
+        lo, hi = c["lower"], c["upper"]
+        locked = torch.zeros(B, n, dtype=torch.bool, device=q.device)
+        qd_locked = torch.zeros_like(q)  # unscaled joint velocities of locked joints
+        eye = torch.eye(n, dtype=q.dtype, device=q.device)
+        for _ in range(n + 1):
+            free = (~locked).to(q.dtype)
+            Jf = Js * free[:, None, :]
+            resid = x - (Js @ (qd_locked / col)[..., None]).squeeze(-1)
+            A = Jf.transpose(1, 2) @ Jf
+            # locked joints get a unit diagonal (their columns are zero): they decouple
+            A_eig = A + torch.diag_embed(1.0 - free)
+            sig2 = torch.linalg.eigvalsh(A_eig)[:, 0].clamp_min(0.0)
+            sigma = sig2.sqrt()
+            ratio = (sigma / singular_threshold).clamp(max=1.0)
+            lam2 = damping**2 * (1.0 - ratio**2)
+            Areg = A_eig + lam2[:, None, None] * eye
+            rhs = (Jf.transpose(1, 2) @ resid[..., None]).squeeze(-1)
+            qds = torch.linalg.solve(Areg, rhs)
+            qd = torch.where(locked, qd_locked, qds * col)
+            q_pred = q + qd * dt
+            over = (q_pred > hi) & ~locked
+            under = (q_pred < lo) & ~locked
+            hit = over | under
+            if not bool(hit.any()):
+                break
+            target = torch.where(over, hi.expand_as(q), lo.expand_as(q))
+            qd_locked = torch.where(hit, (target - q) / dt, qd_locked)
+            # a joint outside its range (bad initial q) is brought back, never pushed further
+            locked = locked | hit
+        if max_joint_velocity is None:
+            vmax = c["velocity"]
+        else:
+            vmax = torch.as_tensor(max_joint_velocity, dtype=q.dtype, device=q.device)
+            vmax = vmax.expand(n) if vmax.dim() == 0 else vmax
+            check_shape(vmax, [n], "max_joint_velocity")
+            if bool((vmax <= 0).any()) or bool(torch.isnan(vmax).any()):
+                raise ValueError("max_joint_velocity: expected positive values")
+        ratio = (qd.abs() / vmax).amax(dim=1)
+        scale = torch.where(ratio > 1.0, 1.0 / ratio.clamp_min(1.0), torch.ones_like(ratio))
+        qd = qd * scale[:, None]
+        return JointVelocity(qd, sigma, lam2.sqrt(), locked, scale)
+
+    def servo_cv(self, q: torch.Tensor, twist: torch.Tensor, dt: float, **options: Any
+                 ) -> torch.Tensor:
+        """Next joint positions for an end-effector twist held over ``dt``.
+
+        ``q_next = clamp(q + qdot dt, lower, upper)`` with ``qdot`` from
+        :meth:`joint_velocity` (same keyword options: damping, singular_threshold,
+        length_scale, max_joint_velocity, max_linear_speed, max_angular_speed).
+
+        Args:
+            q: (B, n) joint positions.
+            twist: (B, 6) end-effector twist (v, w) in the base frame.
+            dt: period [s].
+
+        Returns:
+            (B, n) joint positions, always within the limits.
+        """
+        res = self.joint_velocity(q, twist, dt, **options)
+        q = self._check_q(q)
+        c = self.constants(q.dtype, q.device)
+        return torch.minimum(torch.maximum(q + res.qdot * float(dt), c["lower"]), c["upper"])
+
+    def inverse_kinematics(self, pose: torch.Tensor, q0: torch.Tensor, *, iterations: int = 100,
+                           tolerance: float = 1e-12, **options: Any) -> torch.Tensor:
+        """Joint positions reaching ``pose``: repeated limited DLS steps from ``q0``.
+
+        Args:
+            pose: (B, 4, 4) target end-effector pose, base frame.
+            q0: (B, n) start configuration (the result stays in its branch).
+            iterations: maximum number of DLS steps.
+            tolerance: stop when every pose error (m and rad) is below it.
+
+        Returns:
+            (B, n) joint positions within limits (the closest found if unreachable).
+        """
+        q = self._check_q(q0, "q0").clone()
+        pose = as_float_tensor(pose, "pose").to(dtype=q.dtype, device=q.device)
+        check_shape(pose, [q.shape[0], 4, 4], "pose")
+        check_finite(pose, "pose")
+        # bounded steps (m, rad per iteration) keep far starts from jumping branches
+        options.setdefault("max_joint_velocity", math.inf)
+        options.setdefault("max_linear_speed", 0.02)
+        options.setdefault("max_angular_speed", 0.3)
+        for _ in range(int(iterations)):
+            T = self._frames(q)[1]
+            dp = pose[:, :3, 3] - T[:, :3, 3]
+            dr = rotation_log(pose[:, :3, :3] @ T[:, :3, :3].transpose(1, 2))
+            err = torch.cat([dp, dr], 1)
+            if float(err.abs().max()) < tolerance:
+                break
+            q = self.servo_cv(q, err, 1.0, **options)
+        return q
+
+
+class PSM(RobotKinematics):
+    """The dVRK patient-side manipulator: joints yaw, pitch, insertion, roll, wrist_pitch,
+    wrist_yaw; end effector the tool tip (DH frame 6 times the tooltip rotation).
+
+    Example:
+        >>> psm = PSM.from_urdf()
+        >>> psm.joint_names[:3]
+        ('yaw', 'pitch', 'insertion')
+        >>> psm.forward_kinematics(torch.zeros(2, 6, dtype=torch.float64))[:, 2, 3]
+        tensor([0.0065, 0.0065], dtype=torch.float64)
+    """
+
+    def __init__(self, urdf: bytes | str, *, prefix: str = "psm_", end_link: str | None = None):
+        names = [prefix + n for n in PSM_JOINT_NAMES]
+        super().__init__(urdf, end_link or prefix + "tool_tip", names,
+                         short_names=PSM_JOINT_NAMES)
+        self.prefix = prefix
+        jaw = self._urdf_joints.get(prefix + "jaw")
+        self.jaw_limits = (jaw.lower, jaw.upper) if jaw is not None else (-0.698132, 1.39626)
+
+    @classmethod
+    def from_urdf(cls, path: str | pathlib.Path | None = None, *, prefix: str = "psm_",
+                  end_link: str | None = None) -> PSM:
+        """Load from a URDF file (None: the shipped ``dvrk_psm.urdf``).
+
+        Raises:
+            FileNotFoundError: no such file; ValueError: the URDF lacks the PSM joints.
+        """
+        path = default_psm_urdf() if path is None else pathlib.Path(path)
+        return cls(path.read_bytes(), prefix=prefix, end_link=end_link)
+
+
+# --------------------------------------------------------------------------------------------
+# placement and frames
+# --------------------------------------------------------------------------------------------
+
+
+def psm_nominal_joints(insertion: float = 0.12, *, dtype=torch.float64, device=None
+                       ) -> torch.Tensor:
+    """(6,) the nominal configuration (0, 0, insertion, 0, 0, 0): wrist straight."""
+    return torch.tensor([0.0, 0.0, insertion, 0.0, 0.0, 0.0], dtype=dtype, device=device)
+
+
+def psm_base_pose_for(
+    tip_world: torch.Tensor,
+    *,
+    psm: PSM | None = None,
+    insertion: float = 0.12,
+    approach: Sequence[float] | torch.Tensor = (0.0, 0.0, -1.0),
+    roll: float = 0.0,
+) -> torch.Tensor:
+    """World pose of a PSM base (RCM) so that the nominal configuration reaches a point.
+
+    With ``q = psm_nominal_joints(insertion)`` (wrist straight) the tool tip lands on
+    ``tip_world`` and the shaft (RCM -> tip) points along ``approach``; ``roll`` turns the
+    base about that direction. The RCM then sits ``insertion - 0.0065`` m back along the
+    shaft from the tip.
+
+    Args:
+        tip_world: (3,) or (B, 3) target tool-tip positions in the world (camera) frame.
+        psm: the kinematics (None: the shipped PSM).
+        insertion: nominal insertion [m], within the insertion limits.
+        approach: (3,) or (B, 3) shaft direction in the world frame (normalised here).
+        roll: rotation [rad] of the base about the approach direction.
+
+    Returns:
+        (4, 4) or (B, 4, 4) base poses ``T_world_base``.
+    """
+    tip = as_float_tensor(tip_world, "tip_world")
+    single = tip.dim() == 1
+    tip = tip.reshape(1, 3) if single else tip
+    check_shape(tip, ["B", 3], "tip_world")
+    check_finite(tip, "tip_world")
+    psm = psm if psm is not None else PSM.from_urdf()
+    lo, hi = float(psm.lower[2]), float(psm.upper[2])
+    if not lo <= insertion <= hi:
+        raise ValueError(f"insertion: expected a value in [{lo}, {hi}], got {insertion}")
+    a = as_float_tensor(approach, "approach").to(dtype=tip.dtype, device=tip.device)
+    a = a.reshape(1, 3).expand(tip.shape[0], 3) if a.dim() == 1 else a
+    check_shape(a, [tip.shape[0], 3], "approach")
+    check_finite(a, "approach")
+    na = a.norm(dim=1, keepdim=True)
+    if bool((na < 1e-12).any()):
+        raise ValueError("approach: expected a non-zero direction")
+    a = a / na
+    q = psm_nominal_joints(insertion, dtype=tip.dtype, device=tip.device)[None]
+    frames, T_tip = psm._frames(q)
+    d_b = frames[:, 2, :3, 2]  # insertion axis: RCM -> tip, base coordinates (1, 3)
+    d_b = d_b / d_b.norm(dim=1, keepdim=True)
+    # minimal rotation taking d_b to a (Rodrigues); antiparallel: a half turn about x or y
+    axis = torch.linalg.cross(d_b.expand_as(a), a, dim=1)
+    s = axis.norm(dim=1)
+    cth = (d_b * a).sum(1)
+    K = _skew(axis / s.clamp_min(1e-300)[:, None])
+    th = torch.atan2(s, cth)
+    eye = torch.eye(3, dtype=tip.dtype, device=tip.device)
+    R = eye + torch.sin(th)[:, None, None] * K + (1 - torch.cos(th))[:, None, None] * (K @ K)
+    anti = (s < 1e-9) & (cth < 0)
+    if bool(anti.any()):
+        perp = torch.linalg.cross(d_b, torch.tensor([[1.0, 0, 0]], dtype=tip.dtype,
+                                                    device=tip.device), dim=1)
+        if float(perp.norm()) < 1e-6:
+            perp = torch.linalg.cross(d_b, torch.tensor([[0, 1.0, 0]], dtype=tip.dtype,
+                                                        device=tip.device), dim=1)
+        perp = perp / perp.norm()
+        Rh = 2 * perp.T @ perp - eye
+        R = torch.where(anti[:, None, None], Rh, R)
+    Kr = _skew(a)
+    r = torch.as_tensor(float(roll), dtype=tip.dtype, device=tip.device)
+    Rroll = eye + torch.sin(r) * Kr + (1 - torch.cos(r)) * (Kr @ Kr)
+    R = Rroll @ R
+    T = torch.zeros(tip.shape[0], 4, 4, dtype=tip.dtype, device=tip.device)
+    T[:, :3, :3] = R
+    T[:, :3, 3] = tip - (R @ T_tip[:, :3, 3:]).squeeze(-1)
+    T[:, 3, 3] = 1.0
+    return T[0] if single else T
+
+
+def _rotate_twist(twist: torch.Tensor, base_pose: torch.Tensor, transpose: bool) -> torch.Tensor:
+    twist = as_float_tensor(twist, "twist")
+    check_shape(twist, ["B", 6], "twist")
+    base_pose = as_float_tensor(base_pose, "base_pose").to(dtype=twist.dtype,
+                                                          device=twist.device)
+    if base_pose.dim() == 2:
+        check_shape(base_pose, [4, 4], "base_pose")
+        base_pose = base_pose.expand(twist.shape[0], 4, 4)
+    check_shape(base_pose, [twist.shape[0], 4, 4], "base_pose")
+    R = base_pose[:, :3, :3]
+    R = R.transpose(1, 2) if transpose else R
+    v = (R @ twist[:, :3, None]).squeeze(-1)
+    w = (R @ twist[:, 3:, None]).squeeze(-1)
+    return torch.cat([v, w], 1)
+
+
+def twist_world_to_base(twist: torch.Tensor, base_pose: torch.Tensor) -> torch.Tensor:
+    """Express tool-tip twists given in the world frame in the PSM base frame.
+
+    The twist is the tool-tip point's velocity and the tool's angular velocity (not a screw
+    about the world origin), so only the rotation of the base pose enters.
+
+    Args:
+        twist: (B, 6) (v, w) in world coordinates.
+        base_pose: (B, 4, 4) or (4, 4) ``T_world_base``.
+
+    Returns:
+        (B, 6) (R^T v, R^T w).
+    """
+    return _rotate_twist(twist, base_pose, True)
+
+
+def twist_base_to_world(twist: torch.Tensor, base_pose: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`twist_world_to_base`: (B, 6) base-frame twists -> world frame."""
+    return _rotate_twist(twist, base_pose, False)
+
+
+# --------------------------------------------------------------------------------------------
+# CRTK-named arms
+# --------------------------------------------------------------------------------------------
+
+
+class _Done:
+    """Handle returned by move commands (``.wait()`` like the dVRK client's)."""
+
+    def wait(self, is_busy: bool = False, timeout: float = 30.0) -> bool:
+        return True
+
+    def is_busy(self) -> bool:
+        return False
+
+
+class _SimJaw:
+    def __init__(self, arm: SimulatedPSM):
+        self._arm = arm
+        self.position = torch.zeros(arm.batch_size, dtype=arm.psm.dtype)
+
+    def open(self, angle: float | None = None) -> _Done:
+        lo, hi = self._arm.psm.jaw_limits
+        a = hi * 0.5 if angle is None else min(max(float(angle), lo), hi)
+        self.position = torch.full_like(self.position, a)
+        return _Done()
+
+    def close(self) -> _Done:
+        self.position = torch.zeros_like(self.position)
+        return _Done()
+
+    def move_jp(self, angle) -> _Done:
+        lo, hi = self._arm.psm.jaw_limits
+        self.position = torch.as_tensor(angle, dtype=self.position.dtype).clamp(lo, hi) \
+            .expand_as(self.position).clone()
+        return _Done()
+
+    def measured_jp(self):
+        return self._arm._out(self.position[:, None])[..., 0], self._arm.t
+
+
+class _JacobianView:
+    def __init__(self, fn):
+        self._fn = fn
+
+    def jacobian(self):
+        return self._fn()
+
+
+class SimulatedPSM:
+    """A simulated PSM with the dVRK Python client's (CRTK) method names.
+
+    Reads return ``(value, t)`` with ``t`` the simulated time [s]; every servo command
+    advances it by ``1 / rate``. Positions follow commands exactly (ideal servo), clamped to
+    the joint limits. Batched over B arms when ``q0`` is (B, 6); with (6,) values are unbatched.
+
+    Args:
+        psm: kinematics.
+        q0: (6,) or (B, 6) initial joints (None: the nominal straight-wrist pose).
+        rate: servo rate [Hz] (the dVRK's loop runs at ~1 kHz).
+
+    Example:
+        >>> arm = SimulatedPSM(PSM.from_urdf())
+        >>> pose, t = arm.measured_cp()
+        >>> pose.shape
+        torch.Size([4, 4])
+    """
+
+    def __init__(self, psm: PSM, q0: torch.Tensor | None = None, *, rate: float = 1000.0):
+        self.psm = psm
+        if q0 is None:
+            q0 = psm_nominal_joints(0.12, dtype=psm.dtype, device=psm.device)
+        q0 = as_float_tensor(q0, "q0").to(dtype=psm.dtype, device=psm.device)
+        self.batched = q0.dim() == 2
+        q0 = q0 if self.batched else q0[None]
+        q0 = psm._check_q(q0, "q0")
+        if not (math.isfinite(rate) and rate > 0):
+            raise ValueError(f"rate: expected a positive rate in Hz, got {rate}")
+        self.rate = float(rate)
+        self.batch_size = q0.shape[0]
+        self._q = torch.minimum(torch.maximum(q0, psm.lower), psm.upper).clone()
+        self._qd = torch.zeros_like(self._q)
+        self.t = 0.0
+        self.enabled = False
+        self.jaw = _SimJaw(self)
+        self.spatial = _JacobianView(lambda: self._out(self.psm.jacobian(self._q)))
+        self.body = _JacobianView(self._body_jacobian)
+
+    def _out(self, x: torch.Tensor) -> torch.Tensor:
+        return x if self.batched else x[0]
+
+    def _in_q(self, q, name: str) -> torch.Tensor:
+        q = as_float_tensor(q, name).to(dtype=self._q.dtype, device=self._q.device)
+        q = q if q.dim() == 2 else q.reshape(1, -1) if not self.batched else q
+        return self.psm._check_q(q.expand(self.batch_size, -1) if q.shape[0] == 1 else q, name)
+
+    def _body_jacobian(self):
+        J, T = self.psm.jacobian(self._q, return_pose=True)
+        Rt = T[:, :3, :3].transpose(1, 2)
+        return self._out(torch.cat([Rt @ J[:, :3], Rt @ J[:, 3:]], 1))
+
+    # reads
+    def measured_js(self):
+        """(position (B?, 6), velocity, effort (zeros), t)."""
+        return (self._out(self._q.clone()), self._out(self._qd.clone()),
+                self._out(torch.zeros_like(self._q)), self.t)
+
+    def measured_jp(self):
+        return self._out(self._q.clone()), self.t
+
+    def measured_jv(self):
+        return self._out(self._qd.clone()), self.t
+
+    def setpoint_js(self):
+        return self.measured_js()
+
+    def measured_cp(self):
+        """(tool-tip pose (B?, 4, 4) in the base frame, t)."""
+        return self._out(self.psm.forward_kinematics(self._q)), self.t
+
+    def measured_cv(self):
+        """(tool-tip twist (B?, 6), linear first, base frame, t) from the last servo step."""
+        J = self.psm.jacobian(self._q)
+        return self._out((J @ self._qd[..., None]).squeeze(-1)), self.t
+
+    # commands
+    def enable(self, timeout: float = 0.0) -> bool:
+        self.enabled = True
+        return True
+
+    def disable(self, timeout: float = 0.0) -> bool:
+        self.enabled = False
+        return True
+
+    def home(self, timeout: float = 0.0) -> bool:
+        self.enabled = True
+        self.move_jp(psm_nominal_joints(0.12, dtype=self._q.dtype, device=self._q.device))
+        return True
+
+    def servo_jp(self, q) -> None:
+        """Command joint positions (clamped to the limits); advances time by 1 / rate."""
+        q = self._in_q(q, "q")
+        q = torch.minimum(torch.maximum(q, self.psm.lower.to(q)), self.psm.upper.to(q))
+        self._qd = (q - self._q) * self.rate
+        self._q = q.clone()
+        self.t += 1.0 / self.rate
+
+    def servo_jr(self, dq) -> None:
+        """Relative joint command: ``servo_jp(q + dq)``."""
+        self.servo_jp(self._q + self._in_q(dq, "dq"))
+
+    def servo_cp(self, pose, **options: Any) -> None:
+        """Cartesian command through IK (a few DLS iterations from the current joints)."""
+        pose = as_float_tensor(pose, "pose").to(dtype=self._q.dtype, device=self._q.device)
+        pose = pose if pose.dim() == 3 else pose[None].expand(self.batch_size, 4, 4)
+        self.servo_jp(self.psm.inverse_kinematics(pose, self._q, **options))
+
+    def move_jp(self, q) -> _Done:
+        """Move to joint positions (instantaneous in simulation); returns a handle."""
+        q = self._in_q(q, "q")
+        self._q = torch.minimum(torch.maximum(q, self.psm.lower.to(q)), self.psm.upper.to(q))
+        self._qd = torch.zeros_like(self._q)
+        return _Done()
+
+    def move_cp(self, pose) -> _Done:
+        pose = as_float_tensor(pose, "pose").to(dtype=self._q.dtype, device=self._q.device)
+        pose = pose if pose.dim() == 3 else pose[None].expand(self.batch_size, 4, 4)
+        return self.move_jp(self.psm.inverse_kinematics(pose, self._q))
+
+
+def _value(read):
+    """CRTK reads may return ``value`` or ``(value, t, ...)``: take the value."""
+    if isinstance(read, tuple):
+        return read[0]
+    return read
+
+
+class _AdapterJaw:
+    def __init__(self, arms):
+        self._arms = arms
+
+    def _call(self, name, *args):
+        out = None
+        for a in self._arms:
+            jaw = getattr(a, "jaw", None)
+            if jaw is None or not hasattr(jaw, name):
+                raise AttributeError(f"arm: its jaw has no {name}()")
+            out = getattr(jaw, name)(*args)
+        return out if out is not None else _Done()
+
+    def open(self, *args):
+        return self._call("open", *args)
+
+    def close(self):
+        return self._call("close")
+
+
+class _AdapterMove:
+    def __init__(self, handles):
+        self._handles = handles
+
+    def wait(self, *args, **kwargs) -> bool:
+        ok = True
+        for h in self._handles:
+            if h is not None and hasattr(h, "wait"):
+                r = h.wait(*args, **kwargs)
+                ok = ok and (r is None or bool(r))
+        return ok
+
+
+class DVRKArmAdapter:
+    """Drives real dVRK client arm objects with :class:`SimulatedPSM`'s interface.
+
+    Pure duck typing: each arm needs ``measured_jp()`` (an array or ``(array, t)``) and
+    ``servo_jp(np.ndarray)``; ``measured_js``, ``move_jp``, ``enable``, ``home`` and ``jaw`` are
+    used when called. Nothing dVRK-specific is imported. Cartesian reads and ``servo_cp`` use
+    this library's kinematics (no PyKDL). One arm gives unbatched values, a list gives (B, ...).
+
+    Args:
+        arm: a dVRK Python client arm (``dvrk.psm``/crtk-style) or a list of them.
+        psm: kinematics (None: the shipped PSM).
+    """
+
+    def __init__(self, arm, psm: PSM | None = None):
+        self.batched = isinstance(arm, (list, tuple))
+        self._arms = list(arm) if self.batched else [arm]
+        if not self._arms:
+            raise ValueError("arm: expected at least one arm")
+        for a in self._arms:
+            for m in ("measured_jp", "servo_jp"):
+                if not callable(getattr(a, m, None)):
+                    raise TypeError(f"arm: expected an object with {m}(), got "
+                                    f"{type(a).__name__}")
+        self.psm = psm if psm is not None else PSM.from_urdf()
+        self.batch_size = len(self._arms)
+        self.jaw = _AdapterJaw(self._arms)
+        self.spatial = _JacobianView(lambda: self._out(self.psm.jacobian(self._q())))
+        self.body = _JacobianView(self._body_jacobian)
+        self._t0 = None
+
+    def _out(self, x):
+        return x if self.batched else x[0]
+
+    def _read(self, name: str) -> tuple[torch.Tensor, float | None]:
+        vals, ts = [], []
+        for a in self._arms:
+            r = getattr(a, name)()
+            ts.append(r[1] if isinstance(r, tuple) and len(r) > 1 else None)
+            vals.append(torch.as_tensor(np.asarray(_value(r), dtype=np.float64)))
+        q = torch.stack(vals).to(dtype=self.psm.dtype, device=self.psm.device)
+        return q, ts[0]
+
+    def _q(self) -> torch.Tensor:
+        q, _ = self._read("measured_jp")
+        return self.psm._check_q(q, "measured_jp")
+
+    def _body_jacobian(self):
+        J, T = self.psm.jacobian(self._q(), return_pose=True)
+        Rt = T[:, :3, :3].transpose(1, 2)
+        return self._out(torch.cat([Rt @ J[:, :3], Rt @ J[:, 3:]], 1))
+
+    def measured_js(self):
+        if all(callable(getattr(a, "measured_js", None)) for a in self._arms):
+            pos, vel, eff, ts = [], [], [], []
+            for a in self._arms:
+                r = a.measured_js()
+                pos.append(np.asarray(r[0], dtype=np.float64))
+                vel.append(np.asarray(r[1], dtype=np.float64))
+                eff.append(np.asarray(r[2], dtype=np.float64))
+                ts.append(r[3] if len(r) > 3 else None)
+            as_t = lambda xs: torch.as_tensor(np.stack(xs)).to(self.psm.dtype)  # noqa: E731
+            return self._out(as_t(pos)), self._out(as_t(vel)), self._out(as_t(eff)), ts[0]
+        q, t = self._read("measured_jp")
+        z = torch.zeros_like(q)
+        return self._out(q), self._out(z), self._out(z), t
+
+    def measured_jp(self):
+        q, t = self._read("measured_jp")
+        return self._out(self.psm._check_q(q, "measured_jp")), t
+
+    def measured_cp(self):
+        q, t = self._read("measured_jp")
+        return self._out(self.psm.forward_kinematics(q)), t
+
+    def measured_cv(self):
+        pos, vel, _, t = self.measured_js()
+        pos = pos if self.batched else pos[None]
+        vel = vel if self.batched else vel[None]
+        J = self.psm.jacobian(pos)
+        return self._out((J @ vel[..., None]).squeeze(-1)), t
+
+    def _send(self, name: str, q: torch.Tensor):
+        q = as_float_tensor(q, "q").to(self.psm.dtype)
+        q = q if q.dim() == 2 else q[None]
+        q = self.psm._check_q(q.expand(self.batch_size, -1) if q.shape[0] == 1 else q, "q")
+        q = torch.minimum(torch.maximum(q, self.psm.lower.to(q)), self.psm.upper.to(q))
+        arr = q.detach().cpu().numpy()
+        return [getattr(a, name)(arr[i].copy()) for i, a in enumerate(self._arms)]
+
+    def servo_jp(self, q) -> None:
+        """Send joint positions (clamped to the model's limits) to every arm."""
+        self._send("servo_jp", q)
+
+    def servo_jr(self, dq) -> None:
+        dq = as_float_tensor(dq, "dq").to(self.psm.dtype)
+        self.servo_jp(self._q() + (dq if dq.dim() == 2 else dq[None]))
+
+    def servo_cp(self, pose, **options: Any) -> None:
+        q = self._q()
+        pose = as_float_tensor(pose, "pose").to(dtype=q.dtype)
+        pose = pose if pose.dim() == 3 else pose[None].expand(self.batch_size, 4, 4)
+        self.servo_jp(self.psm.inverse_kinematics(pose, q, **options))
+
+    def move_jp(self, q) -> _AdapterMove:
+        return _AdapterMove(self._send("move_jp", q))
+
+    def _each(self, name: str, *args):
+        return all(bool(r) if r is not None else True
+                   for r in (getattr(a, name)(*args) for a in self._arms))
+
+    def enable(self, *args) -> bool:
+        return self._each("enable", *args)
+
+    def disable(self, *args) -> bool:
+        return self._each("disable", *args)
+
+    def home(self, *args) -> bool:
+        return self._each("home", *args)
+
+
+def stream_twist(arm, twist: torch.Tensor, dt: float, *, psm: PSM | None = None,
+                 **options: Any) -> torch.Tensor:
+    """One velocity-control step as on the real dVRK (which has no ``servo_cv``).
+
+    Reads ``arm.measured_jp()``, computes ``q_next = psm.servo_cv(q, twist, dt)`` and sends
+    ``arm.servo_jp(q_next)``. Call it at the control rate.
+
+    Args:
+        arm: :class:`SimulatedPSM`, :class:`DVRKArmAdapter` or anything with those methods.
+        twist: (6,) or (B, 6) tool-tip twist (v, w) in the arm's base frame.
+        dt: period [s].
+        psm: kinematics (default: ``arm.psm``).
+        **options: :meth:`RobotKinematics.joint_velocity` options.
+
+    Returns:
+        the commanded joint positions, shaped like the arm's reads.
+    """
+    psm = psm if psm is not None else arm.psm
+    q = as_float_tensor(_value(arm.measured_jp()), "measured_jp").to(psm.dtype)
+    single = q.dim() == 1
+    q = q[None] if single else q
+    twist = as_float_tensor(twist, "twist").to(dtype=q.dtype, device=q.device)
+    if twist.dim() == 1:
+        if not single:
+            raise ShapeError(f"twist: expected ({q.shape[0]}, 6), got {tuple(twist.shape)}")
+        twist = twist[None]
+    q_next = psm.servo_cv(q, twist, dt, **options)
+    out = q_next[0] if single else q_next
+    arm.servo_jp(out)
+    return out
