@@ -340,3 +340,19 @@ def test_bad_inputs_raise():
         ShapeSignal.surface(g, torch.ones(1, 4, 4, dtype=torch.bool))
     with pytest.raises(ShapeError, match=r"grid_shape"):
         ShapeSignal.surface_from_points(torch.randn(50, 3), grid_shape=(1, 8))
+
+
+def test_float32_and_to():
+    pts = wobbly(30).float()
+    vis = torch.ones(1, 30, dtype=torch.bool)
+    vis[0, 4:9] = False
+    sig = ShapeSignal.contour(pts, 32, vis, anchors=torch.tensor([0, 15]))
+    assert sig.values.dtype == torch.float32 and sig.completeness.dtype == torch.float32
+    ref = ShapeSignal.contour(pts.double(), 32, vis, anchors=torch.tensor([0, 15]))
+    torch.testing.assert_close(sig.values.double(), ref.values, rtol=1e-5, atol=1e-3)
+    moved = ref.to(torch.float32)
+    assert moved.values.dtype == torch.float32 and moved.mask.dtype == torch.bool
+    assert torch.equal(moved.samples_per_segment, ref.samples_per_segment)
+    cloud = ShapeSignal.surface_from_points(torch.randn(2, 400, 3) * torch.tensor([3, 2, 0.1]),
+                                            grid_shape=(8, 8))
+    assert cloud.values.dtype == torch.float32 and cloud.values.shape == (2, 3, 8, 8)

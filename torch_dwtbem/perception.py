@@ -133,11 +133,11 @@ def contour_from_mask(mask, *, all: bool = False, smooth: float = 0.0,
 
 # ----------------------------------------------------------------------------- curves
 def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
-                      neighbours: int = 8) -> np.ndarray:
+                      radius: float | None = None) -> np.ndarray:
     """Order unordered curve pixels (or a thin mask) into an open polyline.
 
-    The pixels become a k-nearest-neighbour graph (edge weight = distance; only its largest
-    connected component is kept); the curve is the shortest path between the two ends of the
+    The pixels become a neighbourhood graph (points closer than ``radius`` linked, edge
+    weight = distance; only its largest connected component is kept); the curve is the shortest path between the two ends of the
     graph's longest geodesic (found by a double Dijkstra sweep). On a thin (1-2 px) curve that
     is the curve itself; on thicker blobs it is a centre-ish path; branches are dropped.
     A thick mask should be thinned first (e.g. ``cv2.ximgproc.thinning``, not in the headless
@@ -149,7 +149,8 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
         start: optional (x, y): the end nearest to it comes first. Default: the end with the
             smaller x (then y).
         smooth: Gaussian sigma in points along the result (ends held), 0 = none.
-        neighbours: k of the kNN graph.
+        radius: link distance; default 1.5 x the median nearest-neighbour distance (for
+            pixels: the 8-neighbourhood, so consecutive output points are <= sqrt(2) apart).
 
     Returns:
         (L, 2) float64 ordered points, L <= P.
@@ -157,7 +158,6 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
     Raises:
         ShapeError: wrong shape, fewer than 2 points, non-finite values.
     """
-    from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components, dijkstra
     from scipy.spatial import cKDTree
 
@@ -178,12 +178,15 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
     pts = np.unique(pts, axis=0)
     if len(pts) < 2:
         raise ShapeError(f"pixels: expected at least 2 distinct points, got {len(pts)}")
-    k = int(min(max(neighbours, 1), len(pts) - 1))
-    dist, idx = cKDTree(pts).query(pts, k=k + 1)
-    rows = np.repeat(np.arange(len(pts)), k)
-    g = coo_matrix((dist[:, 1:].ravel(), (rows, idx[:, 1:].ravel())),
-                   shape=(len(pts), len(pts))).tocsr()
-    g = g.maximum(g.T)
+    tree = cKDTree(pts)
+    if radius is None:
+        nn = tree.query(pts, k=2)[0][:, 1]
+        r = 1.5 * float(np.median(nn))  # pixels: 1.5 links the 8-neighbourhood only
+    else:
+        r = float(radius)
+        if not (np.isfinite(r) and r > 0):
+            raise ShapeError(f"radius: expected a positive number, got {radius!r}")
+    g = tree.sparse_distance_matrix(tree, r, output_type="coo_matrix").tocsr()
     ncomp, labels = connected_components(g, directed=False)
     if ncomp > 1:
         keep = np.flatnonzero(labels == np.bincount(labels).argmax())
