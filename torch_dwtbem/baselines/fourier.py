@@ -12,7 +12,8 @@ a local dent changes all of them, and a rotation of the target mixes the x and y
 which is what the DWT-BEM paper's comparison exploits.
 
 Open curves are handled by even (mirror) extension, which makes the series a cosine
-series over [0, 2L) without a jump at the ends.
+series over [0, 2L) without a jump at the ends (harmonic k of the extension is
+cos(pi k s / L) on the curve).
 """
 
 from __future__ import annotations
@@ -117,7 +118,9 @@ class FourierFeatures(nn.Module):
     def forward(self, values: torch.Tensor) -> torch.Tensor:
         if self.mirror:
             check_shape(values, ["B", "C", "N"], "values")
-            values = torch.cat([values, values.flip(-1)], dim=-1)
+            # whole-sample symmetric extension, period 2N - 2: sample n sits at the
+            # cosine-series parameter pi n / (N - 1)
+            values = torch.cat([values, values.flip(-1)[..., 1:-1]], dim=-1)
         return fourier_features(values, self.harmonics)
 
     def extra_repr(self) -> str:

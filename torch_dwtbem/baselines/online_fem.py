@@ -13,13 +13,10 @@ the interaction Jacobian in feature space by finite differences:
 The command is a damped pseudo-inverse step ``gain * J^+ (f* - f)``. Pure displacement
 control has no load, so the responses (and J) depend on Poisson's ratio only, not on mu.
 
-Element stiffness (P1, isotropic linear elasticity), with g_a the gradient of the shape
-function of node a and V the tet volume:
-
-    K[a i, b j] = V (lam g_ai g_bj + mu g_aj g_bi + mu delta_ij g_a . g_b),
-
-the Hessian of W = mu eps:eps + lam/2 tr(eps)^2 (standard; e.g. Hughes, The Finite Element
-Method, ch. 2).
+The element matrices come from the simulator's material helpers
+(:mod:`torch_dwtbem.sim.materials`, linear material, W = mu eps:eps + lam/2 tr(eps)^2); the
+global assembly and the Dirichlet solve about an arbitrary configuration live here (the
+plant's own assembly is private and fixed to its rest shape).
 """
 
 from __future__ import annotations
@@ -40,35 +37,38 @@ __all__ = ["linear_tet_stiffness", "assemble_stiffness", "gripper_responses", "O
 def linear_tet_stiffness(
     nodes: torch.Tensor, tets: torch.Tensor, *, mu: float = 1.0, nu: float = 0.4
 ) -> torch.Tensor:
-    """Element stiffness matrices of P1 tetrahedra, linear isotropic elasticity.
+    """Element stiffness matrices of P1 tetrahedra, linear isotropic elasticity about ``nodes``.
+
+    Uses the simulator's element helpers (:mod:`torch_dwtbem.sim.materials`: shape-function
+    gradients, the linear material's tangent at F = I, ``V B^T H B``), with ``nodes`` as the
+    reference configuration, so the model matches the plant's linear FEM term by term.
 
     Args:
         nodes: (B, V, 3) positions (the linearisation configuration).
-        tets: (T, 4) int64 node ids (either orientation).
+        tets: (T, 4) int64 node ids (either orientation: volumes are taken unsigned).
         mu: shear modulus; nu: Poisson's ratio in [0, 0.5).
 
     Returns:
         (B, T, 12, 12), rows/columns ordered (node a, component i) -> 3 a + i.
     """
+    from ..sim.materials import (
+        element_gradients,
+        element_stiffness,
+        lame,
+        material_response,
+        strain_matrix,
+    )
+
     check_shape(nodes, ["B", "V", 3], "nodes")
     check_shape(tets, ["T", 4], "tets")
     if not 0.0 <= nu < 0.5:
         raise ShapeError(f"nu: expected a value in [0, 0.5), got {nu}")
-    lam = 2.0 * mu * nu / (1.0 - 2.0 * nu)
-    xe = nodes[:, tets]  # (B, T, 4, 3)
-    edges = xe[:, :, 1:] - xe[:, :, :1]  # (B, T, 3, 3): rows x_a - x_0
-    vol = torch.linalg.det(edges).abs() / 6.0
-    g123 = torch.linalg.inv(edges.transpose(-1, -2))  # rows: grad N_1..3
-    g = torch.cat([-g123.sum(-2, keepdim=True), g123], dim=-2)  # (B, T, 4, 3)
-    eye = torch.eye(3, dtype=nodes.dtype, device=nodes.device)
-    ggt = torch.einsum("btai,btbi->btab", g, g)
-    k = (
-        lam * torch.einsum("btai,btbj->btaibj", g, g)
-        + mu * torch.einsum("btaj,btbi->btaibj", g, g)
-        + mu * ggt[:, :, :, None, :, None] * eye[None, None, None, :, None, :]
-    )
-    B, T = vol.shape
-    return (k * vol[:, :, None, None, None, None]).reshape(B, T, 12, 12)
+    B, T = nodes.shape[0], tets.shape[0]
+    _, vol, grad = element_gradients(nodes[:, tets].reshape(B * T, 4, 3))
+    eye = torch.eye(3, dtype=nodes.dtype, device=nodes.device)[None]
+    H = material_response(eye, mu, lame(mu, nu), material="linear", tangent=True).dPdF
+    ke = element_stiffness(H, vol.abs(), strain_matrix(grad))
+    return ke.view(B, T, 12, 12)
 
 
 def _dof_index(tets: torch.Tensor) -> torch.Tensor:
@@ -282,8 +282,17 @@ class OnlineFEMServo(nn.Module):
         """
         mesh = scene.mesh
         for name in ("mu", "nu"):
-            if name not in options and isinstance(getattr(scene, name, None), (int, float)):
-                options[name] = float(getattr(scene, name))
+            value = getattr(scene, name, None)
+            if name in options or value is None:
+                continue
+            value = torch.as_tensor(value, dtype=torch.float64).reshape(-1)
+            if value.numel() and bool((value == value[0]).all()):
+                options[name] = float(value[0])
+            else:
+                raise ValueError(
+                    f"{name}: the scene has per-scene values {value.tolist()}; pass {name}= "
+                    "explicitly (the online-FEM model uses one material)"
+                )
         options.setdefault("rest_nodes", mesh.nodes)
         return cls(mesh.tets, scene.fixed_nodes, scene.gripped_nodes, observe, **options)
 
