@@ -1,6 +1,6 @@
 """Timings of the FEM plant on the liver model.
 
-    python benchmarks/bench_plant.py [--device cpu|cuda] [--repeats N]
+    python benchmarks/bench_plant.py [--device cpu|cuda] [--repeats N] [--threads N]
 
 Prints: the linear fast path for B = 64 scenes (target <= 5 ms a step); one Neo-Hookean Newton
 iteration for one scene (target <= 100 ms) beside a reference iteration of the same size measured
@@ -54,7 +54,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args()
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
     mesh = TetMesh.load(default_mesh_path("liver"))
     print(f"{mesh}\ndevice: {dev}, torch {torch.__version__}, threads {torch.get_num_threads()}")
