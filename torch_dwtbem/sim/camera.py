@@ -730,50 +730,80 @@ def _plane_depth(planes: np.ndarray, tri: np.ndarray, rays: np.ndarray) -> np.nd
     return depth
 
 
-def _inside(fp: np.ndarray, tri: np.ndarray, pix: np.ndarray, eps: float = 1e-9) -> np.ndarray:
-    """Whether pixel positions (N, 2) lie in projected faces ``tri`` (N,) (barycentric)."""
-    a, b, c = fp[tri, 0], fp[tri, 1], fp[tri, 2]
-
-    def cross(u, w):
-        return u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]
-
-    area = cross(b - a, c - a)
+def _bary_coeffs(fp: np.ndarray) -> np.ndarray:
+    """(F, 3, 2) projected faces -> (F, 2, 3): barycentrics l1, l2 as affine maps of (u, v)
+    (l = c0 u + c1 v + c2; l3 = 1 - l1 - l2). Degenerate faces get NaN (never inside)."""
+    a, b, c = fp[:, 0], fp[:, 1], fp[:, 2]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
     with np.errstate(divide="ignore", invalid="ignore"):
-        l1 = cross(b - pix, c - pix) / area
-        l2 = cross(c - pix, a - pix) / area
-    l3 = 1 - l1 - l2
-    return (l1 >= -eps) & (l2 >= -eps) & (l3 >= -eps)
+        inv = np.where(area != 0, 1.0 / area, np.nan)
+
+    def lam(p, q):  # cross(p - x, q - x) as an affine map of x
+        return np.stack([p[:, 1] - q[:, 1], q[:, 0] - p[:, 0],
+                         p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0]], -1)
+
+    return np.stack([lam(b, c), lam(c, a)], 1) * inv[:, None, None]
 
 
-def _refine_rim_ids(ids, rows, cols, tri, fp, planes, rays) -> None:
+def _inside(coef: np.ndarray, tri: np.ndarray, u: np.ndarray, v: np.ndarray,
+            eps: float = 1e-9) -> np.ndarray:
+    """Whether pixel positions (u, v) (N,) lie in projected faces ``tri`` (N,)."""
+    k = coef[tri]
+    l1 = k[:, 0, 0] * u + k[:, 0, 1] * v + k[:, 0, 2]
+    l2 = k[:, 1, 0] * u + k[:, 1, 1] * v + k[:, 1, 2]
+    return (l1 >= -eps) & (l2 >= -eps) & (l1 + l2 <= 1 + eps)
+
+
+def _inverse_depth_coeffs(camera: PinholeCamera, planes: np.ndarray) -> np.ndarray:
+    """(F, 4) camera-frame planes n . X = c -> (F, 3): 1 / z = A u + B v + C at pixel (u, v)
+    (exact: n . z (x', y', 1) = c with x' = (u - cx) / fx). Faces through the camera centre
+    (c = 0, seen edge-on) get zeros."""
+    n, c = planes[:, :3], planes[:, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_c = np.where(np.abs(c) > 1e-300, 1.0 / c, 0.0)
+    A = n[:, 0] / camera.fx * inv_c
+    B = n[:, 1] / camera.fy * inv_c
+    C = (n[:, 2] - n[:, 0] * camera.cx / camera.fx - n[:, 1] * camera.cy / camera.fy) * inv_c
+    return np.stack([A, B, C], -1)
+
+
+def _refine_rim_ids(ids: np.ndarray, coef: np.ndarray, invz: np.ndarray) -> None:
     """OpenCV's filling also covers a face's edge pixels whose centres lie outside it, so
     near edges the painter's buffer can name a face that does not contain the pixel centre
-    (its plane would be extrapolated). For those pixels pick, among the faces of the 8
-    neighbouring pixels, the nearest one that contains the centre (in place; pixels with
-    no such candidate keep their face)."""
-    pix = np.stack([cols, rows], -1).astype(np.float64)
-    bad = np.flatnonzero(~_inside(fp, tri, pix))
-    if len(bad) == 0:
-        return
+    (its plane would be extrapolated). For those pixels (only where the id buffer changes)
+    pick, among the faces of the 8 neighbouring pixels, the nearest one that contains the
+    centre (in place; pixels with no such candidate keep their face)."""
     h, w = ids.shape
-    best_t = tri[bad].copy()
-    best_d = np.full(len(bad), np.inf)
+    edge = np.zeros(ids.shape, bool)
+    dh = ids[:, 1:] != ids[:, :-1]
+    dv = ids[1:] != ids[:-1]
+    edge[:, 1:] |= dh
+    edge[:, :-1] |= dh
+    edge[1:] |= dv
+    edge[:-1] |= dv
+    edge &= ids >= 0
+    rows, cols = np.nonzero(edge)
+    tri = ids[rows, cols].astype(np.int64)
+    u, v = cols.astype(np.float64), rows.astype(np.float64)
+    bad = ~_inside(coef, tri, u, v)
+    rows, cols, tri, u, v = rows[bad], cols[bad], tri[bad], u[bad], v[bad]
+    if len(rows) == 0:
+        return
+    best_t = tri.copy()
+    best_inv = np.zeros(len(rows))  # inverse depth: larger = nearer
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
             if dx == 0 and dy == 0:
                 continue
-            r = np.clip(rows[bad] + dy, 0, h - 1)
-            c = np.clip(cols[bad] + dx, 0, w - 1)
-            cand = ids[r, c].astype(np.int64)
+            cand = ids[np.clip(rows + dy, 0, h - 1), np.clip(cols + dx, 0, w - 1)].astype(np.int64)
             ok = cand >= 0
-            ok[ok] = _inside(fp, cand[ok], pix[bad][ok])
-            d = np.full(len(bad), np.inf)
-            d[ok] = _plane_depth(planes, cand[ok], rays[bad][ok])
-            better = ok & (d < best_d) & (d > 0)
+            ok[ok] = _inside(coef, cand[ok], u[ok], v[ok])
+            k = invz[np.where(ok, cand, 0)]
+            iz = k[:, 0] * u + k[:, 1] * v + k[:, 2]
+            better = ok & (iz > best_inv)
             best_t[better] = cand[better]
-            best_d[better] = d[better]
-    tri[bad] = best_t
-    ids[rows[bad], cols[bad]] = best_t.astype(ids.dtype)
+            best_inv[better] = iz[better]
+    ids[rows, cols] = best_t.astype(ids.dtype)
 
 
 def _project_faces(camera: PinholeCamera, v: np.ndarray, f: np.ndarray, cull: Cull):
@@ -854,19 +884,22 @@ def render_depth(
     order = keep[np.argsort(-centroid_z, kind="stable")]
     ids = np.full((camera.height, camera.width), -1, np.int32)
     _fill_triangles(ids, fp, order, np.arange(len(f), dtype=np.int64))
-    rows, cols = np.nonzero(ids >= 0)
-    tri = ids[rows, cols].astype(np.int64)
-    rays = np.stack([(cols - camera.cx) / camera.fx, (rows - camera.cy) / camera.fy,
-                     np.ones(len(rows))], -1)
-    _refine_rim_ids(ids, rows, cols, tri, fp, planes, rays)
-    d = _plane_depth(planes, tri, rays)
+    invz = _inverse_depth_coeffs(camera, planes)
+    _refine_rim_ids(ids, _bary_coeffs(fp), invz)
+    flat = np.flatnonzero(ids.ravel() >= 0)
+    tri = ids.ravel().take(flat)
+    rows, cols = np.divmod(flat, camera.width)
+    iz = (invz[:, 0].take(tri) * cols + invz[:, 1].take(tri) * rows) + invz[:, 2].take(tri)
+    zf = pc[f, 2]
     # grazing faces extrapolated outside their footprint: keep within the face's depth range
-    zf = pc[f[tri], 2]
-    d = np.clip(np.nan_to_num(d, nan=np.inf), zf.min(1), zf.max(1))
+    with np.errstate(divide="ignore"):
+        d = np.where(iz > 0, 1.0 / iz, np.inf)
+    d = np.clip(d, zf.min(1).take(tri), zf.max(1).take(tri))
     if depth_noise > 0:
         d = d + _rng(generator).normal(0.0, depth_noise, d.shape)
-    depth = np.full(ids.shape, np.nan)
-    depth[rows, cols] = d
+    depth = np.full(ids.size, np.nan)
+    depth[flat] = d
+    depth = depth.reshape(ids.shape)
     occ = draw_occluders(camera, occluders)
     depth[occ] = np.nan
     return DepthRender(depth, ids, occ, planes, camera)
@@ -923,6 +956,8 @@ def _contour_local(mask: np.ndarray) -> np.ndarray:
 def _contour_from_mask(mask: np.ndarray) -> np.ndarray:
     """The perception module's contour_from_mask when available (one definition of the
     outline for the whole library), else the local OpenCV version."""
+    if not mask.any():
+        return np.zeros((0, 2))
     try:
         from ..perception import contour_from_mask
     except ImportError:
