@@ -263,12 +263,17 @@ def test_servo_cv_limits_enforced_random_walk(psm):
     scale = torch.tensor([0.05] * 3 + [2.0] * 3, dtype=torch.float64)
     lo, hi = psm.lower, psm.upper
     hits = torch.zeros(6, dtype=torch.bool)
-    for _ in range(1000):
-        twist = torch.randn(16, 6, generator=gen, dtype=torch.float64) * scale
-        q = psm.servo_cv(q, twist, 0.02)
-        assert bool(torch.isfinite(q).all())
-        assert bool(((q >= lo) & (q <= hi)).all())
-        hits |= ((q == lo) | (q == hi)).any(0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny batched ops: OpenMP on a loaded machine costs ~25x
+    try:
+        for _ in range(1000):
+            twist = torch.randn(16, 6, generator=gen, dtype=torch.float64) * scale
+            q = psm.servo_cv(q, twist, 0.02)
+            assert bool(torch.isfinite(q).all())
+            assert bool(((q >= lo) & (q <= hi)).all())
+            hits |= ((q == lo) | (q == hi)).any(0)
+    finally:
+        torch.set_num_threads(threads)
     assert bool(hits.any())  # the walk really pressed against limits
 
 

@@ -222,8 +222,8 @@ def rotation_log(R: torch.Tensor) -> torch.Tensor:
 class JointVelocity(NamedTuple):
     """Result of :meth:`RobotKinematics.joint_velocity`.
 
-    qdot (B, n) joint velocities; sigma_min (B,) smallest singular value of the scaled free
-    Jacobian; damping (B,) the damping lambda used; locked (B, n) bool, joints held at a limit;
+    qdot (B, n) joint velocities; sigma_min (B,) smallest singular value of the scaled
+    Jacobian (all joints); damping (B,) the damping lambda used; locked (B, n) bool, joints held at a limit;
     scale (B,) factor (<= 1) applied to meet the joint velocity limits.
     """
 
@@ -422,29 +422,39 @@ class RobotKinematics(nn.Module):
         q = self._check_q(q)
         return self._frames(q)
 
-    def _frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _frames_rt(self, q: torch.Tensor):
+        """Rotations (B, n, 3, 3) and origins (B, n, 3) of the joint frames, and the tip's
+        rotation (B, 3, 3) and origin (B, 3). 3x3/3-vector arithmetic: no 4x4 overhead."""
         c = self.constants(q.dtype, q.device)
-        B, n = q.shape
-        axes, pris = c["axes"], c["prismatic"]
+        n = q.shape[1]
+        axes, pris, S = c["axes"], c["prismatic"], c["static"]
         ang = q * (1.0 - pris)
         K = _skew(axes)  # (n, 3, 3)
         s, co = torch.sin(ang)[..., None, None], torch.cos(ang)[..., None, None]
-        eye3 = torch.eye(3, dtype=q.dtype, device=q.device)
-        Rm = eye3 + s * K + (1.0 - co) * (K @ K)  # (B, n, 3, 3) Rodrigues
-        tm = axes * (q * pris)[..., None]  # (B, n, 3)
-        M = torch.zeros(B, n, 4, 4, dtype=q.dtype, device=q.device)
-        M[..., :3, :3] = Rm
-        M[..., :3, 3] = tm
-        M[..., 3, 3] = 1.0
-        local = c["static"][:n] @ M  # (B, n, 4, 4)
-        frames = []
-        T = local[:, 0]
-        frames.append(T)
+        Rm = torch.eye(3, dtype=q.dtype, device=q.device) + s * K + (1.0 - co) * (K @ K)
+        SR, St = S[:, :3, :3], S[:, :3, 3]
+        R_loc = SR[:n] @ Rm  # (B, n, 3, 3) Rodrigues motion after the static offset
+        t_loc = (SR[:n] @ axes[..., None]).squeeze(-1) * (q * pris)[..., None] + St[:n]
+        R, t = R_loc[:, 0], t_loc[:, 0]
+        Rs, ts = [R], [t]
         for i in range(1, n):
-            T = T @ local[:, i]
-            frames.append(T)
-        tip = T @ c["static"][n]
-        return torch.stack(frames, 1), tip
+            t = t + (R @ t_loc[:, i, :, None]).squeeze(-1)
+            R = R @ R_loc[:, i]
+            Rs.append(R)
+            ts.append(t)
+        t_tip = t + R @ St[n]
+        R_tip = R @ SR[n]
+        return torch.stack(Rs, 1), torch.stack(ts, 1), R_tip, t_tip
+
+    @staticmethod
+    def _homogeneous(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        bottom = torch.zeros(*R.shape[:-2], 1, 4, dtype=R.dtype, device=R.device)
+        bottom[..., 0, 3] = 1.0
+        return torch.cat([torch.cat([R, t[..., None]], -1), bottom], -2)
+
+    def _frames(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        Rs, ts, R_tip, t_tip = self._frames_rt(q)
+        return self._homogeneous(Rs, ts), self._homogeneous(R_tip, t_tip)
 
     def forward_kinematics(self, q: torch.Tensor) -> torch.Tensor:
         """End-effector pose in the base frame.
@@ -459,17 +469,19 @@ class RobotKinematics(nn.Module):
             ShapeError: wrong shape or non-finite values.
         """
         q = self._check_q(q)
-        return self._frames(q)[1]
+        _, _, R_tip, t_tip = self._frames_rt(q)
+        return self._homogeneous(R_tip, t_tip)
 
-    def _jacobian(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _jacobian(self, q: torch.Tensor, *, pose: bool = True):
         c = self.constants(q.dtype, q.device)
-        frames, tip = self._frames(q)
-        z = (frames[..., :3, :3] @ c["axes"][..., None]).squeeze(-1)  # (B, n, 3)
-        dp = tip[:, None, :3, 3] - frames[..., :3, 3]
+        Rs, ts, R_tip, t_tip = self._frames_rt(q)
+        z = (Rs @ c["axes"][..., None]).squeeze(-1)  # (B, n, 3) joint axes, base frame
+        dp = t_tip[:, None] - ts
         pris = c["prismatic"].bool()[:, None]
         lin = torch.where(pris, z, torch.linalg.cross(z, dp, dim=-1))
         ang = torch.where(pris, torch.zeros_like(z), z)
-        return torch.cat([lin, ang], -1).transpose(1, 2), tip
+        J = torch.cat([lin, ang], -1).transpose(1, 2)
+        return J, (self._homogeneous(R_tip, t_tip) if pose else None)
 
     def jacobian(self, q: torch.Tensor, *, return_pose: bool = False):
         """Geometric Jacobian at the end-effector origin, base frame, linear rows first.
@@ -552,7 +564,7 @@ class RobotKinematics(nn.Module):
             w = w * torch.clamp(max_angular_speed / nw.clamp_min(1e-300), max=1.0)
         L = length_scale
         x = torch.cat([v / L, w], 1)  # scaled twist (B, 6)
-        J, _ = self._jacobian(q)
+        J, _ = self._jacobian(q, pose=False)
         col = torch.where(c["prismatic"].bool(), L, 1.0).to(q.dtype)  # (n,) joint scaling D
         row = torch.tensor([1 / L] * 3 + [1.0] * 3, dtype=q.dtype, device=q.device)
         Js = row[:, None] * J * col  # (B, 6, n)
@@ -560,19 +572,24 @@ class RobotKinematics(nn.Module):
         locked = torch.zeros(B, n, dtype=torch.bool, device=q.device)
         qd_locked = torch.zeros_like(q)  # unscaled joint velocities of locked joints
         eye = torch.eye(n, dtype=q.dtype, device=q.device)
-        for _ in range(n + 1):
-            free = (~locked).to(q.dtype)
-            Jf = Js * free[:, None, :]
-            resid = x - (Js @ (qd_locked / col)[..., None]).squeeze(-1)
-            A = Jf.transpose(1, 2) @ Jf
-            # locked joints get a unit diagonal (their columns are zero): they decouple
-            A_eig = A + torch.diag_embed(1.0 - free)
-            sig2 = torch.linalg.eigvalsh(A_eig)[:, 0].clamp_min(0.0)
-            sigma = sig2.sqrt()
-            ratio = (sigma / singular_threshold).clamp(max=1.0)
-            lam2 = damping**2 * (1.0 - ratio**2)
-            Areg = A_eig + lam2[:, None, None] * eye
-            rhs = (Jf.transpose(1, 2) @ resid[..., None]).squeeze(-1)
+        # damping from the full Jacobian: removing (locked) columns of a full-column-rank
+        # matrix never lowers its smallest singular value, so this lambda is safe throughout
+        A_full = Js.transpose(1, 2) @ Js
+        sigma = torch.linalg.eigvalsh(A_full)[:, 0].clamp_min(0.0).sqrt()
+        ratio = (sigma / singular_threshold).clamp(max=1.0)
+        lam2 = damping**2 * (1.0 - ratio**2)
+        for it in range(n + 1):
+            if it == 0:
+                A, resid = A_full, x
+            else:
+                free = (~locked).to(q.dtype)
+                Jf = Js * free[:, None, :]
+                resid = x - (Js @ (qd_locked / col)[..., None]).squeeze(-1)
+                # locked joints get a unit diagonal (their columns are zero): they decouple
+                A = Jf.transpose(1, 2) @ Jf + torch.diag_embed(1.0 - free)
+            Areg = A + lam2[:, None, None] * eye
+            Jt = Js if it == 0 else Jf
+            rhs = (Jt.transpose(1, 2) @ resid[..., None]).squeeze(-1)
             qds = torch.linalg.solve(Areg, rhs)
             qd = torch.where(locked, qd_locked, qds * col)
             q_pred = q + qd * dt
