@@ -1,0 +1,35 @@
+"""Boundary element model: Kelvin kernels, boundaries, quadrature, assembly and A(nu)."""
+
+from .boundary import Boundary
+from .kernels import (
+    KelvinDisplacement,
+    KelvinTraction,
+    effective_nu,
+    kelvin_displacement,
+    kelvin_displacement_gradient,
+    kelvin_displacement_gradient_parts,
+    kelvin_displacement_parts,
+    kelvin_traction,
+    kelvin_traction_gradient,
+    kelvin_traction_gradient_parts,
+    kelvin_traction_parts,
+)
+from .model import BEM, JacobianParts, jacobian_parts
+
+__all__ = [
+    "BEM",
+    "Boundary",
+    "JacobianParts",
+    "jacobian_parts",
+    "KelvinDisplacement",
+    "KelvinTraction",
+    "effective_nu",
+    "kelvin_displacement",
+    "kelvin_displacement_gradient",
+    "kelvin_displacement_gradient_parts",
+    "kelvin_displacement_parts",
+    "kelvin_traction",
+    "kelvin_traction_gradient",
+    "kelvin_traction_gradient_parts",
+    "kelvin_traction_parts",
+]

@@ -1,0 +1,358 @@
+"""Boundaries for the BEM: polylines (2D contours and curves, 3D curves) and surface meshes.
+
+A :class:`Boundary` holds batched node positions and an element connectivity shared by the
+batch. Occlusion is an element mask (B, E), so a batch whose scenes see different parts of the
+boundary is still one static tensor program.
+
+Orientation contract (method.md section 1 and architecture.md): contours have positive
+shoelace area, i.e. they run counter-clockwise in their (x, y) coordinates, and the outward
+normal of a segment is its tangent rotated clockwise, n = (t_y, -t_x). A hole runs the other
+way. Rather than trusting the caller, :meth:`Boundary.polyline` measures each closed loop's
+signed area per scene and flips normals so that the loop of largest area is the outer boundary
+(normals out of the body) and every other closed loop is a hole (normals into the hole, i.e.
+out of the body). Open 2D curves keep n = (t_y, -t_x): the body lies to the left of the
+direction of travel. Mesh faces are counter-clockwise seen from outside (right-hand normal);
+a closed mesh with negative signed volume is flipped per scene.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from .._checks import ShapeError, check_finite, check_mask, check_shape
+
+__all__ = ["Boundary"]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Boundary:
+    """Batched boundary: nodes (B, N, d), elements (E, 2 | 3 | 4), element_mask (B, E).
+
+    Attributes:
+        nodes: (B, N, d) node positions (d = 2 or 3).
+        elements: (E, k) int64 node ids shared by the batch; k = 2 segments, 3 triangles,
+            4 quadrilaterals (counter-clockwise seen from outside).
+        element_mask: (B, E) bool, False = element dropped (occluded).
+        closed: True when every loop is closed (polylines) or every mesh edge is shared by
+            exactly two faces (meshes), before masking.
+        kind: "polyline" or "mesh".
+        element_loop: (E,) int64 loop index of each element (all 0 for meshes).
+        orientation: (B, E) +1 / -1 normal sign per scene (see the module docstring).
+    """
+
+    nodes: Tensor
+    elements: Tensor
+    element_mask: Tensor
+    closed: bool
+    kind: Literal["polyline", "mesh"]
+    element_loop: Tensor
+    orientation: Tensor
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def polyline(
+        cls,
+        nodes: Tensor,
+        closed: bool = True,
+        *,
+        element_mask: Tensor | None = None,
+        loops=None,
+    ) -> Boundary:
+        """Segments between consecutive nodes, in one or several loops.
+
+        Args:
+            nodes: (B, N, d), d = 2 (contour or curve) or 3 (space curve).
+            closed: close every loop (last node back to the first).
+            element_mask: optional (B, E) bool, False drops the segment.
+            loops: optional sequence of node counts summing to N (e.g. ``[128, 128]`` for an
+                annulus: outer loop first or not, the larger one becomes the outer boundary).
+
+        Returns:
+            Boundary with E = N (closed) or N - n_loops (open) segments, loop by loop.
+
+        Raises:
+            ShapeError: wrong shapes, non-finite nodes, fewer than 3 nodes (per closed loop),
+                zero-length segments, consecutive segments folding back on each other, or (2D
+                closed) crossing segments.
+
+        Example:
+            >>> th = torch.linspace(0, 6.283185, 33, dtype=torch.float64)[:-1]
+            >>> b = Boundary.polyline(torch.stack([th.cos(), th.sin()], -1)[None] * 50, True)
+            >>> b.num_elements, b.dim
+            (32, 2)
+        """
+        check_shape(nodes, ["B", "N", "2|3"], "nodes")
+        if not nodes.is_floating_point():
+            nodes = nodes.to(torch.float64)
+        check_finite(nodes, "nodes")
+        B, N, d = nodes.shape
+        counts = [N] if loops is None else [int(c) for c in loops]
+        if sum(counts) != N or any(c < 1 for c in counts):
+            raise ShapeError(f"loops: expected positive node counts summing to N = {N}, got {counts}")
+        minimum = 3 if closed else 2
+        if N < 3 or any(c < minimum for c in counts):
+            raise ShapeError(
+                f"nodes: expected at least 3 nodes (and {minimum} per loop), got N = {N}, "
+                f"loops {counts}"
+            )
+        elems, loop_id, start = [], [], 0
+        for li, c in enumerate(counts):
+            idx = torch.arange(start, start + c)
+            nxt = torch.roll(idx, -1) if closed else idx[1:]
+            cur = idx if closed else idx[:-1]
+            elems.append(torch.stack([cur, nxt], -1))
+            loop_id.append(torch.full((len(cur),), li, dtype=torch.int64))
+            start += c
+        elements = torch.cat(elems).to(nodes.device)
+        element_loop = torch.cat(loop_id).to(nodes.device)
+        E = elements.shape[0]
+        mask = _element_mask(element_mask, B, E, nodes.device)
+        orient = torch.ones(B, E, dtype=nodes.dtype, device=nodes.device)
+        if d == 2 and closed:
+            areas = []
+            start = 0
+            for c in counts:
+                p = nodes[:, start:start + c]
+                q = torch.roll(p, -1, dims=1)
+                areas.append(0.5 * (p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]).sum(-1))
+                start += c
+            area = torch.stack(areas, -1)  # (B, L)
+            outer = area.abs().argmax(-1, keepdim=True)
+            want = torch.where(
+                torch.arange(len(counts), device=nodes.device)[None] == outer, 1.0, -1.0
+            )
+            sign = torch.where(area >= 0, 1.0, -1.0) * want  # flip where the sign is wrong
+            orient = sign.to(nodes.dtype).gather(1, element_loop[None].expand(B, E))
+        b = cls(nodes, elements, mask, bool(closed), "polyline", element_loop, orient)
+        b._validate_polyline(counts)
+        return b
+
+    @classmethod
+    def mesh(cls, nodes: Tensor, faces: Tensor, *, element_mask: Tensor | None = None) -> Boundary:
+        """Surface mesh of triangles or quadrilaterals (open or closed).
+
+        Args:
+            nodes: (B, N, 3).
+            faces: (F, 3) or (F, 4) int node ids, counter-clockwise seen from outside.
+            element_mask: optional (B, F) bool.
+
+        Raises:
+            ShapeError: bad shapes or ids, non-finite nodes, fewer than 3 nodes, degenerate
+                (zero-area) faces.
+        """
+        check_shape(nodes, ["B", "N", 3], "nodes")
+        if not nodes.is_floating_point():
+            nodes = nodes.to(torch.float64)
+        check_finite(nodes, "nodes")
+        faces = torch.as_tensor(faces)
+        check_shape(faces, ["F", "3|4"], "faces")
+        if faces.is_floating_point():
+            raise ShapeError(f"faces: expected integer node ids, got {faces.dtype}")
+        faces = faces.to(device=nodes.device, dtype=torch.int64)
+        B, N, _ = nodes.shape
+        if N < 3:
+            raise ShapeError(f"nodes: expected at least 3 nodes, got N = {N}")
+        if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= N):
+            raise ShapeError(f"faces: expected node ids in [0, {N}), got [{int(faces.min())}, {int(faces.max())}]")
+        F = faces.shape[0]
+        mask = _element_mask(element_mask, B, F, nodes.device)
+        k = faces.shape[1]
+        edges = torch.stack([faces, torch.roll(faces, -1, 1)], -1).reshape(-1, 2)
+        edges = torch.sort(edges, -1).values
+        _, counts = torch.unique(edges, dim=0, return_counts=True)
+        closed = bool((counts == 2).all())
+        orient = torch.ones(B, F, dtype=nodes.dtype, device=nodes.device)
+        if closed:
+            x = nodes[:, faces]  # (B, F, k, 3)
+            vol = sum(
+                (x[:, :, 0] * torch.linalg.cross(x[:, :, i], x[:, :, i + 1])).sum(-1)
+                for i in range(1, k - 1)
+            ).sum(-1) / 6
+            orient = torch.where(vol >= 0, 1.0, -1.0).to(nodes.dtype)[:, None].expand(B, F)
+        loop = torch.zeros(F, dtype=torch.int64, device=nodes.device)
+        b = cls(nodes, faces, mask, closed, "mesh", loop, orient.contiguous())
+        area = b.sizes()
+        scale = (nodes.amax(1) - nodes.amin(1)).norm(dim=-1)[:, None]
+        if bool(((area <= 1e-12 * scale**2) & mask).any()):
+            raise ShapeError("faces: expected faces of nonzero area, got degenerate faces")
+        return b
+
+    @classmethod
+    def from_shape(cls, shape, level: int, *, threshold: float = 0.5) -> Boundary:
+        """Boundary from a WaveletShape's nodes at reconstruction level ``level``.
+
+        contour -> closed polyline, curve -> open polyline (2D or 3D), surface -> quad mesh over
+        the (h, w) node grid (faces (i, j), (i+1, j), (i+1, j+1), (i, j+1): normal towards a
+        camera looking along +z with rows along +y). Elements touching a node whose
+        ``shape.node_mask(level, threshold)`` is False are masked out.
+        """
+        kind = shape.signal.kind
+        nodes = shape.nodes(level)
+        vis = shape.node_mask(level, threshold)
+        if kind in ("contour", "curve"):
+            closed = kind == "contour"
+            N = nodes.shape[1]
+            idx = torch.arange(N, device=nodes.device)
+            a, b = (idx, torch.roll(idx, -1)) if closed else (idx[:-1], idx[1:])
+            emask = vis[:, a] & vis[:, b]
+            return cls.polyline(nodes, closed, element_mask=emask)
+        if kind == "surface":
+            B, h, w, _ = nodes.shape
+            ids = torch.arange(h * w, device=nodes.device).reshape(h, w)
+            faces = torch.stack(
+                [ids[:-1, :-1], ids[1:, :-1], ids[1:, 1:], ids[:-1, 1:]], -1
+            ).reshape(-1, 4)
+            vflat = vis.reshape(B, h * w)
+            emask = vflat[:, faces].all(-1)
+            return cls.mesh(nodes.reshape(B, h * w, 3), faces, element_mask=emask)
+        raise ValueError(f"shape.signal.kind: expected contour, curve or surface, got {kind!r}")
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def batch_size(self) -> int:
+        return self.nodes.shape[0]
+
+    @property
+    def num_nodes(self) -> int:
+        return self.nodes.shape[1]
+
+    @property
+    def num_elements(self) -> int:
+        return self.elements.shape[0]
+
+    @property
+    def dim(self) -> int:
+        return self.nodes.shape[2]
+
+    @property
+    def element_kind(self) -> str:
+        return {2: "segment", 3: "triangle", 4: "quad"}[self.elements.shape[1]]
+
+    @property
+    def is_space_curve(self) -> bool:
+        """3D polyline: a curve treated as a thin rod (see :mod:`torch_dwtbem.bem.model`)."""
+        return self.kind == "polyline" and self.dim == 3
+
+    def element_nodes(self) -> Tensor:
+        """(B, E, k, d) node positions of every element."""
+        return self.nodes[:, self.elements]
+
+    def centroids(self) -> Tensor:
+        """(B, E, d) collocation points (mean of the element's nodes; for a flat quad equal to
+        the parametric centre)."""
+        return self.element_nodes().mean(2)
+
+    def sizes(self) -> Tensor:
+        """(B, E) segment length or face area."""
+        x = self.element_nodes()
+        if self.element_kind == "segment":
+            return (x[:, :, 1] - x[:, :, 0]).norm(dim=-1)
+        if self.element_kind == "triangle":
+            return 0.5 * torch.linalg.cross(x[:, :, 1] - x[:, :, 0], x[:, :, 2] - x[:, :, 0]).norm(dim=-1)
+        return 0.5 * torch.linalg.cross(x[:, :, 2] - x[:, :, 0], x[:, :, 3] - x[:, :, 1]).norm(dim=-1)
+
+    def diameters(self) -> Tensor:
+        """(B, E) largest distance between two nodes of an element."""
+        x = self.element_nodes()
+        return (x[:, :, :, None] - x[:, :, None, :]).norm(dim=-1).flatten(2).amax(-1)
+
+    def averaging_matrix(self) -> Tensor:
+        """(E, N) element value = mean of its nodes' values."""
+        E, k = self.elements.shape
+        P = torch.zeros(E, self.num_nodes, dtype=self.nodes.dtype, device=self.nodes.device)
+        rows = torch.arange(E, device=self.nodes.device)[:, None].expand(E, k)
+        P.index_put_((rows.reshape(-1), self.elements.reshape(-1)),
+                     torch.full((E * k,), 1.0 / k, dtype=P.dtype, device=P.device), accumulate=True)
+        return P
+
+    def adjacency(self) -> Tensor:
+        """(P, 2) pairs of neighbouring elements (sharing a node for segments, an edge for
+        faces), used by the first-difference regulariser."""
+        el = self.elements
+        if self.element_kind == "segment":
+            E = el.shape[0]
+            a = torch.arange(E, device=el.device)
+            share = (el[:, None, 1] == el[None, :, 0])  # element i ends where j starts
+            i, j = torch.nonzero(share, as_tuple=True)
+            return torch.stack([a[i], a[j]], -1)
+        edges = torch.stack([el, torch.roll(el, -1, 1)], -1)  # (F, k, 2)
+        F, k, _ = edges.shape
+        edges = torch.sort(edges, -1).values.reshape(-1, 2)
+        owner = torch.arange(F, device=el.device).repeat_interleave(k)
+        key = edges[:, 0] * (int(edges.max()) + 1) + edges[:, 1]
+        order = torch.argsort(key)
+        ks, os = key[order], owner[order]
+        same = ks[1:] == ks[:-1]
+        return torch.stack([os[:-1][same], os[1:][same]], -1)
+
+    def scene_closed(self) -> Tensor:
+        """(B,) bool: closed and with every element active (the rigid-body rule applies)."""
+        return self.element_mask.all(-1) & self.closed
+
+    def to(self, *args, **kwargs) -> Boundary:
+        nodes = self.nodes.to(*args, **kwargs)
+        dev = nodes.device
+        return dataclasses.replace(
+            self, nodes=nodes, elements=self.elements.to(dev), element_mask=self.element_mask.to(dev),
+            element_loop=self.element_loop.to(dev), orientation=self.orientation.to(device=dev, dtype=nodes.dtype),
+        )
+
+    # ------------------------------------------------------------------ validation
+    def _validate_polyline(self, counts) -> None:
+        x = self.element_nodes()  # (B, E, 2, d)
+        tang = x[:, :, 1] - x[:, :, 0]
+        length = tang.norm(dim=-1)
+        mask = self.element_mask
+        scale = (self.nodes.amax(1) - self.nodes.amin(1)).norm(dim=-1)[:, None]
+        if bool(((length <= 1e-12 * scale) & mask).any()):
+            b, e = [int(v) for v in torch.nonzero((length <= 1e-12 * scale) & mask)[0]]
+            raise ShapeError(
+                f"nodes: expected distinct consecutive nodes, got a zero-length element {e} in scene {b}"
+            )
+        unit = tang / length.clamp_min(torch.finfo(length.dtype).tiny)[..., None]
+        # consecutive elements: j starts where i ends
+        pairs = self.adjacency()
+        if pairs.numel():
+            i, j = pairs[:, 0], pairs[:, 1]
+            cos = (unit[:, i] * unit[:, j]).sum(-1)
+            bad = (cos < -0.999) & mask[:, i] & mask[:, j]
+            if bool(bad.any()):
+                b, p = [int(v) for v in torch.nonzero(bad)[0]]
+                raise ShapeError(
+                    "nodes: expected a polyline without fold-backs, got consecutive segments "
+                    f"{int(i[p])} and {int(j[p])} in scene {b} folding back (crossing consecutive nodes)"
+                )
+        if self.dim == 2 and self.closed:
+            _check_no_crossing(x, self.elements, mask)
+
+
+def _element_mask(mask, B: int, E: int, device) -> Tensor:
+    if mask is None:
+        return torch.ones(B, E, dtype=torch.bool, device=device)
+    return check_mask(mask, (B, E), "element_mask").to(device)
+
+
+def _check_no_crossing(x: Tensor, elements: Tensor, mask: Tensor) -> None:
+    """Raise if two non-adjacent active segments of a 2D polyline intersect."""
+    a, b = x[:, :, 0], x[:, :, 1]  # (B, E, 2)
+
+    def orient(p, q, r):
+        return (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0])
+
+    A1, A2 = a[:, :, None], b[:, :, None]
+    B1, B2 = a[:, None, :], b[:, None, :]
+    o1, o2 = orient(A1, A2, B1), orient(A1, A2, B2)
+    o3, o4 = orient(B1, B2, A1), orient(B1, B2, A2)
+    cross = (o1 * o2 < 0) & (o3 * o4 < 0)
+    share = (elements[:, None, :, None] == elements[None, :, None, :]).flatten(2).any(-1)
+    cross = cross & ~share[None] & mask[:, :, None] & mask[:, None, :]
+    if bool(cross.any()):
+        s, i, j = [int(v) for v in torch.nonzero(cross)[0]]
+        raise ShapeError(
+            f"nodes: expected a simple (non-self-intersecting) closed polyline, got segments {i} "
+            f"and {j} crossing in scene {s}"
+        )

@@ -1,0 +1,448 @@
+"""The stiffness-free deformation Jacobian A(nu) and the :class:`BEM` module (method.md section 5).
+
+Constant elements with collocation at the centroids. With the boundary displacement
+prescribed, ``H u = G t`` gives the traction and Somigliana's identity at interior points gives
+``u(p) = G_p t - H_p u``, so (element value = mean of its nodes, ``P`` the averaging matrix)
+
+    A(nu) = G_p G^-1 H P - H_p P          maps nodal (B, N*d) to interior (B, M*d)
+
+U carries 1/mu and T no mu, so A depends on nu and geometry only; everything is built with
+mu = 1. With mu = 1 every matrix is affine in a function of nu (the pre-integrated
+:class:`JacobianParts`), so A for a new nu costs one batched solve and no quadrature, and
+autograd gives dA/dnu.
+
+Occlusion (partial boundaries). Masked-out elements are removed from the problem: their rows
+and columns of G become identity and of H zero, so their traction is zero and they contribute
+nothing; nodes that touch only masked elements get zero columns of A. The visible part is then
+treated as the whole boundary of the body (a body "cut" along the chord of the gap): rigid
+translations of the visible part are still reproduced exactly at interior points (H rows of an
+open part do not sum to zero, but ``G_p G^-1 H - H_p`` maps a translation to itself whenever
+the interior identity holds; see the tests) and uniform scalings approximately (within ~10 % at
+points well inside the visible part for 60 % of a contour visible). Displacements at gripper
+points near the gap are extrapolations: regularise (``regularization=alpha``) when the visible
+part is small or noisy.
+
+Regularisation **(design)**: ``t = (G^T G + lambda R^T R)^-1 G^T H u`` with R the first
+difference of tractions between neighbouring elements (``regularizer="difference"``) or the
+identity, and ``lambda = alpha sigma_max(G)^2`` so that mu cancels again.
+
+3D curves (3D polylines), **assumptions**: the observed curve is taken as the centreline of a
+thin elastic-compatible rod of radius ``a`` (``curve_radius``, default 0.1 x the mean segment
+length) embedded in an unbounded body (no other boundary is seen). The rod carries a line
+force density f; the displacement is ``u = int U f dl`` (single layer only: a curve has no
+normal, no double layer). Rigid translation is carried exactly: the mean translation of the
+curve moves the interior points rigidly and only the remainder is spread through the Kelvin
+kernel. Physically this is a "slender inclusion in an infinite medium" model: displacements
+decay away from the curve (about like 1/distance), rotations and stretches are not reproduced
+exactly, and the result depends on ln(a) -- good for points within a few segment lengths of
+the curve (the grippers on a feature curve), not for far-field predictions.
+
+2D degenerate scale: the ln(1/r) kernel makes G singular near a boundary whose logarithmic
+capacity equals exp(1/(2(3-4nu))) (a circle of that radius). The capacity is computed once per
+geometry and checked at every :meth:`JacobianParts.jacobian` call.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+from .._checks import ShapeError, check_finite, check_shape
+from .assembly import integrate, to_matrix
+from .boundary import Boundary
+from .kernels import effective_nu
+
+__all__ = ["BEM", "JacobianParts", "jacobian_parts"]
+
+Plane = Literal["strain", "stress"]
+Regularizer = Literal["difference", "identity"]
+
+
+def _validate_nu(nu, like: Tensor) -> Tensor:
+    nu = torch.as_tensor(nu, dtype=like.dtype, device=like.device) if not isinstance(nu, Tensor) else nu
+    if nu.dim() > 1:
+        raise ShapeError(f"nu: expected a scalar or (B,), got {tuple(nu.shape)}")
+    v = nu.detach()
+    if not bool(torch.isfinite(v).all()) or bool(((v < 0) | (v >= 0.5)).any()):
+        raise ValueError(f"nu: expected Poisson's ratio in [0, 0.5), got {v.cpu().tolist()}")
+    return nu
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class JacobianParts:
+    """nu-independent pre-integrated pieces of A(nu) for one batch of geometries (mu = 1).
+
+    ``G = [(3-4nu) Ga + Gb]/(1-nu)`` (B, E*d, E*d); ``H P = C + [(1-2nu) Ha + Hb]/(1-nu)``
+    (B, E*d, N*d); interior rows ``G_p`` (B, M*d, E*d) and ``H_p P`` (B, M*d, N*d) alike;
+    optional gradient rows (B, M*d*d, ...) ordered [m, i, k] for du_i/dx_k. nu here is the
+    plane-strain value (plane stress converts in :meth:`jacobian`).
+    """
+
+    dim: int
+    plane: str
+    alpha: float | None
+    Ga: Tensor
+    Gb: Tensor
+    C: Tensor
+    Ha: Tensor
+    Hb: Tensor
+    Gpa: Tensor
+    Gpb: Tensor
+    Hpc: Tensor
+    Hpa: Tensor
+    Hpb: Tensor
+    fill: Tensor
+    RtR: Tensor | None
+    capacity: Tensor | None
+    Gda: Tensor | None = None
+    Gdb: Tensor | None = None
+    Hda: Tensor | None = None
+    Hdb: Tensor | None = None
+    check_conditioning: bool = True
+
+    @property
+    def batch_size(self) -> int:
+        return self.Ga.shape[0]
+
+    def to(self, *args, **kwargs) -> JacobianParts:
+        """Move/cast every tensor (``.to(device, dtype)``)."""
+        changes = {
+            f.name: getattr(self, f.name).to(*args, **kwargs)
+            for f in dataclasses.fields(self)
+            if isinstance(getattr(self, f.name), Tensor)
+        }
+        return dataclasses.replace(self, **changes)
+
+    def _operators(self, nu: Tensor):
+        nu = effective_nu(nu, self.plane)
+        nu = nu.reshape(-1, 1, 1)
+        f = 1 / (1 - nu)
+        G = f * ((3 - 4 * nu) * self.Ga + self.Gb)
+        diag = torch.diagonal(G, dim1=-2, dim2=-1)
+        scale = (diag.abs() * (1 - self.fill)).sum(-1) / (1 - self.fill).sum(-1).clamp_min(1)
+        G = G + torch.diag_embed(self.fill * scale.detach()[:, None])
+        H = self.C + f * ((1 - 2 * nu) * self.Ha + self.Hb)
+        Gp = f * ((3 - 4 * nu) * self.Gpa + self.Gpb)
+        Hp = self.Hpc + f * ((1 - 2 * nu) * self.Hpa + self.Hpb)
+        return nu, f, G, H, Gp, Hp
+
+    def _apply(self, nu, rows: Tensor, G: Tensor) -> Tensor:
+        """rows (B, R, E*d) -> rows S with S = G^-1 (or the regularised pseudo-inverse) G^T."""
+        if self.alpha is None:
+            return torch.linalg.solve(G, rows, left=False)
+        lam = self.alpha * torch.linalg.matrix_norm(G, ord=2) ** 2
+        Gt = G.transpose(-1, -2)
+        M = Gt @ G + lam[:, None, None] * self.RtR
+        return torch.linalg.solve(M, rows, left=False) @ Gt
+
+    def _check(self, nu: Tensor) -> None:
+        if not self.check_conditioning or self.capacity is None or self.alpha is not None:
+            return
+        nu_e = effective_nu(nu.detach(), self.plane).reshape(-1)
+        r_deg = torch.exp(1 / (2 * (3 - 4 * nu_e)))
+        ratio = torch.log(self.capacity / r_deg).abs()
+        if bool((ratio < 0.1).any()):
+            b = int(torch.argmin(ratio))
+            raise ValueError(
+                "G is ill-conditioned (2D degenerate scale): the boundary's logarithmic capacity "
+                f"{float(self.capacity[b]):.4g} (scene {b}) is within 10 % of "
+                f"exp(1/(2(3-4nu))) = {float(r_deg[b % r_deg.numel()]):.4g} length units. Work in "
+                "metres or pixels (physical units) and do not normalise 2D geometry to unit size; "
+                "rescaling the coordinates (e.g. x 10) fixes it, A is scale invariant otherwise"
+            )
+
+    def jacobian(self, nu) -> Tensor:
+        """A(nu): (B, M*d, N*d), differentiable in nu; one solve, no quadrature.
+
+        Args:
+            nu: scalar or (B,) tensor (or float) in [0, 0.5).
+        """
+        nu = _validate_nu(nu, self.Ga)
+        self._check(nu)
+        _, _, G, H, Gp, Hp = self._operators(nu)
+        A = self._apply(nu, Gp, G) @ H - Hp
+        if not bool(torch.isfinite(A.detach()).all()):
+            raise ValueError("A: the solve produced NaN/inf; G is singular for this geometry and nu")
+        return A
+
+    def gradient_operator(self, nu) -> Tensor:
+        """(B, M*d*d, N*d) maps nodal displacements to du_i/dx_k at the points, rows [m, i, k]."""
+        if self.Gda is None:
+            raise ValueError("JacobianParts: built without gradient=True")
+        nu = _validate_nu(nu, self.Ga)
+        self._check(nu)
+        nu_r, f, G, H, _, _ = self._operators(nu)
+        Gd = f * ((3 - 4 * nu_r) * self.Gda + self.Gdb)
+        Hd = f * ((1 - 2 * nu_r) * self.Hda + self.Hdb)
+        return self._apply(nu, Gd, G) @ H - Hd
+
+
+def _kron_cols(M: Tensor, P: Tensor, d: int) -> Tensor:
+    """(B, R, E*d) @ kron(P (E, N), I_d) -> (B, R, N*d)."""
+    B, R, _ = M.shape
+    E, N = P.shape
+    return torch.einsum("brej,en->brnj", M.reshape(B, R, E, d), P).reshape(B, R, N * d)
+
+
+def _capacity(Ua: Tensor, bnd: Boundary) -> Tensor:
+    """(B,) logarithmic capacity of a 2D boundary from the scalar log-potential matrix."""
+    L = 8 * math.pi * Ua[..., 0, 0]  # (B, E, E): int_k ln(1/r) dG from centroid i
+    B, E, _ = L.shape
+    m = bnd.element_mask.to(L.dtype)
+    lengths = bnd.sizes() * m
+    L = L * m[:, :, None] * m[:, None, :] + torch.diag_embed(1 - m)
+    top = torch.cat([L, -m[:, :, None]], 2)
+    bottom = torch.cat([lengths[:, None, :], torch.zeros(B, 1, 1, dtype=L.dtype, device=L.device)], 2)
+    rhs = torch.zeros(B, E + 1, 1, dtype=L.dtype, device=L.device)
+    rhs[:, -1] = 1
+    sol = torch.linalg.solve(torch.cat([top, bottom], 1), rhs)
+    return torch.exp(-sol[:, -1, 0])
+
+
+def jacobian_parts(
+    boundary: Boundary,
+    points: Tensor,
+    *,
+    plane: Plane = "strain",
+    regularization: float | None = None,
+    regularizer: Regularizer = "difference",
+    gradient: bool = False,
+    curve_radius: float | None = None,
+    check_conditioning: bool = True,
+) -> JacobianParts:
+    """Pre-integrate the nu-free pieces of A(nu) (quadrature happens here, once).
+
+    Args:
+        boundary: the Boundary (B scenes, N nodes, E elements).
+        points: (B, M, d) interior (gripper) points, inside the body and away from the boundary.
+        plane, regularization, regularizer, curve_radius: see :class:`BEM`.
+        gradient: also pre-integrate the displacement-gradient rows.
+
+    Returns:
+        JacobianParts.
+
+    Raises:
+        ShapeError / ValueError: bad shapes, non-finite values, points on the boundary.
+    """
+    if not isinstance(boundary, Boundary):
+        raise ShapeError(f"boundary: expected a Boundary, got {type(boundary).__name__}")
+    B, N, d = boundary.nodes.shape
+    check_shape(points, [B, "M", d], "points")
+    check_finite(points, "points")
+    if regularizer not in ("difference", "identity"):
+        raise ValueError(f"regularizer: expected 'difference' or 'identity', got {regularizer!r}")
+    if regularization is not None and not (float(regularization) > 0):
+        raise ValueError(f"regularization: expected None or alpha > 0, got {regularization!r}")
+    effective_nu(0.0, plane)
+    points = points.to(boundary.nodes.dtype)
+    dtype, dev = points.dtype, points.device
+    E = boundary.num_elements
+    M = points.shape[1]
+    mask = boundary.element_mask
+    m = mask.to(dtype)
+    radius = None
+    if boundary.is_space_curve:
+        if curve_radius is None:
+            radius = 0.1 * (boundary.sizes() * m).sum(-1) / m.sum(-1).clamp_min(1)
+        else:
+            radius = torch.full((B,), float(curve_radius), dtype=dtype, device=dev)
+    col = integrate(boundary.centroids(), boundary, collocation=True, curve_radius=radius)
+    inner = integrate(points, boundary, collocation=False, gradient=gradient)
+    P = boundary.averaging_matrix()
+    eye_d = torch.eye(d, dtype=dtype, device=dev)
+    mrow = m[:, :, None, None, None] * m[:, None, :, None, None]  # (B, E, E, 1, 1)
+    ar = torch.arange(E, device=dev)
+    Ga, Gb = to_matrix(col["Ua"] * mrow), to_matrix(col["Ub"] * mrow)
+    Ta, Tb = col["Ta"] * mrow, col["Tb"] * mrow
+    Cb = torch.zeros(B, E, E, d, d, dtype=dtype, device=dev)
+    if boundary.is_space_curve:
+        # single layer on the translation-free part: H = I - J (J = mean over active elements)
+        J = m[:, :, None] * m[:, None, :] / m.sum(-1).clamp_min(1)[:, None, None]
+        Cb = (torch.diag_embed(m) - J)[..., None, None] * eye_d
+        Jp = (m / m.sum(-1).clamp_min(1))[:, None, :].expand(B, M, E)
+        Hpc = -Jp[..., None, None] * eye_d
+    else:
+        Hpc = torch.zeros(B, M, E, d, d, dtype=dtype, device=dev)
+        rigid = boundary.scene_closed() & (d == 3)  # rigid-body rule: closed 3D meshes
+        half = 0.5 * m[..., None, None] * eye_d
+        Cb[:, ar, ar] = torch.where(rigid[:, None, None, None], 0.0, half)
+        if bool(rigid.any()):
+            r = rigid[:, None, None, None]
+            Ta_off, Tb_off = Ta.clone(), Tb.clone()
+            Ta_off[:, ar, ar] = 0
+            Tb_off[:, ar, ar] = 0
+            Ta[:, ar, ar] = torch.where(r, -Ta_off.sum(2), Ta[:, ar, ar])
+            Tb[:, ar, ar] = torch.where(r, -Tb_off.sum(2), Tb[:, ar, ar])
+    C = _kron_cols(to_matrix(Cb), P, d)
+    Ha, Hb = _kron_cols(to_matrix(Ta), P, d), _kron_cols(to_matrix(Tb), P, d)
+    mcol = m[:, None, :, None, None]
+    Gpa, Gpb = to_matrix(inner["Ua"] * mcol), to_matrix(inner["Ub"] * mcol)
+    Hpc = _kron_cols(to_matrix(Hpc), P, d)
+    Hpa = _kron_cols(to_matrix(inner["Ta"] * mcol), P, d)
+    Hpb = _kron_cols(to_matrix(inner["Tb"] * mcol), P, d)
+    fill = (1 - m).repeat_interleave(d, dim=1)
+    RtR = None
+    if regularization is not None:
+        if regularizer == "identity":
+            RtR = torch.diag_embed(m.repeat_interleave(d, dim=1))
+        else:
+            pairs = boundary.adjacency()
+            R = torch.zeros(B, pairs.shape[0], E, dtype=dtype, device=dev)
+            pr = torch.arange(pairs.shape[0], device=dev)
+            ok = (mask[:, pairs[:, 0]] & mask[:, pairs[:, 1]]).to(dtype)
+            R[:, pr, pairs[:, 0]] = ok
+            R[:, pr, pairs[:, 1]] = -ok
+            RtR = torch.kron(R.transpose(1, 2) @ R, eye_d[None])
+    grads = {}
+    if gradient:
+        def grad_rows(t):  # (B, M, E, i, j, k) -> (B, M*d*d, E*d), rows [m, i, k]
+            return (t * mcol[..., None]).permute(0, 1, 3, 5, 2, 4).reshape(B, M * d * d, E * d)
+
+        grads = dict(
+            Gda=grad_rows(inner["dUa"]), Gdb=grad_rows(inner["dUb"]),
+            Hda=_kron_cols(grad_rows(inner["dTa"]), P, d), Hdb=_kron_cols(grad_rows(inner["dTb"]), P, d),
+        )
+    cap = _capacity(col["Ua"], boundary) if (d == 2 and boundary.kind == "polyline") else None
+    return JacobianParts(
+        dim=d, plane=plane, alpha=None if regularization is None else float(regularization),
+        Ga=Ga, Gb=Gb, C=C, Ha=Ha, Hb=Hb, Gpa=Gpa, Gpb=Gpb, Hpc=Hpc, Hpa=Hpa, Hpb=Hpb,
+        fill=fill, RtR=RtR, capacity=cap, check_conditioning=check_conditioning, **grads,
+    )
+
+
+class BEM(nn.Module):
+    """Boundary element model of a linear elastic body: the stiffness-free Jacobian A(nu).
+
+    Args:
+        nu: initial Poisson's ratio in [0, 0.5): a float (one for all scenes, parameter shape
+            ()) or a (B,) tensor (one per scene).
+        learnable: nu = 0.5 sigmoid(raw) with raw an ``nn.Parameter``; False stores nu as a
+            buffer.
+        regularization: None (plain Dirichlet solve) or alpha > 0 (lambda = alpha
+            sigma_max(G)^2).
+        regularizer: "difference" (traction differences between neighbouring elements) or
+            "identity".
+        plane: "strain" or "stress" (2D; nu -> nu / (1 + nu)).
+        curve_radius: rod radius for 3D curves (length units); None = 0.1 x mean segment.
+        check_conditioning: raise on the 2D degenerate scale.
+
+    Example:
+        >>> th = torch.arange(32, dtype=torch.float64) * (2 * math.pi / 32)
+        >>> ring = torch.stack([th.cos(), th.sin()], -1)[None] * 40.0
+        >>> bem = BEM(nu=0.4)
+        >>> A = bem.jacobian(Boundary.polyline(ring, True), torch.zeros(1, 3, 2, dtype=torch.float64))
+        >>> A.shape
+        torch.Size([1, 6, 64])
+    """
+
+    def __init__(
+        self,
+        nu=0.4,
+        *,
+        learnable: bool = True,
+        regularization: float | None = None,
+        regularizer: Regularizer = "difference",
+        plane: Plane = "strain",
+        curve_radius: float | None = None,
+        check_conditioning: bool = True,
+    ) -> None:
+        super().__init__()
+        nu_t = torch.as_tensor(nu, dtype=torch.float64)
+        _validate_nu(nu_t, nu_t)
+        effective_nu(0.0, plane)
+        if regularization is not None and not (float(regularization) > 0):
+            raise ValueError(f"regularization: expected None or alpha > 0, got {regularization!r}")
+        if regularizer not in ("difference", "identity"):
+            raise ValueError(f"regularizer: expected 'difference' or 'identity', got {regularizer!r}")
+        self.learnable = bool(learnable)
+        self.regularization = regularization
+        self.regularizer = regularizer
+        self.plane = plane
+        self.curve_radius = curve_radius
+        self.check_conditioning = check_conditioning
+        if self.learnable:
+            x = (2 * nu_t).clamp(1e-12, 1 - 1e-12)
+            self.raw_nu = nn.Parameter(torch.log(x) - torch.log1p(-x))
+        else:
+            self.register_buffer("nu_value", nu_t.clone())
+
+    @property
+    def nu(self) -> Tensor:
+        """Poisson's ratio, shape () or (B,), in (0, 0.5)."""
+        if self.learnable:
+            return 0.5 * torch.sigmoid(self.raw_nu)
+        return self.nu_value
+
+    @nu.setter
+    def nu(self, value) -> None:
+        value = torch.as_tensor(value, dtype=torch.float64)
+        _validate_nu(value, value)
+        with torch.no_grad():
+            if self.learnable:
+                x = (2 * value).clamp(1e-12, 1 - 1e-12).to(self.raw_nu)
+                self.raw_nu.copy_((torch.log(x) - torch.log1p(-x)).expand_as(self.raw_nu))
+            else:
+                self.nu_value.copy_(value.to(self.nu_value).expand_as(self.nu_value))
+
+    def precompute(self, boundary: Boundary, points: Tensor, *, gradient: bool = False) -> JacobianParts:
+        """nu-independent pieces for this geometry: ``.jacobian(nu)`` then costs one solve."""
+        return jacobian_parts(
+            boundary, points, plane=self.plane, regularization=self.regularization,
+            regularizer=self.regularizer, gradient=gradient, curve_radius=self.curve_radius,
+            check_conditioning=self.check_conditioning,
+        )
+
+    def _nu_for(self, like: Tensor) -> Tensor:
+        return self.nu.to(like.dtype)
+
+    def jacobian(self, boundary: Boundary, points: Tensor) -> Tensor:
+        """A: (B, M*d, N*d), nodal displacement -> interior displacement, point-major
+        (``A.view(B, M, d, N, d)``).
+
+        Args:
+            boundary: Boundary with nodes (B, N, d).
+            points: (B, M, d) interior points.
+        """
+        parts = self.precompute(boundary, points)
+        return parts.jacobian(self._nu_for(parts.Ga))
+
+    def forward(self, boundary: Boundary, displacement: Tensor, points: Tensor) -> Tensor:
+        """Interior displacement (B, M, d) from nodal displacements ``displacement`` (B, N, d)."""
+        B, N, d = boundary.nodes.shape
+        check_shape(displacement, [B, N, d], "displacement")
+        check_finite(displacement, "displacement")
+        A = self.jacobian(boundary, points)
+        u = displacement.to(A.dtype).reshape(B, N * d, 1)
+        return (A @ u).reshape(B, -1, d)
+
+    def displacement_gradient(self, boundary: Boundary, displacement: Tensor, points: Tensor) -> Tensor:
+        """du_i/dx_k at the points: (B, M, d, d) from nodal displacements (B, N, d)."""
+        B, N, d = boundary.nodes.shape
+        check_shape(displacement, [B, N, d], "displacement")
+        check_finite(displacement, "displacement")
+        parts = self.precompute(boundary, points, gradient=True)
+        D = parts.gradient_operator(self._nu_for(parts.Ga))
+        u = displacement.to(D.dtype).reshape(B, N * d, 1)
+        return (D @ u).reshape(B, -1, d, d)
+
+    def rotation(self, boundary: Boundary, displacement: Tensor, points: Tensor) -> Tensor:
+        """Local rotation (half the curl) of the displacement field at the points: (B, M) in 2D
+        (counter-clockwise angle, rad, for small displacements), (B, M, 3) in 3D."""
+        g = self.displacement_gradient(boundary, displacement, points)
+        if g.shape[-1] == 2:
+            return 0.5 * (g[..., 1, 0] - g[..., 0, 1])
+        return 0.5 * torch.stack(
+            [g[..., 2, 1] - g[..., 1, 2], g[..., 0, 2] - g[..., 2, 0], g[..., 1, 0] - g[..., 0, 1]], -1
+        )
+
+    def extra_repr(self) -> str:
+        nu = self.nu.detach()
+        nu_s = f"{float(nu):.4g}" if nu.dim() == 0 else f"shape {tuple(nu.shape)}"
+        return (
+            f"nu={nu_s}, learnable={self.learnable}, regularization={self.regularization}, "
+            f"regularizer={self.regularizer!r}, plane={self.plane!r}"
+        )
