@@ -215,6 +215,26 @@ def test_data_driven_servo_linear_plant(follow):
     assert len(conds) == 60 - G * d
 
 
+def test_data_driven_servo_device_dtype(device, dtype):
+    torch.manual_seed(5)
+    B, G, d, F = 2, 2, 3, 10
+    J_true = torch.randn(B, F, G * d, dtype=dtype, device=device)
+    p = torch.zeros(B, G, d, dtype=dtype, device=device)
+    p_star = torch.randn(B, G, d, dtype=dtype, device=device)
+
+    def sig(q):
+        f = torch.einsum("bfd,bd->bf", J_true, q.flatten(1))
+        return make_signal(f[:, None, :], "curve")
+
+    servo = DataDrivenServo(flat, gain=0.7, exploration_size=0.3)
+    for _ in range(40):
+        cmd, info = servo(sig(p), sig(p_star), p)
+        assert cmd.device == p.device and cmd.dtype == dtype
+        p = p + cmd
+    assert info.jacobian_condition.device == p.device
+    torch.testing.assert_close(p, p_star, **tolerance(dtype, 1e3))
+
+
 def test_data_driven_servo_broyden_from_wrong_jacobian():
     """No exploration: start from a wrong J; Broyden corrects it along the motion taken."""
     torch.manual_seed(2)

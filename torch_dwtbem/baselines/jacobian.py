@@ -316,9 +316,9 @@ class DataDrivenServo(nn.Module):
 
 
 # --------------------------------------------------------------------- DWT-Jac
-def _block_fraction(mask: torch.Tensor, size: int, dims: int) -> torch.Tensor:
+def _block_fraction(mask: torch.Tensor, size: int, dims: int, dtype) -> torch.Tensor:
     """Observed fraction of each 2**j block of a (B, N) or (B, H, W) mask."""
-    m = mask.to(torch.float64)
+    m = mask.to(dtype)
     if dims == 1:
         B, N = m.shape
         return m.view(B, N // size, size).mean(-1)
@@ -372,7 +372,7 @@ def wavelet_features(
     check_shape(mask, [B, *spatial], "mask")
 
     def trusted(j: int) -> torch.Tensor:
-        frac = _block_fraction(mask, 2**j, dims).flatten(1)
+        frac = _block_fraction(mask, 2**j, dims, values.dtype).flatten(1)
         return (frac > threshold).to(values.dtype)
 
     if dims == 1:
