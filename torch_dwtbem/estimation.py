@@ -27,7 +27,7 @@ from torch import Tensor, nn
 
 from ._checks import ShapeError, check_finite
 
-__all__ = ["NuEstimate", "PoissonEstimator", "estimate_nu"]
+__all__ = ["ChebyshevPrediction", "NuEstimate", "PoissonEstimator", "estimate_nu"]
 
 Method = Literal["golden", "gauss_newton"]
 _INV_PHI = (math.sqrt(5.0) - 1.0) / 2.0
@@ -53,6 +53,48 @@ def _jacobian(fn, nu: Tensor) -> Tensor:
     return fn.jacobian(nu) if hasattr(fn, "jacobian") else fn(nu)
 
 
+class ChebyshevPrediction:
+    """Surrogate of nu -> A(nu) du for one step: Chebyshev interpolation in nu.
+
+    A(nu) is analytic in nu on [0, 0.5) (the Kelvin kernels are rational in nu), so the
+    prediction ``A(nu) du`` is interpolated from ``order + 1`` Chebyshev points of ``bounds``
+    (barycentric formula, differentiable in nu). This costs ``order + 1`` Jacobian solves once
+    per step instead of one per objective evaluation.
+
+    Args:
+        jacobian_fn: nu (B,) -> A (B, m, n), or an object with ``.jacobian(nu)``.
+        du: (B, n).
+        bounds: interval of nu.
+        order: polynomial degree (>= 2).
+    """
+
+    def __init__(self, jacobian_fn, du: Tensor, bounds: tuple[float, float], order: int = 8):
+        if not isinstance(order, int) or order < 2:
+            raise ShapeError(f"surrogate: expected an int >= 2, got {order!r}")
+        self.lo, self.hi = float(bounds[0]), float(bounds[1])
+        j = torch.arange(order + 1, dtype=du.dtype, device=du.device)
+        self.x = torch.cos(math.pi * j / order)  # (J,) in [-1, 1]
+        w = (-1.0) ** j
+        w[0], w[-1] = 0.5 * w[0], 0.5 * w[-1]
+        self.w = w
+        nus = self.lo + (self.hi - self.lo) * 0.5 * (self.x + 1)
+        b = du.shape[0]
+        with torch.no_grad():
+            self.values = torch.stack([
+                (_jacobian(jacobian_fn, nu.expand(b)) @ du[..., None]).squeeze(-1)
+                for nu in nus
+            ])  # (J, B, m)
+
+    def __call__(self, nu: Tensor) -> Tensor:
+        """nu (B,) -> (B, m)."""
+        x = (2 * (nu - self.lo) / (self.hi - self.lo) - 1)[None]  # (1, B)
+        d = x - self.x[:, None]  # (J, B)
+        exact = d == 0
+        d = torch.where(exact, torch.ones_like(d), d)
+        c = torch.where(exact.any(0, keepdim=True), exact.to(d.dtype), self.w[:, None] / d)
+        return (c[..., None] * self.values).sum(0) / c.sum(0)[..., None]
+
+
 def _flat(x, name: str, batch: int | None) -> Tensor:
     if not isinstance(x, Tensor):
         raise ShapeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
@@ -75,6 +117,9 @@ class _Problem:
     def _predictions(self, nu: Tensor) -> list[Tensor]:
         out = []
         for fn, du, dp in zip(self.fns, self.dus, self.dps, strict=True):
+            if isinstance(fn, ChebyshevPrediction):
+                out.append(fn(nu))
+                continue
             a = _jacobian(fn, nu)
             if a.dim() != 3 or a.shape[0] != du.shape[0] or a.shape[1:] != (
                 dp.shape[1], du.shape[1]
@@ -191,6 +236,7 @@ def estimate_nu(
     method: Method = "golden",
     iterations: int = 24,
     initial: float | Tensor = 0.4,
+    surrogate: int | None = None,
 ) -> NuEstimate:
     """Least-squares Poisson's ratio per scene from K observed motion pairs.
 
@@ -211,6 +257,9 @@ def estimate_nu(
             through autograd on raw = logit(2 nu), local).
         iterations: golden-section or Gauss-Newton iterations.
         initial: start of Gauss-Newton and the default prior (float or (B,)).
+        surrogate: None = evaluate A(nu) exactly at every objective evaluation; an int = the
+            degree of a :class:`ChebyshevPrediction` per step (``surrogate + 1`` solves per
+            step in all). Steps given as ChebyshevPrediction objects are used as they are.
 
     Returns:
         :class:`NuEstimate`.
@@ -263,6 +312,10 @@ def estimate_nu(
     pri = init if prior is None else torch.as_tensor(prior).to(like).expand(b).clone()
     if beta < 0:
         raise ShapeError(f"beta: expected >= 0, got {beta}")
+    if surrogate is not None:
+        fns = [fn if isinstance(fn, ChebyshevPrediction) else
+               ChebyshevPrediction(fn, du, (lo_f, hi_f), surrogate)
+               for fn, du in zip(fns, dus, strict=True)]
     problem = _Problem(fns, dus, dps, ws, pri, float(beta), estimate_scale)
     with torch.no_grad():
         if method == "golden":
@@ -286,8 +339,9 @@ def estimate_nu(
 def _find_nu_slot(module: nn.Module):
     """Locate where a module (or one of its submodules) keeps nu.
 
-    Returns ("set", submodule) for a ``set_nu`` method, or ("raw", tensor) for a parameter or
-    buffer ``raw`` with ``submodule.nu == 0.5 * sigmoid(raw)``.
+    Returns ("set", submodule) for a ``set_nu`` method, ("raw", tensor) for a parameter or
+    buffer ``raw`` with ``submodule.nu == 0.5 * sigmoid(raw)``, or ("property", submodule)
+    for a settable ``nu`` property (e.g. a non-learnable BEM).
     """
     for sub in module.modules():
         if callable(getattr(sub, "set_nu", None)):
@@ -301,36 +355,45 @@ def _find_nu_slot(module: nn.Module):
         tensors = list(sub.named_parameters(recurse=False)) + list(sub.named_buffers(recurse=False))
         for _name, t in tensors:
             if t.shape == nu.shape and t.is_floating_point() and torch.allclose(
-                0.5 * torch.sigmoid(t.detach()), nu.detach(), atol=1e-6, rtol=1e-6
+                0.5 * torch.sigmoid(t.detach()), nu.detach().to(t), atol=1e-6, rtol=1e-6
             ):
                 return "raw", t
+        prop = getattr(type(sub), "nu", None)
+        if isinstance(prop, property) and prop.fset is not None:
+            return "property", sub
     raise TypeError(
         f"bem: expected a module holding nu as a raw tensor with nu = 0.5 * sigmoid(raw) "
-        f"(and a .nu property) or a set_nu method, got {type(module).__name__}"
+        f"(and a .nu property), a settable nu property or a set_nu method, "
+        f"got {type(module).__name__}"
     )
 
 
 def _current_nu(module: nn.Module) -> Tensor:
     kind, slot = _find_nu_slot(module)
-    if kind == "set":
-        return torch.as_tensor(slot.nu).detach()
-    return (0.5 * torch.sigmoid(slot.detach())).clone()
+    if kind == "raw":
+        return (0.5 * torch.sigmoid(slot.detach())).clone()
+    return torch.as_tensor(slot.nu).detach().clone()
 
 
 def _write_nu(module: nn.Module, nu: Tensor) -> None:
+    """Write per-scene nu (B,) into the module: mean for a scalar slot, each for (B,)."""
     kind, slot = _find_nu_slot(module)
     if kind == "set":
         slot.set_nu(nu)
         return
-    value = nu.mean() if slot.dim() == 0 else nu
-    if slot.dim() > 0 and tuple(slot.shape) != tuple(nu.shape):
+    current = slot if kind == "raw" else torch.as_tensor(slot.nu)
+    if current.dim() > 0 and tuple(current.shape) != tuple(nu.shape):
         raise ShapeError(
-            f"bem: expected a scalar or ({nu.shape[0]},) nu parameter, got {tuple(slot.shape)}"
+            f"bem: expected a scalar or ({nu.shape[0]},) nu parameter, got {tuple(current.shape)}"
         )
+    value = nu.mean() if current.dim() == 0 else nu
     eps = 1e-7
-    raw = torch.logit(2.0 * value.to(slot).clamp(eps, 0.5 - eps))
+    value = value.detach().clamp(eps, 0.5 - eps)
+    if kind == "property":
+        slot.nu = value
+        return
     with torch.no_grad():
-        slot.copy_(raw)
+        slot.copy_(torch.logit(2.0 * value.to(slot)))
 
 
 class PoissonEstimator:
@@ -355,6 +418,9 @@ class PoissonEstimator:
         iterations: see :func:`estimate_nu`.
         estimate_scale: also estimate the gain s in ``dp ~ s A(nu) du`` (:attr:`scale`).
         initial: starting nu when there is no BEM.
+        surrogate: degree of the per-step Chebyshev surrogate of A(nu) du (built once per
+            accepted step: ``surrogate + 1`` solves), or None for exact evaluation at every
+            objective evaluation (~35 solves per window step per update).
 
     Example:
         >>> a0, a1 = torch.randn(1, 4, 6, dtype=torch.float64), torch.randn(1, 4, 6)
@@ -381,6 +447,7 @@ class PoissonEstimator:
         iterations: int = 24,
         estimate_scale: bool = False,
         initial: float = 0.4,
+        surrogate: int | None = 8,
     ) -> None:
         if not isinstance(window, int) or window < 1:
             raise ShapeError(f"window: expected an int >= 1, got {window!r}")
@@ -393,6 +460,7 @@ class PoissonEstimator:
             min_relative_motion
         self.beta, self.bounds, self.method = float(beta), bounds, method
         self.iterations, self.estimate_scale = iterations, estimate_scale
+        self.surrogate = surrogate
         self._initial = _current_nu(bem) if bem is not None else torch.tensor(float(initial))
         self._prior = prior
         self.reset()
@@ -444,6 +512,8 @@ class PoissonEstimator:
         ) & (ndu > 0) & (ndp > 0)
         used = ok.clone()
         if bool(ok.any()):
+            if self.surrogate is not None:
+                parts = ChebyshevPrediction(parts, du.detach(), self.bounds, self.surrogate)
             self._entries.append([parts, du.detach(), dp.detach(), ok.to(du.dtype)])
             # keep each scene's newest `window` accepted steps; drop entries nobody uses
             count = torch.zeros(b, dtype=torch.int64, device=du.device)

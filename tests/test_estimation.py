@@ -1,0 +1,236 @@
+"""Tests for torch_dwtbem.estimation (method.md section 7).
+
+References: a synthetic plant built from a known smooth A(nu) = A0 + nu/(1-nu) A1, SciPy's
+bounded scalar minimiser on an independently written objective, and the real BEM when present.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import minimize_scalar
+from torch import nn
+
+from torch_dwtbem._checks import ShapeError
+from torch_dwtbem.estimation import ChebyshevPrediction, PoissonEstimator, estimate_nu
+
+
+class FakeParts:
+    """JacobianParts stand-in: A(nu) = A0 + nu / (1 - nu) A1, (B, M*d, N*d)."""
+
+    def __init__(self, a0: torch.Tensor, a1: torch.Tensor) -> None:
+        self.a0, self.a1 = a0, a1
+
+    def jacobian(self, nu) -> torch.Tensor:
+        nu = torch.as_tensor(nu).to(self.a0)
+        nu = nu.expand(self.a0.shape[0]) if nu.dim() == 0 else nu
+        return self.a0 + (nu / (1 - nu))[:, None, None] * self.a1
+
+
+def make_steps(true_nu, k=6, m=6, n=16, gen=None, noise=0.0, gain=1.0):
+    b = true_nu.shape[0]
+    parts, dus, dps = [], [], []
+    for _ in range(k):
+        p = FakeParts(torch.randn(b, m, n, generator=gen, dtype=torch.float64),
+                      torch.randn(b, m, n, generator=gen, dtype=torch.float64))
+        du = torch.randn(b, n, generator=gen, dtype=torch.float64)
+        dp = gain * (p.jacobian(true_nu) @ du[..., None])[..., 0]
+        if noise:
+            dp = dp + noise * dp.norm(dim=-1, keepdim=True) / math.sqrt(m) * torch.randn(
+                dp.shape, generator=gen, dtype=torch.float64)
+        parts.append(p)
+        dus.append(du)
+        dps.append(dp)
+    return parts, dus, dps
+
+
+TRUE = torch.tensor([0.3, 0.45, 0.12], dtype=torch.float64)
+
+
+@pytest.mark.parametrize("method", ["golden", "gauss_newton"])
+def test_noise_free_recovery(method):
+    gen = torch.Generator().manual_seed(0)
+    parts, dus, dps = make_steps(TRUE, gen=gen)
+    res = estimate_nu(parts, dus, dps, method=method)
+    assert float((res.nu - TRUE).abs().max()) < 1e-4
+    assert float(res.objective.max()) < 1e-8
+    assert res.steps.tolist() == [6, 6, 6]
+    torch.testing.assert_close(res.scale, torch.ones(3, dtype=torch.float64))
+
+
+def test_noisy_recovery_matches_scipy_reference():
+    gen = torch.Generator().manual_seed(1)
+    parts, dus, dps = make_steps(TRUE, k=8, gen=gen, noise=0.02)
+    res = estimate_nu(parts, dus, dps)
+    assert float((res.nu - TRUE).abs().max()) < 0.02
+    for b in range(3):  # independent objective in numpy, SciPy's bounded Brent search
+        a0 = [p.a0[b].numpy() for p in parts]
+        a1 = [p.a1[b].numpy() for p in parts]
+        du = [u[b].numpy() for u in dus]
+        dp = [q[b].numpy() for q in dps]
+
+        def f(nu, a0=a0, a1=a1, du=du, dp=dp):
+            return sum(np.sum((q - (x + nu / (1 - nu) * y) @ u) ** 2)
+                       for x, y, u, q in zip(a0, a1, du, dp, strict=True))
+
+        ref = minimize_scalar(f, bounds=(0.0, 0.4999), method="bounded",
+                              options=dict(xatol=1e-9))
+        assert abs(res.nu[b].item() - ref.x) < 1e-5
+
+
+def test_chebyshev_surrogate_matches_exact():
+    gen = torch.Generator().manual_seed(8)
+    parts, dus, dps = make_steps(TRUE, k=4, gen=gen, noise=0.03)
+    exact = estimate_nu(parts, dus, dps)
+    approx = estimate_nu(parts, dus, dps, surrogate=8)
+    torch.testing.assert_close(approx.nu, exact.nu, atol=1e-6, rtol=0)
+    pred = ChebyshevPrediction(parts[0], dus[0], (0.0, 0.4999), 8)
+    for nu in (0.0, 0.1234, 0.4999):
+        nu_t = torch.full((3,), nu, dtype=torch.float64)
+        want = (parts[0].jacobian(nu_t) @ dus[0][..., None])[..., 0]
+        torch.testing.assert_close(pred(nu_t), want, atol=1e-6 * float(want.abs().max()), rtol=0)
+
+
+def test_joint_gain_estimate():
+    gen = torch.Generator().manual_seed(2)
+    parts, dus, dps = make_steps(TRUE, gen=gen, gain=2.0)
+    res = estimate_nu(parts, dus, dps, estimate_scale=True)
+    assert float((res.nu - TRUE).abs().max()) < 1e-4
+    torch.testing.assert_close(res.scale, torch.full((3,), 2.0, dtype=torch.float64),
+                               atol=1e-6, rtol=0)
+    # without the gain the fit is biased
+    assert float((estimate_nu(parts, dus, dps).nu - TRUE).abs().max()) > 1e-3
+
+
+def test_prior_pulls():
+    gen = torch.Generator().manual_seed(3)
+    parts, dus, dps = make_steps(TRUE, gen=gen, noise=0.05)
+    free = estimate_nu(parts, dus, dps).nu
+    prior = torch.full((3,), 0.25, dtype=torch.float64)
+    prev = free
+    for beta in (0.1, 1.0, 10.0, 1e4):
+        nu = estimate_nu(parts, dus, dps, prior=prior, beta=beta).nu
+        # monotonically closer to the prior as beta grows
+        assert bool(((nu - prior).abs() <= (prev - prior).abs() + 1e-9).all())
+        prev = nu
+    assert float((prev - prior).abs().max()) < 1e-3
+
+
+def test_estimator_skips_tiny_motion_and_keeps_window():
+    gen = torch.Generator().manual_seed(4)
+    est = PoissonEstimator(window=3, min_motion=1e-6, initial=0.4)
+    torch.testing.assert_close(est.nu, torch.tensor([0.4]))
+    # old steps from another nu, then `window` steps from the truth: only those count
+    old_parts, old_du, old_dp = make_steps(torch.full((3,), 0.1, dtype=torch.float64), k=3,
+                                           gen=gen)
+    parts, dus, dps = make_steps(TRUE, k=3, gen=gen)
+    for p, u, q in zip(old_parts + parts, old_du + dus, old_dp + dps, strict=True):
+        nu = est.update(p, u, q)
+    assert float((nu - TRUE).abs().max()) < 1e-4
+    # a step with (almost) no motion and garbage dp is skipped for that scene only
+    p, u, q = make_steps(torch.full((3,), 0.0, dtype=torch.float64), k=1, gen=gen)
+    u, q = u[0].clone(), q[0].clone()
+    u[1] *= 1e-9
+    q[1] = 1e3 * torch.randn(q[1].shape, generator=gen, dtype=torch.float64)
+    nu2 = est.update(p[0], u, q)
+    assert est.history[-1]["used"].tolist() == [True, False, True]
+    assert abs(nu2[1].item() - TRUE[1].item()) < 1e-4
+    # a relatively tiny motion is skipped too
+    est2 = PoissonEstimator(min_relative_motion=0.1)
+    est2.update(parts[0], dus[0], dps[0])
+    est2.update(parts[1], dus[1] * 1e-3, dps[1] * 1e-3)
+    assert not bool(est2.history[-1]["used"].any())
+    est.reset()
+    assert est.history == [] and est.nu.shape == (1,)
+
+
+class RawNu(nn.Module):
+    def __init__(self, nu):
+        super().__init__()
+        self.raw = nn.Parameter(torch.logit(2 * torch.as_tensor(nu, dtype=torch.float64)))
+
+    @property
+    def nu(self):
+        return 0.5 * torch.sigmoid(self.raw)
+
+
+@pytest.mark.parametrize("method", ["golden", "gauss_newton"])
+def test_writes_into_module_parameter(method):
+    gen = torch.Generator().manual_seed(5)
+    parts, dus, dps = make_steps(TRUE, k=3, gen=gen)
+    scalar = nn.Sequential(RawNu(0.4))  # the estimator finds nu inside a wrapper module
+    per_scene = RawNu(torch.full((3,), 0.4))
+    for module in (scalar, per_scene):
+        est = PoissonEstimator(module, method=method)
+        for p, u, q in zip(parts, dus, dps, strict=True):
+            est.update(p, u, q)
+    torch.testing.assert_close(scalar[0].nu.detach(), TRUE.mean(), atol=1e-4, rtol=0)
+    torch.testing.assert_close(per_scene.nu.detach(), TRUE, atol=1e-4, rtol=0)
+    with pytest.raises(TypeError, match="nu"):
+        PoissonEstimator(nn.Linear(2, 2))
+
+
+def test_errors():
+    gen = torch.Generator().manual_seed(6)
+    parts, dus, dps = make_steps(TRUE, k=2, gen=gen)
+    with pytest.raises(ShapeError, match="steps"):
+        estimate_nu(parts, dus, dps[:1])
+    bad = dus[0].clone()
+    bad[0, 0] = float("nan")
+    with pytest.raises(ShapeError, match="finite"):
+        estimate_nu(parts, [bad, dus[1]], dps)
+    with pytest.raises(ShapeError, match="bounds"):
+        estimate_nu(parts, dus, dps, bounds=(0.3, 0.6))
+    with pytest.raises(ShapeError, match="method"):
+        estimate_nu(parts, dus, dps, method="newton")
+    with pytest.raises(ShapeError, match="jacobian"):
+        estimate_nu(parts, [u[:, :8] for u in dus], dps)
+    est = PoissonEstimator()
+    est.update(parts[0], dus[0], dps[0])
+    with pytest.raises(ShapeError, match="batch"):
+        est.update(parts[1], dus[1][:2], dps[1][:2])
+
+
+def _bem_or_skip():
+    try:
+        from torch_dwtbem.bem import BEM, Boundary
+    except Exception as exc:  # pragma: no cover - the BEM is written in parallel
+        pytest.skip(f"torch_dwtbem.bem not importable: {exc}")
+    return BEM, Boundary
+
+
+def test_with_real_bem():
+    BEM, Boundary = _bem_or_skip()
+    gen = torch.Generator().manual_seed(7)
+    b, n = 2, 24
+    true = torch.tensor([0.3, 0.45], dtype=torch.float64)
+    t = 2 * math.pi * torch.arange(n, dtype=torch.float64) / n
+    parts, dus, dps = [], [], []
+    for k in range(3):  # the shape changes a little from step to step
+        nodes = torch.stack([(130 + 10 * k) * torch.cos(t), (100 - 5 * k) * torch.sin(t)],
+                            -1).expand(b, n, 2)
+        grip = torch.tensor([[20.0, 10.0], [-30.0, 5.0], [0.0, -40.0]], dtype=torch.float64)
+        p = BEM(0.4).precompute(Boundary.polyline(nodes.contiguous(), True),
+                                grip.expand(b, 3, 2).contiguous())
+        # a translation plus a smooth second-harmonic deformation, (B, N*2)
+        du = (torch.randn(b, 1, 2, generator=gen, dtype=torch.float64)
+              + 3 * torch.randn(b, 1, 2, generator=gen, dtype=torch.float64)
+              * torch.stack([torch.cos(2 * t), torch.sin(2 * t)], -1)[None]).reshape(b, -1)
+        dp = (p.jacobian(true) @ du[..., None])[..., 0]
+        parts.append(p)
+        dus.append(du)
+        dps.append(dp)
+    bem = BEM(torch.full((b,), 0.4, dtype=torch.float64))
+    est = PoissonEstimator(bem)
+    for p, u, q in zip(parts, dus, dps, strict=True):
+        est.update(p, u, q)
+    torch.testing.assert_close(est.nu, true, atol=1e-3, rtol=0)
+    torch.testing.assert_close(bem.nu.detach(), true, atol=1e-3, rtol=0)
+    # the estimator's Chebyshev surrogate reproduces the real A(nu) du
+    nu_t = torch.tensor([0.05, 0.37], dtype=torch.float64)
+    want = (parts[0].jacobian(nu_t) @ dus[0][..., None])[..., 0]
+    got = est._entries[0][0](nu_t)
+    torch.testing.assert_close(got, want, atol=1e-6 * float(want.abs().max()), rtol=0)
