@@ -54,7 +54,7 @@ def fourier_features(values: torch.Tensor, harmonics: int) -> torch.Tensor:
     Example:
         >>> s = torch.arange(16) * 2 * torch.pi / 16
         >>> x = torch.stack([3 + torch.cos(s), 2 * torch.sin(s)])[None]  # (1, 2, 16)
-        >>> fourier_features(x.double(), 2).view(2, 5).round(decimals=6).tolist()
+        >>> (fourier_features(x.double(), 2).view(2, 5).round(decimals=6) + 0.0).tolist()
         [[3.0, 1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 2.0, 0.0]]
     """
     s = check_shape(values, ["B", "C", "N"], "values")
