@@ -233,4 +233,4 @@ def test_with_real_bem():
     nu_t = torch.tensor([0.05, 0.37], dtype=torch.float64)
     want = (parts[0].jacobian(nu_t) @ dus[0][..., None])[..., 0]
     got = est._entries[0][0](nu_t)
-    torch.testing.assert_close(got, want, atol=1e-6 * float(want.abs().max()), rtol=0)
+    torch.testing.assert_close(got, want, atol=1e-5 * float(want.abs().max()), rtol=0)

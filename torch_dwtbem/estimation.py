@@ -447,7 +447,7 @@ class PoissonEstimator:
         iterations: int = 24,
         estimate_scale: bool = False,
         initial: float = 0.4,
-        surrogate: int | None = 8,
+        surrogate: int | None = 12,
     ) -> None:
         if not isinstance(window, int) or window < 1:
             raise ShapeError(f"window: expected an int >= 1, got {window!r}")
