@@ -915,7 +915,7 @@ class SimulatedPSM:
 
     def _in_q(self, q, name: str) -> torch.Tensor:
         q = as_float_tensor(q, name).to(dtype=self._q.dtype, device=self._q.device)
-        q = q if q.dim() == 2 else q.reshape(1, -1) if not self.batched else q
+        q = q if q.dim() == 2 else q.reshape(1, -1)
         return self.psm._check_q(q.expand(self.batch_size, -1) if q.shape[0] == 1 else q, name)
 
     def _body_jacobian(self):
