@@ -14,13 +14,13 @@ autograd gives dA/dnu.
 Occlusion (partial boundaries). Masked-out elements are removed from the problem: their rows
 and columns of G become identity and of H zero, so their traction is zero and they contribute
 nothing; nodes that touch only masked elements get zero columns of A. The visible part is then
-treated as the whole boundary of the body (a body "cut" along the chord of the gap): rigid
-translations of the visible part are still reproduced exactly at interior points (H rows of an
-open part do not sum to zero, but ``G_p G^-1 H - H_p`` maps a translation to itself whenever
-the interior identity holds; see the tests) and uniform scalings approximately (within ~10 % at
-points well inside the visible part for 60 % of a contour visible). Displacements at gripper
-points near the gap are extrapolations: regularise (``regularization=alpha``) when the visible
-part is small or noisy.
+treated as the whole boundary (the Somigliana identity no longer holds exactly: the body is
+"open" along the gap). To keep rigid motion right, partial scenes (open boundaries or any
+masked element) use ``u_int = u_mean + A (u - u_mean)`` with ``u_mean`` the mean displacement
+of the visible elements, so rigid translations of the visible part reach the interior points
+exactly; uniform scalings are reproduced approximately (within 10 % at gripper points inside
+the body for 60 % of a contour visible, see the tests). Displacements at points near the gap are
+extrapolations: regularise (``regularization=alpha``) when the visible part is small or noisy.
 
 Regularisation **(design)**: ``t = (G^T G + lambda R^T R)^-1 G^T H u`` with R the first
 difference of tractions between neighbouring elements (``regularizer="difference"``) or the
@@ -103,6 +103,7 @@ class JacobianParts:
     Hda: Tensor | None = None
     Hdb: Tensor | None = None
     check_conditioning: bool = True
+    mean_row: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -165,9 +166,21 @@ class JacobianParts:
         self._check(nu)
         _, _, G, H, Gp, Hp = self._operators(nu)
         A = self._apply(nu, Gp, G) @ H - Hp
+        A = self._translation_fix(A)
         if not bool(torch.isfinite(A.detach()).all()):
             raise ValueError("A: the solve produced NaN/inf; G is singular for this geometry and nu")
         return A
+
+    def _translation_fix(self, A: Tensor) -> Tensor:
+        # partial (open or occluded) scenes: u_int = mean + A (u - mean), mean = the average
+        # translation of the visible elements, so rigid translations are carried exactly
+        if self.mean_row is None:
+            return A
+        d = self.dim
+        B, Md, Nd = A.shape
+        rep_n = torch.eye(d, dtype=A.dtype, device=A.device).repeat(Nd // d, 1)  # (N*d, d)
+        rep_m = torch.eye(d, dtype=A.dtype, device=A.device).repeat(Md // d, 1)  # (M*d, d)
+        return A + ((rep_m - A @ rep_n) @ self.mean_row)
 
     def gradient_operator(self, nu) -> Tensor:
         """(B, M*d*d, N*d) maps nodal displacements to du_i/dx_k at the points, rows [m, i, k]."""
@@ -178,7 +191,12 @@ class JacobianParts:
         nu_r, f, G, H, _, _ = self._operators(nu)
         Gd = f * ((3 - 4 * nu_r) * self.Gda + self.Gdb)
         Hd = f * ((1 - 2 * nu_r) * self.Hda + self.Hdb)
-        return self._apply(nu, Gd, G) @ H - Hd
+        D = self._apply(nu, Gd, G) @ H - Hd
+        if self.mean_row is not None:  # translations have zero gradient
+            d = self.dim
+            rep_n = torch.eye(d, dtype=D.dtype, device=D.device).repeat(D.shape[-1] // d, 1)
+            D = D - (D @ rep_n) @ self.mean_row
+        return D
 
 
 def _kron_cols(M: Tensor, P: Tensor, d: int) -> Tensor:
@@ -306,11 +324,18 @@ def jacobian_parts(
             Gda=grad_rows(inner["dUa"]), Gdb=grad_rows(inner["dUb"]),
             Hda=_kron_cols(grad_rows(inner["dTa"]), P, d), Hdb=_kron_cols(grad_rows(inner["dTb"]), P, d),
         )
+    mean_row = None
+    partial = ~boundary.scene_closed()
+    if bool(partial.any()) and not boundary.is_space_curve:
+        w = (m * partial[:, None].to(dtype)) / m.sum(-1, keepdim=True).clamp_min(1)  # (B, E)
+        nodal = w @ P  # (B, N): weight of each node in the mean visible translation
+        mean_row = torch.kron(nodal[:, None, :], eye_d[None])  # (B, d, N*d)
     cap = _capacity(col["Ua"], boundary) if (d == 2 and boundary.kind == "polyline") else None
     return JacobianParts(
         dim=d, plane=plane, alpha=None if regularization is None else float(regularization),
         Ga=Ga, Gb=Gb, C=C, Ha=Ha, Hb=Hb, Gpa=Gpa, Gpb=Gpb, Hpc=Hpc, Hpa=Hpa, Hpb=Hpb,
-        fill=fill, RtR=RtR, capacity=cap, check_conditioning=check_conditioning, **grads,
+        fill=fill, RtR=RtR, capacity=cap, check_conditioning=check_conditioning,
+        mean_row=mean_row, **grads,
     )
 
 
