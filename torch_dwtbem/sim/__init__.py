@@ -38,6 +38,7 @@ _EXPORTS = {
     "observe_curve": "camera",
     "observe_surface": "camera",
     "observe_features": "camera",
+    "observe_points": "camera",
     "CameraSensor": "camera",
     # ---- end of camera exports
 }

@@ -62,6 +62,7 @@ __all__ = [
     "observe_curve",
     "observe_surface",
     "observe_features",
+    "observe_points",
     "CameraSensor",
 ]
 
@@ -1084,7 +1085,7 @@ class CurveObservation(NamedTuple):
 
 def _observe_nodes(
     camera, nodes, faces, ids, *, occluders, pixel_noise, depth_noise, generator, hidden,
-    frame, depth_tolerance, render, cull, dropout=0.0,
+    frame, depth_tolerance, render, cull, dropout=0.0, positions=None,
 ):
     v, f = _mesh(nodes, faces)
     pixel_noise = _check_nonneg(pixel_noise, "pixel_noise")
@@ -1092,12 +1093,13 @@ def _observe_nodes(
     depth_tolerance = _check_nonneg(depth_tolerance, "depth_tolerance")
     if frame not in ("world", "camera"):
         raise ShapeError(f"frame: expected 'world' or 'camera', got {frame!r}")
-    ids = _to_index(ids, "ids", len(v), ["L"])
+    if positions is None:
+        positions = v[_to_index(ids, "ids", len(v), ["L"])]
     if render is None:
         render = render_depth(camera, v, f, occluders=occluders, cull=cull)
     elif not isinstance(render, DepthRender) or render.camera is not camera:
         raise ShapeError("render: expected a DepthRender made with this camera")
-    pix, z = camera.project(v[ids])
+    pix, z = camera.project(positions)
     seen, free = _visible_points(render, pix, z, depth_tolerance)
     visible = seen & free
     rng = _rng(generator)
@@ -1178,6 +1180,31 @@ def observe_features(
         camera, nodes, faces, ids_np, occluders=occluders, pixel_noise=pixel_noise,
         depth_noise=depth_noise, generator=generator, hidden=hidden, frame=frame,
         depth_tolerance=depth_tolerance, render=render, cull=cull, dropout=dropout,
+    ))
+
+
+def observe_points(
+    camera: PinholeCamera, nodes, faces, points, *, occluders: Sequence[Occluder] = (),
+    pixel_noise: float = 0.0, depth_noise: float = 0.0, dropout: float = 0.0,
+    generator: GeneratorLike = None, hidden: Hidden = "keep", frame: Frame = "world",
+    depth_tolerance: float = 1e-3, render: DepthRender | None = None, cull: Cull = "none",
+) -> CurveObservation:
+    """Tracked material points anywhere on the surface (not only mesh nodes).
+
+    As :func:`observe_features`, for explicit world positions ``points`` (L, 3) (e.g.
+    barycentric points on surface triangles, moved with the mesh): projected, tested for
+    visibility (z-buffer, occluders, random ``dropout``), given pixel noise and measured in
+    3D from the depth map at the noisy pixel.
+    """
+    dropout = float(dropout)
+    if not 0 <= dropout <= 1:
+        raise ShapeError(f"dropout: expected a probability in [0, 1], got {dropout}")
+    pts = _to_numpy(points, "points", ["L", 3])
+    return CurveObservation(*_observe_nodes(
+        camera, nodes, faces, None, occluders=occluders, pixel_noise=pixel_noise,
+        depth_noise=depth_noise, generator=generator, hidden=hidden, frame=frame,
+        depth_tolerance=depth_tolerance, render=render, cull=cull, dropout=dropout,
+        positions=pts,
     ))
 
 

@@ -1,0 +1,461 @@
+"""DWT-BEM shape servo: observation -> wavelet nodes -> BEM Jacobian -> gripper command.
+
+One control step (method.md section 6), batched over B scenes::
+
+    current, target (ShapeSignal) --align--> correspondence (cyclic shift for contours)
+        du = target - current[n + shift]      per sample, masked; hidden runs interpolated
+        nodes, du at level Q (Haar block means, WaveletShape.nodes(Q))
+        A(nu) = BEM Jacobian of the current boundary at the gripper points
+        command = gain * sat(A(nu) du)        per-gripper displacement for this step
+
+Directions: the alignment maps current onto target (``alignment.py``), so the alignment angle
+is the rotation the tissue still has to make and ``du`` is the motion the boundary has to
+make. Rigid rotations and scalings are *not* removed from ``du``: A reproduces rigid motions
+exactly, so the BEM turns a rotated target into the gripper translations that rotate the
+tissue. The alignment angle (2D) / rotation (3D) additionally drives each gripper's own
+rotation when ``rotation_gain > 0`` (or the local rotation of the BEM field at the gripper,
+``rotation_source="bem"``); for image feedback a Procrustes scale != 1 gives a relative motion
+along the viewing axis (``ServoCommand.approach``; the caller multiplies it by the gripper's
+depth).
+
+Supervisor (per scene; a held scene gets an all-zero command and says why):
+``running``, ``refining`` (the coarse error stopped falling: Q -> Q - 1), ``converged``
+(error <= tolerance), ``stalled`` (no relative progress over ``stall_window`` iterations at
+the finest level), ``timeout`` (``max_iterations`` reached), ``occluded`` (completeness
+relative to the target below ``min_completeness``: hold still rather than guess).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+from ._checks import ShapeError, check_shape
+from .alignment import Alignment, align, fourier_shift, shift_mask
+from .bem import BEM, Boundary
+from .descriptors import WaveletShape
+from .estimation import PoissonEstimator
+from .signals import ShapeSignal, fill_missing_1d, fill_missing_grid
+
+__all__ = ["ServoCommand", "ServoInfo", "ShapeServo", "correspond"]
+
+RotationSource = Literal["alignment", "bem"]
+HiddenPolicy = Literal["interpolate", "drop"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ServoCommand:
+    """Per-gripper command for one control step, in the feedback's frame.
+
+    Attributes:
+        linear: (B, G, d) displacement for this step (px for image feedback, m for 3D).
+        angular: (B, G) rotation about the viewing axis [rad] (2D feedback) or (B, G, 3)
+            axis-angle [rad] (3D feedback).
+        approach: (B, G) relative motion along the viewing axis (2D feedback: multiply by the
+            gripper's depth to get metres, positive = away from the camera); zeros for 3D.
+    """
+
+    linear: Tensor
+    angular: Tensor
+    approach: Tensor
+
+
+@dataclasses.dataclass(frozen=True)
+class ServoInfo:
+    """What one :meth:`ShapeServo.forward` call saw and decided.
+
+    Attributes:
+        error: (B,) masked RMS distance between corresponding current and target samples
+            (after the cyclic shift only), in the feedback's unit.
+        error_unit: "px" or "m".
+        wavelet_error: (B,) :meth:`WaveletShape.distance` of the corresponded shapes.
+        completeness: (B,) observed fraction of the target's domain.
+        nu: (B,) Poisson's ratio used for A.
+        level: (B,) reconstruction level Q used.
+        status: per scene, one of running, refining, converged, stalled, timeout, occluded.
+        reason: per scene, a sentence saying why (empty while running).
+        iteration: calls since :meth:`ShapeServo.reset`.
+        alignment: the :class:`~torch_dwtbem.alignment.Alignment` of current onto target.
+        predicted: (B, G, d) A(nu) du before gain and saturation.
+        jacobian_condition: (B,) 2-norm condition number of A (NaN for held scenes).
+    """
+
+    error: Tensor
+    error_unit: str
+    wavelet_error: Tensor
+    completeness: Tensor
+    nu: Tensor
+    level: Tensor
+    status: tuple[str, ...]
+    reason: tuple[str, ...]
+    iteration: int
+    alignment: Alignment
+    predicted: Tensor
+    jacobian_condition: Tensor
+
+
+def _select(signal: ShapeSignal, idx: Tensor) -> ShapeSignal:
+    spg = signal.samples_per_segment
+    return dataclasses.replace(
+        signal, values=signal.values[idx], mask=signal.mask[idx],
+        completeness=signal.completeness[idx], samples_per_segment=None if spg is None else spg[idx],
+    )
+
+
+def correspond(current: ShapeSignal, alignment: Alignment) -> ShapeSignal:
+    """The current signal re-indexed onto the target's samples (cyclic shift only).
+
+    Contours are shifted by the alignment's fractional cyclic shift (band-limited); curves and
+    surfaces already correspond sample by sample. No rotation or scale is removed.
+    """
+    if current.kind != "contour":
+        return current
+    shift = alignment.shift.to(current.values.dtype)
+    return dataclasses.replace(
+        current, values=fourier_shift(current.values, shift),
+        mask=shift_mask(current.mask, shift), samples_per_segment=None,
+    )
+
+
+def _fill(values: Tensor, mask: Tensor, kind: str) -> Tensor:
+    """Interpolate values (B, C, ...) over unobserved samples (mask False)."""
+    if kind == "surface":
+        return fill_missing_grid(values, mask)
+    return fill_missing_1d(values.transpose(1, 2), mask, closed=kind == "contour").transpose(1, 2)
+
+
+class ShapeServo(nn.Module):
+    """The DWT-BEM controller: ``forward(current, target, gripper_points) -> (command, info)``.
+
+    Args (keyword-only):
+        levels: Haar decomposition levels J of the signals.
+        level: starting reconstruction level Q (default J: the coarsest nodes).
+        min_level: finest Q that coarse-to-fine refinement goes to (the paper finds little
+            gain below 2).
+        coarse_to_fine: refine Q when the error stops falling; False keeps ``level``.
+        gain: K in ``command = K sat(A du)``. Silhouette feedback under-predicts the needed
+            gripper motion (~2x, method.md section 9): ~2 for contours, ~1 for 3D.
+        max_step: largest command norm per gripper per step (feedback units), or None.
+        rotation_gain, rotation_source: gripper rotation from the alignment angle/rotation
+            or from the local rotation of the BEM field at the gripper ("bem").
+        scale_gain: 2D feedback: ``approach = -scale_gain (sigma - 1)``.
+        nu, learnable_nu, regularization, plane: passed to :class:`~torch_dwtbem.bem.BEM`
+            (or give ``bem``).
+        hidden: "interpolate" (du interpolated across hidden runs, boundary kept whole: the
+            best policy measured in method.md section 9) or "drop" (hidden elements removed).
+        node_threshold: observed fraction above which a node counts as visible.
+        tolerance: convergence threshold on ``info.error`` (feedback units).
+        stall_window, stall_ratio: the error must fall by ``stall_ratio`` (relative) over
+            ``stall_window`` iterations, else refine or stop.
+        max_iterations: time-out.
+        min_completeness: hold below this observed fraction of the target's domain.
+        estimator: a :class:`~torch_dwtbem.estimation.PoissonEstimator` (its ``bem`` is set
+            to this servo's), True for a default one, or None (fixed nu).
+        allow_scale: estimate a scale in the alignment (None: 2D yes, 3D no).
+
+    Example:
+        >>> servo = ShapeServo(levels=3, gain=2.0)
+        >>> servo.bem.nu.item() == 0.4
+        True
+    """
+
+    def __init__(
+        self,
+        *,
+        levels: int = 3,
+        level: int | None = None,
+        min_level: int = 2,
+        coarse_to_fine: bool = True,
+        gain: float = 1.0,
+        max_step: float | None = None,
+        rotation_gain: float = 0.0,
+        rotation_source: RotationSource = "alignment",
+        scale_gain: float = 0.0,
+        nu: float = 0.4,
+        learnable_nu: bool = True,
+        regularization: float | None = None,
+        plane: Literal["strain", "stress"] = "strain",
+        bem: BEM | None = None,
+        hidden: HiddenPolicy = "interpolate",
+        node_threshold: float = 0.5,
+        tolerance: float = 0.0,
+        stall_window: int = 6,
+        stall_ratio: float = 0.02,
+        max_iterations: int = 60,
+        min_completeness: float = 0.3,
+        estimator: PoissonEstimator | bool | None = None,
+        allow_scale: bool | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(levels, int) or levels < 1:
+            raise ShapeError(f"levels: expected an int >= 1, got {levels!r}")
+        level = levels if level is None else level
+        if not 0 <= min_level <= level <= levels:
+            raise ShapeError(
+                f"level, min_level: expected 0 <= min_level <= level <= levels = {levels}, "
+                f"got level={level}, min_level={min_level}"
+            )
+        if rotation_source not in ("alignment", "bem"):
+            raise ShapeError(f"rotation_source: expected 'alignment' or 'bem', got {rotation_source!r}")
+        if hidden not in ("interpolate", "drop"):
+            raise ShapeError(f"hidden: expected 'interpolate' or 'drop', got {hidden!r}")
+        if not gain > 0:
+            raise ShapeError(f"gain: expected > 0, got {gain!r}")
+        if max_step is not None and not max_step > 0:
+            raise ShapeError(f"max_step: expected None or > 0, got {max_step!r}")
+        self.levels, self.start_level, self.min_level = levels, level, min_level
+        self.coarse_to_fine = coarse_to_fine
+        self.gain, self.max_step = float(gain), max_step
+        self.rotation_gain, self.rotation_source = float(rotation_gain), rotation_source
+        self.scale_gain = float(scale_gain)
+        self.hidden, self.node_threshold = hidden, float(node_threshold)
+        self.tolerance, self.stall_window, self.stall_ratio = tolerance, stall_window, stall_ratio
+        self.max_iterations, self.min_completeness = max_iterations, min_completeness
+        self.allow_scale = allow_scale
+        self.bem = bem if bem is not None else BEM(
+            nu, learnable=learnable_nu, regularization=regularization, plane=plane
+        )
+        if estimator is True:
+            estimator = PoissonEstimator(self.bem)
+        elif estimator is not None and estimator is not False:
+            estimator.bem = self.bem
+        self.estimator = estimator or None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the episode: iteration count, error history, levels, estimator window."""
+        self.iteration = 0
+        self._history: list[Tensor] = []
+        self._level: Tensor | None = None
+        self._since_refine: Tensor | None = None
+        self._previous: dict | None = None
+        if self.estimator is not None:
+            self.estimator.reset()
+
+    # ------------------------------------------------------------------ helpers
+    def _nu(self, B: int, like: Tensor) -> Tensor:
+        return self.bem.nu.detach().to(like).expand(B).clone()
+
+    def _check(self, current, target, gripper_points: Tensor) -> int:
+        for name, sig in (("current", current), ("target", target)):
+            if not isinstance(sig, ShapeSignal):
+                raise ShapeError(f"{name}: expected a ShapeSignal, got {type(sig).__name__}")
+        if current.kind != target.kind:
+            raise ShapeError(
+                f"target: expected the modality of current ({current.kind!r}), got {target.kind!r}"
+            )
+        B = current.batch_size
+        if target.batch_size not in (1, B):
+            raise ShapeError(f"target: expected batch size 1 or {B}, got {target.batch_size}")
+        d = 3 if current.kind == "surface" else current.values.shape[1]
+        check_shape(gripper_points, [B, "G", d], "gripper_points")
+        if not bool(torch.isfinite(gripper_points).all()):
+            raise ShapeError("gripper_points: expected finite values, got NaN or inf")
+        return d
+
+    # ------------------------------------------------------------------ control step
+    def forward(self, current: ShapeSignal, target: ShapeSignal, gripper_points: Tensor):
+        """One control step.
+
+        Args:
+            current: ShapeSignal (B scenes) of the observed shape.
+            target: ShapeSignal of the same modality and sampling (B or 1 scenes).
+            gripper_points: (B, G, d) gripper points in the feedback's frame (pixels for image
+                feedback, metres for 3D), inside the observed body (2D) or on/near it (3D).
+
+        Returns:
+            (:class:`ServoCommand`, :class:`ServoInfo`).
+
+        Raises:
+            ShapeError: mismatched modalities or sizes, non-finite gripper points.
+        """
+        d = self._check(current, target, gripper_points)
+        B, G = gripper_points.shape[:2]
+        dtype, dev = current.values.dtype, current.values.device
+        if target.batch_size == 1 and B > 1:
+            target = dataclasses.replace(
+                target, values=target.values.expand(B, *target.values.shape[1:]),
+                mask=target.mask.expand(B, *target.mask.shape[1:]),
+                completeness=target.completeness.expand(B),
+            )
+        target = target.to(dtype=dtype, device=dev) if target.values.dtype != dtype else target
+        points = gripper_points.to(dtype)
+        if self._level is None or self._level.shape[0] != B:
+            self._level = torch.full((B,), self.start_level, dtype=torch.long, device=dev)
+            self._since_refine = torch.zeros(B, dtype=torch.long, device=dev)
+
+        alignment = align(current, target, levels=self.levels, allow_scale=self.allow_scale)
+        cur = correspond(current, alignment)
+        both = cur.mask & target.mask.to(dev)
+        completeness = cur.completeness_relative_to(target) if current.kind != "surface" else \
+            both.flatten(1).to(dtype).mean(1)
+        du = target.values - cur.values  # (B, C, ...) per sample
+        sq = (du**2).sum(1).flatten(1)
+        w = both.flatten(1).to(dtype)
+        error = torch.sqrt((w * sq).sum(1) / w.sum(1).clamp_min(1))
+        du_filled = _fill(du, both, current.kind) if bool((~both).any()) else du
+        cur_shape = WaveletShape.from_signal(dataclasses.replace(cur, mask=both), self.levels)
+        tgt_shape = WaveletShape.from_signal(dataclasses.replace(target, mask=both), self.levels)
+        wavelet_error = cur_shape.distance(tgt_shape)
+        du_shape = WaveletShape.from_signal(
+            dataclasses.replace(cur, values=du_filled, mask=both), self.levels
+        )
+
+        nu = self._nu(B, points)
+        predicted = torch.zeros(B, G, d, dtype=dtype, device=dev)
+        omega_bem = torch.zeros(B, G, 1 if d == 2 else 3, dtype=dtype, device=dev)
+        condition = torch.full((B,), float("nan"), dtype=dtype, device=dev)
+        step_data = {}
+        for q in torch.unique(self._level).tolist():
+            idx = torch.nonzero(self._level == q).flatten()
+            shape_q = WaveletShape.from_signal(_select(dataclasses.replace(cur, mask=both), idx),
+                                               self.levels)
+            if self.hidden == "interpolate":
+                # whole boundary: positions from the filled current signal, every element kept
+                nodes = shape_q.nodes(q)
+                boundary = self._boundary(nodes, current.kind)
+            else:
+                boundary = Boundary.from_shape(shape_q, q, threshold=self.node_threshold)
+            du_nodes = du_shape.nodes(q)[idx]
+            parts = self.bem.precompute(boundary, points[idx])
+            A = parts.jacobian(nu[idx])
+            flat_du = du_nodes.reshape(len(idx), -1)
+            predicted[idx] = (A @ flat_du[..., None]).reshape(len(idx), G, d)
+            condition[idx] = torch.linalg.cond(A.detach())
+            if self.rotation_source == "bem" and self.rotation_gain > 0:
+                rot = self.bem.rotation(boundary, du_nodes.reshape(len(idx), -1, d), points[idx])
+                omega_bem[idx] = rot.reshape(len(idx), G, -1)
+            step_data[q] = (idx, parts, boundary.nodes.detach())
+
+        self._estimate(step_data, points)
+
+        # ---------------------------------------------------------- command
+        linear = self.gain * predicted
+        if self.max_step is not None:
+            norm = linear.norm(dim=-1, keepdim=True)
+            linear = linear * torch.clamp(self.max_step / norm.clamp_min(1e-300), max=1.0)
+        if d == 2:
+            if self.rotation_source == "bem":
+                angular = self.rotation_gain * omega_bem[..., 0]
+            else:
+                angular = self.rotation_gain * alignment.angle.to(dtype)[:, None].expand(B, G)
+            approach = -self.scale_gain * (alignment.scale.to(dtype) - 1)[:, None].expand(B, G)
+        else:
+            if self.rotation_source == "bem":
+                angular = self.rotation_gain * omega_bem
+            else:
+                angular = self.rotation_gain * _axis_angle(alignment.rotation.to(dtype))[:, None]
+                angular = angular.expand(B, G, 3)
+            approach = torch.zeros(B, G, dtype=dtype, device=dev)
+
+        status, reason = self._supervise(error, completeness)
+        hold = torch.tensor([s not in ("running", "refining") for s in status], device=dev)
+        keep = (~hold).to(dtype)
+        linear = linear * keep[:, None, None]
+        angular = angular * (keep[:, None, None] if angular.dim() == 3 else keep[:, None])
+        approach = approach * keep[:, None]
+        bad = ~torch.isfinite(linear).all(-1).all(-1)
+        if bool(bad.any()):  # never a non-finite command: hold and say so
+            linear = torch.where(bad[:, None, None], torch.zeros_like(linear), linear)
+            status = tuple("invalid" if b else s for s, b in zip(status, bad.tolist(), strict=True))
+            reason = tuple("non-finite model prediction; holding" if b else r
+                           for r, b in zip(reason, bad.tolist(), strict=True))
+        self.iteration += 1
+        info = ServoInfo(
+            error=error.detach(), error_unit="px" if d == 2 else "m",
+            wavelet_error=wavelet_error.detach(), completeness=completeness.detach(),
+            nu=nu.detach(), level=self._level.clone(), status=status, reason=reason,
+            iteration=self.iteration, alignment=alignment, predicted=predicted,
+            jacobian_condition=condition,
+        )
+        return ServoCommand(linear, angular, approach), info
+
+    @staticmethod
+    def _boundary(nodes: Tensor, kind: str) -> Boundary:
+        if kind == "surface":
+            B, h, w, _ = nodes.shape
+            ids = torch.arange(h * w, device=nodes.device).reshape(h, w)
+            faces = torch.stack([ids[:-1, :-1], ids[1:, :-1], ids[1:, 1:], ids[:-1, 1:]],
+                                -1).reshape(-1, 4)
+            return Boundary.mesh(nodes.reshape(B, h * w, 3), faces)
+        return Boundary.polyline(nodes, kind == "contour")
+
+    def _estimate(self, step_data: dict, points: Tensor) -> None:
+        """Feed the observed boundary motion and gripper motion of the last step to nu's
+        estimator (scenes whose level did not change)."""
+        if self.estimator is None:
+            return
+        prev, self._previous = self._previous, {"data": step_data, "points": points.detach()}
+        if prev is None:
+            return
+        for q, (idx, _parts, nodes) in step_data.items():
+            if q not in prev["data"]:
+                continue
+            pidx, pparts, pnodes = prev["data"][q]
+            if pidx.shape != idx.shape or not bool((pidx == idx).all()):
+                continue
+            du = (nodes - pnodes).reshape(len(idx), -1)
+            dp = (points[idx] - prev["points"][idx]).reshape(len(idx), -1)
+            if len(idx) == points.shape[0]:
+                self.estimator.update(pparts, du, dp)
+
+    def _supervise(self, error: Tensor, completeness: Tensor) -> tuple[tuple, tuple]:
+        """Per-scene status and reason; updates the level for coarse-to-fine refinement."""
+        self._history.append(error.detach())
+        hist = torch.stack(self._history[-(self.stall_window + 1):])  # (k, B)
+        self._since_refine += 1
+        status, reason = [], []
+        for b in range(error.shape[0]):
+            e = float(error[b])
+            if float(completeness[b]) < self.min_completeness:
+                status.append("occluded")
+                reason.append(f"completeness {float(completeness[b]):.2f} below "
+                              f"{self.min_completeness:.2f}: holding still")
+                continue
+            if e <= self.tolerance:
+                status.append("converged")
+                reason.append(f"error {e:.4g} <= tolerance {self.tolerance:.4g}")
+                continue
+            if self.iteration + 1 >= self.max_iterations:
+                status.append("timeout")
+                reason.append(f"{self.max_iterations} iterations reached (error {e:.4g})")
+                continue
+            window = int(min(self._since_refine[b], hist.shape[0] - 1))
+            stalled = False
+            if window >= self.stall_window:
+                old = float(hist[-window - 1, b])
+                stalled = e > (1 - self.stall_ratio) * old
+            if stalled and self.coarse_to_fine and int(self._level[b]) > self.min_level:
+                self._level[b] -= 1
+                self._since_refine[b] = 0
+                status.append("refining")
+                reason.append(f"error stopped falling at Q={int(self._level[b]) + 1}; "
+                              f"refining to Q={int(self._level[b])}")
+                continue
+            if stalled:
+                status.append("stalled")
+                reason.append(f"error {e:.4g} fell less than {100 * self.stall_ratio:.0f} % "
+                              f"over {self.stall_window} iterations")
+                continue
+            status.append("running")
+            reason.append("")
+        return tuple(status), tuple(reason)
+
+    def extra_repr(self) -> str:
+        return (f"levels={self.levels}, level={self.start_level}, gain={self.gain}, "
+                f"max_step={self.max_step}, tolerance={self.tolerance}, "
+                f"estimator={self.estimator is not None}")
+
+
+def _axis_angle(R: Tensor) -> Tensor:
+    """(B, 3, 3) rotation -> (B, 3) axis-angle (small and moderate angles)."""
+    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    angle = torch.acos(cos)
+    v = torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1)
+    s = torch.sin(angle)
+    factor = torch.where(s.abs() > 1e-9, angle / (2 * s).where(s.abs() > 1e-9, torch.ones_like(s)),
+                         torch.full_like(s, 0.5))
+    return v * factor[:, None]

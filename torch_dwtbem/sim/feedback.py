@@ -1,0 +1,311 @@
+"""What the controller sees of a simulated scene, in each feedback modality, and back.
+
+:class:`Feedback` turns plant states (nodes (B, V, 3)) into :class:`ShapeSignal` observations
+through the virtual camera (occluders, noise), gives the gripper points in the feedback's frame,
+converts the controller's commands into world-frame gripper motions, and measures the
+ground-truth errors the benchmarks report (never on the occluded observation).
+
+Modalities (method.md section 1):
+
+- ``contour``: the silhouette outline in pixels (closed).
+- ``curve2d``: the projected feature curve (mesh ``feature_curve``) in pixels (open).
+- ``curve3d``: the same curve's 3D points measured from the depth map [m].
+- ``surface``: an organised (h, w) grid of tracked material points on the top surface
+  (barycentric points of surface triangles, laid on a regular grid over the rest shape), each
+  projected, tested for visibility and measured in 3D from the depth map: the simulator's
+  feature tracker of method.md section 1 taken to a full grid, so that grid node (i, j) is
+  the same material point in every frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .._checks import ShapeError, check_shape
+from ..alignment import fourier_shift
+from ..signals import ShapeSignal
+from .camera import (
+    CameraSensor,
+    Occluder,
+    PinholeCamera,
+    default_camera_for,
+    occluder_hiding_outline,
+    occluder_hiding_points,
+    render_depth,
+)
+
+__all__ = ["Feedback", "Modality", "MODALITIES", "best_shift_rms", "top_surface_points"]
+
+Modality = Literal["contour", "curve2d", "curve3d", "surface"]
+MODALITIES: tuple[str, ...] = ("contour", "curve2d", "curve3d", "surface")
+
+
+def best_shift_rms(current: Tensor, target: Tensor) -> Tensor:
+    """RMS distance between two closed contours at their best cyclic (sub-sample) shift.
+
+    No rotation or scale is removed: this is the benchmark's image-space error.
+
+    Args:
+        current, target: (B, 2, N) samples of closed outlines.
+
+    Returns:
+        (B,) min over shifts s of sqrt(mean_n |current[n + s] - target[n]|^2).
+    """
+    B, _, N = current.shape
+    zc = torch.complex(current[:, 0], current[:, 1])
+    zt = torch.complex(target[:, 0], target[:, 1])
+    # D(k) = sum |c[n+k]|^2 + |t[n]|^2 - 2 Re sum conj(t[n]) c[n+k], all k by FFT
+    corr = torch.fft.ifft(torch.fft.fft(zc) * torch.fft.fft(zt).conj())
+    energy = (zc.abs() ** 2).sum(-1, keepdim=True) + (zt.abs() ** 2).sum(-1, keepdim=True)
+    D = (energy - 2 * corr.real) / N
+    k = D.argmin(-1)
+    ar = torch.arange(B, device=D.device)
+    dm, d0, dp = D[ar, (k - 1) % N], D[ar, k], D[ar, (k + 1) % N]
+    curv = dm - 2 * d0 + dp
+    frac = torch.where(curv > 0, 0.5 * (dm - dp) / curv.clamp_min(1e-300), torch.zeros_like(d0))
+    shift = k.to(current.dtype) + frac.clamp(-0.5, 0.5)
+    moved = fourier_shift(current, shift)
+    rms = torch.sqrt(((moved - target) ** 2).sum(1).mean(-1))
+    return torch.minimum(rms, torch.sqrt(d0.clamp_min(0)))
+
+
+def top_surface_points(nodes: np.ndarray, faces: np.ndarray, shape: tuple[int, int], *,
+                       margin: float = 0.12) -> tuple[np.ndarray, np.ndarray]:
+    """Material points on a regular (h, w) grid over the top (+z facing) surface.
+
+    A vertical ray through each grid position (over the xy bounding box shrunk by ``margin``)
+    hits the highest surface triangle; the point is kept as (triangle id, barycentric
+    coordinates), so it moves with the mesh.
+
+    Returns:
+        triangles (h, w) int64 and barycentric weights (h, w, 3).
+    """
+    h, w = shape
+    lo, hi = nodes[:, :2].min(0), nodes[:, :2].max(0)
+    pad = margin * (hi - lo)
+    xs = np.linspace(lo[0] + pad[0], hi[0] - pad[0], w)
+    ys = np.linspace(hi[1] - pad[1], lo[1] + pad[1], h)  # rows top to bottom in the image
+    P = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
+    tri = nodes[faces]  # (F, 3, 3)
+    a, b, c = tri[:, 0, :2], tri[:, 1, :2], tri[:, 2, :2]
+    v0, v1 = b - a, c - a
+    det = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    up = det > 1e-14  # faces seen from above (counter-clockwise in xy)
+    best_t = np.full(len(P), -1)
+    best_w = np.zeros((len(P), 3))
+    best_z = np.full(len(P), -np.inf)
+    for f in np.nonzero(up)[0]:
+        d = P - a[f]
+        l1 = (d[:, 0] * v1[f, 1] - d[:, 1] * v1[f, 0]) / det[f]
+        l2 = (v0[f, 0] * d[:, 1] - v0[f, 1] * d[:, 0]) / det[f]
+        l0 = 1 - l1 - l2
+        inside = (l0 >= -1e-12) & (l1 >= -1e-12) & (l2 >= -1e-12)
+        z = l0 * tri[f, 0, 2] + l1 * tri[f, 1, 2] + l2 * tri[f, 2, 2]
+        better = inside & (z > best_z)
+        best_t[better], best_z[better] = f, z[better]
+        best_w[better] = np.stack([l0, l1, l2], -1)[better]
+    if (best_t < 0).any():
+        raise ShapeError(f"shape: {int((best_t < 0).sum())} grid rays miss the top surface; "
+                         "increase margin")
+    return best_t.reshape(h, w), best_w.reshape(h, w, 3)
+
+
+class Feedback:
+    """Observations, gripper points, command conversion and ground truth for one modality.
+
+    Args:
+        mesh: the scenes' TetMesh (faces and feature curve come from it).
+        modality: "contour", "curve2d", "curve3d" or "surface".
+        batch_size: B.
+        camera: PinholeCamera (default: :func:`default_camera_for` the rest shape).
+        n_samples: samples of contour/curve signals (a power of two).
+        surface_shape: (h, w) tracked grid for surfaces (powers of two).
+        occlusion: fraction of the outline (contour/curves: a band over a contiguous arc) or
+            of the surface grid points (a disc) hidden by an instrument, per scene, placed on
+            the first observed state (``place_occluders``).
+        pixel_noise, depth_noise: sigma in px and m.
+        seed: noise and occluder placement.
+    """
+
+    def __init__(
+        self, mesh, modality: Modality, batch_size: int, *, camera: PinholeCamera | None = None,
+        n_samples: int = 256, surface_shape: tuple[int, int] = (16, 16), occlusion: float = 0.0,
+        pixel_noise: float = 0.0, depth_noise: float = 0.0, seed: int = 0,
+    ) -> None:
+        if modality not in MODALITIES:
+            raise ShapeError(f"modality: expected one of {MODALITIES}, got {modality!r}")
+        if not 0 <= occlusion < 1:
+            raise ShapeError(f"occlusion: expected a fraction in [0, 1), got {occlusion!r}")
+        self.mesh, self.modality, self.batch_size = mesh, modality, batch_size
+        self.faces = mesh.surface_faces()
+        self.camera = camera if camera is not None else default_camera_for(mesh.nodes)
+        self.n_samples, self.surface_shape = n_samples, tuple(surface_shape)
+        self.occlusion = float(occlusion)
+        self.pixel_noise, self.depth_noise = float(pixel_noise), float(depth_noise)
+        self.rng = np.random.default_rng(seed)
+        self.sensors = [CameraSensor(self.camera, pixel_noise=pixel_noise, depth_noise=depth_noise,
+                                     seed=int(self.rng.integers(2**31))) for _ in range(batch_size)]
+        self.truth = CameraSensor(self.camera)
+        if modality in ("curve2d", "curve3d"):
+            if mesh.feature_curve is None or len(mesh.feature_curve) < 4:
+                raise ShapeError("mesh.feature_curve: expected at least 4 node ids for curves")
+            self.curve = np.asarray(mesh.feature_curve)
+        if modality == "surface":
+            self.grid_triangles, self.grid_weights = top_surface_points(
+                np.asarray(mesh.nodes), self.faces, self.surface_shape)
+
+    @property
+    def dim(self) -> int:
+        """Dimension of the feedback's frame: 2 (pixels) or 3 (metres)."""
+        return 2 if self.modality in ("contour", "curve2d") else 3
+
+    @property
+    def unit(self) -> str:
+        return "px" if self.dim == 2 else "m"
+
+    # ------------------------------------------------------------------ occluders
+    def place_occluders(self, nodes: Tensor) -> None:
+        """Put one instrument per scene over ``occlusion`` of what is seen at ``nodes``."""
+        if self.occlusion <= 0:
+            return
+        v = nodes.detach().cpu().numpy()
+        for b, sensor in enumerate(self.sensors):
+            if self.modality == "contour":
+                pts = self.truth.contour(v[b], self.faces).points
+                occ = occluder_hiding_outline(pts, self.occlusion, start=float(self.rng.random()))
+            elif self.modality in ("curve2d", "curve3d"):
+                pts = self.truth.curve(v[b], self.faces, self.curve).pixels
+                occ = _band_over_curve(pts, self.occlusion, float(self.rng.random()))
+            else:
+                pix, _ = self.camera.project(self._grid_world(v[b]))
+                occ = occluder_hiding_points(pix.reshape(-1, 2), self.occlusion,
+                                             generator=self.rng)
+            sensor.occluders = (occ,)
+
+    # ------------------------------------------------------------------ observation
+    def _grid_world(self, v: np.ndarray) -> np.ndarray:
+        corners = v[self.faces[self.grid_triangles]]  # (h, w, 3, 3)
+        return (self.grid_weights[..., None] * corners).sum(-2)
+
+    def observe(self, nodes: Tensor, *, truth: bool = False) -> ShapeSignal:
+        """The ShapeSignal seen at plant states ``nodes`` (B, V, 3) (``truth``: complete and
+        noise-free, as a target is given)."""
+        v = nodes.detach().cpu().numpy()
+        B = v.shape[0]
+        sensors = [self.truth] * B if truth else self.sensors
+        dtype = nodes.dtype
+        if self.modality == "contour":
+            obs = [sensors[b].contour(v[b], self.faces) for b in range(B)]
+            return _stack_contours(obs, self.n_samples, dtype)
+        if self.modality in ("curve2d", "curve3d"):
+            obs = [sensors[b].curve(v[b], self.faces, self.curve) for b in range(B)]
+            key = "pixels" if self.modality == "curve2d" else "points"
+            pts = torch.as_tensor(np.stack([getattr(o, key) for o in obs]), dtype=dtype)
+            vis = torch.as_tensor(np.stack([o.visible for o in obs]))
+            return ShapeSignal.curve(pts, self.n_samples, None if truth else vis)
+        obs = []
+        for b in range(B):
+            render = render_depth(self.camera, v[b], self.faces, occluders=sensors[b].occluders)
+            obs.append(_observe_grid(sensors[b], v[b], self.faces, self._grid_world(v[b]), render))
+        h, w = self.surface_shape
+        pts = torch.as_tensor(np.stack([o[0] for o in obs]), dtype=dtype).reshape(B, h, w, 3)
+        vis = torch.as_tensor(np.stack([o[1] for o in obs])).reshape(B, h, w)
+        if truth:
+            vis = torch.ones_like(vis)
+        if not bool(vis.flatten(1).any(1).all()):
+            raise ShapeError("surface: a scene has no visible grid point")
+        return ShapeSignal.surface(torch.where(vis[..., None], pts, torch.zeros_like(pts)), vis)
+
+    def gripper_points(self, positions: Tensor) -> Tensor:
+        """Gripper positions (B, G, 3) world [m] -> the feedback's frame (B, G, d)."""
+        if self.dim == 3:
+            return positions
+        pix, _ = self.camera.project(positions)
+        return pix
+
+    # ------------------------------------------------------------------ commands
+    def to_world(self, command, positions: Tensor) -> tuple[Tensor, Tensor]:
+        """A controller's command -> world gripper motion (delta (B, G, 3) [m], rotation
+        (B, G, 3) axis-angle [rad]).
+
+        ``command`` is a :class:`~torch_dwtbem.servo.ServoCommand` or a (B, G, d) tensor of
+        displacements in the feedback's frame (baselines; online FEM gives (B, G, 3) metres).
+        """
+        linear = getattr(command, "linear", command)
+        B, G = positions.shape[:2]
+        dtype = positions.dtype
+        angular = getattr(command, "angular", None)
+        approach = getattr(command, "approach", None)
+        if linear.shape[-1] == 3:
+            delta = linear.to(dtype)
+            rot = torch.zeros_like(delta) if angular is None else angular.to(dtype).reshape(B, G, 3)
+            return delta, rot
+        check_shape(linear, [B, G, 2], "command.linear")
+        _, depth = self.camera.project(positions)
+        cam = self.camera.pixel_displacement_to_camera(linear.to(dtype), depth)  # (B, G, 3)
+        if approach is not None:
+            cam = cam + torch.stack([torch.zeros_like(depth), torch.zeros_like(depth),
+                                     approach.to(dtype) * depth], -1)
+        delta = self.camera.vector_to_world(cam)
+        axis = self.camera.vector_to_world(torch.tensor([0.0, 0.0, 1.0], dtype=dtype))
+        rot = torch.zeros_like(delta) if angular is None else angular.to(dtype)[..., None] * axis
+        return delta, rot
+
+    # ------------------------------------------------------------------ ground truth
+    def truth_error(self, nodes: Tensor, target: ShapeSignal, target_nodes: Tensor) -> Tensor:
+        """Ground-truth feedback-space error (B,): px for image modalities (best cyclic shift
+        for contours, corresponding samples for curves), m (surface_error) for 3D ones."""
+        if self.dim == 3:
+            return surface_error(nodes, target_nodes, self.mesh)
+        current = self.observe(nodes, truth=True)
+        if self.modality == "contour":
+            return best_shift_rms(current.values, target.values.to(current.values))
+        d = current.values - target.values.to(current.values)
+        return torch.sqrt((d**2).sum(1).mean(-1))
+
+
+def surface_error(nodes: Tensor, target_nodes: Tensor, mesh) -> Tensor:
+    """RMS distance [m] between corresponding surface nodes of two plant states (B,)."""
+    ids = torch.as_tensor(mesh.surface_nodes(), device=nodes.device)
+    d = nodes[:, ids] - target_nodes[:, ids].to(nodes)
+    return torch.sqrt((d**2).sum(-1).mean(-1))
+
+
+def _observe_grid(sensor: CameraSensor, v, faces, grid, render):
+    from .camera import observe_points
+
+    o = observe_points(sensor.camera, v, faces, grid.reshape(-1, 3), occluders=sensor.occluders,
+                       pixel_noise=sensor.pixel_noise, depth_noise=sensor.depth_noise,
+                       dropout=sensor.dropout, generator=sensor.rng, render=render)
+    return o.points, o.visible
+
+
+def _band_over_curve(pixels: np.ndarray, fraction: float, start: float) -> Occluder:
+    """A pixel-frame band hiding a contiguous ``fraction`` of an open curve's points."""
+    n = len(pixels)
+    k = max(int(round(fraction * n)), 1)
+    i0 = int(start * (n - k + 1)) if n > k else 0
+    seg = pixels[i0:i0 + k]
+    step = np.linalg.norm(np.diff(pixels, axis=0), axis=1)
+    radius = float(np.median(step)) * 0.75 + 3.0
+    return Occluder(seg, radius, "pixels")
+
+
+def _stack_contours(obs: Sequence, n_samples: int, dtype) -> ShapeSignal:
+    """Per-scene contours of different lengths -> one batched ShapeSignal (resampled each)."""
+    sigs = []
+    for o in obs:
+        if len(o.points) < 4:
+            raise ShapeError("contour: the tissue is not in view (fewer than 4 outline points)")
+        pts = torch.as_tensor(o.points, dtype=dtype)[None]
+        vis = torch.as_tensor(o.visible)[None]
+        sigs.append(ShapeSignal.contour(pts, n_samples, vis if not bool(vis.all()) else None))
+    return ShapeSignal(
+        torch.cat([s.values for s in sigs]), torch.cat([s.mask for s in sigs]),
+        torch.cat([s.completeness for s in sigs]), "contour",
+    )

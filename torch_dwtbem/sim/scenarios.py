@@ -1,0 +1,218 @@
+"""Reachable shape targets and a batched closed-loop episode runner.
+
+A target is made by moving the plant's grippers (random in-plane displacements of 1 to 3 cm,
+optionally plus a rigid rotation of the gripper configuration about the viewing axis) and
+recording the tissue's equilibrium: it is reachable by construction. The runner then resets
+the plant and closes the loop: observe -> controller -> (PSMs) -> plant, batched over scenes,
+recording ground-truth errors (never the occluded observation) and per-iteration timing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .._checks import ShapeError
+from .arms import PSMRig
+from .feedback import Feedback, surface_error
+
+__all__ = ["Targets", "EpisodeLog", "make_targets", "reach_targets", "run_episodes"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Targets:
+    """Reachable targets for B scenes.
+
+    Attributes:
+        delta: (B, G, 3) gripper translations that produce the target [m].
+        rotation: (B, G, 3) gripper axis-angle rotations [rad].
+        nodes: (B, V, 3) the target tissue state (ground truth).
+    """
+
+    delta: Tensor
+    rotation: Tensor
+    nodes: Tensor
+
+
+def make_targets(scene, *, seed: int = 0, min_move: float = 0.01, max_move: float = 0.03,
+                 rotation_deg: float = 0.0) -> tuple[Tensor, Tensor]:
+    """Random gripper motions (delta, rotation), each (B, G, 3), for ``scene``'s batch.
+
+    Each gripper moves in the horizontal (image) plane by a random direction and a length
+    uniform in [min_move, max_move]; with ``rotation_deg`` > 0 the gripper configuration is also
+    rotated rigidly about the vertical (viewing) axis through its centroid by an angle uniform
+    in [-rotation_deg, rotation_deg] (and each gripper turns by the same angle).
+    """
+    if not 0 <= min_move <= max_move:
+        raise ShapeError(f"min_move, max_move: expected 0 <= min <= max, got {min_move}, {max_move}")
+    g = torch.Generator().manual_seed(seed)
+    B, G = scene.batch_size, scene.num_grippers
+    pos = scene.gripper_positions.to(torch.float64)
+    phi = 2 * math.pi * torch.rand(B, G, generator=g, dtype=torch.float64)
+    length = min_move + (max_move - min_move) * torch.rand(B, G, generator=g, dtype=torch.float64)
+    delta = torch.stack([length * phi.cos(), length * phi.sin(), torch.zeros_like(phi)], -1)
+    rotation = torch.zeros_like(delta)
+    if rotation_deg > 0:
+        theta = math.radians(rotation_deg) * (2 * torch.rand(B, generator=g, dtype=torch.float64) - 1)
+        c, s = theta.cos()[:, None], theta.sin()[:, None]
+        rel = pos - pos.mean(1, keepdim=True)
+        rot_xy = torch.stack([c * rel[..., 0] - s * rel[..., 1], s * rel[..., 0] + c * rel[..., 1]], -1)
+        delta[..., :2] += rot_xy - rel[..., :2]
+        rotation[..., 2] = theta[:, None]
+    return delta, rotation
+
+
+def reach_targets(scene, delta: Tensor, rotation: Tensor, *, steps: int = 4) -> Targets:
+    """Move the plant to the targets in ``steps`` increments, record them, reset the plant."""
+    scene.reset()
+    for _ in range(steps):
+        scene.move_grippers(delta / steps, rotation / steps)
+    nodes = scene.nodes.clone()
+    scene.reset()
+    return Targets(delta, rotation, nodes)
+
+
+@dataclasses.dataclass
+class EpisodeLog:
+    """What an episode batch recorded (K iterations run, B scenes).
+
+    Attributes:
+        error: (K+1, B) ground-truth feedback-space error (px or m) before each iteration and
+            after the last.
+        surface_error: (K+1, B) RMS surface-node distance to the target [m].
+        seconds: (K,) controller wall time per iteration for the whole batch [s].
+        observe_seconds, plant_seconds: (K,) observation and plant time per iteration [s].
+        nu: (K, B) the controller's Poisson's ratio estimate (NaN if it has none).
+        condition: (K, B) the controller's Jacobian condition number (NaN if none).
+        status, reason: final per-scene supervisor status and reason.
+        iterations: (B,) iterations until the scene was held (or K).
+        unit: "px" or "m".
+        tips: list of (B, G, 3) tool-tip / gripper positions per iteration [m].
+    """
+
+    error: Tensor
+    surface_error: Tensor
+    seconds: Tensor
+    observe_seconds: Tensor
+    plant_seconds: Tensor
+    nu: Tensor
+    condition: Tensor
+    status: tuple[str, ...]
+    reason: tuple[str, ...]
+    iterations: Tensor
+    unit: str
+    tips: list
+
+
+def _controller_call(controller, current, target, points, scene, feedback):
+    """Call a controller with the servo interface; online FEM also gets the nodes."""
+    if getattr(controller, "needs_nodes", False):
+        return controller(current, target, points, nodes=scene.nodes)
+    return controller(current, target, points)
+
+
+def run_episodes(
+    controller,
+    scene,
+    feedback: Feedback,
+    targets: Targets,
+    *,
+    max_iterations: int = 60,
+    rig: PSMRig | None = None,
+    progress=None,
+    stop_when_held: bool = True,
+) -> EpisodeLog:
+    """Close the loop on B scenes at once until every scene is held or the iteration limit.
+
+    Args:
+        controller: ``controller(current, target, gripper_points) -> (command, info)``
+            (:class:`~torch_dwtbem.servo.ShapeServo` or a baseline).
+        scene: the plant (:class:`~torch_dwtbem.sim.Scene`), reset here.
+        feedback: the modality's :class:`Feedback`.
+        targets: from :func:`reach_targets`.
+        max_iterations: iteration limit.
+        rig: PSMs in the loop, or None (grippers move exactly as commanded).
+        progress: a tqdm-like object with ``update()`` and ``set_postfix_str()``, or None.
+        stop_when_held: stop early once every scene's status is a hold.
+
+    Returns:
+        :class:`EpisodeLog`.
+    """
+    scene.reset()
+    if rig is not None:
+        rig.reset()
+    if hasattr(controller, "reset"):
+        controller.reset()
+    target_signal = feedback.observe(targets.nodes, truth=True)
+    feedback.place_occluders(scene.nodes)
+    B = scene.batch_size
+    errors = [feedback.truth_error(scene.nodes, target_signal, targets.nodes)]
+    surf = [surface_error(scene.nodes, targets.nodes, feedback.mesh)]
+    seconds, obs_s, plant_s, nus, conds, tips = [], [], [], [], [], [scene.gripper_positions]
+    held_at = torch.full((B,), -1, dtype=torch.long)
+    status = reason = ("running",) * B
+    for k in range(max_iterations):
+        t0 = time.perf_counter()
+        current = feedback.observe(scene.nodes)
+        points = feedback.gripper_points(scene.gripper_positions)
+        t1 = time.perf_counter()
+        command, info = _controller_call(controller, current, target_signal, points, scene,
+                                         feedback)
+        t2 = time.perf_counter()
+        delta, rotation = feedback.to_world(command, scene.gripper_positions)
+        if rig is not None:
+            delta, rotation = rig.move(delta, rotation)
+        scene.move_grippers(delta, rotation)
+        t3 = time.perf_counter()
+        obs_s.append(t1 - t0)
+        seconds.append(t2 - t1)
+        plant_s.append(t3 - t2)
+        status = tuple(getattr(info, "status", ("running",) * B))
+        reason = tuple(getattr(info, "reason", ("",) * B))
+        nu = getattr(info, "nu", None)
+        nus.append(nu.detach().to(torch.float64).expand(B).cpu() if nu is not None
+                   else torch.full((B,), float("nan")))
+        cond = getattr(info, "jacobian_condition", None)
+        conds.append(cond.detach().to(torch.float64).cpu() if cond is not None
+                     else torch.full((B,), float("nan")))
+        errors.append(feedback.truth_error(scene.nodes, target_signal, targets.nodes))
+        surf.append(surface_error(scene.nodes, targets.nodes, feedback.mesh))
+        tips.append(scene.gripper_positions)
+        held = torch.tensor([s not in ("running", "refining", "exploring", "servoing")
+                             for s in status])
+        held_at = torch.where(held & (held_at < 0), torch.tensor(k + 1), held_at)
+        if progress is not None:
+            progress.update(1)
+            progress.set_postfix_str(
+                f"error {float(errors[-1].median()):.3g} {feedback.unit}" if feedback.unit == "px"
+                else f"error {1e3 * float(errors[-1].median()):.3g} mm")
+        if stop_when_held and bool(held.all()):
+            break
+    K = len(seconds)
+    iterations = torch.where(held_at < 0, torch.tensor(K), held_at)
+    return EpisodeLog(
+        error=torch.stack(errors).cpu(), surface_error=torch.stack(surf).cpu(),
+        seconds=torch.tensor(seconds), observe_seconds=torch.tensor(obs_s),
+        plant_seconds=torch.tensor(plant_s), nu=torch.stack(nus) if nus else torch.empty(0, B),
+        condition=torch.stack(conds) if conds else torch.empty(0, B), status=status,
+        reason=reason, iterations=iterations, unit=feedback.unit, tips=tips,
+    )
+
+
+def summarize(log: EpisodeLog, threshold: float) -> dict:
+    """Success and error statistics of a log (threshold in the log's unit)."""
+    final = log.error[-1]
+    success = final <= threshold
+    return {
+        "success_rate": float(success.double().mean()),
+        "final_error_mean": float(final.mean()),
+        "final_error_std": float(final.std()) if final.numel() > 1 else 0.0,
+        "iterations_mean": float(log.iterations.double().mean()),
+        "seconds_per_iteration_median": float(np.median(log.seconds.numpy()))
+        / max(log.error.shape[1], 1) if len(log.seconds) else float("nan"),
+    }
