@@ -1,16 +1,28 @@
 """Vectorised integration of the Kelvin kernel parts over boundary elements.
 
-For every (source point, element) pair the integrals of the nu-free kernel parts
-(:mod:`torch_dwtbem.bem.kernels`) are computed with a composite Gauss-Legendre rule whose
-subdivision level grows as the point approaches the element (level k splits the element into
-2^k segments / 4^k faces; k = ceil(log2(c h / dist)), h the element diameter). Pairs are
-grouped by level and evaluated in chunks: no Python loop over elements.
+2D straight segments (contours, open curves): every (point, element) integral is evaluated in
+**closed form** (exact for regular, near and self pairs alike). With the point ``xi``, the
+segment ``x(u) = xi + u t + h n`` for ``u`` in ``[u1, u2]`` (t the unit tangent, n the outward
+normal, ``h = (x - xi).n`` constant, ``rho^2 = u^2 + h^2``, ``theta = atan2(u, |h|)``):
 
-Singular self terms (collocation at the element's own centroid), method.md section 5:
+    int ln rho du     = [u ln rho - u + |h| theta]
+    int du / rho^2    = [theta] / |h|            int u du / rho^2 = [ln rho]
+    int u^2 du/rho^2  = L - |h| [theta]          and the 1/rho^4 moments likewise,
 
-- 2D segment of length L, tangent t: int U_a = L (1 - ln(L/2)) I / (8 pi),
-  int U_b = L t t^T / (8 pi); the principal value of T over a straight segment at its midpoint
-  is zero, the free term 1/2 I is added by the caller.
+so ``U_a, U_b, T_a, T_b`` are sums of these with the tensors ``I, t t^T, n n^T, t n^T``. At the
+element's own centroid (self pair, detected by index) ``h = 0`` exactly, which gives
+``int U_a = L (1 - ln(L/2)) I / (8 pi)``, ``int U_b = L t t^T / (8 pi)`` and the principal value
+``int T = 0`` (the free term 1/2 I is added by the caller). Gradients with respect to the source
+point are the forward-mode derivatives of these closed forms (exact).
+
+3D faces and 3D line elements: Gauss-Legendre on the whole batch of pairs with the base rule,
+then only the near pairs (an interior or collocation point within about one element) are
+gathered and re-integrated with a composite rule whose subdivision level grows as the point
+approaches the element (level k splits the element into 2^k segments / 4^k faces;
+k = ceil(log2(c h / dist)), h the element diameter).
+
+Singular self terms in 3D (collocation at the element's own centroid), method.md section 5:
+
 - 3D flat face: polar integration about the centroid, per sub-triangle (centroid, edge):
   int dA / r = h [asinh(tan phi2) - asinh(tan phi1)] in closed form, the r'r'^T / r part and the
   principal value of T (only the (r' n^T - n r'^T) / r^2 term survives on a flat face; its
@@ -31,9 +43,8 @@ from .kernels import (
     kelvin_displacement_gradient_parts,
     kelvin_displacement_parts,
     kelvin_traction_gradient_parts,
-    kelvin_traction_parts,
 )
-from .quadrature import gauss_legendre, rule, shape_functions
+from .quadrature import cached_rule, gauss_legendre
 
 __all__ = ["integrate", "point_element_distance", "to_matrix"]
 
@@ -41,37 +52,41 @@ __all__ = ["integrate", "point_element_distance", "to_matrix"]
 _BASE = {"segment": 6, "triangle": 3, "quad": 3}
 _C = {"segment": 2.0, "triangle": 1.5, "quad": 1.5}
 _LMAX = {"segment": 11, "triangle": 5, "quad": 5}
-_CHUNK = 1 << 22  # scalar entries per chunk of kernel evaluations
+_CHUNK = 1 << 21  # quadrature points per chunk of near-pair kernel evaluations
+_K2 = 1.0 / (4 * math.pi)  # traction prefactor, 2D
+_K3 = 1.0 / (8 * math.pi)  # traction prefactor, 3D
+
+
+def _pair_distance(p: Tensor, x: Tensor) -> Tensor:
+    """Distance from points p (..., d) to elements x (..., k, d): exact for segments; for faces
+    the nearest of nodes, edge midpoints, centroid and the in-face projection (convex faces)."""
+    k = x.shape[-2]
+    if k == 2:
+        a, b = x[..., 0, :], x[..., 1, :]
+        ab = b - a
+        s = ((p - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(torch.finfo(x.dtype).tiny)
+        foot = a + s.clamp(0, 1)[..., None] * ab
+        return (p - foot).norm(dim=-1)
+    mids = (x + torch.roll(x, -1, -2)) / 2
+    samples = torch.cat([x, mids, x.mean(-2, keepdim=True)], -2)
+    dist = (p[..., None, :] - samples).norm(dim=-1).amin(-1)
+    c = x.mean(-2)
+    nrm = torch.linalg.cross(x[..., 1 % k, :] - x[..., 0, :], x[..., 2 % k, :] - x[..., 0, :])
+    nrm = nrm / nrm.norm(dim=-1, keepdim=True)
+    h = ((p - c) * nrm).sum(-1)
+    proj = p - h[..., None] * nrm
+    inside = torch.ones_like(h, dtype=torch.bool)
+    for m in range(k):
+        e = x[..., (m + 1) % k, :] - x[..., m, :]
+        w = proj - x[..., m, :]
+        inside &= (torch.linalg.cross(e.expand_as(w), w) * nrm).sum(-1) >= 0
+    return torch.where(inside, torch.minimum(dist, h.abs()), dist)
 
 
 def point_element_distance(points: Tensor, bnd: Boundary) -> Tensor:
     """(B, P, E) distance from each point (B, P, d) to each element (exact for segments; the
     nearest of nodes, edge midpoints, centroid and in-face projection for faces)."""
-    x = bnd.element_nodes()
-    if bnd.element_kind == "segment":
-        a, b = x[:, None, :, 0], x[:, None, :, 1]
-        p = points[:, :, None]
-        ab = b - a
-        s = ((p - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(torch.finfo(x.dtype).tiny)
-        foot = a + s.clamp(0, 1)[..., None] * ab
-        return (p - foot).norm(dim=-1)
-    k = x.shape[2]
-    mids = (x + torch.roll(x, -1, 2)) / 2
-    samples = torch.cat([x, mids, x.mean(2, keepdim=True)], 2)  # (B, E, S, 3)
-    dist = (points[:, :, None, None] - samples[:, None]).norm(dim=-1).amin(-1)
-    # distance to the plane when the projection falls inside (convex faces, fan test)
-    c = x.mean(2)
-    nrm = torch.linalg.cross(x[:, :, 1 % k] - x[:, :, 0], x[:, :, 2 % k] - x[:, :, 0])
-    nrm = nrm / nrm.norm(dim=-1, keepdim=True)
-    rel = points[:, :, None] - c[:, None]
-    h = (rel * nrm[:, None]).sum(-1)
-    proj = points[:, :, None] - h[..., None] * nrm[:, None]
-    inside = torch.ones_like(h, dtype=torch.bool)
-    for m in range(k):
-        e = x[:, :, (m + 1) % k] - x[:, :, m]
-        w = proj - x[:, None, :, m]
-        inside &= (torch.linalg.cross(e[:, None].expand_as(w), w) * nrm[:, None]).sum(-1) >= 0
-    return torch.where(inside, torch.minimum(dist, h.abs()), dist)
+    return _pair_distance(points[:, :, None], bnd.element_nodes()[:, None])
 
 
 def to_matrix(blocks: Tensor) -> Tensor:
@@ -80,18 +95,130 @@ def to_matrix(blocks: Tensor) -> Tensor:
     return blocks.permute(0, 1, 3, 2, 4).reshape(B, P * d, E * d)
 
 
-def _normals_and_jac(kind: str, tang: Tensor, orient: Tensor, d: int):
+# ----------------------------------------------------------------------------- 2D closed forms
+def _segment2d(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool):
+    """Closed-form integrals of U_a, U_b, T_a, T_b over straight 2D segments.
+
+    points (B, P, 2), X (B, E, 2, 2) segment end points, orient (B, E) normal signs. With
+    ``self_pairs`` (P = E, collocation at the midpoints) the diagonal pairs use h = 0 exactly.
+    Returns four (B, P, E, 2, 2) tensors.
+    """
+    a = X[:, :, 0]
+    tv = X[:, :, 1] - a
+    L = tv.norm(dim=-1)  # (B, E)
+    t = tv / L[..., None]
+    n = torch.stack([t[..., 1], -t[..., 0]], -1) * orient[..., None]
+    rel = a[:, None] - points[:, :, None]  # (B, P, E, 2): a - xi
+    u1 = (rel * t[:, None]).sum(-1)
+    h = (rel * n[:, None]).sum(-1)
+    Lb = L[:, None].expand_as(u1)
+    if self_pairs:
+        eye = torch.eye(h.shape[-1], dtype=torch.bool, device=h.device)
+        h = torch.where(eye, 0.0, h)
+        u1 = torch.where(eye, -0.5 * Lb, u1)
+    u2 = u1 + Lb
+    ah = h.abs()
+    q1, q2 = u1 * u1 + h * h, u2 * u2 + h * h
+    lq1, lq2 = torch.log(q1), torch.log(q2)
+    th = torch.atan2(u2, ah) - torch.atan2(u1, ah)  # subtended angle, in [0, pi]
+    sth = torch.sign(h) * th  # h int drho / rho^2
+    i_log = 0.5 * (u2 * lq2 - u1 * lq1) - Lb + ah * th  # int ln rho
+    i_u = 0.5 * (lq2 - lq1)  # int u / rho^2
+    i_uu = Lb - ah * th  # int u^2 / rho^2
+    d_u = u2 / q2 - u1 / q1
+    d_inv = 1 / q2 - 1 / q1
+    tt = (t[..., :, None] * t[..., None, :])[:, None]  # (B, 1, E, 2, 2)
+    nn_ = (n[..., :, None] * n[..., None, :])[:, None]
+    tn = (t[..., :, None] * n[..., None, :])[:, None]
+    sym, skew = tn + tn.transpose(-1, -2), tn - tn.transpose(-1, -2)
+    eye2 = torch.eye(2, dtype=X.dtype, device=X.device)
+    c8 = 1.0 / (8 * math.pi)
+    x = lambda s: s[..., None, None]  # noqa: E731
+    ua = x(-c8 * i_log) * eye2
+    ub = c8 * (x(i_uu) * tt + x(h * i_u) * sym + x(ah * th) * nn_)
+    ta = -_K2 * (x(sth) * eye2 - x(i_u) * skew)
+    tb = -_K2 * (
+        x(sth - h * d_u) * tt - x(h * h * d_inv) * sym + x(h * d_u + sth) * nn_
+    )
+    return ua, ub, ta, tb
+
+
+def _segment2d_gradient(points: Tensor, X: Tensor, orient: Tensor):
+    """Source-point derivatives of the closed forms (forward mode): four (B, P, E, 2, 2, 2)."""
+    outs = []
+    for k in range(points.shape[-1]):
+        tangent = torch.zeros_like(points)
+        tangent[..., k] = 1
+        _, d = torch.func.jvp(lambda p: _segment2d(p, X, orient, False), (points,), (tangent,))
+        outs.append(d)
+    return tuple(torch.stack([o[i] for o in outs], -1) for i in range(4))
+
+
+# ----------------------------------------------------------------------------- Gauss rules
+def _geometry(kind: str, xe: Tensor, N: Tensor, dN: Tensor, orient: Tensor, d: int):
+    """Quadrature points (..., Q, d), normals (..., Q, d) or None and Jacobians (..., Q) of
+    elements xe (..., k, d) for reference shape functions N (Q, k), dN (Q, k, p)."""
+    xq = torch.einsum("qk,...kd->...qd", N, xe)
+    tang = torch.einsum("qkp,...kd->...qdp", dN, xe)
     if kind == "segment":
         t = tang[..., 0]
         jac = t.norm(dim=-1)
+        n = None
         if d == 2:
-            n = torch.stack([t[..., 1], -t[..., 0]], -1) / jac[..., None] * orient[:, None, None]
-        else:
-            n = None
-        return n, jac
+            n = torch.stack([t[..., 1], -t[..., 0]], -1) / jac[..., None] * orient[..., None, None]
+        return xq, n, jac
     cr = torch.linalg.cross(tang[..., 0], tang[..., 1])
     jac = cr.norm(dim=-1)
-    return cr / jac[..., None] * orient[:, None, None], jac
+    return xq, cr / jac[..., None] * orient[..., None, None], jac
+
+
+def _moments(r: Tensor, wj: Tensor, n: Tensor | None):
+    """Weighted sums over the last quadrature axis of the 3D kernel parts (mu = 1).
+
+    r (K, Q, 3) = x - xi, wj (K, Q) weights x Jacobians, n (K, Q, 3) normals or None.
+    Returns U_a, U_b, T_a, T_b, each (K, 3, 3) (T parts None without normals)."""
+    R2 = (r * r).sum(-1)
+    a1 = wj * torch.rsqrt(R2)
+    a3 = a1 / R2
+    c16 = 1.0 / (16 * math.pi)
+    eye = torch.eye(3, dtype=r.dtype, device=r.device)
+    ra = r * a3[..., None]
+    ua = (c16 * a1.sum(-1))[..., None, None] * eye
+    ub = c16 * (ra.transpose(-1, -2) @ r)
+    if n is None:
+        return ua, ub, None, None
+    RN = ra.transpose(-1, -2) @ n  # sum a3 r_i n_j
+    s = torch.diagonal(RN, dim1=-2, dim2=-1).sum(-1)
+    ta = -_K3 * (s[..., None, None] * eye - (RN - RN.transpose(-1, -2)))
+    rn = (r * n).sum(-1)
+    tb = (-3 * _K3) * ((r * (a3 * rn / R2)[..., None]).transpose(-1, -2) @ r)
+    return ua, ub, ta, tb
+
+
+def _gradient_sums(r: Tensor, wj: Tensor, n: Tensor | None):
+    """Weighted sums of the source-point derivative parts: (K, d, d, d) each (T None)."""
+    dua, dub = kelvin_displacement_gradient_parts(r)
+    out = [torch.einsum("Kq,Kqijk->Kijk", wj, dua), torch.einsum("Kq,Kqijk->Kijk", wj, dub)]
+    if n is None:
+        return out + [None, None]
+    dta, dtb = kelvin_traction_gradient_parts(r, n)
+    return out + [torch.einsum("Kq,Kqijk->Kijk", wj, dta), torch.einsum("Kq,Kqijk->Kijk", wj, dtb)]
+
+
+def _gauss_pairs(kind, points, X, orient, b, p, e, level, gradient, has_t):
+    """Integrals for the gathered pairs (b, p, e) (K,) with a level-``level`` composite rule."""
+    d = points.shape[-1]
+    xi, w, N, dN = cached_rule(kind, _BASE[kind], level, points.dtype, points.device)
+    xq, n, jac = _geometry(kind, X[b, e], N, dN, orient[b, e], d)
+    r = xq - points[b, p][:, None]
+    wj = w * jac
+    res = list(_moments(r, wj, n if has_t else None)) if d == 3 else None
+    if d == 2:  # only the 2D space of open curves without T would get here (never in practice)
+        ua, ub = kelvin_displacement_parts(r)
+        res = [torch.einsum("Kq,Kqij->Kij", wj, ua), torch.einsum("Kq,Kqij->Kij", wj, ub), None, None]
+    if gradient:
+        res += _gradient_sums(r, wj, n if has_t else None)
+    return res
 
 
 def integrate(
@@ -122,19 +249,15 @@ def integrate(
     B, P, d = points.shape
     E = bnd.num_elements
     kind = bnd.element_kind
-    dtype, dev = points.dtype, points.device
+    dev = points.device
     has_t = not bnd.is_space_curve
     X = bnd.element_nodes()
-    h = bnd.diameters()
-    dist = point_element_distance(points, bnd)
-    tiny = torch.finfo(dtype).tiny
-    level = torch.ceil(torch.log2(_C[kind] * h[:, None] / dist.clamp_min(tiny)))
-    level = level.clamp(0, _LMAX[kind]).to(torch.int64)
+    orient = bnd.orientation
     active = bnd.element_mask[:, None, :].expand(B, P, E)
-    if collocation:
-        eye = torch.eye(E, dtype=torch.bool, device=dev)[None]
-        level = torch.where(eye, -1, level)
-    else:
+    h = bnd.diameters()
+    dist = None
+    if not collocation:
+        dist = point_element_distance(points, bnd)
         near = (dist < min_distance * h[:, None]) & active
         if bool(near.any()):
             b, p, e = [int(v) for v in torch.nonzero(near)[0]]
@@ -144,68 +267,92 @@ def integrate(
                 f"{float(h[b, e]):.3g}); move it inside the body by at least "
                 f"{min_distance:g} element sizes"
             )
-    level = torch.where(active, level, -1)
-
-    names = ["Ua", "Ub"] + (["Ta", "Tb"] if has_t else [])
-    out = {k: torch.zeros(B * P * E, d, d, dtype=dtype, device=dev) for k in names}
-    if not has_t:
-        out["Ta"] = torch.zeros(B, P, E, d, d, dtype=dtype, device=dev)
-        out["Tb"] = torch.zeros(B, P, E, d, d, dtype=dtype, device=dev)
-    gnames = []
-    if gradient:
-        gnames = ["dUa", "dUb"] + (["dTa", "dTb"] if has_t else [])
-        for k in gnames:
-            out[k] = torch.zeros(B * P * E, d, d, d, dtype=dtype, device=dev)
-    flat_level = level.reshape(-1)
-    orient = bnd.orientation
-    present = torch.bincount((flat_level + 1).clamp_min(0), minlength=_LMAX[kind] + 2)
-    for lev in range(_LMAX[kind] + 1):
-        if int(present[lev + 1]) == 0:
-            continue
-        idx = torch.nonzero(flat_level == lev)[:, 0]
-        xi, w = rule(kind, _BASE[kind], lev, dtype=dtype, device=dev)
-        N, dN = shape_functions(kind, xi)
-        Q = w.shape[0]
-        per = max(1, _CHUNK // (Q * d ** (3 if gradient else 2) * (2 * len(names))))
-        for start in range(0, idx.numel(), per):
-            sel = idx[start:start + per]
-            b = sel // (P * E)
-            p = (sel // E) % P
-            e = sel % E
-            xe = X[b, e]  # (K, k, d)
-            xq = torch.einsum("qk,Kkd->Kqd", N, xe)
-            tang = torch.einsum("qkp,Kkd->Kqdp", dN, xe)
-            n, jac = _normals_and_jac(kind, tang, orient[b, e], d)
-            wj = w[None] * jac
-            r = xq - points[b, p][:, None]
-            ua, ub = kelvin_displacement_parts(r)
-            out["Ua"][sel] = torch.einsum("Kq,Kqij->Kij", wj, ua)
-            out["Ub"][sel] = torch.einsum("Kq,Kqij->Kij", wj, ub)
-            if has_t:
-                ta, tb = kelvin_traction_parts(r, n)
-                out["Ta"][sel] = torch.einsum("Kq,Kqij->Kij", wj, ta)
-                out["Tb"][sel] = torch.einsum("Kq,Kqij->Kij", wj, tb)
-            if gradient:
-                dua, dub = kelvin_displacement_gradient_parts(r)
-                out["dUa"][sel] = torch.einsum("Kq,Kqijk->Kijk", wj, dua)
-                out["dUb"][sel] = torch.einsum("Kq,Kqijk->Kijk", wj, dub)
-                if has_t:
-                    dta, dtb = kelvin_traction_gradient_parts(r, n)
-                    out["dTa"][sel] = torch.einsum("Kq,Kqijk->Kijk", wj, dta)
-                    out["dTb"][sel] = torch.einsum("Kq,Kqijk->Kijk", wj, dtb)
-    for k in names + gnames:
-        out[k] = out[k].reshape((B, P, E) + out[k].shape[1:])
-    if gradient and not has_t:
-        out["dTa"] = torch.zeros(B, P, E, d, d, d, dtype=dtype, device=dev)
-        out["dTb"] = torch.zeros_like(out["dTa"])
-    if collocation:
+    names = ["Ua", "Ub", "Ta", "Tb"]
+    gnames = ["dUa", "dUb", "dTa", "dTb"]
+    out: dict[str, Tensor] = {}
+    if kind == "segment" and d == 2:
+        vals = _segment2d(points, X, orient, collocation)
+        out.update(zip(names, vals, strict=True))
+        if gradient:
+            out.update(zip(gnames, _segment2d_gradient(points, X, orient), strict=True))
+    else:
+        out.update(_integrate_gauss(points, bnd, X, orient, h, dist, collocation, gradient, has_t))
+    if collocation and not (kind == "segment" and d == 2):
         ua, ub, ta = _self_terms(bnd, curve_radius)
         ar = torch.arange(E, device=dev)
-        m = bnd.element_mask[..., None, None].to(dtype)
-        out["Ua"][:, ar, ar] = ua * m
-        out["Ub"][:, ar, ar] = ub * m
-        if ta is not None:
-            out["Ta"][:, ar, ar] = ta * m
+        out["Ua"][:, ar, ar] = ua
+        out["Ub"][:, ar, ar] = ub
+        out["Ta"][:, ar, ar] = 0.0 if ta is None else ta
+        out["Tb"][:, ar, ar] = 0.0
+    keep = active[..., None, None]
+    for key in list(out):
+        k = keep if out[key].dim() == 5 else keep[..., None]
+        out[key] = torch.where(k, out[key], 0.0)
+    if not has_t:
+        out["Ta"] = torch.zeros_like(out["Ua"])
+        out["Tb"] = torch.zeros_like(out["Ua"])
+        if gradient:
+            out["dTa"] = torch.zeros_like(out["dUa"])
+            out["dTb"] = torch.zeros_like(out["dUa"])
+    return out
+
+
+def _integrate_gauss(points, bnd, X, orient, h, dist, collocation, gradient, has_t):
+    """Base Gauss rule on every pair at once, then composite rules on the gathered near pairs."""
+    B, P, d = points.shape
+    E = bnd.num_elements
+    kind = bnd.element_kind
+    dtype, dev = points.dtype, points.device
+    xi, w, N, dN = cached_rule(kind, _BASE[kind], 0, dtype, dev)
+    xq, n, jac = _geometry(kind, X, N, dN, orient, d)  # (B, E, Q, d), (B, E, Q)
+    Q = w.shape[0]
+    wj = (w * jac)[:, None].expand(B, P, E, Q).reshape(-1, Q)
+    r = (xq[:, None] - points[:, :, None, None]).reshape(-1, Q, d)
+    nq = None if n is None or not has_t else n[:, None].expand(B, P, E, Q, d).reshape(-1, Q, d)
+    if collocation:  # keep the (later overwritten) self pairs finite
+        eye = torch.eye(E, dtype=torch.bool, device=dev)[None, :, :, None].expand(B, P, E, Q)
+        r = torch.where(eye.reshape(-1, Q)[..., None], 1.0, r)
+    res = list(_moments(r, wj, nq))
+    if gradient:
+        res += _gradient_sums(r, wj, nq)
+    # near pairs: level = ceil(log2(c h / dist)) >= 1
+    c = X.mean(2)
+    rad = (X - c[:, :, None]).norm(dim=-1).amax(-1)  # (B, E)
+    dc = (points[:, :, None] - c[:, None]).norm(dim=-1)
+    cand = (dc - rad[:, None]) < _C[kind] * h[:, None]
+    cand &= bnd.element_mask[:, None, :]
+    if collocation:
+        cand &= ~torch.eye(E, dtype=torch.bool, device=dev)[None]
+    bi, pi, ei = torch.nonzero(cand, as_tuple=True)
+    if bi.numel():
+        if dist is None:
+            dd = _pair_distance(points[bi, pi], X[bi, ei])
+        else:
+            dd = dist[bi, pi, ei]
+        tiny = torch.finfo(dtype).tiny
+        lev = torch.ceil(torch.log2(_C[kind] * h[bi, ei] / dd.clamp_min(tiny)))
+        lev = lev.clamp(0, _LMAX[kind]).to(torch.int64)
+        flat = (bi * P + pi) * E + ei
+        for level in torch.unique(lev).tolist():
+            if level == 0:
+                continue
+            sel = torch.nonzero(lev == level)[:, 0]
+            Qk = cached_rule(kind, _BASE[kind], level, dtype, dev)[1].shape[0]
+            per = max(1, _CHUNK // Qk)
+            for s in range(0, sel.numel(), per):
+                j = sel[s:s + per]
+                vals = _gauss_pairs(kind, points, X, orient, bi[j], pi[j], ei[j], level, gradient, has_t)
+                for i, v in enumerate(vals):
+                    if v is not None:
+                        res[i] = res[i].index_copy(0, flat[j], v)
+    names = ["Ua", "Ub", "Ta", "Tb"] + (["dUa", "dUb", "dTa", "dTb"] if gradient else [])
+    out = {}
+    for name, v in zip(names, res, strict=True):
+        if v is not None:
+            out[name] = v.reshape((B, P, E) + v.shape[1:])
+    if "Ta" not in out:
+        out["Ta"] = torch.zeros_like(out["Ua"])
+        out["Tb"] = torch.zeros_like(out["Ua"])
     return out
 
 

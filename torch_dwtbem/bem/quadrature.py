@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["gauss_legendre", "rule", "shape_functions"]
+__all__ = ["cached_rule", "gauss_legendre", "rule", "shape_functions"]
 
 
 @functools.cache
@@ -102,3 +102,17 @@ def shape_functions(kind: str, xi: Tensor) -> tuple[Tensor, Tensor]:
         1,
     )
     return N, dN
+
+
+@functools.lru_cache(maxsize=256)
+def _cached(kind: str, n: int, level: int, dtype: torch.dtype, device: str):
+    xi, w = rule(kind, n, level, dtype=dtype, device=device)
+    N, dN = shape_functions(kind, xi)
+    return xi, w, N, dN
+
+
+def cached_rule(kind: str, n: int, level: int, dtype, device) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(points (Q, p), weights (Q,), N (Q, k), dN (Q, k, p)) built once per dtype and device.
+
+    The returned tensors are shared: do not modify them in place."""
+    return _cached(kind, n, level, dtype, str(torch.device(device) if device is not None else "cpu"))
