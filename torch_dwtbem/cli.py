@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import json
+import pathlib
 import sys
+import time
 
 
 def _build_parser() -> argparse.ArgumentParser:
+    from .bench import METHODS
+    from .sim.feedback import MODALITIES
+
     parser = argparse.ArgumentParser(
         prog="dwtbem",
         description="Wavelet + boundary-element shape servoing of soft tissue (DWT-BEM).",
@@ -15,25 +21,134 @@ def _build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser(
         "demo",
         help="run the main job on embedded defaults (liver, contour feedback, 3 PSMs)",
-        description="Closed-loop contour servoing of the default liver model.",
+        description="Closed-loop contour servoing of the default liver model: Neo-Hookean "
+                    "plant, three simulated dVRK PSMs, online Poisson's ratio. Writes "
+                    "demo.png, demo.json and demo.md to --out.",
     )
     demo.add_argument("--out", default="dwtbem_demo", help="output folder (default: %(default)s)")
+    demo.add_argument("--scenes", type=int, default=4, help="scenes, one batch (default: 4)")
+    demo.add_argument("--max-iters", type=int, default=30, help="iterations (default: 30)")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    bench = sub.add_parser("bench", help="batched multi-scene evaluation of the methods",
+                           description="Run methods on the same seeded reachable targets.")
+    bench.add_argument("--mesh", default="liver", help="model name (liver, kidney, pancreas) "
+                       "or a .npz path (default: liver)")
+    bench.add_argument("--modality", choices=MODALITIES, default="contour")
+    bench.add_argument("--method", action="append", choices=METHODS, dest="methods",
+                       help="repeatable (default: dwt-bem)")
+    bench.add_argument("--scenes", type=int, default=20)
+    bench.add_argument("--seed", type=int, default=0)
+    bench.add_argument("--occlusion", type=float, default=0.0,
+                       help="fraction of the outline / surface points hidden (default: 0)")
+    bench.add_argument("--max-iters", type=int, default=60)
+    bench.add_argument("--json", required=True, help="output JSON path (a .md table and a "
+                       ".png figure are written beside it)")
+    bench.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    bench.add_argument("--material", choices=("neo_hookean", "corotational", "linear"),
+                       default="neo_hookean")
+    bench.add_argument("--nu", type=float, default=0.4, help="the plant's true nu (default 0.4)")
+    bench.add_argument("--rotation", type=float, default=0.0,
+                       help="largest rigid rotation of the targets [deg] (default 0)")
+    bench.add_argument("--robot", choices=("psm", "none"), default="none")
+    bench.add_argument("--no-estimate-nu", action="store_true",
+                       help="keep DWT-BEM's nu fixed at 0.4")
+    bench.add_argument("--threads", type=int, default=None, help="torch threads")
+    bench.add_argument("--no-progress", action="store_true")
     return parser
+
+
+def _bench(args) -> int:
+    import torch
+
+    from .bench import markdown_table, run_benchmark
+    from .plots import plot_benchmark
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    run = run_benchmark(
+        mesh=args.mesh, modality=args.modality, methods=args.methods or ["dwt-bem"],
+        scenes=args.scenes, seed=args.seed, occlusion=args.occlusion,
+        max_iterations=args.max_iters, device=args.device, material=args.material, nu=args.nu,
+        rotation=args.rotation, robot=args.robot, estimate_nu=not args.no_estimate_nu,
+        progress=not args.no_progress,
+    )
+    out = pathlib.Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(run.record, indent=1))
+    table = markdown_table(run.record)
+    out.with_suffix(".md").write_text(table + "\n")
+    cfg = run.record["config"]
+    scale = 1.0 if cfg["error_unit"] == "px" else 1e3
+    plot_benchmark(out.with_suffix(".png"), run.logs, scale=scale, unit=cfg["error_unit"],
+                   threshold=cfg["success_threshold"], scenes=cfg["scenes"])
+    print(table)
+    print(f"wrote {out}, {out.with_suffix('.md')}, {out.with_suffix('.png')}")
+    return 0
+
+
+def _demo(args) -> int:
+    import numpy as np
+    import torch
+
+    from .bench import markdown_table, run_benchmark
+    from .plots import plot_demo
+    from .sim.camera import render_silhouette
+
+    torch.set_num_threads(1)  # small tensors: one thread beats two contending ones
+    t0 = time.perf_counter()
+    run = run_benchmark(mesh="liver", modality="contour", methods=["dwt-bem"],
+                        scenes=args.scenes, seed=args.seed, max_iterations=args.max_iters,
+                        material="neo_hookean", robot="psm", progress=not args.no_progress)
+    elapsed = time.perf_counter() - t0
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    record = run.record
+    record["config"]["wall_seconds"] = elapsed
+    (out / "demo.json").write_text(json.dumps(record, indent=1))
+    table = markdown_table(record)
+    (out / "demo.md").write_text(table + "\n")
+
+    fb, scene, log = run.feedback, run.scene, run.logs["dwt-bem"]
+    cam, faces = fb.camera, fb.faces
+    final_nodes = scene.nodes[0].numpy()
+    contour = lambda nodes: fb.truth.contour(nodes, faces, smooth=fb.contour_smooth).points  # noqa: E731
+    tips0, _ = cam.project(log.tips[0][0])
+    tips1, _ = cam.project(log.tips[-1][0])
+    sil = render_silhouette(cam, final_nodes, faces)
+    plot_demo(out / "demo.png", image=sil.mask, initial=contour(scene.rest_nodes.reshape(-1, final_nodes.shape[0], 3)[0].numpy()),
+              target=contour(run.targets.nodes[0].numpy()), final=contour(final_nodes),
+              tips_initial=np.asarray(tips0), tips_final=np.asarray(tips1),
+              error=log.error.numpy(), threshold=record["config"]["success_threshold"],
+              title="liver, contour feedback, Neo-Hookean plant, 3 PSMs (scene 0)")
+    s = record["summary"]["dwt-bem"]
+    print()
+    print(table)
+    print(f"\n{int(round(s['success_rate'] * args.scenes))}/{args.scenes} scenes reached the "
+          f"target shape within {record['config']['success_threshold']:g} px "
+          f"(mean final error {s['final_error_mean']:.2f} px, surface {s['surface_error_mm_mean']:.2f}"
+          f" mm, nu estimate {s['nu_estimate_mean']:.3f}); {elapsed:.0f} s.")
+    print(f"wrote {out / 'demo.png'}, {out / 'demo.json'}, {out / 'demo.md'}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``dwtbem`` console script; returns the exit status."""
+    from ._checks import ShapeError
+
     parser = _build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 0
-    if args.command == "demo":
-        print("dwtbem demo: the closed loop is not built yet (see the project's open issues).",
-              file=sys.stderr)
+    try:
+        if args.command == "demo":
+            return _demo(args)
+        return _bench(args)
+    except ShapeError as exc:  # bad input: say what was wrong, no traceback
+        print(f"dwtbem {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    parser.error(f"unknown command {args.command!r}")
-    return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from .._checks import ShapeError, check_shape
+from ..perception import contour_from_mask
 
 __all__ = [
     "PinholeCamera",
@@ -941,32 +942,12 @@ def point_cloud(
 # --------------------------------------------------------------------------- observations
 
 
-def _contour_local(mask: np.ndarray) -> np.ndarray:
-    """Largest outer outline of a mask: (P, 2) float64 (x, y), positive shoelace area."""
-    m = np.ascontiguousarray(mask, dtype=np.uint8)
-    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not contours:
-        return np.zeros((0, 2))
-    c = max(contours, key=cv2.contourArea)[:, 0].astype(np.float64)
-    x, y = c[:, 0], c[:, 1]
-    if np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y) < 0:
-        c = c[::-1].copy()
-    return c
-
-
-def _contour_from_mask(mask: np.ndarray) -> np.ndarray:
-    """The perception module's contour_from_mask when available (one definition of the
-    outline for the whole library), else the local OpenCV version."""
+def _contour_from_mask(mask: np.ndarray, smooth: float = 0.0) -> np.ndarray:
+    """The largest outline of a mask through :func:`torch_dwtbem.perception.contour_from_mask`
+    (one definition of the outline for the whole library); (0, 2) for an empty mask."""
     if not mask.any():
         return np.zeros((0, 2))
-    try:
-        from ..perception import contour_from_mask
-    except ImportError:
-        return _contour_local(mask)
-    out = contour_from_mask(mask)
-    if isinstance(out, torch.Tensor):
-        out = out.detach().cpu().numpy()
-    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+    return np.asarray(contour_from_mask(mask, smooth=smooth), dtype=np.float64).reshape(-1, 2)
 
 
 def _lookup(image: np.ndarray, pixels: np.ndarray, outside=False) -> np.ndarray:
@@ -1010,7 +991,7 @@ class ContourObservation(NamedTuple):
 def observe_contour(
     camera: PinholeCamera, nodes, faces, *, occluders: Sequence[Occluder] = (),
     pixel_noise: float = 0.0, generator: GeneratorLike = None, hidden: Hidden = "keep",
-    cull: Cull = "none",
+    cull: Cull = "none", smooth: float = 0.0,
 ) -> ContourObservation:
     """Silhouette contour with per-point visibility under occluders.
 
@@ -1022,10 +1003,12 @@ def observe_contour(
         camera, nodes (V, 3), faces (F, 3), occluders, cull: as :func:`render_silhouette`.
         pixel_noise: sigma [px]; generator: seed / numpy or torch Generator.
         hidden: "keep" (amodal values) or "nan" at invisible points.
+        smooth: Gaussian sigma (in outline points) of a circular smoothing along the pixel
+            chain (removes the staircase; see :func:`~torch_dwtbem.perception.contour_from_mask`).
     """
     pixel_noise = _check_nonneg(pixel_noise, "pixel_noise")
     sil = render_silhouette(camera, nodes, faces, occluders=occluders, cull=cull)
-    pts = _contour_from_mask(sil.mask)
+    pts = _contour_from_mask(sil.mask, smooth)
     visible = ~_lookup(sil.occlusion, pts, outside=False)
     if pixel_noise > 0 and len(pts):
         pts = pts + _rng(generator).normal(0.0, pixel_noise, pts.shape)

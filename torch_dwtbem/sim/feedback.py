@@ -130,12 +130,15 @@ class Feedback:
             the first observed state (``place_occluders``).
         pixel_noise, depth_noise: sigma in px and m.
         seed: noise and occluder placement.
+        contour_smooth: Gaussian sigma (outline points) smoothing the silhouette's pixel chain
+            (its staircase otherwise jitters the arc-length sampling by ~1 px).
     """
 
     def __init__(
         self, mesh, modality: Modality, batch_size: int, *, camera: PinholeCamera | None = None,
         n_samples: int = 256, surface_shape: tuple[int, int] = (16, 16), occlusion: float = 0.0,
         pixel_noise: float = 0.0, depth_noise: float = 0.0, seed: int = 0,
+        contour_smooth: float = 2.0,
     ) -> None:
         if modality not in MODALITIES:
             raise ShapeError(f"modality: expected one of {MODALITIES}, got {modality!r}")
@@ -146,6 +149,7 @@ class Feedback:
         self.camera = camera if camera is not None else default_camera_for(mesh.nodes)
         self.n_samples, self.surface_shape = n_samples, tuple(surface_shape)
         self.occlusion = float(occlusion)
+        self.contour_smooth = float(contour_smooth)
         self.pixel_noise, self.depth_noise = float(pixel_noise), float(depth_noise)
         self.rng = np.random.default_rng(seed)
         self.sensors = [CameraSensor(self.camera, pixel_noise=pixel_noise, depth_noise=depth_noise,
@@ -176,7 +180,7 @@ class Feedback:
         v = nodes.detach().cpu().numpy()
         for b, sensor in enumerate(self.sensors):
             if self.modality == "contour":
-                pts = self.truth.contour(v[b], self.faces).points
+                pts = self.truth.contour(v[b], self.faces, smooth=self.contour_smooth).points
                 occ = occluder_hiding_outline(pts, self.occlusion, start=float(self.rng.random()))
             elif self.modality in ("curve2d", "curve3d"):
                 pts = self.truth.curve(v[b], self.faces, self.curve).pixels
@@ -200,7 +204,8 @@ class Feedback:
         sensors = [self.truth] * B if truth else self.sensors
         dtype = nodes.dtype
         if self.modality == "contour":
-            obs = [sensors[b].contour(v[b], self.faces) for b in range(B)]
+            obs = [sensors[b].contour(v[b], self.faces, smooth=self.contour_smooth)
+                   for b in range(B)]
             return _stack_contours(obs, self.n_samples, dtype)
         if self.modality in ("curve2d", "curve3d"):
             obs = [sensors[b].curve(v[b], self.faces, self.curve) for b in range(B)]

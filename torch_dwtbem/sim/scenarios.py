@@ -148,7 +148,8 @@ def run_episodes(
         rig.reset()
     if hasattr(controller, "reset"):
         controller.reset()
-    target_signal = feedback.observe(targets.nodes, truth=True)
+    device = scene.nodes.device
+    target_signal = feedback.observe(targets.nodes, truth=True).to(device=device)
     feedback.place_occluders(scene.nodes)
     B = scene.batch_size
     errors = [feedback.truth_error(scene.nodes, target_signal, targets.nodes)]
@@ -158,7 +159,7 @@ def run_episodes(
     status = reason = ("running",) * B
     for k in range(max_iterations):
         t0 = time.perf_counter()
-        current = feedback.observe(scene.nodes)
+        current = feedback.observe(scene.nodes).to(device=device)
         points = feedback.gripper_points(scene.gripper_positions)
         t1 = time.perf_counter()
         command, info = _controller_call(controller, current, target_signal, points, scene,

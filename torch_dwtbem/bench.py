@@ -1,0 +1,282 @@
+"""Batched multi-scene evaluation: DWT-BEM and the baselines on the same simulated scenes.
+
+:func:`run_benchmark` builds B scenes of one organ model, makes B reachable targets (seeded),
+and runs every requested method on the same scenes and targets, all scenes of a method as one
+batch (one tensor program per control step, not a Python loop over scenes). It returns the
+JSON record of the ``dwtbem bench`` contract (see ``architecture.md``)::
+
+    {"config": {...}, "summary": {METHOD: {...}}, "episodes": [{...}, ...]}
+
+Errors are ground truth from the simulator: image-space modalities in px (contours at their
+best cyclic shift, curves sample by sample), 3D modalities in mm (RMS over surface nodes);
+``surface_error_mm`` is reported for every modality.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from ._checks import ShapeError
+from .alignment import align
+from .servo import ShapeServo, correspond
+from .sim.arms import PSMRig
+from .sim.feedback import MODALITIES, Feedback
+from .sim.mesh import TetMesh, default_mesh_path
+from .sim.plant import Scene
+from .sim.scenarios import EpisodeLog, make_targets, reach_targets, run_episodes
+
+__all__ = ["METHODS", "SUCCESS_THRESHOLDS", "make_controller", "run_benchmark", "BenchmarkRun"]
+
+METHODS: tuple[str, ...] = ("dwt-bem", "fft", "dwt-jac", "online-fem")
+
+#: success thresholds per modality (px for image feedback, mm for 3D), the issue's table;
+#: (complete, occluded)
+SUCCESS_THRESHOLDS = {
+    "contour": (2.0, 2.0), "curve2d": (2.0, 2.0), "curve3d": (1.5, 1.5), "surface": (1.0, 1.5),
+}
+
+
+class _ShiftCorresponded(torch.nn.Module):
+    """Give a feature-Jacobian baseline the contour correspondence DWT-BEM also uses.
+
+    Fourier and wavelet feature vectors depend on the contour's start sample; the outline
+    from the camera starts anywhere. The current contour is therefore cyclically shifted
+    onto the target's parametrisation (shift only: rotation and scale stay in the features, as
+    in the original methods) before the baseline sees it.
+    """
+
+    def __init__(self, base: torch.nn.Module) -> None:
+        super().__init__()
+        self.base = base
+
+    def reset(self) -> None:
+        self.base.reset()
+
+    def forward(self, current, target, gripper_points):
+        if current.kind == "contour":
+            current = correspond(current, align(current, target))
+        return self.base(current, target, gripper_points)
+
+
+class _OnlineFEMWithNodes(torch.nn.Module):
+    """Online FEM with its idealised feedback: the true nodes, features = observed surface
+    nodes (projected to px for image feedback, metres for 3D), target = the target's."""
+
+    needs_nodes = True
+
+    def __init__(self, servo, observe, target_nodes: torch.Tensor) -> None:
+        super().__init__()
+        self.servo, self.observe = servo, observe
+        self.target_features = observe(target_nodes)
+
+    def reset(self) -> None:
+        if hasattr(self.servo, "reset"):
+            self.servo.reset()
+
+    def forward(self, current, target, gripper_points, *, nodes):
+        return self.servo(current, self.target_features, gripper_points, nodes=nodes)
+
+
+def _servo_defaults(modality: str, occlusion: float, max_iterations: int) -> dict:
+    image = modality in ("contour", "curve2d")
+    return dict(
+        levels=3 if modality != "surface" else 2,
+        min_level=1,
+        gain=2.0 if image else 1.0,
+        max_step=60.0 if image else 0.01,
+        tolerance=0.3 if image else 2e-4,
+        max_iterations=max_iterations,
+        min_completeness=0.3,
+    )
+
+
+def make_controller(method: str, *, modality: str, scene: Scene, feedback: Feedback,
+                    target_nodes: torch.Tensor, occlusion: float = 0.0,
+                    max_iterations: int = 60, nu: float = 0.4, estimate_nu: bool = True):
+    """The controller for ``method`` with the benchmark's settings for ``modality``."""
+    image = feedback.dim == 2
+    if method == "dwt-bem":
+        return ShapeServo(nu=nu, estimator=True if estimate_nu else None,
+                          **_servo_defaults(modality, occlusion, max_iterations))
+    if method in ("fft", "dwt-jac"):
+        from .baselines import DWTJacServo, FourierServo
+
+        opts = dict(gain=0.5, exploration_size=5.0 if image else 2e-3,
+                    max_step=60.0 if image else 0.01,
+                    tolerance=None)
+        if method == "fft":
+            if modality == "surface":
+                raise ShapeError("method 'fft': Fourier contour servoing needs a contour or curve")
+            return _ShiftCorresponded(FourierServo(harmonics=6, **opts))
+        return _ShiftCorresponded(DWTJacServo(levels=3 if modality != "surface" else 2, **opts))
+    if method == "online-fem":
+        from .baselines import OnlineFEMServo
+
+        ids = torch.as_tensor(scene.mesh.surface_nodes())
+
+        def observe(nodes: torch.Tensor) -> torch.Tensor:
+            p = nodes[:, ids]
+            if image:
+                p, _ = feedback.camera.project(p)
+            return p.reshape(p.shape[0], -1)
+
+        servo = OnlineFEMServo.from_scene(scene, observe, nu=nu, gain=1.0,
+                                          max_step=0.01, damping=1e-3)
+        return _OnlineFEMWithNodes(servo, observe, target_nodes)
+    raise ShapeError(f"method: expected one of {METHODS}, got {method!r}")
+
+
+@dataclasses.dataclass
+class BenchmarkRun:
+    """The JSON record plus the logs (per method) for plotting."""
+
+    record: dict
+    logs: dict[str, EpisodeLog]
+    feedback: Feedback
+    targets: object
+    scene: Scene
+
+
+def run_benchmark(
+    *,
+    mesh: str = "liver",
+    modality: str = "contour",
+    methods: Sequence[str] = ("dwt-bem",),
+    scenes: int = 20,
+    seed: int = 0,
+    occlusion: float = 0.0,
+    max_iterations: int = 60,
+    device: str = "cpu",
+    material: str = "neo_hookean",
+    nu: float = 0.4,
+    nu_model: float = 0.4,
+    rotation: float = 0.0,
+    robot: str = "none",
+    estimate_nu: bool = True,
+    progress: bool = True,
+) -> BenchmarkRun:
+    """Run ``methods`` on the same ``scenes`` reachable targets; return the contract's record.
+
+    Args:
+        mesh: a model name in ``models/`` (liver, kidney, pancreas) or a path to a .npz.
+        modality: contour, curve2d, curve3d or surface.
+        methods: any of dwt-bem, fft, dwt-jac, online-fem.
+        scenes: B. seed: targets, noise and occluders.
+        occlusion: fraction hidden (outline arc for contours/curves, grid points for surfaces).
+        max_iterations: per episode.
+        device: "cpu" or "cuda" (plant and controllers; rendering stays on the CPU).
+        material: the plant: neo_hookean, corotational or linear.
+        nu: the plant's true Poisson's ratio. nu_model: the controllers' initial value.
+        rotation: largest rigid rotation of the targets about the viewing axis [deg].
+        robot: "psm" (three simulated PSMs move the grippers) or "none".
+        estimate_nu: DWT-BEM estimates nu online.
+        progress: tqdm progress bars on stderr.
+    """
+    if modality not in MODALITIES:
+        raise ShapeError(f"modality: expected one of {MODALITIES}, got {modality!r}")
+    for m in methods:
+        if m not in METHODS:
+            raise ShapeError(f"method: expected one of {METHODS}, got {m!r}")
+    if robot not in ("psm", "none"):
+        raise ShapeError(f"robot: expected 'psm' or 'none', got {robot!r}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ShapeError("device: 'cuda' requested but no CUDA device is available")
+    path = mesh if str(mesh).endswith(".npz") else default_mesh_path(mesh)
+    tet = TetMesh.load(path)
+    scene = Scene(tet, material, nu=nu, batch_size=scenes, device=device)
+    feedback = Feedback(tet, modality, scenes, occlusion=occlusion, seed=seed)
+    delta, rot = make_targets(scene, seed=seed, rotation_deg=rotation)
+    targets = reach_targets(scene, delta, rot)
+    threshold = SUCCESS_THRESHOLDS[modality][1 if occlusion > 0 else 0]
+    scale = 1.0 if feedback.dim == 2 else 1e3  # report 3D errors in mm
+    unit = "px" if feedback.dim == 2 else "mm"
+    config = dict(mesh=str(mesh), modality=modality, methods=list(methods), scenes=scenes,
+                  seed=seed, occlusion=occlusion, max_iters=max_iterations, device=device,
+                  material=material, nu=nu, nu_model=nu_model, rotation=rotation, robot=robot,
+                  success_threshold=threshold, error_unit=unit, estimate_nu=estimate_nu,
+                  torch_threads=torch.get_num_threads())
+    summary, episodes, logs = {}, [], {}
+    for method in methods:
+        controller = make_controller(method, modality=modality, scene=scene, feedback=feedback,
+                                     target_nodes=targets.nodes, occlusion=occlusion,
+                                     max_iterations=max_iterations, nu=nu_model,
+                                     estimate_nu=estimate_nu)
+        rig = PSMRig(scene.gripper_positions) if robot == "psm" else None
+        bar = _progress(progress, max_iterations, f"{method} {modality}")
+        log = run_episodes(controller, scene, feedback, targets, max_iterations=max_iterations,
+                           rig=rig, progress=bar)
+        if bar is not None:
+            bar.close()
+        logs[method] = log
+        final = scale * log.error[-1]
+        initial = scale * log.error[0]
+        surf = 1e3 * log.surface_error[-1]
+        per_scene_s = log.seconds / scenes  # the batch's controller time shared by its scenes
+        nu_last = log.nu[-1] if len(log.nu) else torch.full((scenes,), float("nan"))
+        success = final <= threshold
+        summary[method] = {
+            "success_rate": float(success.double().mean()),
+            "final_error_mean": float(final.mean()),
+            "final_error_std": float(final.std()) if scenes > 1 else 0.0,
+            "error_unit": unit,
+            "surface_error_mm_mean": float(surf.mean()),
+            "iterations_mean": float(log.iterations.double().mean()),
+            "seconds_per_iteration_median": float(np.median(per_scene_s.numpy()))
+            if len(per_scene_s) else float("nan"),
+            "nu_estimate_mean": _nan_mean(nu_last),
+            "condition_median": _nan_median(log.condition),
+        }
+        for b in range(scenes):
+            episodes.append({
+                "method": method, "scene": b, "success": bool(success[b]),
+                "initial_error": float(initial[b]), "final_error": float(final[b]),
+                "surface_error_mm": float(surf[b]), "iterations": int(log.iterations[b]),
+                "seconds_per_iteration": float(per_scene_s.median()) if len(per_scene_s)
+                else float("nan"),
+                "nu_estimate": float(nu_last[b]), "status": log.status[b],
+                "reason": log.reason[b],
+            })
+    record = {"config": config, "summary": summary, "episodes": episodes}
+    return BenchmarkRun(record, logs, feedback, targets, scene)
+
+
+def _nan_mean(x: torch.Tensor) -> float:
+    x = x[torch.isfinite(x)]
+    return float(x.mean()) if x.numel() else float("nan")
+
+
+def _nan_median(x: torch.Tensor) -> float:
+    x = x[torch.isfinite(x)] if x.numel() else x
+    return float(x.median()) if x.numel() else float("nan")
+
+
+def _progress(enabled: bool, total: int, desc: str):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="it", leave=True)
+
+
+def markdown_table(record: dict) -> str:
+    """The summary as a Markdown table."""
+    unit = record["config"]["error_unit"]
+    rows = ["| method | success | final error [" + unit + "] | surface error [mm] | iterations "
+            "| s / iteration / scene | nu estimate | cond(J) median |",
+            "|---|---|---|---|---|---|---|---|"]
+    for m, s in record["summary"].items():
+        rows.append(
+            f"| {m} | {100 * s['success_rate']:.0f} % | {s['final_error_mean']:.3g} ± "
+            f"{s['final_error_std']:.2g} | {s['surface_error_mm_mean']:.3g} | "
+            f"{s['iterations_mean']:.1f} | {s['seconds_per_iteration_median']:.3g} | "
+            f"{_fmt(s['nu_estimate_mean'])} | {_fmt(s['condition_median'])} |")
+    return "\n".join(rows)
+
+
+def _fmt(x: float) -> str:
+    return "-" if not math.isfinite(x) else f"{x:.3g}"

@@ -1,0 +1,109 @@
+"""Figures for the demo and the benchmark (matplotlib, headless)."""
+
+from __future__ import annotations
+
+import pathlib
+
+import numpy as np
+
+__all__ = ["plot_demo", "plot_benchmark"]
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _closed(p: np.ndarray) -> np.ndarray:
+    return np.concatenate([p, p[:1]])
+
+
+def plot_demo(path, *, image: np.ndarray, initial: np.ndarray, target: np.ndarray,
+              final: np.ndarray, tips_initial: np.ndarray, tips_final: np.ndarray,
+              error: np.ndarray, threshold: float, unit: str = "px", title: str = "") -> None:
+    """Demo figure: the rendered tissue with initial/target/final outlines and the tool tips
+    (left), the ground-truth error of every scene per iteration (right).
+
+    Args:
+        image: (H, W) final silhouette of the shown scene (uint8).
+        initial, target, final: (P, 2) outlines in px of the shown scene.
+        tips_initial, tips_final: (G, 2) tool tips in px.
+        error: (K+1, B) errors per iteration and scene.
+    """
+    plt = _pyplot()
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 4.8), gridspec_kw={"width_ratios": [1.45, 1]})
+    ax.imshow(image, cmap="gray", vmin=0, vmax=400)
+    ax.plot(*_closed(initial).T, color="tab:blue", lw=1.5, label="initial")
+    ax.plot(*_closed(target).T, color="tab:green", lw=2.5, ls="--", label="target")
+    ax.plot(*_closed(final).T, color="tab:red", lw=1.2, label="final")
+    ax.scatter(*tips_initial.T, s=40, facecolors="none", edgecolors="tab:blue",
+               label="tool tips (start)")
+    ax.scatter(*tips_final.T, s=40, color="tab:orange", marker="x", label="tool tips (end)")
+    lo = np.minimum(initial.min(0), target.min(0)) - 40
+    hi = np.maximum(initial.max(0), target.max(0)) + 40
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(hi[1], lo[1])
+    ax.set_title(title or "contour servoing (scene 0)")
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    k = np.arange(error.shape[0])
+    for b in range(error.shape[1]):
+        ax2.semilogy(k, error[:, b], color="0.6", lw=0.8)
+    ax2.semilogy(k, np.median(error, 1), color="tab:red", lw=2, label="median")
+    ax2.axhline(threshold, color="tab:green", ls="--", label=f"success ({threshold:g} {unit})")
+    ax2.set_xlabel("iteration")
+    ax2.set_ylabel(f"RMS contour error [{unit}]")
+    ax2.set_title("ground-truth error, every scene")
+    ax2.legend()
+    ax2.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    fig.savefig(pathlib.Path(path), dpi=110)
+    plt.close(fig)
+
+
+def plot_benchmark(path, logs: dict, *, scale: float, unit: str, threshold: float,
+                   scenes: int) -> None:
+    """Benchmark figure: median error against iteration and against controller time, final
+    error box plots, controller time per iteration, and Jacobian condition numbers."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 5, figsize=(22, 4.2))
+    names = list(logs)
+    for name in names:
+        log = logs[name]
+        err = scale * log.error.numpy()
+        med = np.median(err, 1)
+        axes[0].semilogy(np.arange(len(med)), med, label=name)
+        t = np.concatenate([[0.0], np.cumsum(log.seconds.numpy() / scenes)])
+        axes[1].semilogy(t, med, label=name)
+        cond = log.condition.numpy()
+        if np.isfinite(cond).any():
+            axes[4].semilogy(np.arange(1, len(cond) + 1), np.nanmedian(
+                np.where(np.isfinite(cond), cond, np.nan), 1), label=name)
+    for ax in axes[:2]:
+        ax.axhline(threshold, color="k", ls="--", lw=0.8)
+        ax.set_ylabel(f"median error [{unit}]")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend()
+    axes[0].set_xlabel("iteration")
+    axes[1].set_xlabel("controller time per scene [s]")
+    axes[1].set_xscale("symlog", linthresh=1e-3)
+    axes[2].boxplot([scale * logs[n].error[-1].numpy() for n in names], tick_labels=names)
+    axes[2].axhline(threshold, color="k", ls="--", lw=0.8)
+    axes[2].set_yscale("log")
+    axes[2].set_ylabel(f"final error [{unit}]")
+    axes[3].bar(names, [float(np.median(logs[n].seconds.numpy())) / scenes for n in names])
+    axes[3].set_yscale("log")
+    axes[3].set_ylabel("controller s / iteration / scene")
+    axes[4].set_xlabel("iteration")
+    axes[4].set_ylabel("cond(J) median")
+    axes[4].grid(alpha=0.3, which="both")
+    if axes[4].lines:
+        axes[4].legend()
+    fig.tight_layout()
+    fig.savefig(pathlib.Path(path), dpi=100)
+    plt.close(fig)
