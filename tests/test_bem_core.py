@@ -209,33 +209,73 @@ def test_float32():
     torch.testing.assert_close(A32.double(), A64, **tolerance(torch.float32, 100))
 
 
-def test_occluded_contour():
+def _occluded_setup():
     n = 64
     nodes = blob(n)
     mask = torch.zeros(1, n, dtype=torch.bool)
     mask[0, :38] = True  # ~60 % of the segments visible
     b = Boundary.polyline(nodes[None], True, element_mask=mask)
     pts = torch.tensor([[[20.0, 20.0], [0.0, 25.0], [15.0, 5.0]]], dtype=F64)
-    bem = BEM(nu=0.4)
+    return n, nodes, b, pts
+
+
+@pytest.mark.parametrize("occlusion", ["fill", "drop"])
+def test_occluded_contour(occlusion):
+    n, nodes, b, pts = _occluded_setup()
+    bem = BEM(nu=0.4, occlusion=occlusion)
     t = torch.tensor([3.0, -1.0], dtype=F64)
-    out = bem(b, t.expand(1, n, 2), pts)
+    out = bem(b, t.expand(1, n, 2), pts).detach()
     assert float(((out - t).norm(dim=-1) / t.norm()).max()) < 0.1
+    # hidden nodes (touching no visible segment) do not influence the interior points
+    A = bem.jacobian(b, pts).detach().view(1, 3, 2, n, 2)
+    assert float(A[..., 39:, :].abs().max()) == 0.0
 
 
-@pytest.mark.xfail(strict=True, reason="dropping hidden elements distorts A for non-rigid fields "
-                   "(known, method.md section 9); gap fill-in not implemented yet")
 def test_occluded_contour_scaling():
-    n = 64
-    nodes = blob(n)
-    mask = torch.zeros(1, n, dtype=torch.bool)
-    mask[0, :38] = True
-    b = Boundary.polyline(nodes[None], True, element_mask=mask)
-    pts = torch.tensor([[[20.0, 20.0], [0.0, 25.0], [15.0, 5.0]]], dtype=F64)
+    """Default occlusion='fill': a uniform scaling (and a rotation) of the visible part reach
+    the gripper points (well inside the body) within 10 %; the hidden nodes' displacements
+    are ignored (set to garbage here)."""
+    n, nodes, b, pts = _occluded_setup()
     bem = BEM(nu=0.4)
     s = 0.05
-    out = bem(b, s * nodes[None], pts)
+    u = s * nodes[None].clone()
+    u[:, 39:] = 100.0  # hidden: must not matter
+    out = bem(b, u, pts).detach()
     exact = s * pts
     assert float(((out - exact).norm(dim=-1) / exact.norm(dim=-1)).max()) < 0.1
+    rot = torch.tensor([[0.0, -0.02], [0.02, 0.0]], dtype=F64)
+    out = bem(b, (nodes @ rot.T)[None], pts).detach()
+    exact = pts @ rot.T
+    assert float(((out - exact).norm(dim=-1) / exact.norm(dim=-1)).max()) < 0.1
+
+
+def test_occluded_fill_equals_full_on_filled_field():
+    """A_partial = A_full @ F: for any field, the partial Jacobian equals the full one applied
+    to the gap-filled nodal field, batched with per-scene masks."""
+    from torch_dwtbem.bem import gap_fill_operator
+
+    nodes = torch.stack([blob(32), blob(32) * 1.2])
+    mask = torch.ones(2, 32, dtype=torch.bool)
+    mask[0, 20:30] = False
+    mask[1, 3:8] = False
+    b = Boundary.polyline(nodes, True, element_mask=mask)
+    pts = torch.stack([PTS, PTS * 1.1])
+    g = torch.Generator().manual_seed(3)
+    u = torch.randn(2, 32, 2, generator=g, dtype=F64)
+    F = gap_fill_operator(b)
+    full = Boundary.polyline(nodes, True)
+    bem = BEM(nu=0.3, learnable=False)
+    torch.testing.assert_close(bem(b, u, pts), bem(full, F @ u, pts), rtol=1e-10, atol=1e-12)
+    # the fill reproduces linear fields exactly and keeps visible nodes
+    E = torch.tensor([[0.01, 0.02], [-0.03, 0.005]], dtype=F64)
+    lin = nodes @ E.T + torch.tensor([0.3, -0.1], dtype=F64)
+    torch.testing.assert_close(F @ lin, lin, rtol=1e-10, atol=1e-12)
+    vis = torch.zeros(2, 32, dtype=torch.bool)
+    vis[0, :21] = True
+    vis[0, 30:] = True
+    vis[1, :4] = True
+    vis[1, 8:] = True
+    torch.testing.assert_close((F @ u)[vis], u[vis], rtol=1e-10, atol=1e-12)
 
 
 def test_displacement_gradient_and_rotation():

@@ -14,12 +14,13 @@ from .kernels import (
     kelvin_traction_gradient_parts,
     kelvin_traction_parts,
 )
-from .model import BEM, JacobianParts, jacobian_parts
+from .model import BEM, JacobianParts, gap_fill_operator, jacobian_parts
 
 __all__ = [
     "BEM",
     "Boundary",
     "JacobianParts",
+    "gap_fill_operator",
     "jacobian_parts",
     "KelvinDisplacement",
     "KelvinTraction",

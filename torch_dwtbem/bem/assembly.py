@@ -96,12 +96,30 @@ def to_matrix(blocks: Tensor) -> Tensor:
 
 
 # ----------------------------------------------------------------------------- 2D closed forms
+def _sym2(al: Tensor, be: Tensor, ga: Tensor, tn: tuple) -> tuple[Tensor, Tensor, Tensor]:
+    """Entries 00, 01 (= 10), 11 of ``al t t^T + be (t n^T + n t^T) + ga n n^T``."""
+    t0t0, t0t1, t1t1, n0n0, n0n1, n1n1, t0n0, t1n1, cross = tn
+    return (
+        al * t0t0 + be * (2 * t0n0) + ga * n0n0,
+        al * t0t1 + be * cross + ga * n0n1,
+        al * t1t1 + be * (2 * t1n1) + ga * n1n1,
+    )
+
+
+def _mat2(c00: Tensor, c01: Tensor, c10: Tensor, c11: Tensor) -> Tensor:
+    """(B, P, E) entries -> (B, P*2, E*2) point-major matrix."""
+    B, P, E = c00.shape
+    top = torch.stack([c00, c01], -1)
+    bot = torch.stack([c10, c11], -1)
+    return torch.stack([top, bot], 2).reshape(B, P * 2, E * 2)
+
+
 def _segment2d(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool):
     """Closed-form integrals of U_a, U_b, T_a, T_b over straight 2D segments.
 
     points (B, P, 2), X (B, E, 2, 2) segment end points, orient (B, E) normal signs. With
     ``self_pairs`` (P = E, collocation at the midpoints) the diagonal pairs use h = 0 exactly.
-    Returns four (B, P, E, 2, 2) tensors.
+    Returns four (B, P*2, E*2) matrices (point-major rows and columns).
     """
     a = X[:, :, 0]
     tv = X[:, :, 1] - a
@@ -111,47 +129,56 @@ def _segment2d(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool):
     rel = a[:, None] - points[:, :, None]  # (B, P, E, 2): a - xi
     u1 = (rel * t[:, None]).sum(-1)
     h = (rel * n[:, None]).sum(-1)
-    Lb = L[:, None].expand_as(u1)
+    Lb = L[:, None]
     if self_pairs:
         eye = torch.eye(h.shape[-1], dtype=torch.bool, device=h.device)
         h = torch.where(eye, 0.0, h)
         u1 = torch.where(eye, -0.5 * Lb, u1)
     u2 = u1 + Lb
     ah = h.abs()
-    q1, q2 = u1 * u1 + h * h, u2 * u2 + h * h
+    hh = h * h
+    q1, q2 = u1 * u1 + hh, u2 * u2 + hh
     lq1, lq2 = torch.log(q1), torch.log(q2)
     th = torch.atan2(u2, ah) - torch.atan2(u1, ah)  # subtended angle, in [0, pi]
-    sth = torch.sign(h) * th  # h int drho / rho^2
+    sth = torch.sign(h) * th  # h int du / rho^2
     i_log = 0.5 * (u2 * lq2 - u1 * lq1) - Lb + ah * th  # int ln rho
     i_u = 0.5 * (lq2 - lq1)  # int u / rho^2
-    i_uu = Lb - ah * th  # int u^2 / rho^2
-    d_u = u2 / q2 - u1 / q1
-    d_inv = 1 / q2 - 1 / q1
-    tt = (t[..., :, None] * t[..., None, :])[:, None]  # (B, 1, E, 2, 2)
-    nn_ = (n[..., :, None] * n[..., None, :])[:, None]
-    tn = (t[..., :, None] * n[..., None, :])[:, None]
-    sym, skew = tn + tn.transpose(-1, -2), tn - tn.transpose(-1, -2)
-    eye2 = torch.eye(2, dtype=X.dtype, device=X.device)
+    ath = ah * th
+    hd_u = h * (u2 / q2 - u1 / q1)
+    hhd_inv = hh * (1 / q2 - 1 / q1)
+    t0, t1 = t[:, None, :, 0], t[:, None, :, 1]
+    n0, n1 = n[:, None, :, 0], n[:, None, :, 1]
+    tn = (t0 * t0, t0 * t1, t1 * t1, n0 * n0, n0 * n1, n1 * n1, t0 * n0, t1 * n1, t0 * n1 + n0 * t1)
     c8 = 1.0 / (8 * math.pi)
-    x = lambda s: s[..., None, None]  # noqa: E731
-    ua = x(-c8 * i_log) * eye2
-    ub = c8 * (x(i_uu) * tt + x(h * i_u) * sym + x(ah * th) * nn_)
-    ta = -_K2 * (x(sth) * eye2 - x(i_u) * skew)
-    tb = -_K2 * (
-        x(sth - h * d_u) * tt - x(h * h * d_inv) * sym + x(h * d_u + sth) * nn_
+    ua = (-c8) * i_log
+    zero = torch.zeros_like(ua)
+    b00, b01, b11 = _sym2(c8 * (Lb - ath), c8 * (h * i_u), c8 * ath, tn)
+    ta_d = (-_K2) * sth
+    ta_o = (_K2 * (t0 * n1 - n0 * t1)) * i_u
+    c00, c01, c11 = _sym2((-_K2) * (sth - hd_u), _K2 * hhd_inv, (-_K2) * (hd_u + sth), tn)
+    return (
+        _mat2(ua, zero, zero, ua),
+        _mat2(b00, b01, b01, b11),
+        _mat2(ta_d, ta_o, -ta_o, ta_d),
+        _mat2(c00, c01, c01, c11),
     )
-    return ua, ub, ta, tb
 
 
 def _segment2d_gradient(points: Tensor, X: Tensor, orient: Tensor):
-    """Source-point derivatives of the closed forms (forward mode): four (B, P, E, 2, 2, 2)."""
+    """Source-point derivatives of the closed forms (forward mode): four (B, P*4, E*2) with
+    rows [p, i, k] (k the derivative direction)."""
+    B, P, d = points.shape
+    E = X.shape[1]
     outs = []
-    for k in range(points.shape[-1]):
+    for k in range(d):
         tangent = torch.zeros_like(points)
         tangent[..., k] = 1
-        _, d = torch.func.jvp(lambda p: _segment2d(p, X, orient, False), (points,), (tangent,))
-        outs.append(d)
-    return tuple(torch.stack([o[i] for o in outs], -1) for i in range(4))
+        _, dv = torch.func.jvp(lambda p: _segment2d(p, X, orient, False), (points,), (tangent,))
+        outs.append(dv)
+    return tuple(
+        torch.stack([o[i].reshape(B, P, d, E * d) for o in outs], 3).reshape(B, P * d * d, E * d)
+        for i in range(4)
+    )
 
 
 # ----------------------------------------------------------------------------- Gauss rules
@@ -230,7 +257,7 @@ def integrate(
     curve_radius: Tensor | None = None,
     min_distance: float = 1e-3,
 ) -> dict[str, Tensor]:
-    """Integrals of the kernel parts of every (point, element) pair.
+    """Integrals of the kernel parts of every (point, element) pair, as matrices.
 
     Args:
         points: (B, P, d) source points; with ``collocation`` they must be the element
@@ -242,9 +269,10 @@ def integrate(
             an active element raise ValueError.
 
     Returns:
-        dict with "Ua", "Ub", "Ta", "Tb" of shape (B, P, E, d, d) (T parts zero for space
-        curves) and, with ``gradient``, "dUa", "dUb", "dTa", "dTb" of shape (B, P, E, d, d, d)
-        indexed [i, j, k] with k the derivative direction. Inactive elements give zeros.
+        dict with "Ua", "Ub", "Ta", "Tb" of shape (B, P*d, E*d) (point-major rows and columns;
+        T parts zero for space curves) and, with ``gradient``, "dUa", "dUb", "dTa", "dTb" of
+        shape (B, P*d*d, E*d) with rows [p, i, k] (k the derivative direction) and columns
+        [e, j]. Columns of inactive elements are zero.
     """
     B, P, d = points.shape
     E = bnd.num_elements
@@ -253,12 +281,11 @@ def integrate(
     has_t = not bnd.is_space_curve
     X = bnd.element_nodes()
     orient = bnd.orientation
-    active = bnd.element_mask[:, None, :].expand(B, P, E)
     h = bnd.diameters()
     dist = None
     if not collocation:
         dist = point_element_distance(points, bnd)
-        near = (dist < min_distance * h[:, None]) & active
+        near = (dist < min_distance * h[:, None]) & bnd.element_mask[:, None, :]
         if bool(near.any()):
             b, p, e = [int(v) for v in torch.nonzero(near)[0]]
             raise ValueError(
@@ -271,23 +298,29 @@ def integrate(
     gnames = ["dUa", "dUb", "dTa", "dTb"]
     out: dict[str, Tensor] = {}
     if kind == "segment" and d == 2:
-        vals = _segment2d(points, X, orient, collocation)
-        out.update(zip(names, vals, strict=True))
+        out.update(zip(names, _segment2d(points, X, orient, collocation), strict=True))
         if gradient:
             out.update(zip(gnames, _segment2d_gradient(points, X, orient), strict=True))
     else:
-        out.update(_integrate_gauss(points, bnd, X, orient, h, dist, collocation, gradient, has_t))
-    if collocation and not (kind == "segment" and d == 2):
-        ua, ub, ta = _self_terms(bnd, curve_radius)
-        ar = torch.arange(E, device=dev)
-        out["Ua"][:, ar, ar] = ua
-        out["Ub"][:, ar, ar] = ub
-        out["Ta"][:, ar, ar] = 0.0 if ta is None else ta
-        out["Tb"][:, ar, ar] = 0.0
-    keep = active[..., None, None]
-    for key in list(out):
-        k = keep if out[key].dim() == 5 else keep[..., None]
-        out[key] = torch.where(k, out[key], 0.0)
+        blocks = _integrate_gauss(points, bnd, X, orient, h, dist, collocation, gradient, has_t)
+        if collocation:
+            ua, ub, ta = _self_terms(bnd, curve_radius)
+            ar = torch.arange(E, device=dev)
+            blocks["Ua"][:, ar, ar] = ua
+            blocks["Ub"][:, ar, ar] = ub
+            if has_t:
+                blocks["Ta"][:, ar, ar] = 0.0 if ta is None else ta
+                blocks["Tb"][:, ar, ar] = 0.0
+        for key, v in blocks.items():
+            if v.dim() == 5:
+                out[key] = to_matrix(v)
+            else:  # (B, P, E, i, j, k) -> rows [p, i, k], columns [e, j]
+                out[key] = v.permute(0, 1, 3, 5, 2, 4).reshape(B, P * d * d, E * d)
+    if not bool(bnd.element_mask.all()):
+        keep = bnd.element_mask[:, None, :, None]
+        for key in list(out):
+            v = out[key]
+            out[key] = torch.where(keep, v.reshape(B, -1, E, d), 0.0).reshape(v.shape)
     if not has_t:
         out["Ta"] = torch.zeros_like(out["Ua"])
         out["Tb"] = torch.zeros_like(out["Ua"])
@@ -346,14 +379,11 @@ def _integrate_gauss(points, bnd, X, orient, h, dist, collocation, gradient, has
                     if v is not None:
                         res[i] = res[i].index_copy(0, flat[j], v)
     names = ["Ua", "Ub", "Ta", "Tb"] + (["dUa", "dUb", "dTa", "dTb"] if gradient else [])
-    out = {}
-    for name, v in zip(names, res, strict=True):
-        if v is not None:
-            out[name] = v.reshape((B, P, E) + v.shape[1:])
-    if "Ta" not in out:
-        out["Ta"] = torch.zeros_like(out["Ua"])
-        out["Tb"] = torch.zeros_like(out["Ua"])
-    return out
+    return {
+        name: v.reshape((B, P, E) + v.shape[1:])
+        for name, v in zip(names, res, strict=True)
+        if v is not None
+    }
 
 
 def _self_terms(bnd: Boundary, curve_radius: Tensor | None):

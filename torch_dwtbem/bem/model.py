@@ -11,16 +11,31 @@ mu = 1. With mu = 1 every matrix is affine in a function of nu (the pre-integrat
 :class:`JacobianParts`), so A for a new nu costs one batched solve and no quadrature, and
 autograd gives dA/dnu.
 
-Occlusion (partial boundaries). Masked-out elements are removed from the problem: their rows
-and columns of G become identity and of H zero, so their traction is zero and they contribute
-nothing; nodes that touch only masked elements get zero columns of A. The visible part is then
-treated as the whole boundary (the Somigliana identity no longer holds exactly: the body is
-"open" along the gap). To keep rigid motion right, partial scenes (open boundaries or any
-masked element) use ``u_int = u_mean + A (u - u_mean)`` with ``u_mean`` the mean displacement
-of the visible elements, so rigid translations of the visible part reach the interior points
-exactly; uniform scalings are reproduced approximately (within 10 % at gripper points inside
-the body for 60 % of a contour visible, see the tests). Displacements at points near the gap are
-extrapolations: regularise (``regularization=alpha``) when the visible part is small or noisy.
+Occlusion (partial boundaries), ``occlusion=``:
+
+- "fill" (default): the whole boundary geometry is kept (the hidden nodes' positions, which
+  :class:`~torch_dwtbem.signals.ShapeSignal` fills by interpolation, must be plausible) and the
+  hidden nodes' displacements are filled from the visible ones by a linear operator F
+  (:func:`gap_fill_operator`: the least-squares affine field of the visible nodes plus their
+  residual interpolated along the boundary across the gap), so ``A_partial = A_full F``. Hidden
+  nodes get zero columns; rigid motions and uniform scalings (any linear field) of the visible
+  part reach the interior points exactly (to the accuracy of A on linear fields). Far inside a
+  large gap the prediction is an extrapolation of the visible motion.
+- "drop": masked-out elements are removed from the problem: their rows and columns of G
+  become identity and of H zero, so their traction is zero and they contribute nothing; nodes
+  that touch only masked elements get zero columns of A. The visible part is then treated as
+  the whole boundary (the Somigliana identity no longer holds exactly: the body is "open"
+  along the gap). Rigid translations are carried exactly (below), non-rigid fields are
+  distorted (25 % to 280 % for a uniform scaling with 60 % of a contour visible).
+
+Open boundaries (open curves and meshes, and occluded scenes with "drop") use
+``u_int = u_mean + A (u - u_mean)`` with ``u_mean`` the mean displacement of the active
+elements, so rigid translations reach the interior points exactly. Closed boundaries hold the
+interior identity c = I discretely: the interior rows of H are corrected (residual spread over
+the elements by area) so that ``int T dG = -I`` and ``int dT/dxi dG = 0`` exactly, i.e. rigid
+translations are reproduced at interior points to round-off. Displacements at points near a
+gap are extrapolations: regularise (``regularization=alpha``) when the visible part is small or
+noisy.
 
 Regularisation **(design)**: ``t = (G^T G + lambda R^T R)^-1 G^T H u`` with R the first
 difference of tractions between neighbouring elements (``regularizer="difference"``) or the
@@ -52,14 +67,15 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import ShapeError, check_finite, check_shape
-from .assembly import integrate, to_matrix
+from .assembly import integrate
 from .boundary import Boundary
 from .kernels import effective_nu
 
-__all__ = ["BEM", "JacobianParts", "jacobian_parts"]
+__all__ = ["BEM", "JacobianParts", "gap_fill_operator", "jacobian_parts"]
 
 Plane = Literal["strain", "stress"]
 Regularizer = Literal["difference", "identity"]
+Occlusion = Literal["fill", "drop"]
 
 
 def _validate_nu(nu, like: Tensor) -> Tensor:
@@ -76,10 +92,13 @@ def _validate_nu(nu, like: Tensor) -> Tensor:
 class JacobianParts:
     """nu-independent pre-integrated pieces of A(nu) for one batch of geometries (mu = 1).
 
-    ``G = [(3-4nu) Ga + Gb]/(1-nu)`` (B, E*d, E*d); ``H P = C + [(1-2nu) Ha + Hb]/(1-nu)``
-    (B, E*d, N*d); interior rows ``G_p`` (B, M*d, E*d) and ``H_p P`` (B, M*d, N*d) alike;
-    optional gradient rows (B, M*d*d, ...) ordered [m, i, k] for du_i/dx_k. nu here is the
-    plane-strain value (plane stress converts in :meth:`jacobian`).
+    Element space (E elements, d components, point-major): ``G = [(3-4nu) Ga + Gb]/(1-nu)``
+    (B, E*d, E*d); ``H = C + [(1-2nu) Ha + Hb]/(1-nu)`` (B, E*d, E*d); interior rows ``G_p``
+    (B, M*d, E*d) and ``H_p = Hpc + [(1-2nu) Hpa + Hpb]/(1-nu)`` (B, M*d, E*d); optional
+    gradient rows (B, M*d*d, E*d) ordered [m, i, k] for du_i/dx_k. ``nodal`` (B or 1, E, N)
+    maps nodal values to element values (the mean of the element's nodes, composed with the
+    gap fill-in of occluded scenes), so ``A = (G_p G^-1 H - H_p) kron(nodal, I_d)``. nu here
+    is the plane-strain value (plane stress converts in :meth:`jacobian`).
     """
 
     dim: int
@@ -104,6 +123,7 @@ class JacobianParts:
     Hdb: Tensor | None = None
     check_conditioning: bool = True
     mean_row: Tensor | None = None
+    nodal: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -122,13 +142,14 @@ class JacobianParts:
         nu = effective_nu(nu, self.plane)
         nu = nu.reshape(-1, 1, 1)
         f = 1 / (1 - nu)
-        G = f * ((3 - 4 * nu) * self.Ga + self.Gb)
-        diag = torch.diagonal(G, dim1=-2, dim2=-1)
-        scale = (diag.abs() * (1 - self.fill)).sum(-1) / (1 - self.fill).sum(-1).clamp_min(1)
-        G = G + torch.diag_embed(self.fill * scale.detach()[:, None])
-        H = self.C + f * ((1 - 2 * nu) * self.Ha + self.Hb)
-        Gp = f * ((3 - 4 * nu) * self.Gpa + self.Gpb)
-        Hp = self.Hpc + f * ((1 - 2 * nu) * self.Hpa + self.Hpb)
+        G = (f * (3 - 4 * nu)) * self.Ga + f * self.Gb
+        if bool(self.fill.any()):
+            diag = torch.diagonal(G, dim1=-2, dim2=-1)
+            scale = (diag.abs() * (1 - self.fill)).sum(-1) / (1 - self.fill).sum(-1).clamp_min(1)
+            G = G + torch.diag_embed(self.fill * scale.detach()[:, None])
+        H = self.C + (f * (1 - 2 * nu)) * self.Ha + f * self.Hb
+        Gp = (f * (3 - 4 * nu)) * self.Gpa + f * self.Gpb
+        Hp = self.Hpc + (f * (1 - 2 * nu)) * self.Hpa + f * self.Hpb
         return nu, f, G, H, Gp, Hp
 
     def _apply(self, nu, rows: Tensor, G: Tensor) -> Tensor:
@@ -156,6 +177,16 @@ class JacobianParts:
                 "rescaling the coordinates (e.g. x 10) fixes it, A is scale invariant otherwise"
             )
 
+    def _to_nodes(self, M: Tensor) -> Tensor:
+        """(B, R, E*d) element columns -> (B, R, N*d) nodal columns."""
+        if self.nodal is None:
+            return M
+        B, R, Ed = M.shape
+        d = self.dim
+        nodal = self.nodal.expand(B, -1, -1)
+        Mt = M.reshape(B, R, Ed // d, d).transpose(2, 3)  # (B, R, d, E)
+        return (Mt @ nodal[:, None]).transpose(2, 3).reshape(B, R, -1)
+
     def jacobian(self, nu) -> Tensor:
         """A(nu): (B, M*d, N*d), differentiable in nu; one solve, no quadrature.
 
@@ -165,15 +196,16 @@ class JacobianParts:
         nu = _validate_nu(nu, self.Ga)
         self._check(nu)
         _, _, G, H, Gp, Hp = self._operators(nu)
-        A = self._apply(nu, Gp, G) @ H - Hp
+        A = self._to_nodes(self._apply(nu, Gp, G) @ H - Hp)
         A = self._translation_fix(A)
         if not bool(torch.isfinite(A.detach()).all()):
             raise ValueError("A: the solve produced NaN/inf; G is singular for this geometry and nu")
         return A
 
     def _translation_fix(self, A: Tensor) -> Tensor:
-        # partial (open or occluded) scenes: u_int = mean + A (u - mean), mean = the average
-        # translation of the visible elements, so rigid translations are carried exactly
+        # open boundaries (and occluded scenes with occlusion="drop"): u_int = mean + A (u - mean),
+        # mean = the average translation of the boundary elements, so rigid translations are
+        # carried exactly
         if self.mean_row is None:
             return A
         d = self.dim
@@ -191,7 +223,7 @@ class JacobianParts:
         nu_r, f, G, H, _, _ = self._operators(nu)
         Gd = f * ((3 - 4 * nu_r) * self.Gda + self.Gdb)
         Hd = f * ((1 - 2 * nu_r) * self.Hda + self.Hdb)
-        D = self._apply(nu, Gd, G) @ H - Hd
+        D = self._to_nodes(self._apply(nu, Gd, G) @ H - Hd)
         if self.mean_row is not None:  # translations have zero gradient
             d = self.dim
             rep_n = torch.eye(d, dtype=D.dtype, device=D.device).repeat(D.shape[-1] // d, 1)
@@ -199,17 +231,12 @@ class JacobianParts:
         return D
 
 
-def _kron_cols(M: Tensor, P: Tensor, d: int) -> Tensor:
-    """(B, R, E*d) @ kron(P (E, N), I_d) -> (B, R, N*d)."""
-    B, R, _ = M.shape
-    E, N = P.shape
-    return torch.einsum("brej,en->brnj", M.reshape(B, R, E, d), P).reshape(B, R, N * d)
-
-
 def _capacity(Ua: Tensor, bnd: Boundary) -> Tensor:
-    """(B,) logarithmic capacity of a 2D boundary from the scalar log-potential matrix."""
-    L = 8 * math.pi * Ua[..., 0, 0]  # (B, E, E): int_k ln(1/r) dG from centroid i
-    B, E, _ = L.shape
+    """(B,) logarithmic capacity of a 2D boundary from the scalar log-potential matrix
+    ``Ua`` (B, E*2, E*2)."""
+    B = Ua.shape[0]
+    E = bnd.num_elements
+    L = 8 * math.pi * Ua.reshape(B, E, 2, E, 2)[:, :, 0, :, 0]  # int_k ln(1/r) dG from centroid i
     m = bnd.element_mask.to(L.dtype)
     lengths = bnd.sizes() * m
     L = L * m[:, :, None] * m[:, None, :] + torch.diag_embed(1 - m)
@@ -219,6 +246,93 @@ def _capacity(Ua: Tensor, bnd: Boundary) -> Tensor:
     rhs[:, -1] = 1
     sol = torch.linalg.solve(torch.cat([top, bottom], 1), rhs)
     return torch.exp(-sol[:, -1, 0])
+
+
+# logarithmic capacities flagged by the degenerate-scale check for some nu in [0, 0.5)
+_CAP_LOW, _CAP_HIGH = math.exp(1 / 6 - 0.1), math.exp(1 / 2 + 0.1)
+
+
+def _capacity_screened(Ua: Tensor, bnd: Boundary) -> Tensor:
+    """Capacity, solving for it only where cheap bounds cannot rule out the degenerate band:
+    cap <= diam / sqrt(3) (Jung's enclosing disk), cap >= L_max / 4 (a segment's capacity,
+    capacity is monotone) and, for a fully visible closed curve, cap >= diam / 4."""
+    nodes = bnd.nodes
+    m = bnd.element_mask
+    X = bnd.element_nodes()
+    active = m[..., None, None]
+    big = torch.finfo(nodes.dtype).max
+    lo = torch.where(active, X, big).amin((1, 2))
+    hi = torch.where(active, X, -big).amax((1, 2))
+    diag = (hi - lo).norm(dim=-1)  # >= diam >= diag / sqrt(2)
+    upper = diag / math.sqrt(3)
+    lower = (bnd.sizes() * m).amax(-1) / 4
+    full = bnd.scene_closed()
+    lower = torch.where(full, torch.maximum(lower, diag / (4 * math.sqrt(2))), lower)
+    safe_small, safe_big = upper < _CAP_LOW, lower > _CAP_HIGH
+    cap = torch.where(safe_small, 0.0, torch.where(safe_big, math.inf, torch.nan)).to(nodes.dtype)
+    if bool((~safe_small & ~safe_big).any()):
+        cap = torch.where(safe_small | safe_big, cap, _capacity(Ua, bnd))
+    return cap
+
+
+def _visible_nodes(bnd: Boundary) -> Tensor:
+    """(B, N) bool: node touches at least one active element."""
+    B, N = bnd.batch_size, bnd.num_nodes
+    k = bnd.elements.shape[1]
+    cnt = torch.zeros(B, N, dtype=bnd.nodes.dtype, device=bnd.nodes.device)
+    src = bnd.element_mask.to(cnt.dtype)
+    for c in range(k):
+        cnt.index_add_(1, bnd.elements[:, c], src)
+    return cnt > 0
+
+
+def gap_fill_operator(bnd: Boundary, *, rcond: float = 1e-4) -> Tensor:
+    """(B, N, N) linear map from nodal values to nodal values filled across occlusion gaps.
+
+    Visible nodes (touching an active element) keep their value. A hidden node h gets the
+    least-squares affine field of the visible values evaluated at its position,
+    ``u(x) = E (x - x_bar) + u_bar`` (weighted by visibility; directions of the visible nodes'
+    spread below ``rcond`` times the largest are left out, e.g. the normal of a flat patch),
+    plus the residual ``u - u_affine`` of the visible nodes extended harmonically over the
+    hidden nodes along the boundary (graph Laplacian with weights 1 / edge length: linear
+    interpolation in arc length between the ends of a polyline gap). Linear fields (rigid
+    motions, uniform scalings) are therefore filled exactly. The map is a scalar weight per
+    node pair, applied to every displacement component.
+    """
+    nodes = bnd.nodes
+    B, N, d = nodes.shape
+    dtype, dev = nodes.dtype, nodes.device
+    vis = _visible_nodes(bnd).to(dtype)  # (B, N)
+    cnt = vis.sum(-1, keepdim=True).clamp_min(1)
+    xbar = (vis[..., None] * nodes).sum(1, keepdim=True) / cnt[..., None]
+    xc = nodes - xbar
+    C = torch.einsum("bn,bni,bnj->bij", vis, xc, xc) / cnt[..., None]
+    lam, V = torch.linalg.eigh(C)
+    keep = lam > rcond * lam[:, -1:].clamp_min(torch.finfo(dtype).tiny)
+    inv = torch.where(keep, 1 / torch.where(keep, lam, 1.0), 0.0)
+    Cp = (V * inv[:, None, :]) @ V.transpose(-1, -2)
+    # alpha[h, v] = vis_v / cnt (1 + (x_v - xbar)^T C^+ (x_h - xbar))
+    aff = (vis / cnt)[:, None, :] * (1 + xc @ Cp @ xc.transpose(-1, -2))
+    # harmonic extension of the residual over the hidden nodes
+    el = bnd.elements
+    k = el.shape[1]
+    ia = el.reshape(-1)
+    ib = torch.roll(el, -1, 1).reshape(-1)
+    if k == 2:
+        ia, ib = el[:, 0], el[:, 1]
+    wgt = 1 / (nodes[:, ia] - nodes[:, ib]).norm(dim=-1).clamp_min(torch.finfo(dtype).tiny)
+    W = torch.zeros(B, N * N, dtype=dtype, device=dev)
+    W.index_add_(1, ia * N + ib, wgt)
+    W.index_add_(1, ib * N + ia, wgt)
+    W = W.reshape(B, N, N)
+    deg = W.sum(-1)
+    hid = 1 - vis
+    # rows of visible nodes: identity; hidden rows: (D - W) x = 0 (a tiny decay keeps a gap
+    # with no visible neighbour, e.g. a hidden hole, well posed: its residual is then 0)
+    K = torch.diag_embed(vis + hid * deg * (1 + 1e-9)) - hid[..., None] * W
+    ext = torch.linalg.solve(K, torch.diag_embed(vis))
+    eye = torch.eye(N, dtype=dtype, device=dev)
+    return aff + ext @ (eye - aff)
 
 
 def jacobian_parts(
@@ -231,13 +345,14 @@ def jacobian_parts(
     gradient: bool = False,
     curve_radius: float | None = None,
     check_conditioning: bool = True,
+    occlusion: Occlusion = "fill",
 ) -> JacobianParts:
     """Pre-integrate the nu-free pieces of A(nu) (quadrature happens here, once).
 
     Args:
         boundary: the Boundary (B scenes, N nodes, E elements).
         points: (B, M, d) interior (gripper) points, inside the body and away from the boundary.
-        plane, regularization, regularizer, curve_radius: see :class:`BEM`.
+        plane, regularization, regularizer, curve_radius, occlusion: see :class:`BEM`.
         gradient: also pre-integrate the displacement-gradient rows.
 
     Returns:
@@ -255,13 +370,23 @@ def jacobian_parts(
         raise ValueError(f"regularizer: expected 'difference' or 'identity', got {regularizer!r}")
     if regularization is not None and not (float(regularization) > 0):
         raise ValueError(f"regularization: expected None or alpha > 0, got {regularization!r}")
+    if occlusion not in ("fill", "drop"):
+        raise ValueError(f"occlusion: expected 'fill' or 'drop', got {occlusion!r}")
     effective_nu(0.0, plane)
     points = points.to(boundary.nodes.dtype)
     dtype, dev = points.dtype, points.device
+    P = boundary.averaging_matrix()[None]  # (1, E, N)
+    nodal = P
+    if occlusion == "fill" and not bool(boundary.element_mask.all()):
+        F = gap_fill_operator(boundary)
+        full = dataclasses.replace(boundary, element_mask=torch.ones_like(boundary.element_mask))
+        _check_fill_geometry(full)
+        boundary, nodal = full, P @ F
     E = boundary.num_elements
     M = points.shape[1]
     mask = boundary.element_mask
     m = mask.to(dtype)
+    all_active = bool(mask.all())
     radius = None
     if boundary.is_space_curve:
         if curve_radius is None:
@@ -270,43 +395,64 @@ def jacobian_parts(
             radius = torch.full((B,), float(curve_radius), dtype=dtype, device=dev)
     col = integrate(boundary.centroids(), boundary, collocation=True, curve_radius=radius)
     inner = integrate(points, boundary, collocation=False, gradient=gradient)
-    P = boundary.averaging_matrix()
     eye_d = torch.eye(d, dtype=dtype, device=dev)
-    mrow = m[:, :, None, None, None] * m[:, None, :, None, None]  # (B, E, E, 1, 1)
-    ar = torch.arange(E, device=dev)
-    Ga, Gb = to_matrix(col["Ua"] * mrow), to_matrix(col["Ub"] * mrow)
-    Ta, Tb = col["Ta"] * mrow, col["Tb"] * mrow
-    Cb = torch.zeros(B, E, E, d, d, dtype=dtype, device=dev)
+    Ed, Md = E * d, M * d
+    md = m.repeat_interleave(d, dim=1)  # (B, E*d)
+    Ga, Gb, Ta, Tb = col["Ua"], col["Ub"], col["Ta"], col["Tb"]
+    if not all_active:  # inactive rows too (their columns are zero already)
+        Ga, Gb, Ta, Tb = (x * md[:, :, None] for x in (Ga, Gb, Ta, Tb))
+    C = torch.zeros(B, Ed, Ed, dtype=dtype, device=dev)
     if boundary.is_space_curve:
         # single layer on the translation-free part: H = I - J (J = mean over active elements)
         J = m[:, :, None] * m[:, None, :] / m.sum(-1).clamp_min(1)[:, None, None]
-        Cb = (torch.diag_embed(m) - J)[..., None, None] * eye_d
+        C = torch.kron(torch.diag_embed(m) - J, eye_d[None])
         Jp = (m / m.sum(-1).clamp_min(1))[:, None, :].expand(B, M, E)
-        Hpc = -Jp[..., None, None] * eye_d
+        Hpc = -torch.kron(Jp, eye_d[None])
     else:
-        Hpc = torch.zeros(B, M, E, d, d, dtype=dtype, device=dev)
-        rigid = boundary.scene_closed() & (d == 3)  # rigid-body rule: closed 3D meshes
-        half = 0.5 * m[..., None, None] * eye_d
-        Cb[:, ar, ar] = torch.where(rigid[:, None, None, None], 0.0, half)
+        Hpc = torch.zeros(B, Md, Ed, dtype=dtype, device=dev)
+        closed = boundary.scene_closed()
+        rigid = closed & (d == 3)  # rigid-body rule: closed 3D meshes
+        half = torch.where(rigid[:, None], 0.0, 0.5 * md)
+        C = torch.diag_embed(half)
         if bool(rigid.any()):
-            r = rigid[:, None, None, None]
-            Ta_off, Tb_off = Ta.clone(), Tb.clone()
-            Ta_off[:, ar, ar] = 0
-            Tb_off[:, ar, ar] = 0
-            Ta[:, ar, ar] = torch.where(r, -Ta_off.sum(2), Ta[:, ar, ar])
-            Tb[:, ar, ar] = torch.where(r, -Tb_off.sum(2), Tb[:, ar, ar])
-    C = _kron_cols(to_matrix(Cb), P, d)
-    Ha, Hb = _kron_cols(to_matrix(Ta), P, d), _kron_cols(to_matrix(Tb), P, d)
-    mcol = m[:, None, :, None, None]
-    Gpa, Gpb = to_matrix(inner["Ua"] * mcol), to_matrix(inner["Ub"] * mcol)
-    Hpc = _kron_cols(to_matrix(Hpc), P, d)
-    Hpa = _kron_cols(to_matrix(inner["Ta"] * mcol), P, d)
-    Hpb = _kron_cols(to_matrix(inner["Tb"] * mcol), P, d)
-    fill = (1 - m).repeat_interleave(d, dim=1)
+            # H_kk = -sum_{j != k} H_kj (rows annihilate translations)
+            ar = torch.arange(E, device=dev)
+            r4 = rigid[:, None, None, None]
+            for T in (Ta, Tb):
+                T5 = T.view(B, E, d, E, d)
+                old = T5[:, ar, :, ar, :].transpose(0, 1)  # (B, E, d, d)
+                new = old - T5.sum(3)
+                T5[:, ar, :, ar, :] = torch.where(r4, new, old).transpose(0, 1)
+    Gpa, Gpb, Hpa, Hpb = inner["Ua"], inner["Ub"], inner["Ta"], inner["Tb"]
+    grads = {}
+    if gradient:
+        grads = dict(Gda=inner["dUa"], Gdb=inner["dUb"], Hda=inner["dTa"], Hdb=inner["dTb"])
+    if not boundary.is_space_curve:
+        # interior identity c = I held discretely on closed scenes: int T_a = int T_b = -I/2
+        # (so int T = -I for every nu) and int dT/dxi = 0, the residual spread by area
+        closed = boundary.scene_closed()
+        if bool(closed.any()):
+            w = boundary.sizes() * m
+            w = w / w.sum(-1, keepdim=True)
+            c = closed[:, None, None, None].to(dtype)
+
+            def corrected(Hx, target):
+                R = Hx.shape[1] // d
+                H5 = Hx.reshape(B, R, d, E, d)
+                res = target - H5.sum(3)  # (B, R, d, d)
+                return (H5 + c[..., None] * res[:, :, :, None, :] * w[:, None, None, :, None]
+                        ).reshape(Hx.shape)
+
+            Hpa = corrected(Hpa, -0.5 * eye_d)
+            Hpb = corrected(Hpb, -0.5 * eye_d)
+            if gradient:
+                grads["Hda"] = corrected(grads["Hda"], 0.0)
+                grads["Hdb"] = corrected(grads["Hdb"], 0.0)
+    fill = 1 - md
     RtR = None
     if regularization is not None:
         if regularizer == "identity":
-            RtR = torch.diag_embed(m.repeat_interleave(d, dim=1))
+            RtR = torch.diag_embed(md)
         else:
             pairs = boundary.adjacency()
             R = torch.zeros(B, pairs.shape[0], E, dtype=dtype, device=dev)
@@ -315,28 +461,34 @@ def jacobian_parts(
             R[:, pr, pairs[:, 0]] = ok
             R[:, pr, pairs[:, 1]] = -ok
             RtR = torch.kron(R.transpose(1, 2) @ R, eye_d[None])
-    grads = {}
-    if gradient:
-        def grad_rows(t):  # (B, M, E, i, j, k) -> (B, M*d*d, E*d), rows [m, i, k]
-            return (t * mcol[..., None]).permute(0, 1, 3, 5, 2, 4).reshape(B, M * d * d, E * d)
-
-        grads = dict(
-            Gda=grad_rows(inner["dUa"]), Gdb=grad_rows(inner["dUb"]),
-            Hda=_kron_cols(grad_rows(inner["dTa"]), P, d), Hdb=_kron_cols(grad_rows(inner["dTb"]), P, d),
-        )
     mean_row = None
     partial = ~boundary.scene_closed()
     if bool(partial.any()) and not boundary.is_space_curve:
         w = (m * partial[:, None].to(dtype)) / m.sum(-1, keepdim=True).clamp_min(1)  # (B, E)
-        nodal = w @ P  # (B, N): weight of each node in the mean visible translation
-        mean_row = torch.kron(nodal[:, None, :], eye_d[None])  # (B, d, N*d)
-    cap = _capacity(col["Ua"], boundary) if (d == 2 and boundary.kind == "polyline") else None
+        nw = (w[:, None, :] @ nodal.expand(B, -1, -1))[:, 0]  # (B, N): weights of the mean
+        mean_row = torch.kron(nw[:, None, :], eye_d[None])  # (B, d, N*d)
+    cap = None
+    if d == 2 and boundary.kind == "polyline" and check_conditioning and regularization is None:
+        cap = _capacity_screened(col["Ua"], boundary)
     return JacobianParts(
         dim=d, plane=plane, alpha=None if regularization is None else float(regularization),
-        Ga=Ga, Gb=Gb, C=C, Ha=Ha, Hb=Hb, Gpa=Gpa, Gpb=Gpb, Hpc=Hpc, Hpa=Hpa, Hpb=Hpb,
+        Ga=Ga, Gb=Gb, C=C, Ha=Ta, Hb=Tb, Gpa=Gpa, Gpb=Gpb, Hpc=Hpc, Hpa=Hpa, Hpb=Hpb,
         fill=fill, RtR=RtR, capacity=cap, check_conditioning=check_conditioning,
-        mean_row=mean_row, **grads,
+        mean_row=mean_row, nodal=nodal, **grads,
     )
+
+
+def _check_fill_geometry(full: Boundary) -> None:
+    size = full.sizes()
+    scale = (full.nodes.amax(1) - full.nodes.amin(1)).norm(dim=-1)[:, None]
+    tol = 1e-12 * (scale if full.kind == "polyline" else scale**2)
+    if bool((size <= tol).any()):
+        b, e = [int(v) for v in torch.nonzero(size <= tol)[0]]
+        raise ShapeError(
+            f"nodes: occlusion='fill' keeps the whole boundary, but hidden element {e} of scene "
+            f"{b} is degenerate (zero size); give plausible hidden node positions (e.g. "
+            "interpolated, as ShapeSignal does) or use occlusion='drop'"
+        )
 
 
 class BEM(nn.Module):
@@ -354,6 +506,14 @@ class BEM(nn.Module):
         plane: "strain" or "stress" (2D; nu -> nu / (1 + nu)).
         curve_radius: rod radius for 3D curves (length units); None = 0.1 x mean segment.
         check_conditioning: raise on the 2D degenerate scale.
+        occlusion: how masked-out (occluded) elements are treated. "fill" (default) keeps the
+            whole boundary geometry (hidden node positions must be plausible, e.g. the
+            interpolated fill-in of :class:`~torch_dwtbem.signals.ShapeSignal`) and fills the
+            hidden nodes' displacements from the visible ones (:func:`gap_fill_operator`:
+            least-squares affine field + residual interpolated along the boundary across the
+            gap), i.e. ``A_partial = A_full @ kron(F, I)``: hidden nodes get zero columns, and
+            rigid motions and uniform scalings of the visible part are reproduced exactly.
+            "drop" removes the hidden elements from the problem (see the module docstring).
 
     Example:
         >>> th = torch.arange(32, dtype=torch.float64) * (2 * math.pi / 32)
@@ -374,8 +534,12 @@ class BEM(nn.Module):
         plane: Plane = "strain",
         curve_radius: float | None = None,
         check_conditioning: bool = True,
+        occlusion: Occlusion = "fill",
     ) -> None:
         super().__init__()
+        if occlusion not in ("fill", "drop"):
+            raise ValueError(f"occlusion: expected 'fill' or 'drop', got {occlusion!r}")
+        self.occlusion = occlusion
         nu_t = torch.as_tensor(nu, dtype=torch.float64)
         _validate_nu(nu_t, nu_t)
         effective_nu(0.0, plane)
@@ -418,7 +582,7 @@ class BEM(nn.Module):
         return jacobian_parts(
             boundary, points, plane=self.plane, regularization=self.regularization,
             regularizer=self.regularizer, gradient=gradient, curve_radius=self.curve_radius,
-            check_conditioning=self.check_conditioning,
+            check_conditioning=self.check_conditioning, occlusion=self.occlusion,
         )
 
     def _nu_for(self, like: Tensor) -> Tensor:
@@ -469,5 +633,5 @@ class BEM(nn.Module):
         nu_s = f"{float(nu):.4g}" if nu.dim() == 0 else f"shape {tuple(nu.shape)}"
         return (
             f"nu={nu_s}, learnable={self.learnable}, regularization={self.regularization}, "
-            f"regularizer={self.regularizer!r}, plane={self.plane!r}"
+            f"regularizer={self.regularizer!r}, plane={self.plane!r}, occlusion={self.occlusion!r}"
         )
