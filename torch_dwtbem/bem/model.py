@@ -406,7 +406,7 @@ def jacobian_parts(
         # single layer on the translation-free part: H = I - J (J = mean over active elements)
         J = m[:, :, None] * m[:, None, :] / m.sum(-1).clamp_min(1)[:, None, None]
         C = torch.kron(torch.diag_embed(m) - J, eye_d[None])
-        Jp = (m / m.sum(-1).clamp_min(1))[:, None, :].expand(B, M, E)
+        Jp = (m / m.sum(-1, keepdim=True).clamp_min(1))[:, None, :].expand(B, M, E)
         Hpc = -torch.kron(Jp, eye_d[None])
     else:
         Hpc = torch.zeros(B, Md, Ed, dtype=dtype, device=dev)
