@@ -1,0 +1,421 @@
+"""Tests of torch_dwtbem.servo.ShapeServo on synthetic shapes (no plant) and one closed loop.
+
+References: rigid motions and linear fields (A reproduces them exactly, method.md section 5),
+the closed-form rotation of a rigidly rotated outline, per-scene runs for the batch, and the
+supervisor's rules of method.md section 6 replayed on hand-made error sequences.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torch_dwtbem._checks import ShapeError
+from torch_dwtbem.servo import ServoCommand, ServoInfo, ShapeServo, correspond
+from torch_dwtbem.signals import ShapeSignal
+
+D = torch.float64
+CENTRE = (400.0, 300.0)
+# interior gripper points of the ellipse below (px)
+GRIPPERS = ((400.0, 300.0), (460.0, 320.0), (340.0, 270.0))
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def ellipse(n: int = 512, *, a: float = 150.0, b: float = 100.0, angle: float = 0.0,
+            shift=(0.0, 0.0), scale: float = 1.0, bump: float = 0.0, dtype=D) -> torch.Tensor:
+    """(1, n, 2) outline in px about CENTRE: rotated by ``angle`` [rad] about the centre,
+    scaled, translated, optionally with a 3-lobe bump (a non-rigid deformation)."""
+    th = torch.arange(n, dtype=D) * (2 * math.pi / n)
+    r = 1 + bump * torch.cos(3 * th)
+    p = torch.stack([a * r * th.cos(), b * r * th.sin()], -1)
+    c, s = math.cos(angle), math.sin(angle)
+    R = torch.tensor([[c, -s], [s, c]], dtype=D)
+    out = scale * p @ R.T + torch.tensor(CENTRE, dtype=D) + torch.tensor(shift, dtype=D)
+    return out[None].to(dtype)
+
+
+def contour(n_samples: int = 256, **kw) -> ShapeSignal:
+    return ShapeSignal.contour(ellipse(**kw), n_samples)
+
+
+def grippers(B: int = 1, dtype=D) -> torch.Tensor:
+    return torch.tensor(GRIPPERS, dtype=dtype)[None].expand(B, -1, -1).clone()
+
+
+def cat(*signals: ShapeSignal) -> ShapeSignal:
+    return ShapeSignal(torch.cat([s.values for s in signals]), torch.cat([s.mask for s in signals]),
+                       torch.cat([s.completeness for s in signals]), signals[0].kind)
+
+
+# ----------------------------------------------------------------------------- the model
+def test_translation_is_reproduced():
+    servo = ShapeServo(levels=3, gain=2.0)
+    cmd, info = servo(contour(), contour(shift=(5.0, -3.0)), grippers())
+    assert isinstance(cmd, ServoCommand) and isinstance(info, ServoInfo)
+    want = torch.tensor([5.0, -3.0], dtype=D).expand(1, 3, 2)
+    torch.testing.assert_close(info.predicted, want, rtol=1e-6, atol=1e-6 * 5)
+    torch.testing.assert_close(cmd.linear, 2.0 * info.predicted)
+    assert info.status == ("running",) and info.reason == ("",)
+    assert info.error_unit == "px"
+    assert float(info.error[0]) == pytest.approx(math.hypot(5, 3), rel=1e-6)
+    torch.testing.assert_close(info.completeness, torch.ones(1, dtype=D))
+
+
+@pytest.mark.parametrize("level", [3, 2])
+def test_uniform_scaling_gives_the_linear_field(level):
+    s = 1.02
+    servo = ShapeServo(levels=3, level=level, coarse_to_fine=False)
+    _, info = servo(contour(), contour(scale=s), grippers())
+    want = (s - 1) * (grippers() - torch.tensor(CENTRE, dtype=D))  # u = (s - 1)(x - c)
+    err = (info.predicted - want).norm(dim=-1)
+    # relative to the boundary motion (s - 1) * a = 3 px: a few percent at most
+    assert float(err.max()) < 0.03 * (s - 1) * 150
+    assert float(info.predicted[0, 0].norm()) < 1e-6  # the centre stays
+
+
+def test_rotation_is_reproduced_by_the_field():
+    """A rigid rotation of the outline moves interior points rigidly (A is exact for it)."""
+    theta = math.radians(10)
+    servo = ShapeServo(levels=3)
+    _, info = servo(contour(), contour(angle=theta), grippers())
+    c, s = math.cos(theta), math.sin(theta)
+    R = torch.tensor([[c, -s], [s, c]], dtype=D)
+    rel = grippers() - torch.tensor(CENTRE, dtype=D)
+    want = rel @ R.T - rel
+    # the nodes are Haar block means: a rotated outline's block means rotate too (exact)
+    torch.testing.assert_close(info.predicted, want, rtol=0, atol=1e-3 * 150 * theta)
+
+
+def test_gain_and_saturation():
+    servo = ShapeServo(levels=3, gain=3.0, max_step=4.0)
+    tgt = contour(bump=0.04, shift=(2.0, 1.0))
+    cmd, info = servo(contour(), tgt, grippers())
+    raw = 3.0 * info.predicted
+    norm = raw.norm(dim=-1)
+    assert bool((norm > 4.0).any()) and bool((norm < 4.0).any())  # both cases exercised
+    got = cmd.linear.norm(dim=-1)
+    assert float(got.max()) <= 4.0 * (1 + 1e-12)
+    torch.testing.assert_close(got, norm.clamp(max=4.0))
+    # saturation keeps each gripper's direction
+    cos = (cmd.linear * raw).sum(-1) / (got * norm)
+    torch.testing.assert_close(cos, torch.ones_like(cos))
+
+
+def test_shapes_and_batch_equals_loop():
+    tgts = [contour(shift=(5.0, -3.0)), contour(bump=0.05), contour(angle=0.1, scale=1.01)]
+    cur = cat(contour(), contour(), contour(bump=0.02))
+    tgt = cat(*tgts)
+    for B in (1, 3):
+        cmd, info = ShapeServo(levels=3, gain=2.0, rotation_gain=0.5)(
+            ShapeSignal(cur.values[:B], cur.mask[:B], cur.completeness[:B], "contour"),
+            ShapeSignal(tgt.values[:B], tgt.mask[:B], tgt.completeness[:B], "contour"),
+            grippers(B))
+        assert cmd.linear.shape == (B, 3, 2)
+        assert cmd.angular.shape == (B, 3) and cmd.approach.shape == (B, 3)
+        assert info.predicted.shape == (B, 3, 2)
+        for name in ("error", "wavelet_error", "completeness", "nu", "level",
+                     "jacobian_condition"):
+            assert getattr(info, name).shape == (B,), name
+        assert len(info.status) == B and len(info.reason) == B
+    cmd, info = ShapeServo(levels=3, gain=2.0, rotation_gain=0.5)(cur, tgt, grippers(3))
+    for b in range(3):
+        c1, i1 = ShapeServo(levels=3, gain=2.0, rotation_gain=0.5)(
+            ShapeSignal(cur.values[b:b + 1], cur.mask[b:b + 1], cur.completeness[b:b + 1],
+                        "contour"), tgts[b], grippers(1))
+        torch.testing.assert_close(cmd.linear[b:b + 1], c1.linear, rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(cmd.angular[b:b + 1], c1.angular, rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(info.error[b:b + 1], i1.error, rtol=1e-9, atol=1e-9)
+        assert info.status[b] == i1.status[0]
+
+
+def test_target_batch_one_broadcasts():
+    cur = cat(contour(), contour(bump=0.03))
+    tgt = contour(shift=(4.0, 1.0))
+    cmd, _ = ShapeServo(levels=3)(cur, tgt, grippers(2))
+    ref, _ = ShapeServo(levels=3)(cur, cat(tgt, tgt), grippers(2))
+    torch.testing.assert_close(cmd.linear, ref.linear)
+
+
+def test_float32_matches_float64():
+    tgt = contour(bump=0.03, shift=(3.0, 2.0))
+    c64, _ = ShapeServo(levels=3)(contour(), tgt, grippers())
+    c32, i32 = ShapeServo(levels=3)(contour(dtype=torch.float32),
+                                    ShapeSignal.contour(ellipse(bump=0.03, shift=(3.0, 2.0),
+                                                                dtype=torch.float32), 256),
+                                    grippers(dtype=torch.float32))
+    assert c32.linear.dtype == torch.float32
+    torch.testing.assert_close(c32.linear.double(), c64.linear, rtol=1e-3, atol=1e-3)
+
+
+def test_correspond_recovers_the_start_point():
+    tgt = contour(bump=0.03)
+    rolled = ShapeSignal(torch.roll(tgt.values, 37, -1), tgt.mask, tgt.completeness, "contour")
+    _, info = ShapeServo(levels=3)(rolled, tgt, grippers())
+    assert float(info.error[0]) < 1e-6
+    back = correspond(rolled, info.alignment)
+    torch.testing.assert_close(back.values, tgt.values, rtol=0, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- rotation
+def test_rotation_from_the_alignment():
+    theta = math.radians(10)
+    servo = ShapeServo(levels=3, rotation_gain=0.5)
+    cmd, info = servo(contour(), contour(angle=theta), grippers())
+    assert float(info.alignment.angle[0]) == pytest.approx(theta, abs=math.radians(0.05))
+    torch.testing.assert_close(cmd.angular, 0.5 * info.alignment.angle[:, None].expand(1, 3))
+    # no rotation gain: no rotation command
+    cmd0, _ = ShapeServo(levels=3)(contour(), contour(angle=theta), grippers())
+    torch.testing.assert_close(cmd0.angular, torch.zeros(1, 3, dtype=D))
+
+
+def test_rotation_from_the_bem_field():
+    theta = math.radians(10)
+    servo = ShapeServo(levels=3, rotation_gain=0.5, rotation_source="bem")
+    cmd, _ = servo(contour(), contour(angle=theta), grippers())
+    # du = (R - I) x is a linear field: its half-curl is sin(theta) everywhere inside
+    want = torch.full((1, 3), 0.5 * math.sin(theta), dtype=D)
+    torch.testing.assert_close(cmd.angular.detach(), want, rtol=5e-3, atol=0)
+    # a translation has no local rotation
+    cmd_t, _ = servo(contour(), contour(shift=(5.0, -3.0)), grippers())
+    assert float(cmd_t.angular.detach().abs().max()) < 1e-6
+
+
+def test_scale_drives_the_approach():
+    cmd, info = ShapeServo(levels=3, scale_gain=2.0)(contour(), contour(scale=1.05), grippers())
+    assert float(info.alignment.scale[0]) == pytest.approx(1.05, rel=1e-3)
+    torch.testing.assert_close(cmd.approach, torch.full((1, 3), -2.0 * 0.05, dtype=D),
+                               rtol=2e-3, atol=0)
+
+
+# ----------------------------------------------------------------------------- supervisor
+def test_converged_holds_still():
+    cur = contour(bump=0.03)
+    cmd, info = ShapeServo(levels=3, tolerance=1e-6, rotation_gain=1.0, scale_gain=1.0)(
+        cur, cur, grippers())
+    assert info.status == ("converged",)
+    assert "tolerance" in info.reason[0]
+    for t in (cmd.linear, cmd.angular, cmd.approach):
+        assert bool((t == 0).all())
+
+
+def test_occluded_holds_still():
+    mask = torch.zeros(1, 512, dtype=torch.bool)
+    mask[:, :80] = True  # ~15 % of the outline seen
+    cur = ShapeSignal.contour(ellipse(), 256, mask)
+    servo = ShapeServo(levels=3, min_completeness=0.3, rotation_gain=1.0)
+    cmd, info = servo(cur, contour(shift=(5.0, 0.0)), grippers())
+    assert info.status == ("occluded",)
+    assert "completeness" in info.reason[0]
+    assert float(info.completeness[0]) < 0.3
+    assert bool((cmd.linear == 0).all()) and bool((cmd.angular == 0).all())
+
+
+def test_partly_occluded_still_moves():
+    mask = torch.ones(1, 512, dtype=torch.bool)
+    mask[:, :150] = False  # ~30 % hidden
+    cur = ShapeSignal.contour(ellipse(), 256, mask)
+    cmd, info = ShapeServo(levels=3, min_completeness=0.3)(cur, contour(shift=(5.0, -3.0)),
+                                                          grippers())
+    assert info.status == ("running",)
+    assert float(info.completeness[0]) == pytest.approx(float(cur.completeness[0]), abs=0.02)
+    # hidden du interpolated across the gap: a translation stays a translation
+    want = torch.tensor([5.0, -3.0], dtype=D).expand(1, 3, 2)
+    torch.testing.assert_close(info.predicted, want, rtol=0, atol=0.05)
+
+
+def test_timeout():
+    servo = ShapeServo(levels=3, max_iterations=3, coarse_to_fine=False)
+    cur, tgt = contour(), contour(bump=0.05)
+    statuses = []
+    for _ in range(4):
+        cmd, info = servo(cur, tgt, grippers())
+        statuses.append(info.status[0])
+    assert statuses[:2] == ["running", "running"]
+    assert statuses[2:] == ["timeout", "timeout"]
+    assert "iterations" in info.reason[0]
+    assert bool((cmd.linear == 0).all())
+    assert info.iteration == 4
+    servo.reset()
+    assert servo(cur, tgt, grippers())[1].status == ("running",)
+
+
+def test_stall_refines_then_stops():
+    servo = ShapeServo(levels=3, min_level=2, stall_window=2)
+    cur, tgt = contour(), contour(bump=0.05)  # nothing moves: the error never falls
+    seen = []
+    for _ in range(6):
+        cmd, info = servo(cur, tgt, grippers())
+        seen.append((info.status[0], bool((cmd.linear != 0).any())))
+        if info.status[0] == "refining":
+            assert "refining to Q=2" in info.reason[0]
+        if info.status[0] == "stalled":
+            assert "fell less than" in info.reason[0]
+    assert [s for s, _ in seen] == ["running", "running", "refining", "running", "stalled",
+                                    "stalled"]
+    assert [m for _, m in seen] == [True, True, True, True, False, False]
+    assert int(info.level[0]) == 2
+
+
+def test_falling_error_keeps_running():
+    servo = ShapeServo(levels=3, stall_window=2)
+    for k in range(6):  # the target gets closer every call: 5 % per step
+        _, info = servo(contour(), contour(shift=(5.0 * 0.9**k, 0.0)), grippers())
+        assert info.status == ("running",), (k, info.status)
+
+
+def test_per_scene_supervision():
+    cur = cat(contour(), contour(bump=0.03))
+    tgt = cat(contour(), contour(shift=(4.0, 0.0)))
+    cmd, info = ShapeServo(levels=3, tolerance=1e-6)(cur, tgt, grippers(2))
+    assert info.status == ("converged", "running")
+    assert bool((cmd.linear[0] == 0).all()) and bool((cmd.linear[1] != 0).any())
+
+
+def test_info_level_is_the_level_used_on_the_refining_call():
+    """info.level documents "reconstruction level Q used": on the call that refines, the
+    prediction still comes from the coarse level, so info.level must say so (it reports
+    the next level instead: servo.py sets it after _supervise)."""
+    cur, tgt = contour(), contour(bump=0.05)
+    at = {q: ShapeServo(levels=3, level=q, coarse_to_fine=False)(cur, tgt, grippers())[1]
+          for q in (2, 3)}
+    assert float((at[3].predicted - at[2].predicted).abs().max()) > 1e-3  # levels differ
+    servo = ShapeServo(levels=3, min_level=2, stall_window=2)
+    for _ in range(4):
+        _, info = servo(cur, tgt, grippers())
+        q = int(info.level[0])
+        torch.testing.assert_close(info.predicted, at[q].predicted, msg=info.status[0])
+
+
+# ----------------------------------------------------------------------------- bad input
+def test_degenerate_inputs_never_nan():
+    # a gripper on the outline, one outside: finite or an explicit hold
+    points = torch.tensor([[[550.0, 300.0], [800.0, 300.0], [400.0, 300.0]]], dtype=D)
+    for src in ("alignment", "bem"):
+        cmd, info = ShapeServo(levels=3, rotation_gain=1.0, rotation_source=src)(
+            contour(), contour(shift=(3.0, 1.0)), points)
+        for t in (cmd.linear, cmd.angular, cmd.approach):
+            assert bool(torch.isfinite(t).all()), (src, info.status, info.reason)
+    # the 2D degenerate scale (a unit-size outline): a clear error, never NaN
+    small = ShapeSignal.contour((ellipse() - torch.tensor(CENTRE, dtype=D)) / 100.0, 256)
+    small_t = ShapeSignal.contour((ellipse(shift=(1.0, 0.0)) - torch.tensor(CENTRE, dtype=D))
+                                  / 100.0, 256)
+    try:
+        cmd, info = ShapeServo(levels=3)(small, small_t, torch.zeros(1, 1, 2, dtype=D))
+    except ValueError as exc:
+        assert "degenerate" in str(exc)
+    else:
+        assert bool(torch.isfinite(cmd.linear).all())
+
+
+def test_mismatched_modalities():
+    curve = ShapeSignal.curve(ellipse()[:, :300], 256)
+    with pytest.raises(ShapeError, match="modality"):
+        ShapeServo(levels=3)(contour(), curve, grippers())
+    with pytest.raises(ShapeError, match="modality"):
+        ShapeServo(levels=3)(curve, contour(), grippers())
+    curve3 = ShapeSignal.curve(torch.cat([ellipse()[:, :300], torch.zeros(1, 300, 1, dtype=D)],
+                                         -1), 256)
+    with pytest.raises(ShapeError):
+        ShapeServo(levels=3)(curve, curve3, grippers())
+    with pytest.raises(ShapeError):
+        ShapeServo(levels=3)(contour(), contour(n_samples=128), grippers())
+    with pytest.raises(ShapeError, match="ShapeSignal"):
+        ShapeServo(levels=3)(contour().values, contour(), grippers())
+
+
+def test_bad_gripper_points():
+    servo = ShapeServo(levels=3)
+    cur, tgt = contour(), contour(shift=(1.0, 0.0))
+    with pytest.raises(ShapeError, match="gripper_points"):
+        servo(cur, tgt, torch.zeros(1, 3, 3, dtype=D))  # 3D points for 2D feedback
+    with pytest.raises(ShapeError, match="gripper_points"):
+        servo(cur, tgt, torch.zeros(3, 2, dtype=D))
+    with pytest.raises(ShapeError, match="gripper_points"):
+        servo(cur, tgt, torch.zeros(2, 3, 2, dtype=D))  # batch 2 for one scene
+    bad = grippers()
+    bad[0, 1, 0] = float("nan")
+    with pytest.raises(ShapeError, match="gripper_points"):
+        servo(cur, tgt, bad)
+    bad[0, 1, 0] = float("inf")
+    with pytest.raises(ShapeError, match="gripper_points"):
+        servo(cur, tgt, bad)
+
+
+def test_target_batch_mismatch():
+    cur = cat(contour(), contour(), contour())
+    tgt = cat(contour(), contour())
+    with pytest.raises(ShapeError, match="batch"):
+        ShapeServo(levels=3)(cur, tgt, grippers(3))
+
+
+def test_bad_options():
+    with pytest.raises(ShapeError, match="levels"):
+        ShapeServo(levels=0)
+    with pytest.raises(ShapeError, match="level"):
+        ShapeServo(levels=3, level=4)
+    with pytest.raises(ShapeError, match="min_level"):
+        ShapeServo(levels=3, level=1, min_level=2)
+    with pytest.raises(ShapeError, match="gain"):
+        ShapeServo(gain=0.0)
+    with pytest.raises(ShapeError, match="max_step"):
+        ShapeServo(max_step=-1.0)
+    with pytest.raises(ShapeError, match="rotation_source"):
+        ShapeServo(rotation_source="kabsch")
+    with pytest.raises(ShapeError, match="hidden"):
+        ShapeServo(hidden="zero")
+
+
+def test_batch_size_change_without_reset():
+    """A servo used on B = 1 and then on B = 3 (no reset) must either restart its episode
+    state or raise a ShapeError; it currently fails inside torch.stack (servo.py resets
+    _level on a batch change but not _history)."""
+    servo = ShapeServo(levels=3)
+    servo(contour(), contour(shift=(1.0, 0.0)), grippers())
+    cur3, tgt3 = cat(contour(), contour(), contour()), contour(shift=(1.0, 0.0))
+    try:
+        cmd, _ = servo(cur3, tgt3, grippers(3))
+    except ShapeError:
+        return
+    ref, _ = ShapeServo(levels=3)(cur3, tgt3, grippers(3))
+    torch.testing.assert_close(cmd.linear, ref.linear)
+
+
+# ----------------------------------------------------------------------------- estimator
+def test_estimator_in_the_loop_moves_nu():
+    """ShapeServo(estimator=True) on a closed contour loop (kidney, linear plant nu = 0.3):
+    the BEM's nu leaves its 0.4 start and info.nu reports the nu each step used (accuracy is
+    measured by the integrator's benchmarks, not here)."""
+    from torch_dwtbem.sim import Scene, TetMesh, default_mesh_path
+    from torch_dwtbem.sim.feedback import Feedback
+    from torch_dwtbem.sim.scenarios import make_targets, reach_targets, run_episodes
+
+    mesh = TetMesh.load(default_mesh_path("kidney"))
+    scene = Scene(mesh, "linear", nu=0.3, batch_size=2)
+    feedback = Feedback(mesh, "contour", 2)
+    targets = reach_targets(scene, *make_targets(scene, seed=0))
+    servo = ShapeServo(levels=3, gain=2.0, estimator=True)
+    assert servo.estimator is not None and servo.estimator.bem is servo.bem
+    log = run_episodes(servo, scene, feedback, targets, max_iterations=5, stop_when_held=False)
+    history = servo.estimator.history
+    assert len(history) == 4  # one update per call after the first
+    assert bool(history[-1]["used"].all())
+    nu_now = float(servo.bem.nu.detach())
+    assert abs(nu_now - 0.4) > 0.01
+    assert 0 <= nu_now < 0.5
+    # info.nu: the start value until the first estimate, then the estimate written before it
+    torch.testing.assert_close(log.nu[:2], torch.full((2, 2), 0.4, dtype=D))
+    for k in range(2, 5):
+        want = history[k - 2]["nu"].mean()
+        torch.testing.assert_close(log.nu[k], want.expand(2).to(D), rtol=1e-9, atol=1e-9)
+    assert float(history[-1]["nu"].mean()) == pytest.approx(nu_now, abs=1e-9)
+    servo.reset()
+    assert servo.estimator.history == []
