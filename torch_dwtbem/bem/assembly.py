@@ -46,13 +46,14 @@ from .kernels import (
 )
 from .quadrature import cached_rule, gauss_legendre
 
-__all__ = ["integrate", "point_element_distance", "to_matrix"]
+__all__ = ["integrate", "integrate_all", "point_element_distance", "to_matrix"]
 
 # base points per (sub)element, subdivision constant c and maximum level per element kind
 _BASE = {"segment": 6, "triangle": 3, "quad": 3}
 _C = {"segment": 2.0, "triangle": 1.5, "quad": 1.5}
 _LMAX = {"segment": 11, "triangle": 5, "quad": 5}
 _CHUNK = 1 << 21  # quadrature points per chunk of near-pair kernel evaluations
+_CACHE_PAIRS = 1 << 15  # (point, element) pairs per chunk of the 2D closed forms
 _K2 = 1.0 / (4 * math.pi)  # traction prefactor, 2D
 _K3 = 1.0 / (8 * math.pi)  # traction prefactor, 3D
 
@@ -96,66 +97,72 @@ def to_matrix(blocks: Tensor) -> Tensor:
 
 
 # ----------------------------------------------------------------------------- 2D closed forms
-def _sym2(al: Tensor, be: Tensor, ga: Tensor, tn: tuple) -> tuple[Tensor, Tensor, Tensor]:
-    """Entries 00, 01 (= 10), 11 of ``al t t^T + be (t n^T + n t^T) + ga n n^T``."""
-    t0t0, t0t1, t1t1, n0n0, n0n1, n1n1, t0n0, t1n1, cross = tn
-    return (
-        al * t0t0 + be * (2 * t0n0) + ga * n0n0,
-        al * t0t1 + be * cross + ga * n0n1,
-        al * t1t1 + be * (2 * t1n1) + ga * n1n1,
-    )
-
-
 def _mat2(c00: Tensor, c01: Tensor, c10: Tensor, c11: Tensor) -> Tensor:
-    """(B, P, E) entries -> (B, P*2, E*2) point-major matrix."""
+    """(B, P, E) entries (or broadcastable scalars) -> (B, P*2, E*2) point-major matrix."""
     B, P, E = c00.shape
-    top = torch.stack([c00, c01], -1)
-    bot = torch.stack([c10, c11], -1)
-    return torch.stack([top, bot], 2).reshape(B, P * 2, E * 2)
+    out = c00.new_empty(B, P, 2, E, 2)
+    out[:, :, 0, :, 0] = c00
+    out[:, :, 0, :, 1] = c01
+    out[:, :, 1, :, 0] = c10
+    out[:, :, 1, :, 1] = c11
+    return out.view(B, P * 2, E * 2)
 
 
 def _segment2d(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool):
     """Closed-form integrals of U_a, U_b, T_a, T_b over straight 2D segments.
 
     points (B, P, 2), X (B, E, 2, 2) segment end points, orient (B, E) normal signs. With
-    ``self_pairs`` (P = E, collocation at the midpoints) the diagonal pairs use h = 0 exactly.
+    ``self_pairs`` (P >= E, the first E points are the midpoints) the pairs (e, e) use h = 0
+    exactly.
     Returns four (B, P*2, E*2) matrices (point-major rows and columns).
     """
-    a = X[:, :, 0]
-    tv = X[:, :, 1] - a
-    L = tv.norm(dim=-1)  # (B, E)
-    t = tv / L[..., None]
-    n = torch.stack([t[..., 1], -t[..., 0]], -1) * orient[..., None]
-    rel = a[:, None] - points[:, :, None]  # (B, P, E, 2): a - xi
-    u1 = (rel * t[:, None]).sum(-1)
-    h = (rel * n[:, None]).sum(-1)
-    Lb = L[:, None]
-    if self_pairs:
-        eye = torch.eye(h.shape[-1], dtype=torch.bool, device=h.device)
+    ax, ay = X[:, None, :, 0, 0], X[:, None, :, 0, 1]  # (B, 1, E)
+    tx, ty = X[:, None, :, 1, 0] - ax, X[:, None, :, 1, 1] - ay
+    L = torch.sqrt(tx * tx + ty * ty)
+    tx, ty = tx / L, ty / L
+    o = orient[:, None]
+    nx, ny = o * ty, -o * tx  # n = o (t_y, -t_x)
+    rx = ax - points[..., 0, None]  # (B, P, E): a - xi
+    ry = ay - points[..., 1, None]
+    u1 = torch.addcmul(rx * tx, ry, ty)
+    h = torch.addcmul(rx * nx, ry, ny)
+    if self_pairs:  # the first E points are the centroids of the E elements
+        eye = torch.eye(h.shape[-2], h.shape[-1], dtype=torch.bool, device=h.device)
         h = torch.where(eye, 0.0, h)
-        u1 = torch.where(eye, -0.5 * Lb, u1)
-    u2 = u1 + Lb
+        u1 = torch.where(eye, -0.5 * L, u1)
+    u2 = u1 + L
     ah = h.abs()
     hh = h * h
-    q1, q2 = u1 * u1 + hh, u2 * u2 + hh
+    q1 = torch.addcmul(hh, u1, u1)
+    q2 = torch.addcmul(hh, u2, u2)
     lq1, lq2 = torch.log(q1), torch.log(q2)
-    th = torch.atan2(u2, ah) - torch.atan2(u1, ah)  # subtended angle, in [0, pi]
+    # subtended angle in [0, pi]: the angle between (|h|, u1) and (|h|, u2)
+    th = torch.atan2(ah * L, torch.addcmul(hh, u1, u2))
     sth = torch.sign(h) * th  # h int du / rho^2
-    i_log = 0.5 * (u2 * lq2 - u1 * lq1) - Lb + ah * th  # int ln rho
-    i_u = 0.5 * (lq2 - lq1)  # int u / rho^2
     ath = ah * th
-    hd_u = h * (u2 / q2 - u1 / q1)
-    hhd_inv = hh * (1 / q2 - 1 / q1)
-    t0, t1 = t[:, None, :, 0], t[:, None, :, 1]
-    n0, n1 = n[:, None, :, 0], n[:, None, :, 1]
-    tn = (t0 * t0, t0 * t1, t1 * t1, n0 * n0, n0 * n1, n1 * n1, t0 * n0, t1 * n1, t0 * n1 + n0 * t1)
+    i_log = 0.5 * (u2 * lq2 - u1 * lq1) - L + ath  # int ln rho
+    i_u = 0.5 * (lq2 - lq1)  # int u / rho^2
+    iq1, iq2 = 1 / q1, 1 / q2
+    hd_u = h * (u2 * iq2 - u1 * iq1)
+    hhd_inv = hh * (iq2 - iq1)
+    # tensor products with n = o (t_y, -t_x): t t^T, n n^T, t n^T + n t^T in terms of t
+    t00, t11, t01 = tx * tx, ty * ty, tx * ty
+    ot01, od = o * t01, o * (t11 - t00)
+
+    def sym(al, be, ga):  # entries 00, 01, 11 of al t t^T + be (t n^T + n t^T) + ga n n^T
+        return (
+            al * t00 + (2 * be) * ot01 + ga * t11,
+            (al - ga) * t01 + be * od,
+            al * t11 - (2 * be) * ot01 + ga * t00,
+        )
+
     c8 = 1.0 / (8 * math.pi)
     ua = (-c8) * i_log
-    zero = torch.zeros_like(ua)
-    b00, b01, b11 = _sym2(c8 * (Lb - ath), c8 * (h * i_u), c8 * ath, tn)
+    zero = ua.new_zeros(()).expand_as(ua)
+    b00, b01, b11 = sym(c8 * (L - ath), c8 * (h * i_u), c8 * ath)
     ta_d = (-_K2) * sth
-    ta_o = (_K2 * (t0 * n1 - n0 * t1)) * i_u
-    c00, c01, c11 = _sym2((-_K2) * (sth - hd_u), _K2 * hhd_inv, (-_K2) * (hd_u + sth), tn)
+    ta_o = (-_K2 * o) * i_u  # K2 (t0 n1 - n0 t1) i_u with t0 n1 - n0 t1 = -o
+    c00, c01, c11 = sym((-_K2) * (sth - hd_u), _K2 * hhd_inv, (-_K2) * (hd_u + sth))
     return (
         _mat2(ua, zero, zero, ua),
         _mat2(b00, b01, b01, b11),
@@ -284,21 +291,22 @@ def integrate(
     h = bnd.diameters()
     dist = None
     if not collocation:
-        dist = point_element_distance(points, bnd)
-        near = (dist < min_distance * h[:, None]) & bnd.element_mask[:, None, :]
-        if bool(near.any()):
-            b, p, e = [int(v) for v in torch.nonzero(near)[0]]
-            raise ValueError(
-                f"points: expected interior points away from the boundary, got point {p} of scene "
-                f"{b} at distance {float(dist[b, p, e]):.3g} from element {e} (size "
-                f"{float(h[b, e]):.3g}); move it inside the body by at least "
-                f"{min_distance:g} element sizes"
-            )
+        dist = _check_clearance(points, bnd, min_distance)
     names = ["Ua", "Ub", "Ta", "Tb"]
     gnames = ["dUa", "dUb", "dTa", "dTb"]
     out: dict[str, Tensor] = {}
     if kind == "segment" and d == 2:
-        out.update(zip(names, _segment2d(points, X, orient, collocation), strict=True))
+        # chunks of scenes small enough for the elementwise passes to stay in cache
+        per = max(1, _CACHE_PAIRS // max(1, P * E))
+        if per >= B:
+            vals = _segment2d(points, X, orient, collocation)
+        else:
+            chunks = [
+                _segment2d(points[s:s + per], X[s:s + per], orient[s:s + per], collocation)
+                for s in range(0, B, per)
+            ]
+            vals = [torch.cat(c) for c in zip(*chunks, strict=True)]
+        out.update(zip(names, vals, strict=True))
         if gradient:
             out.update(zip(gnames, _segment2d_gradient(points, X, orient), strict=True))
     else:
@@ -328,6 +336,64 @@ def integrate(
             out["dTa"] = torch.zeros_like(out["dUa"])
             out["dTb"] = torch.zeros_like(out["dUa"])
     return out
+
+
+def integrate_all(
+    points: Tensor,
+    bnd: Boundary,
+    *,
+    gradient: bool = False,
+    curve_radius: Tensor | None = None,
+    min_distance: float = 1e-3,
+) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    """:func:`integrate` at the collocation points (the centroids) and at ``points`` (B, M, d):
+    (collocation dict, interior dict). 2D segments do both in one closed-form pass."""
+    if not (bnd.element_kind == "segment" and bnd.dim == 2):
+        col = integrate(bnd.centroids(), bnd, collocation=True, curve_radius=curve_radius)
+        inner = integrate(points, bnd, collocation=False, gradient=gradient,
+                          min_distance=min_distance)
+        return col, inner
+    B, M, d = points.shape
+    E = bnd.num_elements
+    _check_clearance(points, bnd, min_distance)
+    X, orient = bnd.element_nodes(), bnd.orientation
+    allp = torch.cat([bnd.centroids(), points], 1)
+    per = max(1, _CACHE_PAIRS // max(1, (E + M) * E))
+    if per >= B:
+        vals = _segment2d(allp, X, orient, True)
+    else:
+        chunks = [
+            _segment2d(allp[s:s + per], X[s:s + per], orient[s:s + per], True)
+            for s in range(0, B, per)
+        ]
+        vals = [torch.cat(c) for c in zip(*chunks, strict=True)]
+    names = ["Ua", "Ub", "Ta", "Tb"]
+    col = {k: v[:, :E * d] for k, v in zip(names, vals, strict=True)}
+    inner = {k: v[:, E * d:] for k, v in zip(names, vals, strict=True)}
+    if gradient:
+        inner.update(zip(["dUa", "dUb", "dTa", "dTb"], _segment2d_gradient(points, X, orient),
+                         strict=True))
+    if not bool(bnd.element_mask.all()):
+        keep = bnd.element_mask[:, None, :, None]
+        for dct in (col, inner):
+            for key, v in dct.items():
+                dct[key] = torch.where(keep, v.reshape(B, -1, E, d), 0.0).reshape(v.shape)
+    return col, inner
+
+
+def _check_clearance(points: Tensor, bnd: Boundary, min_distance: float) -> Tensor:
+    dist = point_element_distance(points, bnd)
+    h = bnd.diameters()
+    near = (dist < min_distance * h[:, None]) & bnd.element_mask[:, None, :]
+    if bool(near.any()):
+        b, p, e = [int(v) for v in torch.nonzero(near)[0]]
+        raise ValueError(
+            f"points: expected interior points away from the boundary, got point {p} of scene "
+            f"{b} at distance {float(dist[b, p, e]):.3g} from element {e} (size "
+            f"{float(h[b, e]):.3g}); move it inside the body by at least "
+            f"{min_distance:g} element sizes"
+        )
+    return dist
 
 
 def _integrate_gauss(points, bnd, X, orient, h, dist, collocation, gradient, has_t):

@@ -67,7 +67,7 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import ShapeError, check_finite, check_shape
-from .assembly import integrate
+from .assembly import integrate_all
 from .boundary import Boundary
 from .kernels import effective_nu
 
@@ -139,18 +139,23 @@ class JacobianParts:
         return dataclasses.replace(self, **changes)
 
     def _operators(self, nu: Tensor):
+        """nu (plane strain), 1/(1-nu), G, H, G_p, H_p; G and G_p are returned **without**
+        their common factor 1/(1-nu) (it cancels in G_p G^-1), and H = None: use :meth:`_sh`."""
         nu = effective_nu(nu, self.plane)
         nu = nu.reshape(-1, 1, 1)
         f = 1 / (1 - nu)
-        G = (f * (3 - 4 * nu)) * self.Ga + f * self.Gb
+        G = torch.addcmul(self.Gb, self.Ga, (3 - 4 * nu).expand(self.Ga.shape[0], 1, 1))
         if bool(self.fill.any()):
             diag = torch.diagonal(G, dim1=-2, dim2=-1)
             scale = (diag.abs() * (1 - self.fill)).sum(-1) / (1 - self.fill).sum(-1).clamp_min(1)
             G = G + torch.diag_embed(self.fill * scale.detach()[:, None])
-        H = self.C + (f * (1 - 2 * nu)) * self.Ha + f * self.Hb
-        Gp = (f * (3 - 4 * nu)) * self.Gpa + f * self.Gpb
-        Hp = self.Hpc + (f * (1 - 2 * nu)) * self.Hpa + f * self.Hpb
-        return nu, f, G, H, Gp, Hp
+        Gp = torch.addcmul(self.Gpb, self.Gpa, 3 - 4 * nu)
+        Hp = self.Hpc + f * torch.addcmul(self.Hpb, self.Hpa, 1 - 2 * nu)
+        return nu, f, G, None, Gp, Hp
+
+    def _sh(self, S: Tensor, nu: Tensor, f: Tensor) -> Tensor:
+        """S @ H with H = C + f [(1-2nu) Ha + Hb], without forming H."""
+        return S @ self.C + f * torch.addcmul(S @ self.Hb, S @ self.Ha, 1 - 2 * nu)
 
     def _apply(self, nu, rows: Tensor, G: Tensor) -> Tensor:
         """rows (B, R, E*d) -> rows S with S = G^-1 (or the regularised pseudo-inverse) G^T."""
@@ -195,8 +200,8 @@ class JacobianParts:
         """
         nu = _validate_nu(nu, self.Ga)
         self._check(nu)
-        _, _, G, H, Gp, Hp = self._operators(nu)
-        A = self._to_nodes(self._apply(nu, Gp, G) @ H - Hp)
+        nu_r, f, G, _, Gp, Hp = self._operators(nu)
+        A = self._to_nodes(self._sh(self._apply(nu, Gp, G), nu_r, f) - Hp)
         A = self._translation_fix(A)
         if not bool(torch.isfinite(A.detach()).all()):
             raise ValueError("A: the solve produced NaN/inf; G is singular for this geometry and nu")
@@ -220,10 +225,10 @@ class JacobianParts:
             raise ValueError("JacobianParts: built without gradient=True")
         nu = _validate_nu(nu, self.Ga)
         self._check(nu)
-        nu_r, f, G, H, _, _ = self._operators(nu)
-        Gd = f * ((3 - 4 * nu_r) * self.Gda + self.Gdb)
+        nu_r, f, G, _, _, _ = self._operators(nu)
+        Gd = (3 - 4 * nu_r) * self.Gda + self.Gdb  # the common 1/(1-nu) cancels with G's
         Hd = f * ((1 - 2 * nu_r) * self.Hda + self.Hdb)
-        D = self._to_nodes(self._apply(nu, Gd, G) @ H - Hd)
+        D = self._to_nodes(self._sh(self._apply(nu, Gd, G), nu_r, f) - Hd)
         if self.mean_row is not None:  # translations have zero gradient
             d = self.dim
             rep_n = torch.eye(d, dtype=D.dtype, device=D.device).repeat(D.shape[-1] // d, 1)
@@ -393,8 +398,7 @@ def jacobian_parts(
             radius = 0.1 * (boundary.sizes() * m).sum(-1) / m.sum(-1).clamp_min(1)
         else:
             radius = torch.full((B,), float(curve_radius), dtype=dtype, device=dev)
-    col = integrate(boundary.centroids(), boundary, collocation=True, curve_radius=radius)
-    inner = integrate(points, boundary, collocation=False, gradient=gradient)
+    col, inner = integrate_all(points, boundary, gradient=gradient, curve_radius=radius)
     eye_d = torch.eye(d, dtype=dtype, device=dev)
     Ed, Md = E * d, M * d
     md = m.repeat_interleave(d, dim=1)  # (B, E*d)
