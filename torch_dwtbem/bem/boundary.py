@@ -18,6 +18,7 @@ a closed mesh with negative signed volume is flipped per scene.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Literal
 
 import torch
@@ -99,34 +100,27 @@ class Boundary:
                 f"nodes: expected at least 3 nodes (and {minimum} per loop), got N = {N}, "
                 f"loops {counts}"
             )
-        elems, loop_id, start = [], [], 0
-        for li, c in enumerate(counts):
-            idx = torch.arange(start, start + c)
-            nxt = torch.roll(idx, -1) if closed else idx[1:]
-            cur = idx if closed else idx[:-1]
-            elems.append(torch.stack([cur, nxt], -1))
-            loop_id.append(torch.full((len(cur),), li, dtype=torch.int64))
-            start += c
-        elements = torch.cat(elems).to(nodes.device)
-        element_loop = torch.cat(loop_id).to(nodes.device)
+        elements, element_loop = _polyline_topology(tuple(counts), bool(closed), str(nodes.device))
         E = elements.shape[0]
         mask = _element_mask(element_mask, B, E, nodes.device)
         orient = torch.ones(B, E, dtype=nodes.dtype, device=nodes.device)
         if d == 2 and closed:
-            areas = []
-            start = 0
-            for c in counts:
-                p = nodes[:, start:start + c]
-                q = torch.roll(p, -1, dims=1)
-                areas.append(0.5 * (p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]).sum(-1))
-                start += c
-            area = torch.stack(areas, -1)  # (B, L)
+            x = nodes[..., 0]
+            y = nodes[..., 1]
+            nxt = elements[:, 1]
+            cross = x * y[:, nxt] - y * x[:, nxt]  # (B, N): element e starts at node e
+            if len(counts) == 1:
+                area = 0.5 * cross.sum(-1, keepdim=True)
+            else:
+                area = torch.zeros(B, len(counts), dtype=nodes.dtype, device=nodes.device)
+                area.index_add_(1, element_loop, 0.5 * cross)
             outer = area.abs().argmax(-1, keepdim=True)
             want = torch.where(
                 torch.arange(len(counts), device=nodes.device)[None] == outer, 1.0, -1.0
             )
             sign = torch.where(area >= 0, 1.0, -1.0) * want  # flip where the sign is wrong
-            orient = sign.to(nodes.dtype).gather(1, element_loop[None].expand(B, E))
+            orient = sign.to(nodes.dtype)[:, element_loop] if len(counts) > 1 else (
+                sign.to(nodes.dtype).expand(B, E))
         b = cls(nodes, elements, mask, bool(closed), "polyline", element_loop, orient)
         b._validate_polyline(counts)
         return b
@@ -274,11 +268,7 @@ class Boundary:
         faces), used by the first-difference regulariser."""
         el = self.elements
         if self.element_kind == "segment":
-            E = el.shape[0]
-            a = torch.arange(E, device=el.device)
-            share = (el[:, None, 1] == el[None, :, 0])  # element i ends where j starts
-            i, j = torch.nonzero(share, as_tuple=True)
-            return torch.stack([a[i], a[j]], -1)
+            return _segment_adjacency(el)
         edges = torch.stack([el, torch.roll(el, -1, 1)], -1)  # (F, k, 2)
         F, k, _ = edges.shape
         edges = torch.sort(edges, -1).values.reshape(-1, 2)
@@ -330,6 +320,48 @@ class Boundary:
             _check_no_crossing(x, self.elements, mask)
 
 
+@functools.lru_cache(maxsize=64)
+def _polyline_topology(counts: tuple, closed: bool, device: str) -> tuple[Tensor, Tensor]:
+    """(elements (E, 2), element_loop (E,)) of consecutive-node segments, loop by loop."""
+    elems, loop_id, start = [], [], 0
+    for li, c in enumerate(counts):
+        idx = torch.arange(start, start + c)
+        nxt = torch.roll(idx, -1) if closed else idx[1:]
+        cur = idx if closed else idx[:-1]
+        elems.append(torch.stack([cur, nxt], -1))
+        loop_id.append(torch.full((len(cur),), li, dtype=torch.int64))
+        start += c
+    return torch.cat(elems).to(device), torch.cat(loop_id).to(device)
+
+
+_ADJ_CACHE: dict = {}
+
+
+def _segment_adjacency(el: Tensor) -> Tensor:
+    """(P, 2) pairs (i, j) of segments with i ending where j starts (cached per topology)."""
+    key = (el.data_ptr(), el.shape[0], str(el.device))
+    hit = _ADJ_CACHE.get(key)
+    if hit is not None and hit[0] is el:
+        return hit[1]
+    E = el.shape[0]
+    a = torch.arange(E, device=el.device)
+    share = el[:, None, 1] == el[None, :, 0]  # element i ends where j starts
+    i, j = torch.nonzero(share, as_tuple=True)
+    out = torch.stack([a[i], a[j]], -1)
+    if len(_ADJ_CACHE) > 64:
+        _ADJ_CACHE.clear()
+    _ADJ_CACHE[key] = (el, out)
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _non_adjacent(el_key: tuple, device: str) -> Tensor:
+    """(E, E) bool: segments sharing no node (cached per topology)."""
+    el = torch.tensor(el_key, dtype=torch.int64).reshape(-1, 2)
+    share = (el[:, None, :, None] == el[None, :, None, :]).flatten(2).any(-1)
+    return (~share).to(device)
+
+
 def _element_mask(mask, B: int, E: int, device) -> Tensor:
     if mask is None:
         return torch.ones(B, E, dtype=torch.bool, device=device)
@@ -348,8 +380,9 @@ def _check_no_crossing(x: Tensor, elements: Tensor, mask: Tensor) -> None:
     o1, o2 = orient(A1, A2, B1), orient(A1, A2, B2)
     o3, o4 = orient(B1, B2, A1), orient(B1, B2, A2)
     cross = (o1 * o2 < 0) & (o3 * o4 < 0)
-    share = (elements[:, None, :, None] == elements[None, :, None, :]).flatten(2).any(-1)
-    cross = cross & ~share[None] & mask[:, :, None] & mask[:, None, :]
+    cross &= _non_adjacent(tuple(elements.reshape(-1).tolist()), str(elements.device))[None]
+    if not bool(mask.all()):
+        cross &= mask[:, :, None] & mask[:, None, :]
     if bool(cross.any()):
         s, i, j = [int(v) for v in torch.nonzero(cross)[0]]
         raise ShapeError(

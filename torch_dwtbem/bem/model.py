@@ -431,9 +431,10 @@ def jacobian_parts(
     grads = {}
     if gradient:
         grads = dict(Gda=inner["dUa"], Gdb=inner["dUb"], Hda=inner["dTa"], Hdb=inner["dTb"])
-    if not boundary.is_space_curve:
+    if not boundary.is_space_curve and d == 3:
         # interior identity c = I held discretely on closed scenes: int T_a = int T_b = -I/2
-        # (so int T = -I for every nu) and int dT/dxi = 0, the residual spread by area
+        # (so int T = -I for every nu) and int dT/dxi = 0, the residual spread by area (in 2D
+        # the closed forms satisfy it to round-off already: subtended angles sum to 2 pi)
         closed = boundary.scene_closed()
         if bool(closed.any()):
             w = boundary.sizes() * m
