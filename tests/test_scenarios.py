@@ -1,0 +1,249 @@
+"""Tests of torch_dwtbem.sim.scenarios: reachable targets and closed-loop episodes (kidney).
+
+References: the targets' construction rules (lengths, plane, rigid rotation about the gripper
+centroid), a fresh plant moved in one step, the ground-truth metrics of sim.feedback, the PSM
+URDF's joint limits, and the stiffness-free property (mu x 10 changes nothing).
+"""
+
+from __future__ import annotations
+
+import math
+import types
+
+import pytest
+import torch
+
+from torch_dwtbem._checks import ShapeError
+from torch_dwtbem.servo import ShapeServo
+from torch_dwtbem.sim import Scene, TetMesh, default_mesh_path
+from torch_dwtbem.sim.arms import PSMRig
+from torch_dwtbem.sim.feedback import Feedback, best_shift_rms
+from torch_dwtbem.sim.scenarios import (
+    EpisodeLog,
+    Targets,
+    make_targets,
+    reach_targets,
+    run_episodes,
+    summarize,
+)
+
+D = torch.float64
+HELD = ("converged", "stalled", "timeout", "occluded", "invalid")
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def kidney():
+    return TetMesh.load(default_mesh_path("kidney"))
+
+
+@pytest.fixture(scope="module")
+def scene2(kidney):
+    return Scene(kidney, "linear", batch_size=2)
+
+
+def _fake_scene(B: int, G: int = 3):
+    g = torch.Generator().manual_seed(5)
+    pos = 0.03 * torch.randn(B, G, 3, generator=g, dtype=D)
+    return types.SimpleNamespace(batch_size=B, num_grippers=G, gripper_positions=pos)
+
+
+# ----------------------------------------------------------------------------- targets
+def test_make_targets_lengths_and_plane():
+    scene = _fake_scene(200)
+    delta, rotation = make_targets(scene, seed=1, min_move=0.01, max_move=0.03)
+    assert delta.shape == (200, 3, 3) and rotation.shape == (200, 3, 3)
+    length = delta.norm(dim=-1)
+    assert float(length.min()) >= 0.01 - 1e-12 and float(length.max()) <= 0.03 + 1e-12
+    assert float(length.min()) < 0.011 and float(length.max()) > 0.029  # the range is used
+    assert bool((delta[..., 2] == 0).all())
+    assert bool((rotation == 0).all())
+    # directions are spread over the circle (mean resultant length small)
+    unit = delta[..., :2] / length[..., None]
+    assert float(unit.reshape(-1, 2).mean(0).norm()) < 0.1
+    # reproducible, and the seed matters
+    again, _ = make_targets(scene, seed=1, min_move=0.01, max_move=0.03)
+    torch.testing.assert_close(again, delta, rtol=0, atol=0)
+    other, _ = make_targets(scene, seed=2, min_move=0.01, max_move=0.03)
+    assert not torch.equal(other, delta)
+
+
+def test_make_targets_rotation_is_rigid_about_the_centroid():
+    scene = _fake_scene(100)
+    delta, rotation = make_targets(scene, seed=3, rotation_deg=30.0)
+    theta = rotation[..., 2]  # (B, G): one angle per scene, about the vertical axis
+    assert bool((rotation[..., :2] == 0).all())
+    torch.testing.assert_close(theta, theta[:, :1].expand_as(theta), rtol=0, atol=0)
+    assert float(theta.abs().max()) <= math.radians(30) + 1e-12
+    assert float(theta.abs().max()) > math.radians(20)
+    # remove the rigid rotation of the configuration about its centroid: what is left is the
+    # per-gripper horizontal translation of 1 to 3 cm
+    pos = scene.gripper_positions
+    rel = pos - pos.mean(1, keepdim=True)
+    c, s = theta.cos(), theta.sin()
+    rigid = torch.stack([c * rel[..., 0] - s * rel[..., 1] - rel[..., 0],
+                         s * rel[..., 0] + c * rel[..., 1] - rel[..., 1],
+                         torch.zeros_like(c)], -1)
+    rest = delta - rigid
+    length = rest.norm(dim=-1)
+    assert float(length.min()) >= 0.01 - 1e-12 and float(length.max()) <= 0.03 + 1e-12
+    assert bool((delta[..., 2] == 0).all())
+
+
+def test_make_targets_bad_range():
+    with pytest.raises(ShapeError, match="min_move"):
+        make_targets(_fake_scene(2), min_move=0.03, max_move=0.01)
+
+
+def test_reach_targets_resets_and_matches_a_fresh_move(kidney, scene2):
+    delta, rotation = make_targets(scene2, seed=0, rotation_deg=10.0)
+    targets = reach_targets(scene2, delta, rotation)
+    assert isinstance(targets, Targets)
+    rest = torch.as_tensor(kidney.nodes, dtype=D)
+    torch.testing.assert_close(scene2.nodes, rest.expand_as(scene2.nodes), rtol=0, atol=0)
+    torch.testing.assert_close(scene2.gripper_positions,
+                               torch.as_tensor(kidney.grasp_points, dtype=D).expand(2, -1, -1),
+                               rtol=0, atol=0)
+    fresh = Scene(kidney, "linear", batch_size=2)
+    fresh.move_grippers(delta, rotation)
+    torch.testing.assert_close(targets.nodes, fresh.nodes, rtol=1e-10, atol=1e-12)
+    assert float((targets.nodes - rest).norm(dim=-1).max()) > 0.01
+
+
+# ----------------------------------------------------------------------------- episodes
+def _episode(kidney, *, gain, seed=0, iterations=10, B=2, mu=1071.0, rig=False, **servo_kw):
+    scene = Scene(kidney, "linear", mu=mu, batch_size=B)
+    feedback = Feedback(kidney, "contour", B)
+    targets = reach_targets(scene, *make_targets(scene, seed=seed))
+    arms = PSMRig(scene.gripper_positions) if rig else None
+    servo = ShapeServo(levels=3, gain=gain, tolerance=0.3, **servo_kw)
+    log = run_episodes(servo, scene, feedback, targets, max_iterations=iterations, rig=arms)
+    return log, scene, feedback, targets, arms
+
+
+def _check_log(log: EpisodeLog, B: int):
+    K = len(log.seconds)
+    assert log.error.shape == (K + 1, B) and log.surface_error.shape == (K + 1, B)
+    assert log.nu.shape == (K, B) and log.condition.shape == (K, B)
+    assert log.observe_seconds.shape == (K,) and log.plant_seconds.shape == (K,)
+    assert len(log.tips) == K + 1 and all(t.shape == (B, 3, 3) for t in log.tips)
+    assert len(log.status) == B and len(log.reason) == B and log.iterations.shape == (B,)
+    assert bool((log.iterations >= 1).all()) and bool((log.iterations <= K).all())
+    assert bool(torch.isfinite(log.error).all()) and bool(torch.isfinite(log.surface_error).all())
+    assert all(bool(torch.isfinite(t).all()) for t in log.tips)
+
+
+def test_closed_loop_contour_converges(kidney):
+    log, scene, feedback, targets, _ = _episode(kidney, gain=1.0)
+    _check_log(log, 2)
+    assert log.unit == "px"
+    first, last = log.error[0], log.error[-1]
+    assert bool((first > 10).all())  # 1-3 cm gripper moves: tens of pixels
+    assert bool((last < 0.5 * first).all()), log.error
+    assert bool((log.surface_error[-1] < 0.5 * log.surface_error[0]).all())
+    # the log's error is the ground truth: recompute it on the final state
+    target_signal = feedback.observe(targets.nodes, truth=True)
+    now = best_shift_rms(feedback.observe(scene.nodes, truth=True).values, target_signal.values)
+    torch.testing.assert_close(log.error[-1], now)
+    s = summarize(log, threshold=2.0)
+    assert s["success_rate"] == float((last <= 2.0).double().mean())
+    assert s["final_error_mean"] == pytest.approx(float(last.mean()))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_closed_loop_contour_converges_at_gain_2(kidney, seed):
+    """The issue's default silhouette gain (method.md section 9: best at ~2 on the liver),
+    reachable targets: the error must fall (final < half the initial) without oscillating
+    (never above 2x the initial). Measured on the kidney: seed 0 barely (30.8 -> 14.6 px),
+    seed 1 stays ~30 px, seeds 2 and 3 swing to 100-300 px; gain 1 does better (test above;
+    seed 3 fails at gain 1 too, see test_correspondence_is_not_flipped)."""
+    log, *_ = _episode(kidney, gain=2.0, seed=seed)
+    _check_log(log, 2)
+    assert bool((log.error.max(0).values <= 2.0 * log.error[0]).all()), log.error
+    assert bool((log.error[-1] < 0.5 * log.error[0]).all()), log.error
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_correspondence_is_not_flipped(kidney, scene2, seed):
+    """A reachable target made without rotation (grippers moved 1-3 cm in plane) from the
+    rest shape: the servo's correspondence must be the nearest one, so its info.error (RMS
+    after the cyclic shift only) equals the ground-truth best-shift RMS and the alignment
+    angle is small. Seed 3: the kidney's near-symmetric outline aligns at ~180 degrees
+    (angle -3.11 / 2.87 rad, shift ~108 / 160 of 256), du is then the distance to the far
+    side, the predicted gripper motion ~250 px instead of ~40 px, and the loop fails."""
+    targets = reach_targets(scene2, *make_targets(scene2, seed=seed))
+    feedback = Feedback(kidney, "contour", 2)
+    current = feedback.observe(scene2.nodes, truth=True)
+    target = feedback.observe(targets.nodes, truth=True)
+    points = feedback.gripper_points(scene2.gripper_positions)
+    _, info = ShapeServo(levels=3)(current, target, points)
+    truth = best_shift_rms(current.values, target.values)
+    assert bool((info.alignment.angle.abs() < math.radians(30)).all()), info.alignment.angle
+    # the servo's shift comes from a similarity alignment (rotation and scale free), so its
+    # error is >= the best-shift RMS; seed 0 measures +14 % (19.5 vs 17.1 px)
+    assert bool((info.error >= truth - 1e-6).all())
+    torch.testing.assert_close(info.error, truth, rtol=0.25, atol=0.5)
+
+
+def test_mu_does_not_change_the_loop(kidney):
+    """Pure Dirichlet loading: the plant's displacements and the BEM's A are free of mu, so
+    the closed-loop trajectory is the same for mu and 10 mu (an issue criterion)."""
+    a, *_ = _episode(kidney, gain=1.0, iterations=6)
+    b, *_ = _episode(kidney, gain=1.0, iterations=6, mu=10710.0)
+    torch.testing.assert_close(b.error, a.error, rtol=1e-9, atol=0)
+    torch.testing.assert_close(b.surface_error, a.surface_error, rtol=1e-9, atol=0)
+    for ta, tb in zip(a.tips, b.tips, strict=True):
+        torch.testing.assert_close(tb, ta, rtol=1e-9, atol=1e-12)
+
+
+def test_mu_does_not_change_the_neo_hookean_loop(kidney):
+    """The same with the nonlinear plant (lambda scales with mu: the equilibria coincide)."""
+    logs = []
+    for mu in (1071.0, 10710.0):
+        scene = Scene(kidney, "neo_hookean", mu=mu, batch_size=1)
+        feedback = Feedback(kidney, "contour", 1)
+        targets = reach_targets(scene, *make_targets(scene, seed=0))
+        logs.append(run_episodes(ShapeServo(levels=3, gain=1.0), scene, feedback, targets,
+                                 max_iterations=3))
+    torch.testing.assert_close(logs[1].error, logs[0].error, rtol=1e-7, atol=1e-9)
+
+
+def test_closed_loop_with_psms(kidney):
+    log, scene, _, _, rig = _episode(kidney, gain=1.0, rig=True)
+    _check_log(log, 2)
+    assert bool((log.error[-1] < 0.5 * log.error[0]).all()), log.error
+    q = rig.joint_positions()
+    assert q.shape == (2, 3, 6)
+    lo, hi = rig.psm.lower.to(q), rig.psm.upper.to(q)
+    assert bool((q >= lo - 1e-12).all()) and bool((q <= hi + 1e-12).all())
+    # the plant's grippers are where the arms' tool tips are
+    tips = rig.tip_poses()[..., :3, 3]
+    torch.testing.assert_close(scene.gripper_positions, tips.to(D), rtol=0, atol=1e-9)
+
+
+def test_unreachable_target_ends_bounded(kidney):
+    """A target 4 cm closer to the camera (a bigger silhouette) cannot be reached by
+    horizontal gripper motion: the loop must end held (stalled or timeout), finite and
+    bounded, with the supervisor's reason."""
+    scene = Scene(kidney, "linear", batch_size=2)
+    feedback = Feedback(kidney, "contour", 2)
+    reach = reach_targets(scene, *make_targets(scene, seed=0, min_move=0.005, max_move=0.01))
+    lifted = reach.nodes + torch.tensor([0.0, 0.0, 0.04], dtype=D)
+    targets = Targets(reach.delta, reach.rotation, lifted)
+    servo = ShapeServo(levels=3, gain=1.0, tolerance=0.3, stall_window=4, max_iterations=30)
+    log = run_episodes(servo, scene, feedback, targets, max_iterations=30)
+    _check_log(log, 2)
+    assert all(s in ("stalled", "timeout") for s in log.status), log.status
+    assert all(r for r in log.reason)
+    first = log.error[0]
+    assert bool((log.error[-1] > 1.0).all())  # really unreachable
+    assert bool((log.error.max(0).values < 2.0 * first).all()), log.error  # bounded
+    drift = torch.stack(log.tips).sub(log.tips[0]).norm(dim=-1).max()
+    assert float(drift) < 0.1  # the grippers did not run away (10 cm)
