@@ -60,3 +60,117 @@ def test_space_curve_translation():
     pts = torch.tensor([[[0.05, 0.01, 0.005]]], dtype=F64)
     out = BEM(nu=0.4)(b, torch.tensor([1.0, 2.0, 3.0], dtype=F64).expand(1, 17, 3), pts)
     torch.testing.assert_close(out, torch.tensor([[[1.0, 2.0, 3.0]]], dtype=F64))
+
+
+def _kelvin_field(nu):
+    from torch_dwtbem.bem import kelvin_displacement
+
+    src = torch.tensor([0.07, 0.03, -0.02], dtype=F64)  # point force outside the sphere
+    force = torch.tensor([1.0, -0.5, 0.3], dtype=F64)
+    return lambda x: kelvin_displacement(x - src, nu) @ force
+
+
+PTS_IN = torch.tensor([[[0.01, 0.005, -0.003], [-0.012, 0.01, 0.008], [0.0, 0.0, 0.0],
+                        [0.02, -0.01, 0.01]]], dtype=F64)
+
+
+def test_solid_sphere_kelvin_field():
+    """A point force outside the sphere gives an exact Navier field inside (Kelvin): prescribed
+    on a 320-face icosphere, the interior displacement is within 2 %."""
+    v, f = icosphere(2)
+    nodes = (0.04 * v)[None]
+    b = Boundary.mesh(nodes, f)
+    for nu in (0.0, 0.3, 0.49):
+        field = _kelvin_field(nu)
+        out = BEM(nu=nu)(b, field(nodes), PTS_IN).detach()
+        exact = field(PTS_IN)
+        err = (out - exact).norm(dim=-1) / exact.norm(dim=-1)
+        assert float(err.max()) < 0.02, (nu, err)
+
+
+def test_sphere_interior_translation_exact():
+    """Closed mesh: the interior rows hold int T = -I discretely, so a rigid translation is
+    reproduced at interior points to round-off (for every nu), and its gradient is zero."""
+    v, f = icosphere(2)
+    nodes = (0.04 * v)[None]
+    b = Boundary.mesh(nodes, f)
+    t = torch.tensor([1.0, -2.0, 3.0], dtype=F64)
+    for nu in (0.0, 0.3, 0.49):
+        bem = BEM(nu=nu)
+        out = bem(b, t.expand_as(nodes), PTS_IN).detach()
+        torch.testing.assert_close(out, t.expand_as(out), rtol=0, atol=1e-10)
+    g = BEM(nu=0.3).displacement_gradient(b, t.expand_as(nodes), PTS_IN).detach()
+    assert float(g.abs().max()) < 1e-10
+
+
+def test_hollow_sphere_lame():
+    """Lame hollow sphere (two closed surfaces, 320 + 320 faces): u_r = A r + B / r^2 within
+    5 % at mid-radius (1.1 % with 1280 + 1280 faces, too slow for the default suite)."""
+    v, f = icosphere(2)
+    a, b_, ua, ub = 0.02, 0.04, 0.003, 0.001
+    nodes = torch.cat([v * b_, v * a])[None]
+    faces = torch.cat([f, f.flip(-1) + v.shape[0]])
+    bd = Boundary.mesh(nodes, faces)
+    assert bd.closed
+    r = nodes.norm(dim=-1, keepdim=True)
+    A_ = (ub * b_**2 - ua * a**2) / (b_**3 - a**3)
+    B_ = a**2 * b_**2 * (ua * b_ - ub * a) / (b_**3 - a**3)
+    u = (A_ * r + B_ / r**2) * nodes / r
+    ang = torch.tensor([[0.3, 0.2, 0.9], [-0.5, 0.7, 0.1], [0.2, -0.9, -0.4]], dtype=F64)
+    p = (torch.nn.functional.normalize(ang, dim=-1) * 0.03)[None]
+    out = BEM(nu=0.3)(bd, u, p).detach()
+    exact = (A_ * 0.03 + B_ / 0.03**2) * p / 0.03
+    assert float(((out - exact).norm(dim=-1) / exact.norm(dim=-1)).max()) < 0.05
+
+
+def test_displacement_gradient_3d_matches_finite_differences():
+    v, f = icosphere(1)
+    nodes = (0.04 * v)[None]
+    b = Boundary.mesh(nodes, f)
+    bem = BEM(nu=0.3)
+    u = _kelvin_field(0.3)(nodes)
+    p0 = PTS_IN[:, :2]
+    g = bem.displacement_gradient(b, u, p0).detach()
+    h = 1e-6
+    for k in range(3):
+        e = torch.zeros(1, 1, 3, dtype=F64)
+        e[..., k] = h
+        fd = ((bem(b, u, p0 + e) - bem(b, u, p0 - e)) / (2 * h)).detach()
+        torch.testing.assert_close(g[..., k], fd, rtol=1e-5, atol=1e-9)
+    # and a linear field's gradient is recovered
+    E = torch.tensor([[1.0, 0.3, -0.2], [0.1, -0.5, 0.4], [0.2, 0.3, 0.7]], dtype=F64) * 1e-3
+    v2, f2 = icosphere(2)
+    n2 = (0.04 * v2)[None]
+    g = bem.displacement_gradient(Boundary.mesh(n2, f2), n2 @ E.T, p0).detach()
+    torch.testing.assert_close(g, E.expand_as(g), rtol=0, atol=5e-5)
+
+
+def test_from_shape_surface_orientation():
+    """from_shape on a surface: quads (i, j), (i+1, j), (i+1, j+1), (i, j+1) over the node grid,
+    normal towards a camera looking along +z (i.e. -z) for rows along +y and columns along +x;
+    quads touching an invisible node are masked out."""
+
+    class _Sig:
+        kind = "surface"
+
+    h, w = 4, 5
+    yy, xx = torch.meshgrid(torch.arange(h, dtype=F64), torch.arange(w, dtype=F64), indexing="ij")
+    grid = torch.stack([xx * 0.01, yy * 0.01, 0.3 + 0.001 * xx * yy], -1)[None]
+
+    class _Shape:
+        signal = _Sig()
+
+        def nodes(self, level):
+            return grid
+
+        def node_mask(self, level, threshold=0.5):
+            m = torch.ones(1, h, w, dtype=torch.bool)
+            m[0, 0, 0] = False
+            return m
+
+    b = Boundary.from_shape(_Shape(), 1)
+    assert b.kind == "mesh" and b.num_elements == (h - 1) * (w - 1) and not b.closed
+    x = b.element_nodes()
+    nrm = torch.linalg.cross(x[:, :, 2] - x[:, :, 0], x[:, :, 3] - x[:, :, 1]) * b.orientation[..., None]
+    assert bool((nrm[..., 2] < 0).all())
+    assert int((~b.element_mask).sum()) == 1 and not bool(b.element_mask[0, 0])

@@ -368,3 +368,22 @@ def test_from_shape_stand_in():
     b = Boundary.from_shape(_Shape(), 2)
     assert b.closed and b.num_elements == 32
     assert int((~b.element_mask).sum()) == 2  # the two segments touching node 10
+
+
+@pytest.mark.parametrize("occluded", [False, True])
+def test_regularised_reproduces_translation_and_mu_free(occluded):
+    nodes = blob(48)
+    mask = torch.ones(1, 48, dtype=torch.bool)
+    if occluded:
+        mask[0, 30:] = False
+    b = Boundary.polyline(nodes[None], True, element_mask=mask)
+    bem = BEM(nu=0.35, regularization=1e-3)
+    t = torch.tensor([0.7, -1.2], dtype=F64)
+    out = bem(b, t.expand(1, 48, 2), PTS[None]).detach()
+    torch.testing.assert_close(out, t.expand_as(out), rtol=0, atol=1e-10)
+    import dataclasses
+
+    p = bem.precompute(b, PTS[None])
+    mu = 37.0
+    q = dataclasses.replace(p, Ga=p.Ga * mu, Gb=p.Gb * mu, Gpa=p.Gpa * mu, Gpb=p.Gpb * mu)
+    torch.testing.assert_close(q.jacobian(0.35), p.jacobian(0.35), rtol=1e-9, atol=1e-11)
