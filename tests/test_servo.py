@@ -161,7 +161,7 @@ def test_correspond_recovers_the_start_point():
     rolled = ShapeSignal(torch.roll(tgt.values, 37, -1), tgt.mask, tgt.completeness, "contour")
     _, info = ShapeServo(levels=3)(rolled, tgt, grippers())
     assert float(info.error[0]) < 1e-6
-    back = correspond(rolled, info.alignment)
+    back = correspond(rolled, tgt)
     torch.testing.assert_close(back.values, tgt.values, rtol=0, atol=1e-6)
 
 
@@ -236,14 +236,15 @@ def test_timeout():
     servo = ShapeServo(levels=3, max_iterations=3, coarse_to_fine=False)
     cur, tgt = contour(), contour(bump=0.05)
     statuses = []
-    for _ in range(4):
+    for _ in range(5):
         cmd, info = servo(cur, tgt, grippers())
         statuses.append(info.status[0])
-    assert statuses[:2] == ["running", "running"]
-    assert statuses[2:] == ["timeout", "timeout"]
+    # max_iterations commands are issued, then the supervisor holds
+    assert statuses[:3] == ["running", "running", "running"]
+    assert statuses[3:] == ["timeout", "timeout"]
     assert "iterations" in info.reason[0]
     assert bool((cmd.linear == 0).all())
-    assert info.iteration == 4
+    assert info.iteration == 5
     servo.reset()
     assert servo(cur, tgt, grippers())[1].status == ("running",)
 
@@ -402,7 +403,9 @@ def test_estimator_in_the_loop_moves_nu():
     scene = Scene(mesh, "linear", nu=0.3, batch_size=2)
     feedback = Feedback(mesh, "contour", 2)
     targets = reach_targets(scene, *make_targets(scene, seed=0))
-    servo = ShapeServo(levels=3, gain=2.0, estimator=True)
+    # fixed gain (adapt_gain=False): with the adaptive gain a scene converges within these
+    # steps and its last, tiny motion is (rightly) skipped by the estimator
+    servo = ShapeServo(levels=3, gain=2.0, estimator=True, adapt_gain=False)
     assert servo.estimator is not None and servo.estimator.bem is servo.bem
     log = run_episodes(servo, scene, feedback, targets, max_iterations=5, stop_when_held=False)
     history = servo.estimator.history

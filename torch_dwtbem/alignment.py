@@ -35,6 +35,7 @@ __all__ = [
     "Transform",
     "align",
     "align_contours",
+    "cyclic_correspondence",
     "fourier_shift",
     "kabsch",
     "ncc",
@@ -152,6 +153,82 @@ def fourier_shift(x: Tensor, shift: Tensor, *, order: int = 0) -> Tensor:
     if order:
         phase = phase * (1j * omega) ** order
     return torch.fft.irfft(spec * phase[:, None, :], n=n, dim=-1)
+
+
+def cyclic_correspondence(
+    current: Tensor, target: Tensor, weights: Tensor | None = None,
+    target_weights: Tensor | None = None, *, max_angle: float | None = None, centre: bool = True,
+) -> tuple[Tensor, Tensor]:
+    """Cyclic shift matching two closed contours, with the rotation between them bounded.
+
+    ``max_angle=None``: the shift minimising the weighted mean squared distance
+    ``D(s) = sum_n w |current[n + s] - target[n]|^2 / sum_n w`` with no rotation removed (the
+    benchmark's "best cyclic shift only" error). ``max_angle=a``: the shift maximising the
+    complex correlation ``rho(k) = sum_n w conj(target[n]) current[n + k]`` of the centred
+    outlines projected onto rotations within ``[-a, a]`` (``|rho|`` when ``|arg rho| <= a``,
+    else ``|rho| cos(|arg rho| - a)``): ``a = pi`` is :func:`align_contours`'
+    rotation-invariant search, a smaller ``a`` never matches a nearly symmetric outline half
+    a turn round while still following rigid rotations up to ``a``. All integer shifts by FFT
+    correlations, then a parabola through the three best scores for the sub-sample part.
+
+    Args:
+        current, target: (B, C, N) closed contours (C = 2 for ``max_angle``).
+        weights: (B, N) weights of current's samples (they move with the shift), or None.
+        target_weights: (B, N) weights of the target's samples, or None.
+        max_angle: largest rotation [rad] between the outlines, or None (see above).
+        centre: remove the centroids (of the masks' overlap at each shift) first.
+
+    Returns:
+        shift (B,) fractional samples (``current[n + shift]`` matches ``target[n]``) and
+        the weighted RMS distance (B,) at the best integer shift (rotation kept).
+    """
+    B, C, N = current.shape
+    if max_angle is not None and C != 2:
+        raise ShapeError(f"current: expected (B, 2, N) with max_angle, got {tuple(current.shape)}")
+    wc = torch.ones(B, N, dtype=current.dtype, device=current.device) if weights is None \
+        else weights.to(current.dtype)
+    wt = torch.ones_like(wc) if target_weights is None else target_weights.to(current.dtype)
+
+    def corr(a: Tensor, b: Tensor) -> Tensor:  # r[k] = sum_n a[n + k] b[n]
+        return torch.fft.irfft(torch.fft.rfft(a, dim=-1) * torch.fft.rfft(b, dim=-1).conj(),
+                               n=N, dim=-1)
+
+    # every sum runs over the overlap of the two masks at shift k: cyclic correlations
+    sw = corr(wc, wt)
+    safe = sw.clamp_min(1e-12 * float(N))
+    sc = [corr(wc * current[:, c], wt) for c in range(C)]  # sum w c
+    st = [corr(wc, wt * target[:, c]) for c in range(C)]  # sum w t
+    cross = [corr(wc * current[:, c], wt * target[:, c]) for c in range(C)]
+    ecc = corr(wc * (current**2).sum(1), wt)
+    ett = corr(wc, wt * (target**2).sum(1))
+    if centre:  # centroids of the overlap at each shift (no bias from a hidden arc)
+        cross = [x - a * b / safe for x, a, b in zip(cross, sc, st, strict=True)]
+        ecc = ecc - sum(a**2 for a in sc) / safe
+        ett = ett - sum(b**2 for b in st) / safe
+    real = sum(cross)
+    D = (ecc + ett - 2 * real) / safe
+    enough = sw > 0.25 * sw.amax(-1, keepdim=True)
+    if max_angle is None:
+        score = torch.where(enough, -D, torch.full_like(D, -float("inf")))
+    else:
+        # Im sum conj(t) c = sum t_x c_y - t_y c_x (centred like the real part)
+        imag = corr(wc * current[:, 1], wt * target[:, 0]) - corr(wc * current[:, 0],
+                                                                    wt * target[:, 1])
+        if centre:
+            imag = imag - (sc[1] * st[0] - sc[0] * st[1]) / safe
+        mag = torch.sqrt(real**2 + imag**2)
+        excess = (torch.atan2(imag, real).abs() - float(max_angle)).clamp_min(0)
+        norm = torch.sqrt((ecc * ett).clamp_min(0)).clamp_min(1e-300)
+        score = torch.where(enough, mag * torch.cos(excess.clamp(max=torch.pi)) / norm,
+                            torch.full_like(mag, -float("inf")))
+    k = score.argmax(-1)
+    ar = torch.arange(B, device=score.device)
+    sm, s0, sp = score[ar, (k - 1) % N], score[ar, k], score[ar, (k + 1) % N]
+    curv = sm - 2 * s0 + sp
+    ok = torch.isfinite(curv) & (curv < 0)
+    frac = torch.where(ok, 0.5 * (sm - sp) / torch.where(ok, curv, -torch.ones_like(curv)),
+                       torch.zeros_like(s0))
+    return k.to(current.dtype) + frac.clamp(-0.5, 0.5), torch.sqrt(D[ar, k].clamp_min(0))
 
 
 def shift_mask(mask: Tensor, shift: Tensor, *, eps: float = 1e-6) -> Tensor:
@@ -639,6 +716,7 @@ def align(
     refine: bool = True,
     allow_scale: bool | None = None,
     min_overlap: float = 0.5,
+    max_angle: float | None = None,
 ) -> Alignment:
     """Align a current ShapeSignal onto a target one of the same modality (method.md section 4).
 
@@ -654,6 +732,10 @@ def align(
         allow_scale: estimate a scale; None = True for 2D (image-space scale is motion along
             the viewing axis) and False for 3D (metric data: a scale is deformation).
         min_overlap: see :func:`align_contours`.
+        max_angle: contours: None (default) searches every rotation (:func:`align_contours`);
+            a bound [rad] takes the cyclic shift from :func:`cyclic_correspondence` with the
+            rotation limited to it (a nearly symmetric outline is then never matched half a
+            turn round), then fits the similarity on those correspondences.
 
     Returns:
         :class:`Alignment`.
@@ -667,7 +749,14 @@ def align(
     mt = target.mask.to(device=values.device, dtype=torch.bool)
     d = values.shape[1]
     scale_on = (d == 2) if allow_scale is None else bool(allow_scale)
-    if current.kind == "contour":
+    if current.kind == "contour" and max_angle is not None:
+        shift, _ = cyclic_correspondence(values, tvalues, mc, mt, max_angle=max_angle)
+        moved = fourier_shift(values, shift)
+        mask = shift_mask(mc, shift)
+        tr = _similarity(moved.transpose(1, 2), tvalues.transpose(1, 2),
+                         (mask & mt).to(values.dtype), allow_scale=scale_on, name="align")
+        tr = tr._replace(shift=shift)
+    elif current.kind == "contour":
         tr = align_contours(
             values.transpose(1, 2), tvalues.transpose(1, 2), mc.to(values.dtype),
             target_weights=mt.to(values.dtype), levels=levels, refine=refine,

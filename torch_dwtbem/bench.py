@@ -22,7 +22,6 @@ import numpy as np
 import torch
 
 from ._checks import ShapeError
-from .alignment import align
 from .servo import ShapeServo, correspond
 from .sim.arms import PSMRig
 from .sim.feedback import MODALITIES, Feedback
@@ -59,7 +58,7 @@ class _ShiftCorresponded(torch.nn.Module):
 
     def forward(self, current, target, gripper_points):
         if current.kind == "contour":
-            current = correspond(current, align(current, target))
+            current = correspond(current, target)
         return self.base(current, target, gripper_points)
 
 
@@ -84,10 +83,14 @@ class _OnlineFEMWithNodes(torch.nn.Module):
 
 def _servo_defaults(modality: str, occlusion: float, max_iterations: int) -> dict:
     image = modality in ("contour", "curve2d")
+    surface = modality == "surface"
     return dict(
-        levels=3 if modality != "surface" else 2,
+        levels=2 if surface else 3,
+        level=1 if surface else 3,
         min_level=1,
-        gain=2.0 if image else 1.0,
+        # silhouettes under-predict the needed motion ~2x (method.md section 9); the tracked
+        # surface grid sits on the held material and converged fastest at 2 as well
+        gain=2.0 if image or surface else 1.0,
         max_step=60.0 if image else 0.01,
         tolerance=0.3 if image else 2e-4,
         max_iterations=max_iterations,
@@ -101,7 +104,9 @@ def make_controller(method: str, *, modality: str, scene: Scene, feedback: Feedb
     """The controller for ``method`` with the benchmark's settings for ``modality``."""
     image = feedback.dim == 2
     if method == "dwt-bem":
+        # adaptive gain and online nu (one estimator), or the fixed law
         return ShapeServo(nu=nu, estimator=True if estimate_nu else None,
+                          adapt_gain=estimate_nu,
                           **_servo_defaults(modality, occlusion, max_iterations))
     if method in ("fft", "dwt-jac"):
         from .baselines import DWTJacServo, FourierServo
@@ -174,7 +179,7 @@ def run_benchmark(
         nu: the plant's true Poisson's ratio. nu_model: the controllers' initial value.
         rotation: largest rigid rotation of the targets about the viewing axis [deg].
         robot: "psm" (three simulated PSMs move the grippers) or "none".
-        estimate_nu: DWT-BEM estimates nu online.
+        estimate_nu: DWT-BEM estimates nu and its gain online (else both stay fixed).
         progress: tqdm progress bars on stderr.
     """
     if modality not in MODALITIES:

@@ -78,8 +78,8 @@ def plot_benchmark(path, logs: dict, *, scale: float, unit: str, threshold: floa
         err = scale * log.error.numpy()
         med = np.median(err, 1)
         axes[0].semilogy(np.arange(len(med)), med, label=name)
-        t = np.concatenate([[0.0], np.cumsum(log.seconds.numpy() / scenes)])
-        axes[1].semilogy(t, med, label=name)
+        t = np.cumsum(log.seconds.numpy() / scenes)  # after iteration k
+        axes[1].loglog(t, med[1:len(t) + 1], label=name)
         cond = log.condition.numpy()
         if np.isfinite(cond).any():
             axes[4].semilogy(np.arange(1, len(cond) + 1), np.nanmedian(
@@ -91,7 +91,6 @@ def plot_benchmark(path, logs: dict, *, scale: float, unit: str, threshold: floa
         ax.legend()
     axes[0].set_xlabel("iteration")
     axes[1].set_xlabel("controller time per scene [s]")
-    axes[1].set_xscale("symlog", linthresh=1e-3)
     axes[2].boxplot([scale * logs[n].error[-1].numpy() for n in names], tick_labels=names)
     axes[2].axhline(threshold, color="k", ls="--", lw=0.8)
     axes[2].set_yscale("log")

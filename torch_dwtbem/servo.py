@@ -28,13 +28,14 @@ relative to the target below ``min_completeness``: hold still rather than guess)
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal
 
 import torch
 from torch import Tensor, nn
 
 from ._checks import ShapeError, check_shape
-from .alignment import Alignment, align, fourier_shift, shift_mask
+from .alignment import Alignment, align, cyclic_correspondence, fourier_shift, shift_mask
 from .bem import BEM, Boundary
 from .descriptors import WaveletShape
 from .estimation import PoissonEstimator
@@ -105,15 +106,20 @@ def _select(signal: ShapeSignal, idx: Tensor) -> ShapeSignal:
     )
 
 
-def correspond(current: ShapeSignal, alignment: Alignment) -> ShapeSignal:
+def correspond(current: ShapeSignal, target: ShapeSignal, *,
+               max_angle: float = math.pi / 2) -> ShapeSignal:
     """The current signal re-indexed onto the target's samples (cyclic shift only).
 
-    Contours are shifted by the alignment's fractional cyclic shift (band-limited); curves and
-    surfaces already correspond sample by sample. No rotation or scale is removed.
+    Contours are shifted (band-limited, fractional) by :func:`cyclic_correspondence` with
+    the rotation between current and target bounded by ``max_angle``: rigid rotations up to
+    that are followed, and a nearly symmetric outline is never matched half a turn round.
+    Curves and surfaces already correspond sample by sample. No rotation or scale is removed
+    from the values.
     """
     if current.kind != "contour":
         return current
-    shift = alignment.shift.to(current.values.dtype)
+    shift, _ = cyclic_correspondence(current.values, target.values.to(current.values),
+                                     current.mask, target.mask, max_angle=max_angle)
     return dataclasses.replace(
         current, values=fourier_shift(current.values, shift),
         mask=shift_mask(current.mask, shift), samples_per_segment=None,
@@ -155,6 +161,20 @@ class ShapeServo(nn.Module):
         estimator: a :class:`~torch_dwtbem.estimation.PoissonEstimator` (its ``bem`` is set
             to this servo's), True for a default one, or None (fixed nu).
         allow_scale: estimate a scale in the alignment (None: 2D yes, 3D no).
+        adapt_gain: estimate the gain online (method.md section 9: "estimating that scale
+            online from observed motion is the principled fix"): the estimator also fits s in
+            ``dp ~ s A(nu) du`` from the observed boundary and gripper motions, and each
+            scene's gain becomes s (within ``gain_bounds``) once it has data; ``gain`` is
+            the starting value. On by default (it creates an estimator, so nu is estimated
+            too); ``adapt_gain=False, estimator=None`` gives the fixed-gain, fixed-nu law.
+        max_angle: contours: the largest rotation between current and target that the
+            correspondence follows (a nearly symmetric outline is never matched half a turn
+            round; see :func:`~torch_dwtbem.alignment.cyclic_correspondence`).
+        slab_thickness, view_axis: surfaces (design): the seen surface is an open sheet, and
+            the grippers hold it, so the BEM body is a slab of this thickness (None: 0.2 x the
+            grid's extent) extruded along ``view_axis`` (the camera's viewing direction in the
+            feedback's frame; world -z for the simulator's top camera) whose underside moves
+            with the seen surface; gripper points are evaluated half-way into it.
 
     Example:
         >>> servo = ShapeServo(levels=3, gain=2.0)
@@ -188,6 +208,11 @@ class ShapeServo(nn.Module):
         min_completeness: float = 0.3,
         estimator: PoissonEstimator | bool | None = None,
         allow_scale: bool | None = None,
+        slab_thickness: float | None = None,
+        view_axis: tuple[float, float, float] = (0.0, 0.0, -1.0),
+        max_angle: float = math.pi / 2,
+        adapt_gain: bool = True,
+        gain_bounds: tuple[float, float] = (0.5, 4.0),
     ) -> None:
         super().__init__()
         if not isinstance(levels, int) or levels < 1:
@@ -215,14 +240,21 @@ class ShapeServo(nn.Module):
         self.tolerance, self.stall_window, self.stall_ratio = tolerance, stall_window, stall_ratio
         self.max_iterations, self.min_completeness = max_iterations, min_completeness
         self.allow_scale = allow_scale
+        self.slab_thickness, self.view_axis = slab_thickness, tuple(view_axis)
+        self.max_angle = float(max_angle)
         self.bem = bem if bem is not None else BEM(
             nu, learnable=learnable_nu, regularization=regularization, plane=plane
         )
+        if adapt_gain and (estimator is None or estimator is False):
+            estimator = True
         if estimator is True:
-            estimator = PoissonEstimator(self.bem)
+            estimator = PoissonEstimator(self.bem, estimate_scale=adapt_gain)
         elif estimator is not None and estimator is not False:
             estimator.bem = self.bem
+        if adapt_gain and not estimator.estimate_scale:
+            raise ShapeError("adapt_gain: expected an estimator with estimate_scale=True")
         self.estimator = estimator or None
+        self.adapt_gain, self.gain_bounds = bool(adapt_gain), tuple(gain_bounds)
         self.reset()
 
     def reset(self) -> None:
@@ -232,7 +264,8 @@ class ShapeServo(nn.Module):
         self._level: Tensor | None = None
         self._since_refine: Tensor | None = None
         self._previous: dict | None = None
-        if self.estimator is not None:
+        self._has_motion: Tensor | None = None
+        if getattr(self, "estimator", None) is not None:
             self.estimator.reset()
 
     # ------------------------------------------------------------------ helpers
@@ -283,12 +316,15 @@ class ShapeServo(nn.Module):
             )
         target = target.to(dtype=dtype, device=dev) if target.values.dtype != dtype else target
         points = gripper_points.to(dtype)
-        if self._level is None or self._level.shape[0] != B:
+        if self._level is not None and self._level.shape[0] != B:
+            self.reset()  # a new batch is a new episode
+        if self._level is None:
             self._level = torch.full((B,), self.start_level, dtype=torch.long, device=dev)
             self._since_refine = torch.zeros(B, dtype=torch.long, device=dev)
 
-        alignment = align(current, target, levels=self.levels, allow_scale=self.allow_scale)
-        cur = correspond(current, alignment)
+        alignment = align(current, target, levels=self.levels, allow_scale=self.allow_scale,
+                          max_angle=self.max_angle)
+        cur = correspond(current, target, max_angle=self.max_angle)
         both = cur.mask & target.mask.to(dev)
         completeness = cur.completeness_relative_to(target) if current.kind != "surface" else \
             both.flatten(1).to(dtype).mean(1)
@@ -313,27 +349,35 @@ class ShapeServo(nn.Module):
             idx = torch.nonzero(self._level == q).flatten()
             shape_q = WaveletShape.from_signal(_select(dataclasses.replace(cur, mask=both), idx),
                                                self.levels)
-            if self.hidden == "interpolate":
+            offset = None
+            if self.hidden == "interpolate" or current.kind == "surface":
                 # whole boundary: positions from the filled current signal, every element kept
-                nodes = shape_q.nodes(q)
-                boundary = self._boundary(nodes, current.kind)
+                boundary, offset = self._boundary(shape_q.nodes(q), current.kind)
             else:
                 boundary = Boundary.from_shape(shape_q, q, threshold=self.node_threshold)
-            du_nodes = du_shape.nodes(q)[idx]
-            parts = self.bem.precompute(boundary, points[idx])
+            du_nodes = du_shape.nodes(q)[idx].reshape(len(idx), -1, d)
+            p = points[idx]
+            if offset is not None:
+                # surfaces: a slab under the seen surface whose underside moves with it; the
+                # gripper's material point is evaluated half-way into the slab
+                du_nodes = torch.cat([du_nodes, du_nodes], 1)
+                p = p + 0.5 * offset[:, None]
+            elif current.kind != "surface":
+                p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour")
+            parts = self.bem.precompute(boundary, p)
             A = parts.jacobian(nu[idx])
-            flat_du = du_nodes.reshape(len(idx), -1)
-            predicted[idx] = (A @ flat_du[..., None]).reshape(len(idx), G, d)
+            predicted[idx] = (A @ du_nodes.reshape(len(idx), -1, 1)).reshape(len(idx), G, d)
             condition[idx] = torch.linalg.cond(A.detach())
             if self.rotation_source == "bem" and self.rotation_gain > 0:
-                rot = self.bem.rotation(boundary, du_nodes.reshape(len(idx), -1, d), points[idx])
+                rot = self.bem.rotation(boundary, du_nodes, p)
                 omega_bem[idx] = rot.reshape(len(idx), G, -1)
-            step_data[q] = (idx, parts, boundary.nodes.detach())
+            step_data[q] = (idx, parts, du_nodes.new_tensor(0) if offset is None else offset,
+                            boundary.nodes.detach())
 
         self._estimate(step_data, points)
 
         # ---------------------------------------------------------- command
-        linear = self.gain * predicted
+        linear = self._gain(B, predicted)[:, None, None] * predicted
         if self.max_step is not None:
             norm = linear.norm(dim=-1, keepdim=True)
             linear = linear * torch.clamp(self.max_step / norm.clamp_min(1e-300), max=1.0)
@@ -351,15 +395,20 @@ class ShapeServo(nn.Module):
                 angular = angular.expand(B, G, 3)
             approach = torch.zeros(B, G, dtype=dtype, device=dev)
 
+        level_used = self._level.clone()
         status, reason = self._supervise(error, completeness)
         hold = torch.tensor([s not in ("running", "refining") for s in status], device=dev)
         keep = (~hold).to(dtype)
         linear = linear * keep[:, None, None]
         angular = angular * (keep[:, None, None] if angular.dim() == 3 else keep[:, None])
         approach = approach * keep[:, None]
-        bad = ~torch.isfinite(linear).all(-1).all(-1)
+        bad = ~(torch.isfinite(linear).flatten(1).all(1) & torch.isfinite(angular).flatten(1).all(1)
+                & torch.isfinite(approach).flatten(1).all(1))
         if bool(bad.any()):  # never a non-finite command: hold and say so
             linear = torch.where(bad[:, None, None], torch.zeros_like(linear), linear)
+            angular = torch.where(bad.reshape(-1, *[1] * (angular.dim() - 1)),
+                                  torch.zeros_like(angular), angular)
+            approach = torch.where(bad[:, None], torch.zeros_like(approach), approach)
             status = tuple("invalid" if b else s for s, b in zip(status, bad.tolist(), strict=True))
             reason = tuple("non-finite model prediction; holding" if b else r
                            for r, b in zip(reason, bad.tolist(), strict=True))
@@ -367,21 +416,40 @@ class ShapeServo(nn.Module):
         info = ServoInfo(
             error=error.detach(), error_unit="px" if d == 2 else "m",
             wavelet_error=wavelet_error.detach(), completeness=completeness.detach(),
-            nu=nu.detach(), level=self._level.clone(), status=status, reason=reason,
-            iteration=self.iteration, alignment=alignment, predicted=predicted,
+            nu=nu.detach(), level=level_used, status=status, reason=reason,
+            iteration=self.iteration, alignment=alignment, predicted=predicted.detach(),
             jacobian_condition=condition,
         )
-        return ServoCommand(linear, angular, approach), info
+        return ServoCommand(linear.detach(), angular.detach(), approach.detach()), info
 
-    @staticmethod
-    def _boundary(nodes: Tensor, kind: str) -> Boundary:
-        if kind == "surface":
-            B, h, w, _ = nodes.shape
-            ids = torch.arange(h * w, device=nodes.device).reshape(h, w)
-            faces = torch.stack([ids[:-1, :-1], ids[1:, :-1], ids[1:, 1:], ids[:-1, 1:]],
-                                -1).reshape(-1, 4)
-            return Boundary.mesh(nodes.reshape(B, h * w, 3), faces)
-        return Boundary.polyline(nodes, kind == "contour")
+    def _boundary(self, nodes: Tensor, kind: str) -> tuple[Boundary, Tensor | None]:
+        """The BEM boundary of the current nodes; for surfaces also the slab offset (B, 3)."""
+        if kind != "surface":
+            return Boundary.polyline(nodes, kind == "contour"), None
+        B, h, w, _ = nodes.shape
+        top = nodes.reshape(B, h * w, 3)
+        axis = torch.as_tensor(self.view_axis, dtype=nodes.dtype, device=nodes.device)
+        axis = axis / axis.norm()
+        if self.slab_thickness is None:
+            extent = (top.amax(1) - top.amin(1)).norm(dim=-1)  # (B,)
+            thickness = 0.2 * extent
+        else:
+            thickness = torch.full((B,), float(self.slab_thickness), dtype=nodes.dtype,
+                                   device=nodes.device)
+        offset = thickness[:, None] * axis  # (B, 3): from the seen surface into the tissue
+        faces = _slab_faces(h, w, nodes.device)
+        return Boundary.mesh(torch.cat([top, top + offset[:, None]], 1), faces), offset
+
+    def _gain(self, B: int, like: Tensor) -> Tensor:
+        """(B,) gain per scene: fixed, or the estimated scale s once there is one."""
+        gain = torch.full((B,), self.gain, dtype=like.dtype, device=like.device)
+        if not self.adapt_gain or self.estimator.scale is None:
+            return gain
+        s = self.estimator.scale.to(like)
+        if s.shape != (B,):
+            return gain
+        used = self._has_motion if self._has_motion is not None else torch.zeros_like(gain, dtype=bool)
+        return torch.where(used, s.clamp(*self.gain_bounds), gain)
 
     def _estimate(self, step_data: dict, points: Tensor) -> None:
         """Feed the observed boundary motion and gripper motion of the last step to nu's
@@ -391,16 +459,20 @@ class ShapeServo(nn.Module):
         prev, self._previous = self._previous, {"data": step_data, "points": points.detach()}
         if prev is None:
             return
-        for q, (idx, _parts, nodes) in step_data.items():
+        for q, (idx, _parts, _offset, nodes) in step_data.items():
             if q not in prev["data"]:
                 continue
-            pidx, pparts, pnodes = prev["data"][q]
+            pidx, pparts, _poffset, pnodes = prev["data"][q]
             if pidx.shape != idx.shape or not bool((pidx == idx).all()):
                 continue
             du = (nodes - pnodes).reshape(len(idx), -1)
             dp = (points[idx] - prev["points"][idx]).reshape(len(idx), -1)
             if len(idx) == points.shape[0]:
                 self.estimator.update(pparts, du, dp)
+                used = self.estimator.history[-1]["used"] if self.estimator.history else None
+                if used is not None:
+                    used = used.to(torch.bool)
+                    self._has_motion = used if self._has_motion is None else self._has_motion | used
 
     def _supervise(self, error: Tensor, completeness: Tensor) -> tuple[tuple, tuple]:
         """Per-scene status and reason; updates the level for coarse-to-fine refinement."""
@@ -419,7 +491,7 @@ class ShapeServo(nn.Module):
                 status.append("converged")
                 reason.append(f"error {e:.4g} <= tolerance {self.tolerance:.4g}")
                 continue
-            if self.iteration + 1 >= self.max_iterations:
+            if self.iteration >= self.max_iterations:
                 status.append("timeout")
                 reason.append(f"{self.max_iterations} iterations reached (error {e:.4g})")
                 continue
@@ -448,6 +520,70 @@ class ShapeServo(nn.Module):
         return (f"levels={self.levels}, level={self.start_level}, gain={self.gain}, "
                 f"max_step={self.max_step}, tolerance={self.tolerance}, "
                 f"estimator={self.estimator is not None}")
+
+
+def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float = 0.5) -> Tensor:
+    """Gripper points (B, M, d) kept at least ``margin`` mean segment lengths from a polyline
+    of nodes (B, N, d) and, for closed 2D contours, inside it.
+
+    A gripper holds the top surface while the contour is the silhouette's widest belt, so its
+    projection can come close to (or, after large motions, cross) the outline; the BEM's
+    interior identity needs interior points. Offending points move to the nearest boundary
+    point plus ``margin`` segment lengths inwards (2D) or away from the curve (3D).
+    """
+    a = nodes
+    b = torch.roll(nodes, -1, 1) if closed else nodes[:, 1:]
+    a = a if closed else nodes[:, :-1]
+    seg = b - a  # (B, K, d)
+    length = seg.norm(dim=-1)
+    h = margin * length.mean(1)  # (B,)
+    rel = points[:, :, None] - a[:, None]  # (B, M, K, d)
+    t = ((rel * seg[:, None]).sum(-1) / (length**2).clamp_min(1e-300)[:, None]).clamp(0, 1)
+    foot = a[:, None] + t[..., None] * seg[:, None]
+    dist = (points[:, :, None] - foot).norm(dim=-1)  # (B, M, K)
+    k = dist.argmin(-1)
+    nearest = torch.gather(foot, 2, k[..., None, None].expand(-1, -1, 1, foot.shape[-1]))[:, :, 0]
+    dmin = dist.min(-1).values
+    bad = dmin < h[:, None]
+    if closed and points.shape[-1] == 2:
+        # winding number: the sum of the angles subtended by the segments
+        ra, rb = a[:, None] - points[:, :, None], b[:, None] - points[:, :, None]
+        ang = torch.atan2(ra[..., 0] * rb[..., 1] - ra[..., 1] * rb[..., 0], (ra * rb).sum(-1))
+        inside = ang.sum(-1).abs() > torch.pi
+        bad = bad | ~inside
+        centroid = nodes.mean(1, keepdim=True)
+        # inward = towards the interior: from the boundary point towards the polygon's centroid
+        # when outside, away from the boundary when inside
+        away = torch.where(inside[..., None], points - nearest, centroid - nearest)
+    else:
+        away = points - nearest
+    norm = away.norm(dim=-1, keepdim=True)
+    fallback = torch.zeros_like(away)
+    fallback[..., -1] = 1.0
+    direction = torch.where(norm > 1e-12, away / norm.clamp_min(1e-300), fallback)
+    safe = nearest + h[:, None, None] * direction
+    return torch.where(bad[..., None], safe, points)
+
+
+_SLAB_CACHE: dict = {}
+
+
+def _slab_faces(h: int, w: int, device) -> Tensor:
+    """Quads of a closed slab over an (h, w) grid: top (node ids 0..hw-1), bottom (hw..2hw-1,
+    reversed) and side walls along the grid's border, consistently oriented."""
+    key = (h, w, str(device))
+    if key not in _SLAB_CACHE:
+        ids = torch.arange(h * w).reshape(h, w)
+        top = torch.stack([ids[:-1, :-1], ids[1:, :-1], ids[1:, 1:], ids[:-1, 1:]], -1).reshape(-1, 4)
+        bottom = (top + h * w)[:, [0, 3, 2, 1]]
+        edges = torch.cat([top[:, [k, (k + 1) % 4]] for k in range(4)])  # directed (u, v)
+        key_uv = edges[:, 0] * (h * w) + edges[:, 1]
+        key_vu = edges[:, 1] * (h * w) + edges[:, 0]
+        border = edges[~torch.isin(key_uv, key_vu)]  # edges of one face only
+        u, v = border[:, 0], border[:, 1]
+        sides = torch.stack([v, u, u + h * w, v + h * w], -1)
+        _SLAB_CACHE[key] = torch.cat([top, bottom, sides]).to(device)
+    return _SLAB_CACHE[key]
 
 
 def _axis_angle(R: Tensor) -> Tensor:

@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from .._checks import ShapeError, check_shape
-from ..alignment import fourier_shift
+from ..alignment import cyclic_correspondence, fourier_shift
 from ..signals import ShapeSignal
 from .camera import (
     CameraSensor,
@@ -48,7 +48,7 @@ MODALITIES: tuple[str, ...] = ("contour", "curve2d", "curve3d", "surface")
 def best_shift_rms(current: Tensor, target: Tensor) -> Tensor:
     """RMS distance between two closed contours at their best cyclic (sub-sample) shift.
 
-    No rotation or scale is removed: this is the benchmark's image-space error.
+    No rotation, scale or translation is removed: this is the benchmark's image-space error.
 
     Args:
         current, target: (B, 2, N) samples of closed outlines.
@@ -56,22 +56,10 @@ def best_shift_rms(current: Tensor, target: Tensor) -> Tensor:
     Returns:
         (B,) min over shifts s of sqrt(mean_n |current[n + s] - target[n]|^2).
     """
-    B, _, N = current.shape
-    zc = torch.complex(current[:, 0], current[:, 1])
-    zt = torch.complex(target[:, 0], target[:, 1])
-    # D(k) = sum |c[n+k]|^2 + |t[n]|^2 - 2 Re sum conj(t[n]) c[n+k], all k by FFT
-    corr = torch.fft.ifft(torch.fft.fft(zc) * torch.fft.fft(zt).conj())
-    energy = (zc.abs() ** 2).sum(-1, keepdim=True) + (zt.abs() ** 2).sum(-1, keepdim=True)
-    D = (energy - 2 * corr.real) / N
-    k = D.argmin(-1)
-    ar = torch.arange(B, device=D.device)
-    dm, d0, dp = D[ar, (k - 1) % N], D[ar, k], D[ar, (k + 1) % N]
-    curv = dm - 2 * d0 + dp
-    frac = torch.where(curv > 0, 0.5 * (dm - dp) / curv.clamp_min(1e-300), torch.zeros_like(d0))
-    shift = k.to(current.dtype) + frac.clamp(-0.5, 0.5)
+    shift, rms_integer = cyclic_correspondence(current, target, centre=False)
     moved = fourier_shift(current, shift)
     rms = torch.sqrt(((moved - target) ** 2).sum(1).mean(-1))
-    return torch.minimum(rms, torch.sqrt(d0.clamp_min(0)))
+    return torch.minimum(rms, rms_integer)
 
 
 def top_surface_points(nodes: np.ndarray, faces: np.ndarray, shape: tuple[int, int], *,
@@ -80,7 +68,8 @@ def top_surface_points(nodes: np.ndarray, faces: np.ndarray, shape: tuple[int, i
 
     A vertical ray through each grid position (over the xy bounding box shrunk by ``margin``)
     hits the highest surface triangle; the point is kept as (triangle id, barycentric
-    coordinates), so it moves with the mesh.
+    coordinates), so it moves with the mesh. Rays that miss the body (concave outlines) take
+    the centroid of the nearest upward-facing triangle.
 
     Returns:
         triangles (h, w) int64 and barycentric weights (h, w, 3).
@@ -109,9 +98,17 @@ def top_surface_points(nodes: np.ndarray, faces: np.ndarray, shape: tuple[int, i
         better = inside & (z > best_z)
         best_t[better], best_z[better] = f, z[better]
         best_w[better] = np.stack([l0, l1, l2], -1)[better]
-    if (best_t < 0).any():
-        raise ShapeError(f"shape: {int((best_t < 0).sum())} grid rays miss the top surface; "
-                         "increase margin")
+    miss = best_t < 0
+    if miss.all():
+        raise ShapeError("nodes: no upward-facing surface under the grid")
+    if miss.any():
+        # rays past a concave outline (e.g. between two lobes): the nearest upward face's
+        # closest vertex-weighted point, so the grid stays organised and on the material
+        up_ids = np.nonzero(up)[0]
+        centres = tri[up_ids, :, :2].mean(1)
+        near = up_ids[np.argmin(((P[miss, None] - centres[None]) ** 2).sum(-1), 1)]
+        best_t[miss] = near
+        best_w[miss] = 1.0 / 3.0
     return best_t.reshape(h, w), best_w.reshape(h, w, 3)
 
 
