@@ -17,8 +17,8 @@ point are the forward-mode derivatives of these closed forms (exact).
 
 3D faces and 3D line elements: Gauss-Legendre on the whole batch of pairs with the base rule,
 then only the near pairs (an interior or collocation point within about one element) are
-gathered and re-integrated with a composite rule whose subdivision level grows as the point
-approaches the element (level k splits the element into 2^k segments / 4^k faces;
+gathered (by level) and re-integrated with a composite rule whose subdivision level grows as
+the point approaches the element (level k splits the element into 2^k segments / 4^k faces;
 k = ceil(log2(c h / dist)), h the element diameter).
 
 Singular self terms in 3D (collocation at the element's own centroid), method.md section 5:
@@ -41,10 +41,9 @@ from torch import Tensor
 from .boundary import Boundary
 from .kernels import (
     kelvin_displacement_gradient_parts,
-    kelvin_displacement_parts,
     kelvin_traction_gradient_parts,
 )
-from .quadrature import cached_rule, gauss_legendre, shape_functions
+from .quadrature import cached_rule, gauss_legendre
 
 __all__ = ["integrate", "integrate_all", "point_element_distance", "to_matrix"]
 
@@ -242,105 +241,6 @@ def _gradient_sums(r: Tensor, wj: Tensor, n: Tensor | None):
     return out + [torch.einsum("Kq,Kqijk->Kijk", wj, dta), torch.einsum("Kq,Kqijk->Kijk", wj, dtb)]
 
 
-_REF = {
-    "segment": [[0.0], [1.0]],
-    "triangle": [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]],
-    "quad": [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]],
-}
-
-
-def _children(kind: str, V: Tensor) -> Tensor:
-    """Split reference sub-elements V (S, kv, p) into (S * 2 or 4, kv, p) children."""
-    if kind == "segment":
-        m = V.mean(1)
-        return torch.stack([torch.stack([V[:, 0], m], 1), torch.stack([m, V[:, 1]], 1)], 1
-                           ).reshape(-1, 2, V.shape[-1])
-    if kind == "triangle":
-        a, b, c = V.unbind(1)
-        ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
-        kids = [(a, ab, ca), (ab, b, bc), (ca, bc, c), (bc, ca, ab)]
-    else:
-        c0, c1, c2, c3 = V.unbind(1)
-        m01, m12, m23, m30, ctr = (c0 + c1) / 2, (c1 + c2) / 2, (c2 + c3) / 2, (c3 + c0) / 2, V.mean(1)
-        kids = [(c0, m01, ctr, m30), (m01, c1, m12, ctr), (ctr, m12, c2, m23), (m30, ctr, m23, c3)]
-    return torch.stack([torch.stack(k, 1) for k in kids], 1).reshape(-1, V.shape[1], V.shape[2])
-
-
-def _sub_rule(kind: str, V: Tensor, xi: Tensor, w: Tensor) -> tuple[Tensor, Tensor]:
-    """Base rule (xi (Q, p), w (Q,)) mapped into reference sub-elements V (S, kv, p):
-    points (S, Q, p) and weights (S, Q) (reference measure)."""
-    if kind == "segment":
-        e = V[:, 1] - V[:, 0]  # (S, 1)
-        return V[:, None, 0] + xi[None] * e[:, None], w[None] * e.abs()
-    e1, e2 = V[:, 1] - V[:, 0], V[:, -1] - V[:, 0]
-    if kind == "triangle":
-        e2 = V[:, 2] - V[:, 0]
-    det = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).abs()
-    pts = V[:, None, 0] + xi[None, :, :1] * e1[:, None] + xi[None, :, 1:] * e2[:, None]
-    return pts, w[None] * det[:, None]
-
-
-def _adaptive_pairs(kind, points, X, orient, b, p, e, gradient, has_t):
-    """Integrals for the gathered near pairs (b, p, e) (K,) by adaptive subdivision: a
-    sub-element is integrated with the base rule once ``c h_sub <= dist(point, sub-element)``
-    (or at the maximum depth), otherwise split (2 segments / 4 faces); only the part of the
-    element near the point is refined."""
-    d = points.shape[-1]
-    dtype, dev = points.dtype, points.device
-    xi, w, _, _ = cached_rule(kind, _BASE[kind], 0, dtype, dev)
-    K = b.numel()
-    ref = torch.tensor(_REF[kind], dtype=dtype, device=dev)
-    V = ref[None].expand(K, -1, -1)
-    own = torch.arange(K, device=dev)
-    xe_all, pt_all, or_all = X[b, e], points[b, p], orient[b, e]
-    sums = None
-    for depth in range(_LMAX[kind] + 1):
-        xe = xe_all[own]
-        if depth == _LMAX[kind]:
-            accept = torch.ones(own.shape, dtype=torch.bool, device=dev)
-        else:
-            Nv, _ = shape_functions(kind, V.reshape(-1, V.shape[-1]))
-            pv = torch.einsum("svk,skd->svd", Nv.reshape(V.shape[0], V.shape[1], -1), xe)
-            hs = (pv[:, :, None] - pv[:, None]).norm(dim=-1).flatten(1).amax(-1)
-            ds = _pair_distance(pt_all[own], pv)
-            accept = _C[kind] * hs <= ds
-        if bool(accept.any()):
-            Va, oa = V[accept], own[accept]
-            q, wq = _sub_rule(kind, Va, xi, w)  # (S, Q, p), (S, Q)
-            S, Q = wq.shape
-            N, dN = shape_functions(kind, q.reshape(-1, q.shape[-1]))
-            N, dN = N.reshape(S, Q, -1), dN.reshape(S, Q, dN.shape[1], dN.shape[2])
-            xs = xe_all[oa]
-            xq = torch.einsum("sqk,skd->sqd", N, xs)
-            tang = torch.einsum("sqkp,skd->sqdp", dN, xs)
-            if kind == "segment":
-                t = tang[..., 0]
-                jac = t.norm(dim=-1)
-                n = None
-                if d == 2:
-                    n = torch.stack([t[..., 1], -t[..., 0]], -1) / jac[..., None] * or_all[oa, None, None]
-            else:
-                cr = torch.linalg.cross(tang[..., 0], tang[..., 1])
-                jac = cr.norm(dim=-1)
-                n = cr / jac[..., None] * or_all[oa, None, None]
-            r = xq - pt_all[oa][:, None]
-            wj = wq * jac
-            vals = list(_moments(r, wj, n if has_t else None))
-            if gradient:
-                vals += _gradient_sums(r, wj, n if has_t else None)
-            if sums is None:
-                sums = [None if v is None else v.new_zeros((K,) + v.shape[1:]) for v in vals]
-            for i, v in enumerate(vals):
-                if v is not None:
-                    sums[i].index_add_(0, oa, v)
-        rest = ~accept
-        if not bool(rest.any()):
-            break
-        V = _children(kind, V[rest])
-        own = own[rest].repeat_interleave(V.shape[0] // int(rest.sum()))
-    return sums
-
-
 def _gauss_pairs(kind, points, X, orient, b, p, e, level, gradient, has_t):
     """Integrals for the gathered pairs (b, p, e) (K,) with a level-``level`` composite rule."""
     d = points.shape[-1]
@@ -348,10 +248,7 @@ def _gauss_pairs(kind, points, X, orient, b, p, e, level, gradient, has_t):
     xq, n, jac = _geometry(kind, X[b, e], N, dN, orient[b, e], d)
     r = xq - points[b, p][:, None]
     wj = w * jac
-    res = list(_moments(r, wj, n if has_t else None)) if d == 3 else None
-    if d == 2:  # only the 2D space of open curves without T would get here (never in practice)
-        ua, ub = kelvin_displacement_parts(r)
-        res = [torch.einsum("Kq,Kqij->Kij", wj, ua), torch.einsum("Kq,Kqij->Kij", wj, ub), None, None]
+    res = list(_moments(r, wj, n if has_t else None))
     if gradient:
         res += _gradient_sums(r, wj, n if has_t else None)
     return res
@@ -530,11 +427,21 @@ def _integrate_gauss(points, bnd, X, orient, h, dist, collocation, gradient, has
         need = _C[kind] * h[bi, ei] > dd  # the base rule is not enough: refine adaptively
         bi, pi, ei = bi[need], pi[need], ei[need]
     if bi.numel():
-        vals = _adaptive_pairs(kind, points, X, orient, bi, pi, ei, gradient, has_t)
+        tiny = torch.finfo(dtype).tiny
+        lev = torch.ceil(torch.log2(_C[kind] * h[bi, ei] / dd[need].clamp_min(tiny)))
+        lev = lev.clamp(1, _LMAX[kind]).to(torch.int64)
         flat = (bi * P + pi) * E + ei
-        for i, v in enumerate(vals):
-            if v is not None:
-                res[i] = res[i].index_copy(0, flat, v)
+        for level in torch.unique(lev).tolist():
+            sel = torch.nonzero(lev == level)[:, 0]
+            Qk = cached_rule(kind, _BASE[kind], level, dtype, dev)[1].shape[0]
+            per = max(1, _CHUNK // Qk)
+            for s in range(0, sel.numel(), per):
+                j = sel[s:s + per]
+                vals = _gauss_pairs(kind, points, X, orient, bi[j], pi[j], ei[j], level, gradient,
+                                    has_t)
+                for i, v in enumerate(vals):
+                    if v is not None:
+                        res[i] = res[i].index_copy(0, flat[j], v)
     names = ["Ua", "Ub", "Ta", "Tb"] + (["dUa", "dUb", "dTa", "dTb"] if gradient else [])
     return {
         name: v.reshape((B, P, E) + v.shape[1:])
