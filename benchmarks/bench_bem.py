@@ -246,7 +246,12 @@ def main() -> None:
     # 3D surface grid
     sn, sf = surface_grid()
     bs = Boundary.mesh(sn[None], sf)
-    A3 = bem.jacobian(bs, POINTS_3D[None])[0].numpy()
+    # the library's open-boundary translation fix (u_mean + A (u - u_mean)) is not part of the
+    # plain reference: compare without it
+    import dataclasses
+
+    A3 = dataclasses.replace(bem.precompute(bs, POINTS_3D[None]), mean_row=None).jacobian(nu_t)
+    A3 = A3[0].numpy()
     t_full = median_time(lambda: bem.jacobian(Boundary.mesh(sn[None], sf), POINTS_3D[None]), max(3, R // 3))
     ps = bem.precompute(bs, POINTS_3D[None])
     t_nu = median_time(lambda: ps.jacobian(nu_t), max(3, R // 3))
@@ -255,9 +260,9 @@ def main() -> None:
     t_np3 = time.perf_counter() - t0
     diff3 = np.abs(A3 - A3_np).max() / np.abs(A3_np).max()
     print(f"\n3D, 16 x 16 grid (225 quads), 3 points   (target <= 10 ms; "
-          f"|A - A_numpy| / |A| = {diff3:.1e}: different near-pair quadrature)")
+          f"|A - A_numpy| / |A| = {diff3:.1e}, before the open-boundary translation fix)")
     print(f"  BEM.jacobian (incl. Boundary)     {t_full * 1e3:8.2f} ms   x{t_np3 / t_full:7.1f} vs NumPy")
-    print(f"  parts.jacobian(nu) only           {t_nu * 1e3:8.2f} ms")
+    print(f"  parts.jacobian(nu) only           {t_nu * 1e3:8.2f} ms   x{t_np3 / t_nu:7.1f}")
     print(f"  NumPy reference (one run)         {t_np3 * 1e3:8.1f} ms")
 
 

@@ -34,6 +34,7 @@ Singular self terms in 3D (collocation at the element's own centroid), method.md
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from torch import Tensor
@@ -175,12 +176,18 @@ def _segment2d_gradient(points: Tensor, X: Tensor, orient: Tensor):
     rows [p, i, k] (k the derivative direction)."""
     B, P, d = points.shape
     E = X.shape[1]
+    import torch.autograd.forward_ad as fwad
+
     outs = []
     for k in range(d):
         tangent = torch.zeros_like(points)
         tangent[..., k] = 1
-        _, dv = torch.func.jvp(lambda p: _segment2d(p, X, orient, False), (points,), (tangent,))
-        outs.append(dv)
+        with fwad.dual_level():
+            with warnings.catch_warnings():  # torch's one-time jit-scripted jvp decompositions
+                warnings.simplefilter("ignore", DeprecationWarning)
+                dual = fwad.make_dual(points, tangent)
+            vals = _segment2d(dual, X, orient, False)
+            outs.append([fwad.unpack_dual(v).tangent for v in vals])
     return tuple(
         torch.stack([o[i].reshape(B, P, d, E * d) for o in outs], 3).reshape(B, P * d * d, E * d)
         for i in range(4)
