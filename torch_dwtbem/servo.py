@@ -359,9 +359,10 @@ class ShapeServo(nn.Module):
             p = points[idx]
             if offset is not None:
                 # surfaces: a slab under the seen surface whose underside moves with it; the
-                # gripper's material point is evaluated half-way into the slab
+                # gripper's material point is evaluated half-way into the slab, and kept
+                # inside the slab's side walls
                 du_nodes = torch.cat([du_nodes, du_nodes], 1)
-                p = p + 0.5 * offset[:, None]
+                p = _keep_inside_grid(p, shape_q.nodes(q)) + 0.5 * offset[:, None]
             elif current.kind != "surface":
                 p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour")
             parts = self.bem.precompute(boundary, p)
@@ -563,6 +564,30 @@ def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float =
     direction = torch.where(norm > 1e-12, away / norm.clamp_min(1e-300), fallback)
     safe = nearest + h[:, None, None] * direction
     return torch.where(bad[..., None], safe, points)
+
+
+def _keep_inside_grid(points: Tensor, grid: Tensor) -> Tensor:
+    """Points (B, M, 3) kept inside the outline of a surface grid (B, h, w, 3) as seen along
+    its mean normal (the slab's side walls), depth along the normal unchanged."""
+    B, h, w, _ = grid.shape
+    flat = grid.reshape(B, h * w, 3)
+    centre = flat.mean(1, keepdim=True)
+    # in-plane axes from the grid's row and column directions
+    e1 = grid[:, 0, -1] - grid[:, 0, 0]
+    e2 = grid[:, -1, 0] - grid[:, 0, 0]
+    e1 = e1 / e1.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    e2 = e2 - (e2 * e1).sum(-1, keepdim=True) * e1
+    e2 = e2 / e2.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    axes = torch.stack([e1, e2], 1)  # (B, 2, 3)
+    ring = torch.cat([grid[:, 0, :], grid[:, 1:, -1], grid[:, -1, :-1].flip(1),
+                      grid[:, 1:-1, 0].flip(1)], 1)  # the border loop, in order
+    to2 = lambda x: ((x - centre)[:, :, None] * axes[:, None]).sum(-1)  # noqa: E731
+    ring2, p2 = to2(ring), to2(points)
+    area = 0.5 * (ring2[..., 0] * ring2.roll(-1, 1)[..., 1]
+                  - ring2.roll(-1, 1)[..., 0] * ring2[..., 1]).sum(1)
+    ring2 = torch.where(area[:, None, None] < 0, ring2.flip(1), ring2)
+    moved = _keep_inside(p2, ring2, closed=True)
+    return points + ((moved - p2)[..., None] * axes[:, None]).sum(-2)
 
 
 _SLAB_CACHE: dict = {}

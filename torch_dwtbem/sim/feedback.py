@@ -63,7 +63,7 @@ def best_shift_rms(current: Tensor, target: Tensor) -> Tensor:
 
 
 def top_surface_points(nodes: np.ndarray, faces: np.ndarray, shape: tuple[int, int], *,
-                       margin: float = 0.12) -> tuple[np.ndarray, np.ndarray]:
+                       margin: float = 0.04) -> tuple[np.ndarray, np.ndarray]:
     """Material points on a regular (h, w) grid over the top (+z facing) surface.
 
     A vertical ray through each grid position (over the xy bounding box shrunk by ``margin``)

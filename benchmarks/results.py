@@ -1,0 +1,122 @@
+"""Regenerate the results in docs/results.md: every table row is one `dwtbem bench` run.
+
+    python benchmarks/results.py                 # all rows (about an hour on 2 CPU cores)
+    python benchmarks/results.py --only contour  # rows whose name contains "contour"
+    python benchmarks/results.py --jobs 2        # two runs at a time
+
+Each run writes docs/results/<name>.json, .md and .png; the script then rebuilds
+docs/results.md from all JSON files present (runs missing a file are listed as not run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+OUT = ROOT / "docs" / "results"
+
+# name -> (section, bench arguments)
+RUNS: dict[str, tuple[str, list[str]]] = {
+    # closed loop, DWT-BEM, the servo issue's table (Neo-Hookean liver, nu = 0.4)
+    "contour": ("servo", ["--modality", "contour"]),
+    "contour_occ40": ("servo", ["--modality", "contour", "--occlusion", "0.4"]),
+    "curve2d": ("servo", ["--modality", "curve2d"]),
+    "curve3d": ("servo", ["--modality", "curve3d"]),
+    "surface": ("servo", ["--modality", "surface"]),
+    "surface_occ30": ("servo", ["--modality", "surface", "--occlusion", "0.3"]),
+    # PSMs in the loop
+    "contour_psm": ("robot", ["--modality", "contour", "--robot", "psm"]),
+    # online Poisson's ratio
+    "nu30_linear_contour": ("nu", ["--modality", "contour", "--material", "linear", "--nu", "0.30"]),
+    "nu45_linear_contour": ("nu", ["--modality", "contour", "--material", "linear", "--nu", "0.45"]),
+    "nu30_linear_surface": ("nu", ["--modality", "surface", "--material", "linear", "--nu", "0.30"]),
+    "nu45_linear_surface": ("nu", ["--modality", "surface", "--material", "linear", "--nu", "0.45"]),
+    "nu30_nh_contour": ("nu", ["--modality", "contour", "--nu", "0.30"]),
+    "nu45_nh_contour": ("nu", ["--modality", "contour", "--nu", "0.45"]),
+    # baselines on the same scenes
+    "methods_contour": ("methods", ["--modality", "contour", "--method", "dwt-bem", "--method",
+                                    "fft", "--method", "dwt-jac", "--method", "online-fem"]),
+    "methods_contour_rot30": ("methods", ["--modality", "contour", "--rotation", "30",
+                                          "--method", "dwt-bem", "--method", "fft",
+                                          "--method", "dwt-jac"]),
+    "methods_contour_occ40": ("methods", ["--modality", "contour", "--occlusion", "0.4",
+                                          "--method", "dwt-bem", "--method", "fft",
+                                          "--method", "dwt-jac"]),
+    "methods_surface": ("methods", ["--modality", "surface", "--method", "dwt-bem",
+                                    "--method", "dwt-jac", "--method", "online-fem"]),
+}
+
+SECTIONS = {
+    "servo": "Closed loop, DWT-BEM, all feedback modalities",
+    "robot": "Three PSMs in the loop",
+    "nu": "Online Poisson's ratio (start 0.4)",
+    "methods": "DWT-BEM against the baselines, same scenes",
+}
+
+
+def run(name: str, args: list[str], scenes: int, max_iters: int) -> int:
+    OUT.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "torch_dwtbem", "bench", *args, "--scenes", str(scenes),
+           "--max-iters", str(max_iters), "--seed", "0", "--threads", "1", "--no-progress",
+           "--json", str(OUT / f"{name}.json")]
+    print("$", " ".join(cmd[2:]), flush=True)
+    return subprocess.call(cmd, cwd=ROOT)
+
+
+def write_markdown() -> None:
+    lines = ["# Results", "",
+             "Regenerate with `python benchmarks/results.py` (one `dwtbem bench` run per table; "
+             "the exact command is above each). Liver model, 20 scenes, seed 0, 60 iterations, "
+             "ground-truth errors from the simulator (image-space rows in px at 1280 x 720: "
+             "contours at their best cyclic shift, curves sample by sample; 3D rows in mm, "
+             "RMS over the surface nodes). Times are per scene on this 2-core CPU machine with "
+             "one torch thread: the batch's controller time divided by the number of scenes.", ""]
+    for section, title in SECTIONS.items():
+        lines += [f"## {title}", ""]
+        for name, (sec, args) in RUNS.items():
+            if sec != section:
+                continue
+            path = OUT / f"{name}.json"
+            lines.append(f"### {name}")
+            lines.append("")
+            lines.append("`dwtbem bench " + " ".join(args) + " --scenes 20 --seed 0`")
+            lines.append("")
+            if not path.exists():
+                lines += ["(not run)", ""]
+                continue
+            rec = json.loads(path.read_text())
+            lines.append(path.with_suffix(".md").read_text().strip())
+            cfg = rec["config"]
+            lines.append("")
+            lines.append(f"Plant: {cfg['material']}, nu = {cfg['nu']}; success threshold "
+                         f"{cfg['success_threshold']} {cfg['error_unit']}.")
+            lines.append(f"![{name}](results/{name}.png)")
+            lines.append("")
+    (ROOT / "docs" / "results.md").write_text("\n".join(lines) + "\n")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", default="", help="run rows whose name contains this")
+    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--scenes", type=int, default=20)
+    parser.add_argument("--max-iters", type=int, default=60)
+    parser.add_argument("--markdown-only", action="store_true")
+    a = parser.parse_args()
+    if not a.markdown_only:
+        todo = [(n, args) for n, (_, args) in RUNS.items() if a.only in n]
+        with ThreadPoolExecutor(a.jobs) as pool:
+            codes = list(pool.map(lambda t: run(t[0], t[1], a.scenes, a.max_iters), todo))
+        if any(codes):
+            print("some runs failed:", [n for (n, _), c in zip(todo, codes, strict=True) if c])
+    write_markdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
