@@ -369,17 +369,20 @@ def _element_mask(mask, B: int, E: int, device) -> Tensor:
 
 
 def _check_no_crossing(x: Tensor, elements: Tensor, mask: Tensor) -> None:
-    """Raise if two non-adjacent active segments of a 2D polyline intersect."""
+    """Raise if two non-adjacent active segments of a 2D polyline intersect.
+
+    With d_i = b_i - a_i and s_i = d_i x a_i, segment j's end points lie on opposite sides of
+    segment i's line iff (d_i x a_j - s_i)(d_i x b_j - s_i) < 0: two small matmuls give all
+    pairs, and the pair crosses iff that holds for (i, j) and for (j, i)."""
     a, b = x[:, :, 0], x[:, :, 1]  # (B, E, 2)
-
-    def orient(p, q, r):
-        return (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0])
-
-    A1, A2 = a[:, :, None], b[:, :, None]
-    B1, B2 = a[:, None, :], b[:, None, :]
-    o1, o2 = orient(A1, A2, B1), orient(A1, A2, B2)
-    o3, o4 = orient(B1, B2, A1), orient(B1, B2, A2)
-    cross = (o1 * o2 < 0) & (o3 * o4 < 0)
+    dvec = b - a
+    rot_a = torch.stack([a[..., 1], -a[..., 0]], -1)  # d x p = d . (p_y, -p_x)
+    rot_b = torch.stack([b[..., 1], -b[..., 0]], -1)
+    ca = dvec @ rot_a.transpose(1, 2)  # (B, E, E): d_i x a_j
+    cb = dvec @ rot_b.transpose(1, 2)
+    si = torch.diagonal(ca, dim1=1, dim2=2)[..., None]
+    side = (ca - si) * (cb - si) < 0
+    cross = side & side.transpose(1, 2)
     cross &= _non_adjacent(tuple(elements.reshape(-1).tolist()), str(elements.device))[None]
     if not bool(mask.all()):
         cross &= mask[:, :, None] & mask[:, None, :]

@@ -263,11 +263,14 @@ def _capacity_screened(Ua: Tensor, bnd: Boundary) -> Tensor:
     capacity is monotone) and, for a fully visible closed curve, cap >= diam / 4."""
     nodes = bnd.nodes
     m = bnd.element_mask
-    X = bnd.element_nodes()
-    active = m[..., None, None]
-    big = torch.finfo(nodes.dtype).max
-    lo = torch.where(active, X, big).amin((1, 2))
-    hi = torch.where(active, X, -big).amax((1, 2))
+    if bool(m.all()):
+        lo, hi = nodes.amin(1), nodes.amax(1)
+    else:
+        X = bnd.element_nodes()
+        active = m[..., None, None]
+        big = torch.finfo(nodes.dtype).max
+        lo = torch.where(active, X, big).amin((1, 2))
+        hi = torch.where(active, X, -big).amax((1, 2))
     diag = (hi - lo).norm(dim=-1)  # >= diam >= diag / sqrt(2)
     upper = diag / math.sqrt(3)
     lower = (bnd.sizes() * m).amax(-1) / 4
