@@ -255,7 +255,21 @@ class Boundary:
         return (x[:, :, :, None] - x[:, :, None, :]).norm(dim=-1).flatten(2).amax(-1)
 
     def averaging_matrix(self) -> Tensor:
-        """(E, N) element value = mean of its nodes' values."""
+        """(E, N) element value = mean of its nodes' values (cached per polyline topology and
+        dtype; do not modify the result in place)."""
+        if self.kind != "polyline":  # mesh faces are the caller's tensor: no caching
+            return self._averaging_matrix()
+        key = (id(self.elements), self.num_nodes, self.nodes.dtype, str(self.nodes.device))
+        hit = _AVG_CACHE.get(key)
+        if hit is not None and hit[0] is self.elements:
+            return hit[1]
+        P = self._averaging_matrix()
+        if len(_AVG_CACHE) > 64:
+            _AVG_CACHE.clear()
+        _AVG_CACHE[key] = (self.elements, P)
+        return P
+
+    def _averaging_matrix(self) -> Tensor:
         E, k = self.elements.shape
         P = torch.zeros(E, self.num_nodes, dtype=self.nodes.dtype, device=self.nodes.device)
         rows = torch.arange(E, device=self.nodes.device)[:, None].expand(E, k)
@@ -335,6 +349,8 @@ def _polyline_topology(counts: tuple, closed: bool, device: str) -> tuple[Tensor
 
 
 _ADJ_CACHE: dict = {}
+_AVG_CACHE: dict = {}
+_NONADJ_CACHE: dict = {}
 
 
 def _segment_adjacency(el: Tensor) -> Tensor:
@@ -383,7 +399,13 @@ def _check_no_crossing(x: Tensor, elements: Tensor, mask: Tensor) -> None:
     si = torch.diagonal(ca, dim1=1, dim2=2)[..., None]
     side = (ca - si) * (cb - si) < 0
     cross = side & side.transpose(1, 2)
-    cross &= _non_adjacent(tuple(elements.reshape(-1).tolist()), str(elements.device))[None]
+    hit = _NONADJ_CACHE.get(id(elements))
+    if hit is None or hit[0] is not elements:
+        if len(_NONADJ_CACHE) > 64:
+            _NONADJ_CACHE.clear()
+        hit = (elements, _non_adjacent(tuple(elements.reshape(-1).tolist()), str(elements.device)))
+        _NONADJ_CACHE[id(elements)] = hit
+    cross &= hit[1][None]
     if not bool(mask.all()):
         cross &= mask[:, :, None] & mask[:, None, :]
     if bool(cross.any()):
