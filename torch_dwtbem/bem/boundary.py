@@ -78,7 +78,7 @@ class Boundary:
         Raises:
             ShapeError: wrong shapes, non-finite nodes, fewer than 3 nodes (per closed loop),
                 zero-length segments, consecutive segments folding back on each other, or (2D
-                closed) crossing segments.
+                closed, up to 2048 segments) crossing segments.
 
         Example:
             >>> th = torch.linspace(0, 6.283185, 33, dtype=torch.float64)[:-1]
@@ -330,8 +330,13 @@ class Boundary:
                     "nodes: expected a polyline without fold-backs, got consecutive segments "
                     f"{int(i[p])} and {int(j[p])} in scene {b} folding back (crossing consecutive nodes)"
                 )
-        if self.dim == 2 and self.closed:
-            _check_no_crossing(x, self.elements, mask)
+        E = self.num_elements
+        if self.dim == 2 and self.closed and E <= _CROSSING_MAX_ELEMENTS:
+            # all-pairs crossing test, in batch chunks of bounded memory (skipped for very long
+            # polylines: consecutive fold-backs are still caught above)
+            per = max(1, _CROSSING_CHUNK // (E * E))
+            for s in range(0, self.batch_size, per):
+                _check_no_crossing(x[s:s + per], self.elements, mask[s:s + per], offset=s)
 
 
 @functools.lru_cache(maxsize=64)
@@ -348,6 +353,8 @@ def _polyline_topology(counts: tuple, closed: bool, device: str) -> tuple[Tensor
     return torch.cat(elems).to(device), torch.cat(loop_id).to(device)
 
 
+_CROSSING_MAX_ELEMENTS = 2048  # all-pairs self-intersection test up to this many segments
+_CROSSING_CHUNK = 1 << 22  # segment pairs per batch chunk of that test
 _ADJ_CACHE: dict = {}
 _AVG_CACHE: dict = {}
 _NONADJ_CACHE: dict = {}
@@ -384,7 +391,7 @@ def _element_mask(mask, B: int, E: int, device) -> Tensor:
     return check_mask(mask, (B, E), "element_mask").to(device)
 
 
-def _check_no_crossing(x: Tensor, elements: Tensor, mask: Tensor) -> None:
+def _check_no_crossing(x: Tensor, elements: Tensor, mask: Tensor, offset: int = 0) -> None:
     """Raise if two non-adjacent active segments of a 2D polyline intersect.
 
     With d_i = b_i - a_i and s_i = d_i x a_i, segment j's end points lie on opposite sides of
@@ -410,6 +417,7 @@ def _check_no_crossing(x: Tensor, elements: Tensor, mask: Tensor) -> None:
         cross &= mask[:, :, None] & mask[:, None, :]
     if bool(cross.any()):
         s, i, j = [int(v) for v in torch.nonzero(cross)[0]]
+        s += offset
         raise ShapeError(
             f"nodes: expected a simple (non-self-intersecting) closed polyline, got segments {i} "
             f"and {j} crossing in scene {s}"
