@@ -189,18 +189,24 @@ def cyclic_correspondence(
         else weights.to(current.dtype)
     wt = torch.ones_like(wc) if target_weights is None else target_weights.to(current.dtype)
 
-    def corr(a: Tensor, b: Tensor) -> Tensor:  # r[k] = sum_n a[n + k] b[n]
-        return torch.fft.irfft(torch.fft.rfft(a, dim=-1) * torch.fft.rfft(b, dim=-1).conj(),
-                               n=N, dim=-1)
-
     # every sum runs over the overlap of the two masks at shift k: cyclic correlations
-    sw = corr(wc, wt)
+    # r[k] = sum_n a[n + k] b[n] = irfft(A conj(B)); one batched rfft per side
+    fa = torch.fft.rfft(torch.cat([wc[:, None], wc[:, None] * current,
+                                   (wc * (current**2).sum(1))[:, None]], 1), dim=-1)
+    fb = torch.fft.rfft(torch.cat([wt[:, None], wt[:, None] * target,
+                                   (wt * (target**2).sum(1))[:, None]], 1), dim=-1).conj()
+    pairs = [(0, 0)] + [(1 + c, 0) for c in range(C)] + [(0, 1 + c) for c in range(C)] + \
+        [(1 + c, 1 + c) for c in range(C)] + [(C + 1, 0), (0, C + 1)]
+    if max_angle is not None:
+        pairs += [(2, 1), (1, 2)]
+    ia, ib = zip(*pairs, strict=True)
+    r = torch.fft.irfft(fa[:, list(ia)] * fb[:, list(ib)], n=N, dim=-1)  # (B, len(pairs), N)
+    sw = r[:, 0]
     safe = sw.clamp_min(1e-12 * float(N))
-    sc = [corr(wc * current[:, c], wt) for c in range(C)]  # sum w c
-    st = [corr(wc, wt * target[:, c]) for c in range(C)]  # sum w t
-    cross = [corr(wc * current[:, c], wt * target[:, c]) for c in range(C)]
-    ecc = corr(wc * (current**2).sum(1), wt)
-    ett = corr(wc, wt * (target**2).sum(1))
+    sc = [r[:, 1 + c] for c in range(C)]  # sum w c
+    st = [r[:, 1 + C + c] for c in range(C)]  # sum w t
+    cross = [r[:, 1 + 2 * C + c] for c in range(C)]
+    ecc, ett = r[:, 1 + 3 * C], r[:, 2 + 3 * C]
     if centre:  # centroids of the overlap at each shift (no bias from a hidden arc)
         cross = [x - a * b / safe for x, a, b in zip(cross, sc, st, strict=True)]
         ecc = ecc - sum(a**2 for a in sc) / safe
@@ -212,8 +218,7 @@ def cyclic_correspondence(
         score = torch.where(enough, -D, torch.full_like(D, -float("inf")))
     else:
         # Im sum conj(t) c = sum t_x c_y - t_y c_x (centred like the real part)
-        imag = corr(wc * current[:, 1], wt * target[:, 0]) - corr(wc * current[:, 0],
-                                                                    wt * target[:, 1])
+        imag = r[:, 3 + 3 * C] - r[:, 4 + 3 * C]
         if centre:
             imag = imag - (sc[1] * st[0] - sc[0] * st[1]) / safe
         mag = torch.sqrt(real**2 + imag**2)

@@ -107,7 +107,7 @@ def _select(signal: ShapeSignal, idx: Tensor) -> ShapeSignal:
 
 
 def correspond(current: ShapeSignal, target: ShapeSignal, *,
-               max_angle: float = math.pi / 2) -> ShapeSignal:
+               max_angle: float = math.pi / 2, shift: Tensor | None = None) -> ShapeSignal:
     """The current signal re-indexed onto the target's samples (cyclic shift only).
 
     Contours are shifted (band-limited, fractional) by :func:`cyclic_correspondence` with
@@ -118,8 +118,10 @@ def correspond(current: ShapeSignal, target: ShapeSignal, *,
     """
     if current.kind != "contour":
         return current
-    shift, _ = cyclic_correspondence(current.values, target.values.to(current.values),
-                                     current.mask, target.mask, max_angle=max_angle)
+    if shift is None:  # (an Alignment made with the same max_angle already holds it)
+        shift, _ = cyclic_correspondence(current.values, target.values.to(current.values),
+                                         current.mask, target.mask, max_angle=max_angle)
+    shift = shift.to(current.values.dtype)
     return dataclasses.replace(
         current, values=fourier_shift(current.values, shift),
         mask=shift_mask(current.mask, shift), samples_per_segment=None,
@@ -324,7 +326,7 @@ class ShapeServo(nn.Module):
 
         alignment = align(current, target, levels=self.levels, allow_scale=self.allow_scale,
                           max_angle=self.max_angle)
-        cur = correspond(current, target, max_angle=self.max_angle)
+        cur = correspond(current, target, shift=alignment.shift)
         both = cur.mask & target.mask.to(dev)
         completeness = cur.completeness_relative_to(target) if current.kind != "surface" else \
             both.flatten(1).to(dtype).mean(1)
@@ -347,8 +349,8 @@ class ShapeServo(nn.Module):
         step_data = {}
         for q in torch.unique(self._level).tolist():
             idx = torch.nonzero(self._level == q).flatten()
-            shape_q = WaveletShape.from_signal(_select(dataclasses.replace(cur, mask=both), idx),
-                                               self.levels)
+            shape_q = cur_shape if len(idx) == B else WaveletShape.from_signal(
+                _select(dataclasses.replace(cur, mask=both), idx), self.levels)
             offset = None
             if self.hidden == "interpolate" or current.kind == "surface":
                 # whole boundary: positions from the filled current signal, every element kept

@@ -1,0 +1,103 @@
+"""One full DWT-BEM control step for a contour, beside the plant step and the render.
+
+    python benchmarks/bench_servo.py [--threads 1] [--repeats 30]
+
+Observation to command: the outline points (P, 2) in pixels -> ShapeSignal (N = 256) ->
+alignment and correspondence -> Haar nodes at Q = J = 3 -> BEM A(nu) at three gripper
+points -> command, float64 on the CPU. Measured for one scene (target: at most 2 ms median)
+and a batch of B = 256 (target: at least 5,000 steps per second), with the fixed law
+(``adapt_gain=False``, no estimator) and with the default online gain + nu estimation.
+In the same run: one linear plant step (B = 256), one Neo-Hookean step (one scene) and one
+silhouette render + contour of the liver, so the ratios say where a loop spends its time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from torch_dwtbem import ShapeServo, ShapeSignal
+from torch_dwtbem.sim import Scene, TetMesh, default_camera_for, default_mesh_path
+from torch_dwtbem.sim.camera import observe_contour
+
+
+def median_time(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=30)
+    a = parser.parse_args()
+    torch.set_num_threads(a.threads)
+
+    mesh = TetMesh.load(default_mesh_path("liver"))
+    camera = default_camera_for(mesh.nodes)
+    faces = mesh.surface_faces()
+    scene = Scene(mesh, "linear", batch_size=1)
+    grip_px = torch.as_tensor(camera.project(scene.gripper_positions)[0])  # (1, 3, 2)
+    rest = observe_contour(camera, mesh.nodes, faces, smooth=2).points
+    moved = scene.move_grippers(torch.tensor([[[0.01, 0.0, 0.0], [0.0, 0.015, 0.0],
+                                               [-0.01, 0.01, 0.0]]], dtype=torch.float64))
+    tgt_pts = observe_contour(camera, moved[0].numpy(), faces, smooth=2).points
+    target1 = ShapeSignal.contour(torch.as_tensor(tgt_pts)[None], 256)
+    obs1 = torch.as_tensor(rest)[None]
+
+    print(f"control step, contour N=256, J=3, G=3, float64, {a.threads} thread(s)")
+    results = {}
+    for label, kw in (("fixed law", dict(adapt_gain=False, estimator=None)),
+                      ("online gain + nu", {})):
+        for B in (1, 256):
+            servo = ShapeServo(levels=3, gain=2.0, max_step=60.0, **kw)
+            obs = obs1.expand(B, -1, -1).contiguous()
+            tgt = ShapeSignal(target1.values.expand(B, -1, -1), target1.mask.expand(B, -1),
+                              target1.completeness.expand(B), "contour")
+            pts = grip_px.expand(B, -1, -1).contiguous()
+            wiggle = [0.0]
+
+            def step():
+                # a slightly different observation each call, as in a loop
+                wiggle[0] += 0.01
+                cur = ShapeSignal.contour(obs + wiggle[0], 256)
+                servo(cur, tgt, pts)
+
+            t = median_time(step, a.repeats if B == 1 else max(3, a.repeats // 5))
+            results[(label, B)] = t
+            rate = B / t
+            print(f"  {label:17s} B={B:4d}: {1e3 * t:8.2f} ms per call, {rate:9.0f} steps/s")
+
+    lin = Scene(mesh, "linear", batch_size=256)
+    d = torch.full((256, 3, 3), 1e-3, dtype=torch.float64)
+    t_lin = median_time(lambda: lin.move_grippers(d), a.repeats)
+    nh = Scene(mesh, "neo_hookean", batch_size=1)
+    t_nh = median_time(lambda: nh.move_grippers(torch.full((1, 3, 3), 1e-3, dtype=torch.float64)),
+                       max(3, a.repeats // 10))
+    t_render = median_time(lambda: observe_contour(camera, mesh.nodes, faces, smooth=2), a.repeats)
+    single = results[("fixed law", 1)]
+    print("same run:")
+    print(f"  linear plant step, B=256:        {1e3 * t_lin:8.2f} ms")
+    print(f"  Neo-Hookean plant step, 1 scene: {1e3 * t_nh:8.2f} ms "
+          f"({t_nh / single:.0f}x the control step)")
+    print(f"  silhouette render + contour:     {1e3 * t_render:8.2f} ms "
+          f"({t_render / single:.2f}x the control step)")
+    print("targets: single scene <= 2 ms median ->",
+          "met" if single <= 2e-3 else f"NOT met ({1e3 * single:.2f} ms)")
+    rate = 256 / results[("fixed law", 256)]
+    print("         B=256 >= 5,000 steps/s      ->",
+          "met" if rate >= 5000 else f"NOT met ({rate:.0f} steps/s)")
+    np.set_printoptions(precision=3)
+
+
+if __name__ == "__main__":
+    main()
