@@ -50,7 +50,7 @@ __all__ = ["integrate", "integrate_all", "point_element_distance", "to_matrix"]
 
 # base points per (sub)element, subdivision constant c and maximum level per element kind
 _BASE = {"segment": 6, "triangle": 3, "quad": 3}
-_C = {"segment": 2.0, "triangle": 1.5, "quad": 1.5}
+_C = {"segment": 2.0, "triangle": 1.0, "quad": 1.0}
 _LMAX = {"segment": 11, "triangle": 5, "quad": 5}
 _CHUNK = 1 << 21  # quadrature points per chunk of near-pair kernel evaluations
 _CACHE_PAIRS = 1 << 15  # (point, element) pairs per chunk of the 2D closed forms
