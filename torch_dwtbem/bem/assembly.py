@@ -140,29 +140,31 @@ def _segment2d(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool):
     th = torch.atan2(ah * L, torch.addcmul(hh, u1, u2))
     sth = torch.sign(h) * th  # h int du / rho^2
     ath = ah * th
-    i_log = 0.5 * (u2 * lq2 - u1 * lq1) - L + ath  # int ln rho
-    i_u = 0.5 * (lq2 - lq1)  # int u / rho^2
+    # U_a = -ln(rho) / (8 pi), int ln rho = [u ln rho - u + |h| theta] = (u2 lq2 - u1 lq1) / 2 - L + ath
+    c8 = 1.0 / (8 * math.pi)
+    ua = torch.addcmul(u2 * lq2, u1, lq1, value=-1) * (-0.5 * c8)
+    ua = torch.add(ua + c8 * L, ath, alpha=-c8)
+    hiu = h * (0.5 * (lq2 - lq1))  # h int u / rho^2
+    iu = 0.5 * (lq2 - lq1)  # int u / rho^2
     iq1, iq2 = 1 / q1, 1 / q2
-    hd_u = h * (u2 * iq2 - u1 * iq1)
+    hd_u = h * torch.addcmul(u2 * iq2, u1, iq1, value=-1)
     hhd_inv = hh * (iq2 - iq1)
-    # tensor products with n = o (t_y, -t_x): t t^T, n n^T, t n^T + n t^T in terms of t
+    # with n = o (t_y, -t_x) and t00 + t11 = 1, the tensor entries of
+    #   U_b = c8 [(L - ath) t t^T + h i_u (t n^T + n t^T) + ath n n^T]
+    #   T_b = -K2 [(sth - hd_u) t t^T - hhd (t n^T + n t^T) + (hd_u + sth) n n^T]
+    # reduce to a few products with per-element (B, 1, E) coefficients
     t00, t11, t01 = tx * tx, ty * ty, tx * ty
     ot01, od = o * t01, o * (t11 - t00)
-
-    def sym(al, be, ga):  # entries 00, 01, 11 of al t t^T + be (t n^T + n t^T) + ga n n^T
-        return (
-            al * t00 + (2 * be) * ot01 + ga * t11,
-            (al - ga) * t01 + be * od,
-            al * t11 - (2 * be) * ot01 + ga * t00,
-        )
-
-    c8 = 1.0 / (8 * math.pi)
-    ua = (-c8) * i_log
-    zero = ua.new_zeros(()).expand_as(ua)
-    b00, b01, b11 = sym(c8 * (L - ath), c8 * (h * i_u), c8 * ath)
+    y = torch.addcmul(ath * (c8 * (t11 - t00)), hiu, 2 * c8 * ot01)
+    b00 = y + c8 * L * t00
+    b11 = c8 * L * t11 - y
+    b01 = torch.addcmul(ath * (-2 * c8 * t01), hiu, c8 * od) + c8 * L * t01
     ta_d = (-_K2) * sth
-    ta_o = (-_K2 * o) * i_u  # K2 (t0 n1 - n0 t1) i_u with t0 n1 - n0 t1 = -o
-    c00, c01, c11 = sym((-_K2) * (sth - hd_u), _K2 * hhd_inv, (-_K2) * (hd_u + sth))
+    ta_o = iu * (-_K2 * o)  # K2 (t0 n1 - n0 t1) i_u with t0 n1 - n0 t1 = -o
+    x = torch.addcmul(hd_u * (_K2 * (t00 - t11)), hhd_inv, 2 * _K2 * ot01)
+    c00, c11 = ta_d + x, ta_d - x
+    c01 = torch.addcmul(hd_u * (2 * _K2 * t01), hhd_inv, _K2 * od)
+    zero = ua.new_zeros(()).expand_as(ua)
     return (
         _mat2(ua, zero, zero, ua),
         _mat2(b00, b01, b01, b11),
