@@ -97,10 +97,11 @@ def to_matrix(blocks: Tensor) -> Tensor:
 
 
 # ----------------------------------------------------------------------------- 2D closed forms
-def _mat2(c00: Tensor, c01: Tensor, c10: Tensor, c11: Tensor) -> Tensor:
-    """(B, P, E) entries (or broadcastable scalars) -> (B, P*2, E*2) point-major matrix."""
+def _mat2(c00: Tensor, c01: Tensor, c10: Tensor, c11: Tensor, out: Tensor | None = None) -> Tensor:
+    """(B, P, E) entries (or broadcastable scalars) -> (B, P*2, E*2) point-major matrix
+    (written into ``out`` (B, P*2, E*2) when given)."""
     B, P, E = c00.shape
-    out = c00.new_empty(B, P, 2, E, 2)
+    out = c00.new_empty(B, P, 2, E, 2) if out is None else out.view(B, P, 2, E, 2)
     out[:, :, 0, :, 0] = c00
     out[:, :, 0, :, 1] = c01
     out[:, :, 1, :, 0] = c10
@@ -108,13 +109,14 @@ def _mat2(c00: Tensor, c01: Tensor, c10: Tensor, c11: Tensor) -> Tensor:
     return out.view(B, P * 2, E * 2)
 
 
-def _segment2d(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool):
+def _segment2d(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool, out=None):
     """Closed-form integrals of U_a, U_b, T_a, T_b over straight 2D segments.
 
     points (B, P, 2), X (B, E, 2, 2) segment end points, orient (B, E) normal signs. With
     ``self_pairs`` (P >= E, the first E points are the midpoints) the pairs (e, e) use h = 0
     exactly.
-    Returns four (B, P*2, E*2) matrices (point-major rows and columns).
+    Returns four (B, P*2, E*2) matrices (point-major rows and columns), written into the
+    four tensors ``out`` when given.
     """
     ax, ay = X[:, None, :, 0, 0], X[:, None, :, 0, 1]  # (B, 1, E)
     tx, ty = X[:, None, :, 1, 0] - ax, X[:, None, :, 1, 1] - ay
@@ -165,11 +167,12 @@ def _segment2d(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool):
     c00, c11 = ta_d + x, ta_d - x
     c01 = torch.addcmul(hd_u * (2 * _K2 * t01), hhd_inv, _K2 * od)
     zero = ua.new_zeros(()).expand_as(ua)
+    o4 = (None,) * 4 if out is None else out
     return (
-        _mat2(ua, zero, zero, ua),
-        _mat2(b00, b01, b01, b11),
-        _mat2(ta_d, ta_o, -ta_o, ta_d),
-        _mat2(c00, c01, c01, c11),
+        _mat2(ua, zero, zero, ua, o4[0]),
+        _mat2(b00, b01, b01, b11, o4[1]),
+        _mat2(ta_d, ta_o, -ta_o, ta_d, o4[2]),
+        _mat2(c00, c01, c01, c11, o4[3]),
     )
 
 
@@ -304,16 +307,7 @@ def integrate(
     gnames = ["dUa", "dUb", "dTa", "dTb"]
     out: dict[str, Tensor] = {}
     if kind == "segment" and d == 2:
-        # chunks of scenes small enough for the elementwise passes to stay in cache
-        per = max(1, _CACHE_PAIRS // max(1, P * E))
-        if per >= B:
-            vals = _segment2d(points, X, orient, collocation)
-        else:
-            chunks = [
-                _segment2d(points[s:s + per], X[s:s + per], orient[s:s + per], collocation)
-                for s in range(0, B, per)
-            ]
-            vals = [torch.cat(c) for c in zip(*chunks, strict=True)]
+        vals = _segment2d_chunked(points, X, orient, collocation)
         out.update(zip(names, vals, strict=True))
         if gradient:
             out.update(zip(gnames, _segment2d_gradient(points, X, orient), strict=True))
@@ -366,15 +360,7 @@ def integrate_all(
     _check_clearance(points, bnd, min_distance)
     X, orient = bnd.element_nodes(), bnd.orientation
     allp = torch.cat([bnd.centroids(), points], 1)
-    per = max(1, _CACHE_PAIRS // max(1, (E + M) * E))
-    if per >= B:
-        vals = _segment2d(allp, X, orient, True)
-    else:
-        chunks = [
-            _segment2d(allp[s:s + per], X[s:s + per], orient[s:s + per], True)
-            for s in range(0, B, per)
-        ]
-        vals = [torch.cat(c) for c in zip(*chunks, strict=True)]
+    vals = _segment2d_chunked(allp, X, orient, True)
     names = ["Ua", "Ub", "Ta", "Tb"]
     col = {k: v[:, :E * d] for k, v in zip(names, vals, strict=True)}
     inner = {k: v[:, E * d:] for k, v in zip(names, vals, strict=True)}
@@ -387,6 +373,21 @@ def integrate_all(
             for key, v in dct.items():
                 dct[key] = torch.where(keep, v.reshape(B, -1, E, d), 0.0).reshape(v.shape)
     return col, inner
+
+
+def _segment2d_chunked(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool):
+    """:func:`_segment2d` over chunks of scenes written in place (the elementwise passes stay
+    in cache); one pass when autograd needs the graph."""
+    B, P, d = points.shape
+    E = X.shape[1]
+    per = max(1, _CACHE_PAIRS // max(1, P * E))
+    if per >= B or torch.is_grad_enabled() and (points.requires_grad or X.requires_grad):
+        return _segment2d(points, X, orient, self_pairs)
+    vals = [points.new_empty(B, P * d, E * d) for _ in range(4)]
+    for s in range(0, B, per):
+        _segment2d(points[s:s + per], X[s:s + per], orient[s:s + per], self_pairs,
+                   out=[v[s:s + per] for v in vals])
+    return vals
 
 
 def _check_clearance(points: Tensor, bnd: Boundary, min_distance: float) -> Tensor:

@@ -408,7 +408,6 @@ def jacobian_parts(
     Ga, Gb, Ta, Tb = col["Ua"], col["Ub"], col["Ta"], col["Tb"]
     if not all_active:  # inactive rows too (their columns are zero already)
         Ga, Gb, Ta, Tb = (x * md[:, :, None] for x in (Ga, Gb, Ta, Tb))
-    C = torch.zeros(B, Ed, Ed, dtype=dtype, device=dev)
     if boundary.is_space_curve:
         # single layer on the translation-free part: H = I - J (J = mean over active elements)
         J = m[:, :, None] * m[:, None, :] / m.sum(-1).clamp_min(1)[:, None, None]
