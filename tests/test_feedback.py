@@ -150,7 +150,7 @@ def _brute_top_z(nodes: np.ndarray, faces: np.ndarray, xy: np.ndarray) -> np.nda
 def test_top_surface_points_are_on_the_top_surface(kidney):
     nodes, faces = np.asarray(kidney.nodes), kidney.surface_faces()
     h, w = 8, 8
-    tris, bary = top_surface_points(nodes, faces, (h, w))
+    tris, bary = top_surface_points(nodes, faces, (h, w), margin=0.12)
     assert tris.shape == (h, w) and bary.shape == (h, w, 3)
     np.testing.assert_allclose(bary.sum(-1), 1.0, atol=1e-12)
     assert (bary >= -1e-9).all()
