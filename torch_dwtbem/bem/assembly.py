@@ -99,12 +99,17 @@ def to_matrix(blocks: Tensor) -> Tensor:
 # ----------------------------------------------------------------------------- 2D closed forms
 def _mat2(c00: Tensor, c01: Tensor, c10: Tensor, c11: Tensor, out: Tensor | None = None) -> Tensor:
     """(B, P, E) entries (or broadcastable scalars) -> (B, P*2, E*2) point-major matrix
-    (written into ``out`` (B, P*2, E*2) when given)."""
+    (written into ``out`` (B, P*2, E*2) when given; c01 = c10 = None leaves the off-diagonal
+    entries zero: ``out`` must then be zeroed already)."""
     B, P, E = c00.shape
-    out = c00.new_empty(B, P, 2, E, 2) if out is None else out.view(B, P, 2, E, 2)
+    if out is None:  # None entries: zero (a zeroed buffer is cheaper than strided zero writes)
+        out = (c00.new_zeros if c01 is None else c00.new_empty)(B, P, 2, E, 2)
+    else:
+        out = out.view(B, P, 2, E, 2)
     out[:, :, 0, :, 0] = c00
-    out[:, :, 0, :, 1] = c01
-    out[:, :, 1, :, 0] = c10
+    if c01 is not None:
+        out[:, :, 0, :, 1] = c01
+        out[:, :, 1, :, 0] = c10
     out[:, :, 1, :, 1] = c11
     return out.view(B, P * 2, E * 2)
 
@@ -116,7 +121,7 @@ def _segment2d(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool, out=
     ``self_pairs`` (P >= E, the first E points are the midpoints) the pairs (e, e) use h = 0
     exactly.
     Returns four (B, P*2, E*2) matrices (point-major rows and columns), written into the
-    four tensors ``out`` when given.
+    four tensors ``out`` when given (the first, U_a = u_a I, must be zeroed).
     """
     ax, ay = X[:, None, :, 0, 0], X[:, None, :, 0, 1]  # (B, 1, E)
     tx, ty = X[:, None, :, 1, 0] - ax, X[:, None, :, 1, 1] - ay
@@ -166,10 +171,9 @@ def _segment2d(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool, out=
     x = torch.addcmul(hd_u * (_K2 * (t00 - t11)), hhd_inv, 2 * _K2 * ot01)
     c00, c11 = ta_d + x, ta_d - x
     c01 = torch.addcmul(hd_u * (2 * _K2 * t01), hhd_inv, _K2 * od)
-    zero = ua.new_zeros(()).expand_as(ua)
     o4 = (None,) * 4 if out is None else out
     return (
-        _mat2(ua, zero, zero, ua, o4[0]),
+        _mat2(ua, None, None, ua, o4[0]),
         _mat2(b00, b01, b01, b11, o4[1]),
         _mat2(ta_d, ta_o, -ta_o, ta_d, o4[2]),
         _mat2(c00, c01, c01, c11, o4[3]),
@@ -383,7 +387,8 @@ def _segment2d_chunked(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bo
     per = max(1, _CACHE_PAIRS // max(1, P * E))
     if per >= B or torch.is_grad_enabled() and (points.requires_grad or X.requires_grad):
         return _segment2d(points, X, orient, self_pairs)
-    vals = [points.new_empty(B, P * d, E * d) for _ in range(4)]
+    vals = [points.new_zeros(B, P * d, E * d)] + [points.new_empty(B, P * d, E * d)
+                                                   for _ in range(3)]
     for s in range(0, B, per):
         _segment2d(points[s:s + per], X[s:s + per], orient[s:s + per], self_pairs,
                    out=[v[s:s + per] for v in vals])

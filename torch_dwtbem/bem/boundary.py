@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Literal
 
 import torch
@@ -331,6 +332,8 @@ class Boundary:
                     f"{int(i[p])} and {int(j[p])} in scene {b} folding back (crossing consecutive nodes)"
                 )
         E = self.num_elements
+        if self.dim == 2 and self.closed and len(counts) == 1 and _star_shaped(x, mask):
+            return  # simple by construction: no O(E^2) crossing test needed
         if self.dim == 2 and self.closed and E <= _CROSSING_MAX_ELEMENTS:
             # all-pairs crossing test, in batch chunks of bounded memory (skipped for very long
             # polylines: consecutive fold-backs are still caught above)
@@ -389,6 +392,23 @@ def _element_mask(mask, B: int, E: int, device) -> Tensor:
     if mask is None:
         return torch.ones(B, E, dtype=torch.bool, device=device)
     return check_mask(mask, (B, E), "element_mask").to(device)
+
+
+def _star_shaped(x: Tensor, mask: Tensor) -> bool:
+    """True when every scene's closed loop (segments x (B, E, 2, 2), all active) is
+    star-shaped about its vertex mean c: every segment turns strictly the same way about c and
+    the turns add up to one full turn. Then each ray from c meets the loop exactly once, so
+    the loop is simple (an O(E) sufficient test; False means "run the full test")."""
+    if not bool(mask.all()):
+        return False
+    c = x[:, :, 0].mean(1, keepdim=True)  # (B, 1, 2)
+    a, b = x[:, :, 0] - c, x[:, :, 1] - c
+    cr = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    dot = (a * b).sum(-1)
+    sign = torch.sign(cr[:, :1])
+    turn = torch.atan2(cr, dot).sum(-1).abs()  # (B,) total turn, 2 pi once around
+    ok = ((cr * sign) > 0).all(-1) & ((turn - 2 * math.pi).abs() < 1e-6)
+    return bool(ok.all())
 
 
 def _check_no_crossing(x: Tensor, elements: Tensor, mask: Tensor, offset: int = 0) -> None:
