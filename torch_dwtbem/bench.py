@@ -104,8 +104,9 @@ def make_controller(method: str, *, modality: str, scene: Scene, feedback: Feedb
     """The controller for ``method`` with the benchmark's settings for ``modality``."""
     image = feedback.dim == 2
     if method == "dwt-bem":
-        # adaptive gain and online nu (one estimator), or the fixed law
-        return ShapeServo(nu=nu, estimator=True if estimate_nu else None,
+        # adaptive gain and online nu (one estimator, one nu per scene), or the fixed law
+        return ShapeServo(nu=torch.full((scene.batch_size,), float(nu), dtype=torch.float64),
+                          estimator=True if estimate_nu else None,
                           adapt_gain=estimate_nu,
                           **_servo_defaults(modality, occlusion, max_iterations))
     if method in ("fft", "dwt-jac"):

@@ -151,7 +151,8 @@ class ShapeServo(nn.Module):
             or from the local rotation of the BEM field at the gripper ("bem").
         scale_gain: 2D feedback: ``approach = -scale_gain (sigma - 1)``.
         nu, learnable_nu, regularization, plane: passed to :class:`~torch_dwtbem.bem.BEM`
-            (or give ``bem``).
+            (or give ``bem``); ``nu`` a float (one for all scenes) or (B,) (one per scene:
+            the estimator then estimates each scene's).
         hidden: "interpolate" (du interpolated across hidden runs, boundary kept whole: the
             best policy measured in method.md section 9) or "drop" (hidden elements removed).
         node_threshold: observed fraction above which a node counts as visible.
@@ -196,7 +197,7 @@ class ShapeServo(nn.Module):
         rotation_gain: float = 0.0,
         rotation_source: RotationSource = "alignment",
         scale_gain: float = 0.0,
-        nu: float = 0.4,
+        nu: float | Tensor = 0.4,
         learnable_nu: bool = True,
         regularization: float | None = None,
         plane: Literal["strain", "stress"] = "strain",
@@ -267,6 +268,7 @@ class ShapeServo(nn.Module):
         self._since_refine: Tensor | None = None
         self._previous: dict | None = None
         self._has_motion: Tensor | None = None
+        self._step_factor: Tensor | None = None
         if getattr(self, "estimator", None) is not None:
             self.estimator.reset()
 
@@ -380,7 +382,7 @@ class ShapeServo(nn.Module):
         self._estimate(step_data, points)
 
         # ---------------------------------------------------------- command
-        linear = self._gain(B, predicted)[:, None, None] * predicted
+        linear = (self._gain(B, predicted) * self._damping(error))[:, None, None] * predicted
         if self.max_step is not None:
             norm = linear.norm(dim=-1, keepdim=True)
             linear = linear * torch.clamp(self.max_step / norm.clamp_min(1e-300), max=1.0)
@@ -442,6 +444,19 @@ class ShapeServo(nn.Module):
         offset = thickness[:, None] * axis  # (B, 3): from the seen surface into the tissue
         faces = _slab_faces(h, w, nodes.device)
         return Boundary.mesh(torch.cat([top, top + offset[:, None]], 1), faces), offset
+
+    def _damping(self, error: Tensor) -> Tensor:
+        """(B,) step factor in (0, 1]: halved whenever a scene's error rose since the last
+        step, regrown by 25 % per step while it falls (a step-size safeguard: the model is
+        an approximation, and a step that made things worse was too long)."""
+        if self._step_factor is None or self._step_factor.shape != error.shape:
+            self._step_factor = torch.ones_like(error)
+        if self._history:
+            rose = error > 1.02 * self._history[-1].to(error)
+            self._step_factor = torch.where(rose, 0.5 * self._step_factor,
+                                            (1.25 * self._step_factor).clamp(max=1.0))
+            self._step_factor = self._step_factor.clamp(min=1.0 / 16)
+        return self._step_factor
 
     def _gain(self, B: int, like: Tensor) -> Tensor:
         """(B,) gain per scene: fixed, or the estimated scale s once there is one."""
