@@ -2,7 +2,8 @@
 
     python benchmarks/bench_servo.py [--threads 1] [--repeats 30]
 
-Observation to command: the outline points (P, 2) in pixels -> ShapeSignal (N = 256) ->
+Observation to command (Q fixed at J: no coarse-to-fine refinement during the timing):
+the outline points (P, 2) in pixels -> ShapeSignal (N = 256) ->
 alignment and correspondence -> Haar nodes at Q = J = 3 -> BEM A(nu) at three gripper
 points -> command, float64 on the CPU. Measured for one scene (target: at most 2 ms median)
 and a batch of B = 256 (target: at least 5,000 steps per second), with the fixed law
@@ -26,7 +27,8 @@ from torch_dwtbem.sim.camera import observe_contour
 
 
 def median_time(fn, repeats: int) -> float:
-    fn()
+    for _ in range(3):  # warm-up: allocator, caches of topology-dependent index tensors
+        fn()
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -59,7 +61,7 @@ def main() -> None:
     for label, kw in (("fixed law", dict(adapt_gain=False, estimator=None)),
                       ("online gain + nu", {})):
         for B in (1, 256):
-            servo = ShapeServo(levels=3, gain=2.0, max_step=60.0, **kw)
+            servo = ShapeServo(levels=3, gain=2.0, max_step=60.0, coarse_to_fine=False, **kw)
             obs = obs1.expand(B, -1, -1).contiguous()
             tgt = ShapeSignal(target1.values.expand(B, -1, -1), target1.mask.expand(B, -1),
                               target1.completeness.expand(B), "contour")
