@@ -42,3 +42,20 @@ def _seed():
 @pytest.fixture
 def repo() -> pathlib.Path:
     return REPO
+
+
+@pytest.fixture
+def one_thread():
+    """Small tensors: one torch thread beats two contending ones on a shared 2-core box."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="session")
+def kidney():
+    """The shipped kidney model (small: fast closed-loop tests)."""
+    from torch_dwtbem.sim import TetMesh, default_mesh_path
+
+    return TetMesh.load(default_mesh_path("kidney"))

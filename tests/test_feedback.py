@@ -16,22 +16,13 @@ from scipy.optimize import minimize_scalar
 
 from torch_dwtbem._checks import ShapeError
 from torch_dwtbem.servo import ServoCommand
-from torch_dwtbem.sim import Scene, TetMesh, default_mesh_path
+from torch_dwtbem.sim import Scene
 from torch_dwtbem.sim.feedback import Feedback, best_shift_rms, surface_error, top_surface_points
 from torch_dwtbem.sim.plant import axis_angle_to_matrix
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-@pytest.fixture(scope="module")
-def kidney():
-    return TetMesh.load(default_mesh_path("kidney"))
 
 
 @pytest.fixture(scope="module")

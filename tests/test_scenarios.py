@@ -15,7 +15,7 @@ import torch
 
 from torch_dwtbem._checks import ShapeError
 from torch_dwtbem.servo import ShapeServo
-from torch_dwtbem.sim import Scene, TetMesh, default_mesh_path
+from torch_dwtbem.sim import Scene
 from torch_dwtbem.sim.arms import PSMRig
 from torch_dwtbem.sim.feedback import Feedback, best_shift_rms
 from torch_dwtbem.sim.scenarios import (
@@ -31,17 +31,9 @@ D = torch.float64
 HELD = ("converged", "stalled", "timeout", "occluded", "invalid")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-@pytest.fixture(scope="module")
-def kidney():
-    return TetMesh.load(default_mesh_path("kidney"))
 
 
 @pytest.fixture(scope="module")

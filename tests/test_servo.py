@@ -22,12 +22,7 @@ CENTRE = (400.0, 300.0)
 GRIPPERS = ((400.0, 300.0), (460.0, 320.0), (340.0, 270.0))
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def ellipse(n: int = 512, *, a: float = 150.0, b: float = 100.0, angle: float = 0.0,

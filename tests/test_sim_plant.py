@@ -11,11 +11,6 @@ from torch_dwtbem.sim import EquilibriumError, Scene, TetMesh, default_mesh_path
 from torch_dwtbem.sim.plant import axis_angle_to_matrix
 
 
-@pytest.fixture(scope="module")
-def kidney() -> TetMesh:
-    return TetMesh.load(default_mesh_path("kidney"))
-
-
 def _moves(B, G, scale, seed=0):
     g = torch.Generator().manual_seed(seed)
     d = torch.rand(B, G, 3, generator=g, dtype=torch.float64) - 0.5
