@@ -442,8 +442,7 @@ class ShapeServo(nn.Module):
             thickness = torch.full((B,), float(self.slab_thickness), dtype=nodes.dtype,
                                    device=nodes.device)
         offset = thickness[:, None] * axis  # (B, 3): from the seen surface into the tissue
-        faces = _slab_faces(h, w, nodes.device)
-        return Boundary.mesh(torch.cat([top, top + offset[:, None]], 1), faces), offset
+        return Boundary.slab(nodes, offset), offset
 
     def _damping(self, error: Tensor) -> Tensor:
         """(B,) step factor in (0, 1]: halved whenever a scene's error rose since the last
@@ -605,27 +604,6 @@ def _keep_inside_grid(points: Tensor, grid: Tensor) -> Tensor:
     ring2 = torch.where(area[:, None, None] < 0, ring2.flip(1), ring2)
     moved = _keep_inside(p2, ring2, closed=True)
     return points + ((moved - p2)[..., None] * axes[:, None]).sum(-2)
-
-
-_SLAB_CACHE: dict = {}
-
-
-def _slab_faces(h: int, w: int, device) -> Tensor:
-    """Quads of a closed slab over an (h, w) grid: top (node ids 0..hw-1), bottom (hw..2hw-1,
-    reversed) and side walls along the grid's border, consistently oriented."""
-    key = (h, w, str(device))
-    if key not in _SLAB_CACHE:
-        ids = torch.arange(h * w).reshape(h, w)
-        top = torch.stack([ids[:-1, :-1], ids[1:, :-1], ids[1:, 1:], ids[:-1, 1:]], -1).reshape(-1, 4)
-        bottom = (top + h * w)[:, [0, 3, 2, 1]]
-        edges = torch.cat([top[:, [k, (k + 1) % 4]] for k in range(4)])  # directed (u, v)
-        key_uv = edges[:, 0] * (h * w) + edges[:, 1]
-        key_vu = edges[:, 1] * (h * w) + edges[:, 0]
-        border = edges[~torch.isin(key_uv, key_vu)]  # edges of one face only
-        u, v = border[:, 0], border[:, 1]
-        sides = torch.stack([v, u, u + h * w, v + h * w], -1)
-        _SLAB_CACHE[key] = torch.cat([top, bottom, sides]).to(device)
-    return _SLAB_CACHE[key]
 
 
 def _axis_angle(R: Tensor) -> Tensor:

@@ -127,6 +127,26 @@ class Boundary:
         return b
 
     @classmethod
+    def slab(cls, grid: Tensor, offset: Tensor) -> Boundary:
+        """Closed slab under an organised surface grid: the grid, a copy moved by ``offset``
+        and side walls along the grid's border (quads, consistently oriented).
+
+        The servo's body for surface feedback (a seen surface is an open sheet held by the
+        grippers; see ``docs/method.md``). Node ids: the grid's ``h * w`` nodes row-major,
+        then their copies.
+
+        Args:
+            grid: (B, h, w, 3) surface nodes.
+            offset: (B, 3) extrusion (e.g. thickness times the viewing direction).
+        """
+        check_shape(grid, ["B", "h", "w", 3], "grid")
+        B, h, w, _ = grid.shape
+        check_shape(offset, [B, 3], "offset")
+        top = grid.reshape(B, h * w, 3)
+        faces = _slab_faces(h, w, str(grid.device))
+        return cls.mesh(torch.cat([top, top + offset[:, None]], 1), faces)
+
+    @classmethod
     def mesh(cls, nodes: Tensor, faces: Tensor, *, element_mask: Tensor | None = None) -> Boundary:
         """Surface mesh of triangles or quadrilaterals (open or closed).
 
@@ -354,6 +374,22 @@ def _polyline_topology(counts: tuple, closed: bool, device: str) -> tuple[Tensor
         loop_id.append(torch.full((len(cur),), li, dtype=torch.int64))
         start += c
     return torch.cat(elems).to(device), torch.cat(loop_id).to(device)
+
+
+@functools.lru_cache(maxsize=32)
+def _slab_faces(h: int, w: int, device: str) -> Tensor:
+    """Quads of :meth:`Boundary.slab`: top (0..hw-1), bottom (hw..2hw-1, reversed) and side
+    walls on the top's border edges (each taken against its own face's direction)."""
+    ids = torch.arange(h * w).reshape(h, w)
+    top = torch.stack([ids[:-1, :-1], ids[1:, :-1], ids[1:, 1:], ids[:-1, 1:]], -1).reshape(-1, 4)
+    bottom = (top + h * w)[:, [0, 3, 2, 1]]
+    edges = torch.cat([top[:, [k, (k + 1) % 4]] for k in range(4)])  # directed (u, v)
+    key_uv = edges[:, 0] * (h * w) + edges[:, 1]
+    key_vu = edges[:, 1] * (h * w) + edges[:, 0]
+    border = edges[~torch.isin(key_uv, key_vu)]  # edges of one face only
+    u, v = border[:, 0], border[:, 1]
+    sides = torch.stack([v, u, u + h * w, v + h * w], -1)
+    return torch.cat([top, bottom, sides]).to(device)
 
 
 _CROSSING_MAX_ELEMENTS = 2048  # all-pairs self-intersection test up to this many segments
