@@ -66,9 +66,8 @@ def main() -> None:
             tgt = ShapeSignal(target1.values.expand(B, -1, -1), target1.mask.expand(B, -1),
                               target1.completeness.expand(B), "contour")
             pts = grip_px.expand(B, -1, -1).contiguous()
-            wiggle = [0.0]
 
-            def step():
+            def step(servo=servo, obs=obs, tgt=tgt, pts=pts, wiggle=[0.0]):  # noqa: B006
                 # a slightly different observation each call, as in a loop
                 wiggle[0] += 0.01
                 cur = ShapeSignal.contour(obs + wiggle[0], 256)

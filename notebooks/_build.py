@@ -82,8 +82,14 @@ NB01 = [
     import torch
 
     from torch_dwtbem import ShapeSignal, WaveletShape, haar_dwt1d, haar_idwt1d, propagate_mask1d
-    from torch_dwtbem.sim import (TetMesh, default_camera_for, default_mesh_path, draw_occluders,
-                                  observe_contour, occluder_hiding_outline)
+    from torch_dwtbem.sim import (
+        TetMesh,
+        default_camera_for,
+        default_mesh_path,
+        draw_occluders,
+        observe_contour,
+        occluder_hiding_outline,
+    )
     """),
     md("""
     ## A rendered silhouette
@@ -139,7 +145,7 @@ NB01 = [
     coeffs = haar_dwt1d(signal.values, LEVELS)
     reference = pywt.wavedec(signal.values.numpy(), "haar", level=LEVELS)
     for name, ours, ref in zip(["cA_J"] + [f"cD_{j}" for j in range(LEVELS, 0, -1)],
-                               coeffs, reference):
+                               coeffs, reference, strict=True):
         scale = np.abs(ref).max()
         print(f"{name:5s} {tuple(ours.shape)}  max |ours - pywt| / max |pywt| = "
               f"{np.abs(ours.numpy() - ref).max() / scale:.1e}")
@@ -214,7 +220,7 @@ NB01 = [
     fractions = propagate_mask1d(occluded.mask, LEVELS)      # [f_J, f_J, f_{J-1}, ..., f_1]
     occ_shape = WaveletShape.from_signal(occluded, LEVELS)
     fig, ax = plt.subplots(figsize=(8, 2.6))
-    for j, f in zip(range(LEVELS, 0, -1), fractions[1:]):
+    for j, f in zip(range(LEVELS, 0, -1), fractions[1:], strict=True):
         n = f.shape[-1]
         ax.step((np.arange(n) + 1) * N_SAMPLES / n, f[0], where="pre", label=f"level {j}")
     ax.plot(occluded.mask[0].double(), "k:", lw=1, label="sample mask")
@@ -455,7 +461,7 @@ NB02 = [
 
     def objective(nu):
         A_nu = parts.jacobian(nu.reshape(1))
-        num = sum(((A_nu @ u[..., None])[..., 0] - p).square().sum() for u, p in zip(du_list, dp_list))
+        num = sum(((A_nu @ u[..., None])[..., 0] - p).square().sum() for u, p in zip(du_list, dp_list, strict=True))
         return (num / sum(p.square().sum() for p in dp_list)).item()
 
     plt.figure(figsize=(5, 3))
@@ -664,7 +670,7 @@ NB04 = [
               f"{log.seconds.median():.2f} s per iteration")
 
     plt.figure(figsize=(6, 3.5))
-    for (occlusion, log), color in zip(logs.items(), ["C0", "C3"]):
+    for (occlusion, log), color in zip(logs.items(), ["C0", "C3"], strict=True):
         plt.plot(1e3 * log.surface_error.numpy(), "o-", ms=3, color=color,
                  label=[f"{occlusion:.0%} hidden"] + [None] * (SCENES - 1))
     plt.axhline(1.5, color="k", ls=":", label="1.5 mm")
@@ -768,14 +774,14 @@ NB05 = [
             opt.zero_grad()
             nu = bem.nu.reshape(1)
             loss = sum((log_s.exp() * (P.jacobian(nu) @ du[..., None])[..., 0] - dp).square().sum()
-                       for P, du, dp in zip(parts, du_list, dp_list)) / norm
+                       for P, du, dp in zip(parts, du_list, dp_list, strict=True)) / norm
             loss.backward()
             opt.step()
             history.append((loss.item(), bem.nu.item(), log_s.exp().item()))
         return history
 
     true = torch.tensor([0.3], dtype=torch.float64)
-    synthetic = [(P.jacobian(true) @ du[..., None])[..., 0] for P, du in zip(parts, du_list)]
+    synthetic = [(P.jacobian(true) @ du[..., None])[..., 0] for P, du in zip(parts, du_list, strict=True)]
     measured = [s[3] for s in steps]
     runs = {"synthetic (BEM, nu = 0.3)": (synthetic, fit(synthetic)),
             "plant (silhouette)": (measured, fit(measured))}
@@ -787,7 +793,7 @@ NB05 = [
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3), layout="constrained")
     for name, (_, history) in runs.items():
-        loss, nu, s = zip(*history)
+        loss, nu, s = zip(*history, strict=True)
         axes[0].semilogy(loss, label=name)
         axes[1].plot(nu)
         axes[2].plot(s)
