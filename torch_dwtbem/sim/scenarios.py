@@ -21,7 +21,7 @@ from .._checks import ShapeError
 from .arms import PSMRig
 from .feedback import Feedback, surface_error
 
-__all__ = ["Targets", "EpisodeLog", "make_targets", "reach_targets", "run_episodes"]
+__all__ = ["Targets", "EpisodeLog", "make_targets", "reach_targets", "run_episodes", "summarize"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,7 +109,7 @@ class EpisodeLog:
     tips: list
 
 
-def _controller_call(controller, current, target, points, scene, feedback):
+def _controller_call(controller, current, target, points, scene):
     """Call a controller with the servo interface; online FEM also gets the nodes."""
     if getattr(controller, "needs_nodes", False):
         return controller(current, target, points, nodes=scene.nodes)
@@ -162,8 +162,7 @@ def run_episodes(
         current = feedback.observe(scene.nodes).to(device=device)
         points = feedback.gripper_points(scene.gripper_positions)
         t1 = time.perf_counter()
-        command, info = _controller_call(controller, current, target_signal, points, scene,
-                                         feedback)
+        command, info = _controller_call(controller, current, target_signal, points, scene)
         t2 = time.perf_counter()
         delta, rotation = feedback.to_world(command, scene.gripper_positions)
         if rig is not None:
