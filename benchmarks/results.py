@@ -32,6 +32,8 @@ RUNS: dict[str, tuple[str, list[str]]] = {
     # PSMs in the loop
     "contour_psm": ("robot", ["--modality", "contour", "--robot", "psm"]),
     "surface_psm": ("robot", ["--modality", "surface", "--robot", "psm"]),
+    "surface_occ30_psm": ("robot", ["--modality", "surface", "--occlusion", "0.3", "--robot",
+                                    "psm"]),
     # online Poisson's ratio
     "nu30_linear_contour": ("nu", ["--modality", "contour", "--material", "linear", "--nu", "0.30"]),
     "nu45_linear_contour": ("nu", ["--modality", "contour", "--material", "linear", "--nu", "0.45"]),
