@@ -242,3 +242,29 @@ def test_unreachable_target_ends_bounded(kidney):
     assert bool((log.error.max(0).values < 2.0 * first).all()), log.error  # bounded
     drift = torch.stack(log.tips).sub(log.tips[0]).norm(dim=-1).max()
     assert float(drift) < 0.1  # the grippers did not run away (10 cm)
+
+
+class _HugeMove(torch.nn.Module):
+    """A controller commanding a move no tissue can follow for scene 0 (3D, metres)."""
+
+    def forward(self, current, target, gripper_points):
+        cmd = torch.zeros(gripper_points.shape[0], gripper_points.shape[1], 3, dtype=D)
+        cmd[0, 0] = torch.tensor([0.3, 0.0, 0.3], dtype=D)
+        cmd[1, 0] = torch.tensor([0.002, 0.0, 0.0], dtype=D)
+        return cmd, None
+
+
+def test_a_plant_failure_stops_that_scene_only(kidney):
+    scene = Scene(kidney, "neo_hookean", batch_size=2, max_load_steps=1, max_iterations=4)
+    feedback = Feedback(kidney, "surface", 2)
+    targets = reach_targets(Scene(kidney, "linear", batch_size=2),
+                            *make_targets(Scene(kidney, "linear", batch_size=2), seed=0))
+    log = run_episodes(_HugeMove(), scene, feedback, targets, max_iterations=2,
+                       stop_when_held=False)
+    assert log.status[0] == "plant_failed" and "equilibrium" in log.reason[0]
+    assert log.status[1] != "plant_failed"
+    # scene 0 stayed where it was, scene 1 moved by 2 mm per step
+    torch.testing.assert_close(log.tips[-1][0], log.tips[0][0])
+    moved = (log.tips[-1][1] - log.tips[0][1])[0]
+    torch.testing.assert_close(moved, torch.tensor([0.004, 0.0, 0.0], dtype=D), rtol=0,
+                               atol=1e-12)

@@ -51,7 +51,14 @@ __all__ = ["Scene", "EquilibriumError", "StepInfo", "axis_angle_to_matrix"]
 
 
 class EquilibriumError(RuntimeError):
-    """A gripper move could not be brought to equilibrium; the scene state is unchanged."""
+    """A gripper move could not be brought to equilibrium; the scene state is unchanged.
+
+    ``scene`` is the index of the (first) scene whose move failed, or None.
+    """
+
+    def __init__(self, message: str, scene: int | None = None) -> None:
+        super().__init__(message)
+        self.scene = scene
 
 
 class StepInfo(NamedTuple):
@@ -404,7 +411,8 @@ class Scene:
                     _, f, _ = self._element_terms(x[b], float(self.mu[b]), float(self.lam[b]),
                                                   tangent=False, clamp=False)
                 except _StepFailed as exc:
-                    raise EquilibriumError(f"scene {b}: elements inverted (det F <= 0)") from exc
+                    raise EquilibriumError(f"scene {b}: elements inverted (det F <= 0)",
+                                           scene=b) from exc
                 out.append(f)
         return torch.stack(out).to(self.dtype)
 
@@ -497,7 +505,7 @@ class Scene:
         raise EquilibriumError(
             f"scene {b}: no equilibrium for this gripper move even split into "
             f"{self.max_load_steps} load steps ({last}); the move is too large or inverts "
-            f"elements (det F <= 0). The scene state is unchanged."
+            f"elements (det F <= 0). The scene state is unchanged.", scene=b,
         )
 
     def _newton(self, b: int, x: torch.Tensor, target: torch.Tensor):

@@ -20,6 +20,7 @@ from torch import Tensor
 from .._checks import ShapeError
 from .arms import PSMRig
 from .feedback import Feedback, surface_error
+from .plant import EquilibriumError
 
 __all__ = ["Targets", "EpisodeLog", "make_targets", "reach_targets", "run_episodes", "summarize"]
 
@@ -89,7 +90,9 @@ class EpisodeLog:
         observe_seconds, plant_seconds: (K,) observation and plant time per iteration [s].
         nu: (K, B) the controller's Poisson's ratio estimate (NaN if it has none).
         condition: (K, B) the controller's Jacobian condition number (NaN if none).
-        status, reason: final per-scene supervisor status and reason.
+        status, reason: final per-scene supervisor status and reason ("plant_failed" when
+            the plant found no equilibrium for a commanded move: that scene is stopped where
+            it was and the others go on).
         iterations: (B,) iterations until the scene was held (or K).
         unit: "px" or "m".
         tips: list of (B, G, 3) tool-tip / gripper positions per iteration [m].
@@ -156,6 +159,7 @@ def run_episodes(
     surf = [surface_error(scene.nodes, targets.nodes, feedback.mesh)]
     seconds, obs_s, plant_s, nus, conds, tips = [], [], [], [], [], [scene.gripper_positions]
     held_at = torch.full((B,), -1, dtype=torch.long)
+    failed = torch.zeros(B, dtype=torch.bool)  # scenes whose plant could not follow
     status = reason = ("running",) * B
     for k in range(max_iterations):
         t0 = time.perf_counter()
@@ -165,15 +169,37 @@ def run_episodes(
         command, info = _controller_call(controller, current, target_signal, points, scene)
         t2 = time.perf_counter()
         delta, rotation = feedback.to_world(command, scene.gripper_positions)
+        keep = (~failed).to(delta.dtype)[:, None, None]
+        delta, rotation = delta * keep, rotation * keep
         if rig is not None:
+            q_before = rig.q.clone()
             delta, rotation = rig.move(delta, rotation)
-        scene.move_grippers(delta, rotation)
+        while True:
+            try:
+                scene.move_grippers(delta, rotation)
+                break
+            except EquilibriumError as exc:
+                # the plant cannot follow this scene's command (elements would invert): stop
+                # that scene where it is, as a real system would, and move the others
+                b = exc.scene
+                if b is None or bool(failed[b]):
+                    raise
+                failed[b] = True
+                delta, rotation = delta.clone(), rotation.clone()
+                delta[b], rotation[b] = 0.0, 0.0
+                if rig is not None:
+                    G = rig.num_arms
+                    rig.q[b * G:(b + 1) * G] = q_before[b * G:(b + 1) * G]
         t3 = time.perf_counter()
         obs_s.append(t1 - t0)
         seconds.append(t2 - t1)
         plant_s.append(t3 - t2)
-        status = tuple(getattr(info, "status", ("running",) * B))
-        reason = tuple(getattr(info, "reason", ("",) * B))
+        status = tuple("plant_failed" if f else st for st, f in
+                       zip(getattr(info, "status", ("running",) * B), failed.tolist(),
+                           strict=True))
+        reason = tuple("the plant found no equilibrium for a commanded move; scene stopped"
+                       if f else r for r, f in
+                       zip(getattr(info, "reason", ("",) * B), failed.tolist(), strict=True))
         nu = getattr(info, "nu", None)
         nus.append(nu.detach().to(torch.float64).expand(B).cpu() if nu is not None
                    else torch.full((B,), float("nan")))
