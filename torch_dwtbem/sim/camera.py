@@ -137,6 +137,13 @@ def _rng(generator: GeneratorLike) -> np.random.Generator:
     )
 
 
+def _check_fraction(value: float, name: str = "fraction") -> float:
+    value = float(value)
+    if not 0 < value < 1:
+        raise ShapeError(f"{name}: expected a value in (0, 1), got {value}")
+    return value
+
+
 def _check_nonneg(value: float, name: str) -> float:
     value = float(value)
     if not math.isfinite(value) or value < 0:
@@ -594,9 +601,7 @@ def occluder_hiding_outline(
         fraction: in (0, 1).
     """
     pts = _to_numpy(contour, "contour", ["P", 2])
-    fraction = float(fraction)
-    if not 0 < fraction < 1:
-        raise ShapeError(f"fraction: expected a value in (0, 1), got {fraction}")
+    fraction = _check_fraction(fraction)
     if len(pts) < 8:
         raise ShapeError(f"contour: expected at least 8 points, got {len(pts)}")
     closed = np.concatenate([pts, pts[:1]])
@@ -652,9 +657,7 @@ def occluder_hiding_points(
         points, k = round(fraction N), so that (up to pixel rounding) k points are hidden.
     """
     pts = _to_numpy(pixels, "pixels", ["N", 2])
-    fraction = float(fraction)
-    if not 0 < fraction < 1:
-        raise ShapeError(f"fraction: expected a value in (0, 1), got {fraction}")
+    fraction = _check_fraction(fraction)
     if len(pts) < 2:
         raise ShapeError(f"pixels: expected at least 2 points, got {len(pts)}")
     if centre is None:
