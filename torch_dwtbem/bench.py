@@ -18,7 +18,6 @@ import dataclasses
 import math
 from collections.abc import Sequence
 
-import numpy as np
 import torch
 
 from ._checks import ShapeError
@@ -27,7 +26,7 @@ from .sim.arms import PSMRig
 from .sim.feedback import MODALITIES, Feedback
 from .sim.mesh import TetMesh, default_mesh_path
 from .sim.plant import Scene
-from .sim.scenarios import EpisodeLog, make_targets, reach_targets, run_episodes
+from .sim.scenarios import EpisodeLog, make_targets, reach_targets, run_episodes, summarize
 
 __all__ = ["METHODS", "SUCCESS_THRESHOLDS", "make_controller", "run_benchmark", "BenchmarkRun"]
 
@@ -226,14 +225,9 @@ def run_benchmark(
         nu_last = log.nu[-1] if len(log.nu) else torch.full((scenes,), float("nan"))
         success = final <= threshold
         summary[method] = {
-            "success_rate": float(success.double().mean()),
-            "final_error_mean": float(final.mean()),
-            "final_error_std": float(final.std()) if scenes > 1 else 0.0,
+            **summarize(log, threshold, scale=scale),
             "error_unit": unit,
             "surface_error_mm_mean": float(surf.mean()),
-            "iterations_mean": float(log.iterations.double().mean()),
-            "seconds_per_iteration_median": float(np.median(per_scene_s.numpy()))
-            if len(per_scene_s) else float("nan"),
             "nu_estimate_mean": _nan_mean(nu_last),
             "condition_median": _nan_median(log.condition),
         }

@@ -230,9 +230,11 @@ def run_episodes(
     )
 
 
-def summarize(log: EpisodeLog, threshold: float) -> dict:
-    """Success and error statistics of a log (threshold in the log's unit)."""
-    final = log.error[-1]
+def summarize(log: EpisodeLog, threshold: float, *, scale: float = 1.0) -> dict:
+    """Success and error statistics of a log; errors times ``scale`` (e.g. 1e3: m -> mm),
+    ``threshold`` in the scaled unit; seconds per iteration and scene (the batch's time over
+    its scenes)."""
+    final = scale * log.error[-1]
     success = final <= threshold
     return {
         "success_rate": float(success.double().mean()),
