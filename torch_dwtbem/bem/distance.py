@@ -1,0 +1,42 @@
+"""Distances between points and boundary elements (near-pair detection, clearance)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .boundary import Boundary
+
+__all__ = ["pair_distance", "point_element_distance"]
+
+
+def pair_distance(p: Tensor, x: Tensor) -> Tensor:
+    """Distance from points p (..., d) to elements x (..., k, d): exact for segments; for faces
+    the nearest of nodes, edge midpoints, centroid and the in-face projection (convex faces)."""
+    k = x.shape[-2]
+    if k == 2:
+        a, b = x[..., 0, :], x[..., 1, :]
+        ab = b - a
+        s = ((p - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(torch.finfo(x.dtype).tiny)
+        foot = a + s.clamp(0, 1)[..., None] * ab
+        return (p - foot).norm(dim=-1)
+    mids = (x + torch.roll(x, -1, -2)) / 2
+    samples = torch.cat([x, mids, x.mean(-2, keepdim=True)], -2)
+    dist = (p[..., None, :] - samples).norm(dim=-1).amin(-1)
+    c = x.mean(-2)
+    nrm = torch.linalg.cross(x[..., 1 % k, :] - x[..., 0, :], x[..., 2 % k, :] - x[..., 0, :])
+    nrm = nrm / nrm.norm(dim=-1, keepdim=True)
+    h = ((p - c) * nrm).sum(-1)
+    proj = p - h[..., None] * nrm
+    inside = torch.ones_like(h, dtype=torch.bool)
+    for m in range(k):
+        e = x[..., (m + 1) % k, :] - x[..., m, :]
+        w = proj - x[..., m, :]
+        inside &= (torch.linalg.cross(e.expand_as(w), w) * nrm).sum(-1) >= 0
+    return torch.where(inside, torch.minimum(dist, h.abs()), dist)
+
+
+def point_element_distance(points: Tensor, bnd: Boundary) -> Tensor:
+    """(B, P, E) distance from each point (B, P, d) to each element (exact for segments; the
+    nearest of nodes, edge midpoints, centroid and in-face projection for faces)."""
+    return pair_distance(points[:, :, None], bnd.element_nodes()[:, None])
