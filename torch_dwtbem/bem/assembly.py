@@ -12,9 +12,9 @@ import torch
 from torch import Tensor
 
 from .boundary import Boundary
-from .distance import point_element_distance
+from .distance import check_clearance, point_element_distance
 from .gauss_pairs import gauss_integrals, self_terms
-from .segments2d import segment_integrals, segment_integrals_gradient
+from .segments2d import segment_integrals, segment_integrals_all, segment_integrals_gradient
 
 __all__ = ["integrate", "integrate_all", "point_element_distance", "to_matrix"]
 
@@ -61,7 +61,7 @@ def integrate(
     h = bnd.diameters()
     dist = None
     if not collocation:
-        dist = _check_clearance(points, bnd, min_distance)
+        dist = check_clearance(points, bnd, min_distance)
     names = ["Ua", "Ub", "Ta", "Tb"]
     gnames = ["dUa", "dUb", "dTa", "dTb"]
     out: dict[str, Tensor] = {}
@@ -114,36 +114,4 @@ def integrate_all(
         inner = integrate(points, bnd, collocation=False, gradient=gradient,
                           min_distance=min_distance)
         return col, inner
-    B, M, d = points.shape
-    E = bnd.num_elements
-    _check_clearance(points, bnd, min_distance)
-    X, orient = bnd.element_nodes(), bnd.orientation
-    allp = torch.cat([bnd.centroids(), points], 1)
-    vals = segment_integrals(allp, X, orient, True)
-    names = ["Ua", "Ub", "Ta", "Tb"]
-    col = {k: v[:, :E * d] for k, v in zip(names, vals, strict=True)}
-    inner = {k: v[:, E * d:] for k, v in zip(names, vals, strict=True)}
-    if gradient:
-        inner.update(zip(["dUa", "dUb", "dTa", "dTb"], segment_integrals_gradient(points, X, orient),
-                         strict=True))
-    if not bool(bnd.element_mask.all()):
-        keep = bnd.element_mask[:, None, :, None]
-        for dct in (col, inner):
-            for key, v in dct.items():
-                dct[key] = torch.where(keep, v.reshape(B, -1, E, d), 0.0).reshape(v.shape)
-    return col, inner
-
-
-def _check_clearance(points: Tensor, bnd: Boundary, min_distance: float) -> Tensor:
-    dist = point_element_distance(points, bnd)
-    h = bnd.diameters()
-    near = (dist < min_distance * h[:, None]) & bnd.element_mask[:, None, :]
-    if bool(near.any()):
-        b, p, e = [int(v) for v in torch.nonzero(near)[0]]
-        raise ValueError(
-            f"points: expected interior points away from the boundary, got point {p} of scene "
-            f"{b} at distance {float(dist[b, p, e]):.3g} from element {e} (size "
-            f"{float(h[b, e]):.3g}); move it inside the body by at least "
-            f"{min_distance:g} element sizes"
-        )
-    return dist
+    return segment_integrals_all(points, bnd, gradient=gradient, min_distance=min_distance)

@@ -7,7 +7,7 @@ from torch import Tensor
 
 from .boundary import Boundary
 
-__all__ = ["pair_distance", "point_element_distance"]
+__all__ = ["check_clearance", "pair_distance", "point_element_distance"]
 
 
 def pair_distance(p: Tensor, x: Tensor) -> Tensor:
@@ -40,3 +40,20 @@ def point_element_distance(points: Tensor, bnd: Boundary) -> Tensor:
     """(B, P, E) distance from each point (B, P, d) to each element (exact for segments; the
     nearest of nodes, edge midpoints, centroid and in-face projection for faces)."""
     return pair_distance(points[:, :, None], bnd.element_nodes()[:, None])
+
+
+def check_clearance(points: Tensor, bnd: Boundary, min_distance: float) -> Tensor:
+    """(B, P, E) point-element distances; raise ValueError when a point lies within
+    ``min_distance`` element sizes of an active element."""
+    dist = point_element_distance(points, bnd)
+    h = bnd.diameters()
+    near = (dist < min_distance * h[:, None]) & bnd.element_mask[:, None, :]
+    if bool(near.any()):
+        b, p, e = [int(v) for v in torch.nonzero(near)[0]]
+        raise ValueError(
+            f"points: expected interior points away from the boundary, got point {p} of scene "
+            f"{b} at distance {float(dist[b, p, e]):.3g} from element {e} (size "
+            f"{float(h[b, e]):.3g}); move it inside the body by at least "
+            f"{min_distance:g} element sizes"
+        )
+    return dist

@@ -24,7 +24,10 @@ import warnings
 import torch
 from torch import Tensor
 
-__all__ = ["segment_integrals", "segment_integrals_gradient"]
+from .boundary import Boundary
+from .distance import check_clearance
+
+__all__ = ["segment_integrals", "segment_integrals_all", "segment_integrals_gradient"]
 
 _CACHE_PAIRS = 1 << 15  # (point, element) pairs per chunk of the closed forms
 _K2 = 1.0 / (4 * math.pi)  # traction prefactor, 2D
@@ -150,3 +153,29 @@ def segment_integrals(points: Tensor, X: Tensor, orient: Tensor, self_pairs: boo
         _segment2d(points[s:s + per], X[s:s + per], orient[s:s + per], self_pairs,
                    out=[v[s:s + per] for v in vals])
     return vals
+
+
+def segment_integrals_all(
+    points: Tensor, bnd: Boundary, *, gradient: bool = False, min_distance: float = 1e-3
+) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    """Collocation (the centroids) and interior (``points`` (B, M, 2)) integrals of a 2D
+    polyline in one closed-form pass: (collocation dict, interior dict) of (B, R*2, E*2)
+    matrices, as :func:`~torch_dwtbem.bem.assembly.integrate_all`."""
+    B, M, d = points.shape
+    E = bnd.num_elements
+    check_clearance(points, bnd, min_distance)
+    X, orient = bnd.element_nodes(), bnd.orientation
+    allp = torch.cat([bnd.centroids(), points], 1)
+    vals = segment_integrals(allp, X, orient, True)
+    names = ["Ua", "Ub", "Ta", "Tb"]
+    col = {k: v[:, :E * d] for k, v in zip(names, vals, strict=True)}
+    inner = {k: v[:, E * d:] for k, v in zip(names, vals, strict=True)}
+    if gradient:
+        inner.update(zip(["dUa", "dUb", "dTa", "dTb"], segment_integrals_gradient(points, X, orient),
+                         strict=True))
+    if not bool(bnd.element_mask.all()):
+        keep = bnd.element_mask[:, None, :, None]
+        for dct in (col, inner):
+            for key, v in dct.items():
+                dct[key] = torch.where(keep, v.reshape(B, -1, E, d), 0.0).reshape(v.shape)
+    return col, inner
