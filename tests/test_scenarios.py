@@ -92,6 +92,21 @@ def test_make_targets_rotation_is_rigid_about_the_centroid():
 def test_make_targets_bad_range():
     with pytest.raises(ShapeError, match="min_move"):
         make_targets(_fake_scene(2), min_move=0.03, max_move=0.01)
+    with pytest.raises(ShapeError, match="min_rotation"):
+        make_targets(_fake_scene(2), rotation_deg=10.0, min_rotation_deg=20.0)
+
+
+def test_make_targets_min_rotation():
+    scene = _fake_scene(200)
+    _, plain = make_targets(scene, seed=4, rotation_deg=30.0)
+    _, zero_min = make_targets(scene, seed=4, rotation_deg=30.0, min_rotation_deg=0.0)
+    torch.testing.assert_close(plain, zero_min, rtol=0, atol=0)  # same draws as before
+    _, rot = make_targets(scene, seed=4, rotation_deg=45.0, min_rotation_deg=30.0)
+    deg = torch.rad2deg(rot[:, 0, 2])
+    assert float(deg.abs().min()) >= 30.0 - 1e-9 and float(deg.abs().max()) <= 45.0 + 1e-9
+    assert bool((deg > 0).any()) and bool((deg < 0).any())  # both senses
+    # the same draw: the sign follows the plain rule's sign
+    assert bool((torch.sign(deg) == torch.sign(plain[:, 0, 2])).all())
 
 
 def test_reach_targets_resets_and_matches_a_fresh_move(kidney, scene2):

@@ -161,6 +161,7 @@ def run_benchmark(
     nu: float = 0.4,
     nu_model: float = 0.4,
     rotation: float = 0.0,
+    min_rotation: float = 0.0,
     robot: str = "none",
     estimate_nu: bool = True,
     progress: bool = True,
@@ -178,6 +179,8 @@ def run_benchmark(
         material: the plant: neo_hookean, corotational or linear.
         nu: the plant's true Poisson's ratio. nu_model: the controllers' initial value.
         rotation: largest rigid rotation of the targets about the viewing axis [deg].
+        min_rotation: smallest rotation magnitude [deg] (random sign; 0: uniform in
+            [-rotation, rotation]).
         robot: "psm" (three simulated PSMs move the grippers) or "none".
         estimate_nu: DWT-BEM estimates nu and its gain online (else both stay fixed).
         progress: tqdm progress bars on stderr.
@@ -195,14 +198,16 @@ def run_benchmark(
     tet = TetMesh.load(path)
     scene = Scene(tet, material, nu=nu, batch_size=scenes, device=device)
     feedback = Feedback(tet, modality, scenes, occlusion=occlusion, seed=seed)
-    delta, rot = make_targets(scene, seed=seed, rotation_deg=rotation)
+    delta, rot = make_targets(scene, seed=seed, rotation_deg=rotation,
+                              min_rotation_deg=min_rotation)
     targets = reach_targets(scene, delta, rot)
     threshold = SUCCESS_THRESHOLDS[modality][1 if occlusion > 0 else 0]
     scale = 1.0 if feedback.dim == 2 else 1e3  # report 3D errors in mm
     unit = "px" if feedback.dim == 2 else "mm"
     config = dict(mesh=str(mesh), modality=modality, methods=list(methods), scenes=scenes,
                   seed=seed, occlusion=occlusion, max_iters=max_iterations, device=device,
-                  material=material, nu=nu, nu_model=nu_model, rotation=rotation, robot=robot,
+                  material=material, nu=nu, nu_model=nu_model, rotation=rotation,
+                  min_rotation=min_rotation, robot=robot,
                   success_threshold=threshold, error_unit=unit, estimate_nu=estimate_nu,
                   torch_threads=torch.get_num_threads())
     summary, episodes, logs = {}, [], {}
@@ -239,6 +244,7 @@ def run_benchmark(
                 "seconds_per_iteration": float(per_scene_s.median()) if len(per_scene_s)
                 else float("nan"),
                 "nu_estimate": float(nu_last[b]), "status": log.status[b],
+                "target_rotation_deg": float(torch.rad2deg(rot[b, 0, 2])),
                 "reason": log.reason[b],
             })
     record = {"config": config, "summary": summary, "episodes": episodes}

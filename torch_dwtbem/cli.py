@@ -51,6 +51,9 @@ def _build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--nu", type=float, default=0.4, help="the plant's true nu (default 0.4)")
     bench.add_argument("--rotation", type=float, default=0.0,
                        help="largest rigid rotation of the targets [deg] (default 0)")
+    bench.add_argument("--min-rotation", type=float, default=0.0,
+                       help="smallest rotation magnitude [deg], random sign (default 0: "
+                       "uniform in [-rotation, rotation])")
     bench.add_argument("--robot", choices=("psm", "none"), default="none")
     bench.add_argument("--no-estimate-nu", action="store_true",
                        help="keep DWT-BEM's nu fixed at 0.4")
@@ -71,7 +74,7 @@ def _bench(args) -> int:
         mesh=args.mesh, modality=args.modality, methods=args.methods or ["dwt-bem"],
         scenes=args.scenes, seed=args.seed, occlusion=args.occlusion,
         max_iterations=args.max_iters, device=args.device, material=args.material, nu=args.nu,
-        rotation=args.rotation, robot=args.robot, estimate_nu=not args.no_estimate_nu,
+        rotation=args.rotation, min_rotation=args.min_rotation, robot=args.robot, estimate_nu=not args.no_estimate_nu,
         progress=not args.no_progress,
     )
     out = pathlib.Path(args.json)

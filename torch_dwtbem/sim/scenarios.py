@@ -41,16 +41,21 @@ class Targets:
 
 
 def make_targets(scene, *, seed: int = 0, min_move: float = 0.01, max_move: float = 0.03,
-                 rotation_deg: float = 0.0) -> tuple[Tensor, Tensor]:
+                 rotation_deg: float = 0.0, min_rotation_deg: float = 0.0) -> tuple[Tensor, Tensor]:
     """Random gripper motions (delta, rotation), each (B, G, 3), for ``scene``'s batch.
 
     Each gripper moves in the horizontal (image) plane by a random direction and a length
     uniform in [min_move, max_move]; with ``rotation_deg`` > 0 the gripper configuration is also
-    rotated rigidly about the vertical (viewing) axis through its centroid by an angle uniform
-    in [-rotation_deg, rotation_deg] (and each gripper turns by the same angle).
+    rotated rigidly about the vertical (viewing) axis through its centroid by an angle of
+    random sign whose magnitude is uniform in [min_rotation_deg, rotation_deg] (and each gripper
+    turns by the same angle); min_rotation_deg = 0 gives the angle uniform in
+    [-rotation_deg, rotation_deg].
     """
     if not 0 <= min_move <= max_move:
         raise ShapeError(f"min_move, max_move: expected 0 <= min <= max, got {min_move}, {max_move}")
+    if not 0 <= min_rotation_deg <= max(rotation_deg, 0.0):
+        raise ShapeError("min_rotation_deg, rotation_deg: expected 0 <= min <= max, got "
+                         f"{min_rotation_deg}, {rotation_deg}")
     g = torch.Generator().manual_seed(seed)
     B, G = scene.batch_size, scene.num_grippers
     pos = scene.gripper_positions.to(torch.float64)
@@ -59,7 +64,9 @@ def make_targets(scene, *, seed: int = 0, min_move: float = 0.01, max_move: floa
     delta = torch.stack([length * phi.cos(), length * phi.sin(), torch.zeros_like(phi)], -1)
     rotation = torch.zeros_like(delta)
     if rotation_deg > 0:
-        theta = math.radians(rotation_deg) * (2 * torch.rand(B, generator=g, dtype=torch.float64) - 1)
+        v = 2 * torch.rand(B, generator=g, dtype=torch.float64) - 1  # sign and magnitude
+        lo, hi = math.radians(min_rotation_deg), math.radians(rotation_deg)
+        theta = torch.sign(v) * (lo + (hi - lo) * v.abs())  # = hi v when lo = 0
         c, s = theta.cos()[:, None], theta.sin()[:, None]
         rel = pos - pos.mean(1, keepdim=True)
         rot_xy = torch.stack([c * rel[..., 0] - s * rel[..., 1], s * rel[..., 0] + c * rel[..., 1]], -1)
