@@ -49,6 +49,7 @@ Conventions (all documented choices, **(design)** where method.md leaves them op
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -64,6 +65,23 @@ Kind = Literal["contour", "curve", "surface"]
 
 
 # ----------------------------------------------------------------------------- validation
+def _check_finite_cheap(x: Tensor, name: str) -> None:
+    """:func:`check_finite` through one sum: a NaN or inf anywhere reaches the sum, so the
+    full (several-pass) scan only runs when the sum is not finite (or overflowed)."""
+    if x.is_floating_point() and not math.isfinite(float(x.detach().sum())):
+        check_finite(x, name)
+
+
+def _sum_squares(x: Tensor, dim: int) -> Tensor:
+    """``(x * x).sum(dim)`` for a small dim (2 or 3) as explicit products: a reduction over
+    a dim of 2 costs a strided pass per element in torch (about 10x slower for big batches)."""
+    parts = x.unbind(dim)
+    out = parts[0] * parts[0]
+    for p in parts[1:]:
+        out = out + p * p
+    return out
+
+
 def _check_n_samples(n_samples, *, minimum: int = 4) -> int:
     if isinstance(n_samples, bool) or not isinstance(n_samples, int):
         raise ShapeError(f"n_samples: expected an int power of two >= {minimum}, "
@@ -100,13 +118,27 @@ def _check_anchors(anchors, B: int, P: int, device) -> Tensor | None:
 # ----------------------------------------------------------------------------- 1D kernels
 def _cumulative_length(points: Tensor, closed: bool) -> tuple[Tensor, Tensor]:
     """Segment lengths (B, S) and cumulative arc length (B, S + 1), s_0 = 0."""
-    ext = torch.cat([points, points[:, :1]], dim=1) if closed else points
-    diff = ext[:, 1:] - ext[:, :-1]
-    # sqrt has an infinite derivative at 0: guard zero-length segments (their derivative is 0)
-    sq = (diff * diff).sum(-1)
-    zero = sq <= 0
-    seg = torch.where(zero, torch.zeros_like(sq), torch.sqrt(torch.where(zero, 1.0, sq)))
-    cum = torch.cat([torch.zeros_like(seg[:, :1]), torch.cumsum(seg, dim=1)], dim=1)
+    if closed and not points.requires_grad:
+        # the closing segment written in place: no (B, P + 1, C) copy of the points
+        diff = torch.empty_like(points)
+        torch.sub(points[:, 1:], points[:, :-1], out=diff[:, :-1])
+        torch.sub(points[:, :1], points[:, -1:], out=diff[:, -1:])
+    else:
+        ext = torch.cat([points, points[:, :1]], dim=1) if closed else points
+        diff = ext[:, 1:] - ext[:, :-1]
+    sq = _sum_squares(diff, -1)
+    if sq.requires_grad:
+        # sqrt has an infinite derivative at 0: guard zero-length segments (derivative 0)
+        zero = sq <= 0
+        seg = torch.where(zero, torch.zeros_like(sq), torch.sqrt(torch.where(zero, 1.0, sq)))
+    else:  # the same values (sqrt(0) = 0) in one op
+        seg = torch.sqrt(sq)
+    if seg.requires_grad:
+        cum = torch.cat([torch.zeros_like(seg[:, :1]), torch.cumsum(seg, dim=1)], dim=1)
+    else:  # s_0 = 0, then the running sum written in place (no concatenation copy)
+        cum = seg.new_empty(seg.shape[0], seg.shape[1] + 1)
+        cum[:, 0] = 0
+        torch.cumsum(seg, dim=1, out=cum[:, 1:])
     return seg, cum
 
 
@@ -119,11 +151,14 @@ def _interp_at(points: Tensor, cum: Tensor, seg: Tensor, t: Tensor, closed: bool
     length = torch.gather(seg, 1, idx)
     frac = (t - s0) / torch.where(length > 0, length, torch.ones_like(length))
     frac = torch.where(length > 0, frac, torch.zeros_like(frac))
-    P = points.shape[1]
+    B, P, C = points.shape
     nxt = (idx + 1) % P if closed else (idx + 1).clamp(max=P - 1)
-    C = points.shape[2]
-    a = torch.gather(points, 1, idx.unsqueeze(-1).expand(-1, -1, C))
-    b = torch.gather(points, 1, nxt.unsqueeze(-1).expand(-1, -1, C))
+    # rows of the flattened (B P, C) points: a row gather copies C contiguous values, where
+    # a gather with an index expanded over C is a slow strided kernel
+    flat = points.reshape(B * P, C)
+    base = (torch.arange(B, device=idx.device) * P)[:, None]
+    a = flat.index_select(0, (idx + base).flatten()).view(B, -1, C)
+    b = flat.index_select(0, (nxt + base).flatten()).view(B, -1, C)
     return a + frac.unsqueeze(-1) * (b - a), idx
 
 
@@ -203,6 +238,16 @@ def resample_polyline(points: Tensor, n_samples: int, *, closed: bool,
     B = points.shape[0]
     N = n_samples
     seg, cum = _cumulative_length(points, closed)
+    if anchors is None and samples_per_segment is None:
+        # one segment [0, L]: t = 0 + k / N * (L - 0), without the knot tensors
+        k = torch.arange(N, device=points.device, dtype=points.dtype)
+        if not closed:
+            k = k * (N / (N - 1))  # sample positions in [0, N]: both end points are samples
+        L = cum[:, -1:]
+        t = k / N * L
+        t = torch.remainder(t, L) if closed else torch.minimum(t, L)
+        values, idx = _interp_at(points, cum, seg, t, closed)
+        return values, idx, seg, None
     knots = _anchor_knots(cum, anchors, closed)
     lengths = knots[:, 1:] - knots[:, :-1]
     S = lengths.shape[1]
@@ -355,10 +400,11 @@ def _area_weights(grid: Tensor) -> Tensor:
 def _length_weights(values: Tensor, closed: bool) -> Tensor:
     """Arc-length element per sample (B, N) of samples (B, C, N): half the two chords."""
     x = values
+    # sqrt of explicit squares: vector_norm over the (strided) channel dim is ~10x slower
     if closed:
-        chord = torch.linalg.vector_norm(torch.roll(x, -1, dims=-1) - x, dim=1)
+        chord = torch.sqrt(_sum_squares(torch.roll(x, -1, dims=-1) - x, 1))
         return 0.5 * (chord + torch.roll(chord, 1, dims=-1))
-    chord = torch.linalg.vector_norm(x[..., 1:] - x[..., :-1], dim=1)
+    chord = torch.sqrt(_sum_squares(x[..., 1:] - x[..., :-1], 1))
     z = torch.zeros_like(chord[:, :1])
     return 0.5 * (torch.cat([chord, z], 1) + torch.cat([z, chord], 1))
 
@@ -453,7 +499,7 @@ class ShapeSignal:
             raise ShapeError(f"{name}: expected at least {minimum} points for a {kind}, "
                              f"got {P} in shape {tuple(points.shape)}")
         n_samples = _check_n_samples(n_samples)
-        check_finite(points, name)
+        _check_finite_cheap(points, name)
         vis = check_mask(mask, (B, P), "mask")
         if vis is not None:
             vis = vis.to(points.device)
@@ -476,11 +522,12 @@ class ShapeSignal:
                                  "degenerate (zero-area) outline")
             rev = area < 0
             ar = torch.arange(P, device=dev)
-            perm = torch.where(rev.unsqueeze(1), torch.remainder(-ar, P).expand(B, P),
-                               ar.expand(B, P))
-            points = torch.gather(points, 1, perm.unsqueeze(-1).expand(-1, -1, 2))
-            if vis is not None:
-                vis = torch.gather(vis, 1, perm)
+            if bool(rev.any()):  # (the identity permutation would copy the points unchanged)
+                perm = torch.where(rev.unsqueeze(1), torch.remainder(-ar, P).expand(B, P),
+                                   ar.expand(B, P))
+                points = torch.gather(points, 1, perm.unsqueeze(-1).expand(-1, -1, 2))
+                if vis is not None:
+                    vis = torch.gather(vis, 1, perm)
             if anchors is not None:  # new position of the original index i
                 anchors = torch.where(rev.unsqueeze(1), torch.remainder(-anchors, P), anchors)
                 # canonical start: the first anchor
