@@ -28,6 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import ShapeError, check_finite, check_shape
+from .signals import _check_finite_cheap
 
 __all__ = [
     "Alignment",
@@ -115,12 +116,48 @@ def _corr(u: Tensor, v: Tensor) -> Tensor:
     return torch.fft.ifft(torch.fft.fft(u).conj() * torch.fft.fft(v))
 
 
+_OMEGA_CACHE: dict = {}
+_ARANGE_CACHE: dict = {}
+
+
+def _omega(n: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """The rfft bin frequencies ``2 pi f / n`` (F,) (cached per size, dtype and device; a
+    size-only constant, never written to)."""
+    key = (n, dtype, device)
+    omega = _OMEGA_CACHE.get(key)
+    if omega is None:
+        f = torch.arange(n // 2 + 1, device=device, dtype=dtype)
+        omega = _OMEGA_CACHE[key] = (2.0 * math.pi / n) * f
+    return omega
+
+
+def _arange(n: int, device: torch.device) -> Tensor:
+    """``torch.arange(n)`` (int64), cached per size and device (never written to)."""
+    key = (n, device)
+    ar = _ARANGE_CACHE.get(key)
+    if ar is None:
+        ar = _ARANGE_CACHE[key] = torch.arange(n, device=device)
+    return ar
+
+
 def _levels_for(n: int, levels: int, min_size: int = 8) -> int:
     """Largest j <= levels with n divisible by 2**j and n / 2**j >= min_size."""
     j = 0
     while j < levels and n % (2 ** (j + 1)) == 0 and n // 2 ** (j + 1) >= min_size:
         j += 1
     return j
+
+
+_NEIGHBOURS = torch.tensor([[-1, 0, 1]])
+
+
+def _channel_sum(x: Tensor) -> Tensor:
+    """(B, C, N) -> (B, N): the sum over a small channel dim written out (the same values
+    as ``x.sum(1)``, whose strided reduction over 2 or 3 entries is slow)."""
+    out = x[:, 0]
+    for c in range(1, x.shape[1]):
+        out = out + x[:, c]
+    return out
 
 
 def fourier_shift(x: Tensor, shift: Tensor, *, order: int = 0) -> Tensor:
@@ -146,10 +183,9 @@ def fourier_shift(x: Tensor, shift: Tensor, *, order: int = 0) -> Tensor:
     """
     n = x.shape[-1]
     spec = torch.fft.rfft(x, dim=-1)
-    f = torch.arange(spec.shape[-1], device=x.device, dtype=x.dtype)
-    omega = (2.0 * math.pi / n) * f  # (F,)
-    phase = torch.polar(torch.ones_like(omega) * torch.ones_like(shift)[:, None],
-                        omega * shift[:, None])  # (B, F)
+    omega = _omega(n, x.dtype, x.device)  # (F,)
+    angle = omega * shift[:, None]
+    phase = torch.polar(torch.ones_like(angle), angle)  # (B, F)
     if order:
         phase = phase * (1j * omega) ** order
     return torch.fft.irfft(spec * phase[:, None, :], n=n, dim=-1)
@@ -192,9 +228,9 @@ def cyclic_correspondence(
     # every sum runs over the overlap of the two masks at shift k: cyclic correlations
     # r[k] = sum_n a[n + k] b[n] = irfft(A conj(B)); one batched rfft per side
     fa = torch.fft.rfft(torch.cat([wc[:, None], wc[:, None] * current,
-                                   (wc * (current**2).sum(1))[:, None]], 1), dim=-1)
+                                   (wc * _channel_sum(current**2))[:, None]], 1), dim=-1)
     fb = torch.fft.rfft(torch.cat([wt[:, None], wt[:, None] * target,
-                                   (wt * (target**2).sum(1))[:, None]], 1), dim=-1).conj()
+                                   (wt * _channel_sum(target**2))[:, None]], 1), dim=-1).conj()
     pairs = [(0, 0)] + [(1 + c, 0) for c in range(C)] + [(0, 1 + c) for c in range(C)] + \
         [(1 + c, 1 + c) for c in range(C)] + [(C + 1, 0), (0, C + 1)]
     if max_angle is not None:
@@ -203,15 +239,17 @@ def cyclic_correspondence(
     r = torch.fft.irfft(fa[:, list(ia)] * fb[:, list(ib)], n=N, dim=-1)  # (B, len(pairs), N)
     sw = r[:, 0]
     safe = sw.clamp_min(1e-12 * float(N))
-    sc = [r[:, 1 + c] for c in range(C)]  # sum w c
-    st = [r[:, 1 + C + c] for c in range(C)]  # sum w t
-    cross = [r[:, 1 + 2 * C + c] for c in range(C)]
+    # the C channels as (B, C, N) slices: one op per term instead of one per channel (the
+    # channel sums are written out: a sum over a dim of 2 or 3 is a slow strided reduction)
+    sc = r[:, 1:1 + C]  # sum w c
+    st = r[:, 1 + C:1 + 2 * C]  # sum w t
+    cross = r[:, 1 + 2 * C:1 + 3 * C]
     ecc, ett = r[:, 1 + 3 * C], r[:, 2 + 3 * C]
     if centre:  # centroids of the overlap at each shift (no bias from a hidden arc)
-        cross = [x - a * b / safe for x, a, b in zip(cross, sc, st, strict=True)]
-        ecc = ecc - sum(a**2 for a in sc) / safe
-        ett = ett - sum(b**2 for b in st) / safe
-    real = sum(cross)
+        cross = cross - sc * st / safe[:, None]
+        ecc = ecc - _channel_sum(sc * sc) / safe
+        ett = ett - _channel_sum(st * st) / safe
+    real = _channel_sum(cross)
     D = (ecc + ett - 2 * real) / safe
     enough = sw > 0.25 * sw.amax(-1, keepdim=True)
     if max_angle is None:
@@ -220,20 +258,22 @@ def cyclic_correspondence(
         # Im sum conj(t) c = sum t_x c_y - t_y c_x (centred like the real part)
         imag = r[:, 3 + 3 * C] - r[:, 4 + 3 * C]
         if centre:
-            imag = imag - (sc[1] * st[0] - sc[0] * st[1]) / safe
+            imag = imag - (sc[:, 1] * st[:, 0] - sc[:, 0] * st[:, 1]) / safe
         mag = torch.sqrt(real**2 + imag**2)
         excess = (torch.atan2(imag, real).abs() - float(max_angle)).clamp_min(0)
         norm = torch.sqrt((ecc * ett).clamp_min(0)).clamp_min(1e-300)
         score = torch.where(enough, mag * torch.cos(excess.clamp(max=torch.pi)) / norm,
                             torch.full_like(mag, -float("inf")))
-    k = score.argmax(-1)
-    ar = torch.arange(B, device=score.device)
-    sm, s0, sp = score[ar, (k - 1) % N], score[ar, k], score[ar, (k + 1) % N]
+    k = score.argmax(-1, keepdim=True)  # (B, 1)
+    # the best score and its two neighbours in one gather
+    three = score.gather(1, torch.remainder(k + _NEIGHBOURS.to(k.device), N))
+    sm, s0, sp = three[:, 0], three[:, 1], three[:, 2]
     curv = sm - 2 * s0 + sp
     ok = torch.isfinite(curv) & (curv < 0)
     frac = torch.where(ok, 0.5 * (sm - sp) / torch.where(ok, curv, -torch.ones_like(curv)),
                        torch.zeros_like(s0))
-    return k.to(current.dtype) + frac.clamp(-0.5, 0.5), torch.sqrt(D[ar, k].clamp_min(0))
+    return (k[:, 0].to(current.dtype) + frac.clamp(-0.5, 0.5),
+            torch.sqrt(D.gather(1, k)[:, 0].clamp_min(0)))
 
 
 def shift_mask(mask: Tensor, shift: Tensor, *, eps: float = 1e-6) -> Tensor:
@@ -253,7 +293,7 @@ def shift_mask(mask: Tensor, shift: Tensor, *, eps: float = 1e-6) -> Tensor:
     s = shift.detach().to(torch.float64)
     k = torch.floor(s + eps)
     frac = s - k
-    idx = (torch.arange(n, device=mask.device)[None, :] + k.to(torch.int64)[:, None]) % n
+    idx = (_arange(n, mask.device)[None, :] + k.to(torch.int64)[:, None]) % n
     lo = mask.gather(1, idx)
     hi = mask.gather(1, (idx + 1) % n)
     integer = (frac.abs() <= eps)[:, None]
@@ -478,9 +518,17 @@ def align_contours(
 
 
 def _similarity(
-    current: Tensor, target: Tensor, weights, *, allow_scale: bool, name: str
+    current: Tensor, target: Tensor, weights, *, allow_scale: bool, name: str,
+    checked: bool = False, stats: bool = True,
 ) -> Transform:
-    """Weighted Umeyama/Kabsch fit ``target ~= s R current + t`` on flattened points."""
+    """Weighted Umeyama/Kabsch fit ``target ~= s R current + t`` on flattened points.
+
+    ``checked``: internal callers whose (B, N, d) inputs and (B, N) weights in {0, 1} come
+    from validated signals skip the validation (the too-few-points check stays).
+    ``stats=False`` leaves ``residual`` and ``correlation`` as None (not needed there).
+    """
+    if checked:
+        return _similarity_fit(current, target, weights, allow_scale, stats)
     if current.dim() == 4:  # (B, H, W, d) organised grids
         check_shape(current, ["B", "H", "W", "2|3"], "current")
         check_shape(target, list(current.shape), "target")
@@ -499,6 +547,13 @@ def _similarity(
     check_finite(target, "target")
     b, n, d = current.shape
     w = _weights(weights, current, (b, n), "weights")
+    return _similarity_fit(current, target, w, allow_scale, stats)
+
+
+def _similarity_fit(current: Tensor, target: Tensor, w: Tensor, allow_scale: bool,
+                    stats: bool) -> Transform:
+    """The fit of :func:`_similarity` on (B, N, d) points and (B, N) weights (no checks)."""
+    d = current.shape[-1]
     # a similarity in d dims needs at least d non-degenerate points
     _require_mass((w > 0).to(w.dtype), "weights", minimum=float(d - 1))
     wsum = w.sum(-1)
@@ -516,8 +571,14 @@ def _similarity(
         scale = (sv * fix).sum(-1) / var_c.clamp_min(torch.finfo(current.dtype).tiny)
     else:
         scale = torch.ones_like(wsum)
-    moved = scale[:, None, None] * xc @ rot.transpose(1, 2)
     trans = mt - scale[:, None] * (rot @ mc[..., None]).squeeze(-1)
+    if d == 2:
+        angle = torch.atan2(rot[:, 1, 0], rot[:, 0, 0])
+    else:
+        angle = torch.zeros_like(wsum)
+    if not stats:
+        return Transform(rot, trans, scale, torch.zeros_like(wsum), angle, None, None)
+    moved = scale[:, None, None] * xc @ rot.transpose(1, 2)
     resid = xt - moved
     residual = torch.sqrt((w * (resid**2).sum(-1)).sum(-1) / wsum)
     var_t = (w * (xt**2).sum(-1)).sum(-1) / wsum
@@ -525,10 +586,6 @@ def _similarity(
     var_m = (w * (moved**2).sum(-1)).sum(-1) / wsum
     tiny = torch.finfo(current.dtype).tiny
     corr = inner / torch.sqrt((var_m * var_t).clamp_min(tiny))
-    if d == 2:
-        angle = torch.atan2(rot[:, 1, 0], rot[:, 0, 0])
-    else:
-        angle = torch.zeros_like(wsum)
     return Transform(rot, trans, scale, torch.zeros_like(wsum), angle, residual, corr)
 
 
@@ -607,12 +664,17 @@ def ncc(a: Tensor, b: Tensor, weights: Tensor | None = None) -> Tensor:
             weights = weights.reshape(bsz, -1)
     w = _weights(weights, a2, tuple(a2.shape[:2]), "weights")
     _require_mass(w, "weights")
+    return _ncc(a2, b2, w)
+
+
+def _ncc(a2: Tensor, b2: Tensor, w: Tensor) -> Tensor:
+    """:func:`ncc` of (B, N, C) point sets with (B, N) weights of positive mass (no checks)."""
     wsum = w.sum(-1, keepdim=True)
     a2 = a2 - (w[..., None] * a2).sum(1, keepdim=True) / wsum[..., None]
     b2 = b2 - (w[..., None] * b2).sum(1, keepdim=True) / wsum[..., None]
     num = (w[..., None] * a2 * b2).sum((1, 2))
     den = torch.sqrt((w[..., None] * a2**2).sum((1, 2)) * (w[..., None] * b2**2).sum((1, 2)))
-    return num / den.clamp_min(torch.finfo(a.dtype).tiny)
+    return num / den.clamp_min(torch.finfo(a2.dtype).tiny)
 
 
 # ----------------------------------------------------------------------------------------
@@ -688,7 +750,7 @@ def _check_signals(current, target) -> None:
             f"target.values: expected dtype {current.values.dtype}, got {target.values.dtype}"
         )
     for name, sig in (("current", current), ("target", target)):
-        check_finite(sig.values, f"{name}.values")
+        _check_finite_cheap(sig.values, f"{name}.values")
         if tuple(sig.mask.shape) != (sig.values.shape[0], *sig.values.shape[2:]):
             raise ShapeError(
                 f"{name}.mask: expected {(sig.values.shape[0], *sig.values.shape[2:])}, "
@@ -697,11 +759,12 @@ def _check_signals(current, target) -> None:
 
 
 def _approx_ncc(aligned: Tensor, target: Tensor, weights: Tensor, levels: int) -> Tensor:
-    """NCC of block means (Haar approximation nodes) of (B, C, N) or (B, C, H, W) values."""
+    """NCC of block means (Haar approximation nodes) of (B, C, N) or (B, C, H, W) values;
+    the weights' mass was checked (block means keep it positive), the values are finite."""
     if aligned.dim() == 3:
         f = 2 ** _levels_for(aligned.shape[-1], levels, min_size=2)
         a, t, w = _block_mean(aligned, f), _block_mean(target, f), _block_mean(weights, f)
-        return ncc(a.transpose(1, 2), t.transpose(1, 2), w)
+        return _ncc(a.transpose(1, 2), t.transpose(1, 2), w)
     h, wd = aligned.shape[-2:]
     f = 2 ** min(_levels_for(h, levels, 2), _levels_for(wd, levels, 2))
 
@@ -748,6 +811,16 @@ def align(
     Raises:
         ShapeError: mismatched modalities or sizes, non-finite values, all-masked scenes.
     """
+    return _align(current, target, levels=levels, refine=refine, allow_scale=allow_scale,
+                  min_overlap=min_overlap, max_angle=max_angle)[0]
+
+
+def _align(current, target, *, levels: int = 3, refine: bool = True,
+           allow_scale: bool | None = None, min_overlap: float = 0.5,
+           max_angle: float | None = None) -> tuple[Alignment, Tensor, Tensor]:
+    """:func:`align`, also returning the current values shifted onto the target's samples
+    (B, C, ...) and their shifted mask (B, ...) (before the similarity; the servo's
+    correspondence, computed once)."""
     _check_signals(current, target)
     values, tvalues = current.values, target.values
     mc = current.mask.to(device=values.device, dtype=torch.bool)
@@ -758,8 +831,9 @@ def align(
         shift, _ = cyclic_correspondence(values, tvalues, mc, mt, max_angle=max_angle)
         moved = fourier_shift(values, shift)
         mask = shift_mask(mc, shift)
-        tr = _similarity(moved.transpose(1, 2), tvalues.transpose(1, 2),
-                         (mask & mt).to(values.dtype), allow_scale=scale_on, name="align")
+        both = mask & mt
+        tr = _similarity(moved.transpose(1, 2), tvalues.transpose(1, 2), both.to(values.dtype),
+                         allow_scale=scale_on, name="align", checked=True, stats=False)
         tr = tr._replace(shift=shift)
     elif current.kind == "contour":
         tr = align_contours(
@@ -769,6 +843,7 @@ def align(
         )
         moved = fourier_shift(values, tr.shift)
         mask = shift_mask(mc, tr.shift)
+        both = mask & mt
     else:
         w = (mc & mt).to(values.dtype)
         if current.kind == "surface":
@@ -778,23 +853,28 @@ def align(
             pts, tpts = values.transpose(1, 2), tvalues.transpose(1, 2)
         tr = _similarity(pts, tpts, w, allow_scale=scale_on, name="align")
         moved, mask = values, mc
+        both = mask & mt
     flat = moved.reshape(moved.shape[0], d, -1)
     out = tr.scale[:, None, None] * (tr.rotation @ flat) + tr.translation[..., None]
     out = out.reshape(moved.shape)
-    both = (mask & mt).to(values.dtype)
+    both = both.to(values.dtype)
     _require_mass(both, "mask (overlap of current and target)")
     score = _approx_ncc(out, tvalues, both, levels)
-    diff = ((out - tvalues) ** 2).sum(1).reshape(both.shape)
+    diff = _channel_sum((out - tvalues) ** 2).reshape(both.shape)
     residual = torch.sqrt((both * diff).reshape(both.shape[0], -1).sum(-1)
                           / both.reshape(both.shape[0], -1).sum(-1))
-    completeness = mask.reshape(mask.shape[0], -1).to(values.dtype).mean(-1)
-    aligned = _replace(current, values=out, mask=mask, completeness=completeness)
-    if callable(getattr(aligned, "completeness_relative_to", None)):
+    if callable(getattr(current, "completeness_relative_to", None)):
+        # (the own-domain ratio of the shifted mask would be replaced right away)
+        aligned = _replace(current, values=out, mask=mask, completeness=current.completeness)
         aligned = _replace(aligned, completeness=aligned.completeness_relative_to(target))
-    return Alignment(
+    else:
+        completeness = mask.reshape(mask.shape[0], -1).to(values.dtype).mean(-1)
+        aligned = _replace(current, values=out, mask=mask, completeness=completeness)
+    alignment = Alignment(
         shift=tr.shift, angle=tr.angle, rotation=tr.rotation, scale=tr.scale,
         translation=tr.translation, ncc=score, residual=residual, aligned=aligned,
     )
+    return alignment, moved, mask
 
 
 class Aligner(nn.Module):
