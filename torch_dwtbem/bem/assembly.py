@@ -71,20 +71,18 @@ def integrate(
         if gradient:
             out.update(zip(gnames, segment_integrals_gradient(points, X, orient), strict=True))
     else:
-        blocks = gauss_integrals(points, bnd, X, orient, h, dist, collocation, gradient, has_t)
-        if collocation:
+        out = gauss_integrals(points, bnd, X, orient, h, dist, collocation, gradient, has_t)
+        if collocation:  # overwrite the self blocks (placeholders) with the singular terms
             ua, ub, ta = self_terms(bnd, curve_radius)
             ar = torch.arange(E, device=dev)
-            blocks["Ua"][:, ar, ar] = ua
-            blocks["Ub"][:, ar, ar] = ub
-            if has_t:
-                blocks["Ta"][:, ar, ar] = 0.0 if ta is None else ta
-                blocks["Tb"][:, ar, ar] = 0.0
-        for key, v in blocks.items():
-            if v.dim() == 5:
-                out[key] = to_matrix(v)
-            else:  # (B, P, E, i, j, k) -> rows [p, i, k], columns [e, j]
-                out[key] = v.permute(0, 1, 3, 5, 2, 4).reshape(B, P * d * d, E * d)
+            selfs = {"Ua": ua, "Ub": ub, "Ta": 0.0 if ta is None else ta, "Tb": 0.0}
+            for key, v in selfs.items():
+                if key in out:  # [:, ar, :, ar, :] indexes as (E, B, d, d)
+                    out[key].view(B, P, d, E, d)[:, ar, :, ar, :] = (
+                        v if isinstance(v, float) else v.transpose(0, 1))
+        for key in gnames:
+            if key in out:  # (B, P, E, i, j, k) -> rows [p, i, k], columns [e, j]
+                out[key] = out[key].permute(0, 1, 3, 5, 2, 4).reshape(B, P * d * d, E * d)
     if not bool(bnd.element_mask.all()):
         keep = bnd.element_mask[:, None, :, None]
         for key in list(out):

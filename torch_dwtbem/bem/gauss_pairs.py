@@ -37,6 +37,12 @@ __all__ = ["gauss_integrals", "self_terms"]
 _BASE = {"segment": 6, "triangle": 3, "quad": 3}
 _C = {"segment": 2.0, "triangle": 1.0, "quad": 1.0}
 _LMAX = {"segment": 11, "triangle": 5, "quad": 5}
+# collocation pairs farther than _MID element diameters (centroid distance): _FAR-point rule
+_FAR = {"segment": 6, "triangle": 2, "quad": 2}
+_MID = 3.0
+# collocation near pairs on quads at levels 1 and 2: one n x n Gauss rule instead of the
+# composite (more accurate for these distances, 25 / 64 points instead of 36 / 144)
+_NEAR_GAUSS = {1: 5, 2: 8}
 _CHUNK = 1 << 21  # quadrature points per chunk of near-pair kernel evaluations
 _K3 = 1.0 / (8 * math.pi)  # traction prefactor, 3D
 
@@ -58,30 +64,99 @@ def _geometry(kind: str, xe: Tensor, N: Tensor, dN: Tensor, orient: Tensor, d: i
     return xq, cr / jac[..., None] * orient[..., None, None], jac
 
 
-def _moments(r: Tensor, wj: Tensor, n: Tensor | None):
-    """Weighted sums over the last quadrature axis of the 3D kernel parts (mu = 1).
+# Kernel sums, component-wise (method.md section 5, mu = 1): for r = x - xi, R = |r|,
+# a1 = w J / R, a3 = a1 / R^2, the integrals of a (point, element) pair are
+#   U_a = c16 sum a1 I,   U_b = c16 sum a3 r r^T,
+#   T_a = -K3 (s I - (RN - RN^T)),  s = sum a3 r.n,  (RN - RN^T)_ij = sum a3 (r_i n_j - r_j n_i),
+#   T_b = -3 K3 sum a3 (r.n / R^2) r r^T.
+# Only 17 numbers per pair are independent (U_a 1, U_b 6, s, the 3 components of
+# sum a3 r x n, T_b 6); they are formed with elementwise products over component-first arrays
+# (no tiny batched matmuls) in chunks that stay in cache.
+_NCOMP = 17
+# symmetric pairs of components 1..6 and 11..16: r[0:3] * r[0:3] then r[0:3] * r[1:4]
+_SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0))
+_REP = (0, 1, 2, 0, 1)  # r and n are passed with their components repeated like this
+_CHUNK_SUMS = 1 << 13  # quadrature points per chunk of the kernel sums (fits the L2 cache)
 
-    r (K, Q, 3) = x - xi, wj (K, Q) weights x Jacobians, n (K, Q, 3) normals or None.
-    Returns U_a, U_b, T_a, T_b, each (K, 3, 3) (T parts None without normals)."""
-    r0, r1, r2 = r.unbind(-1)
-    R2 = torch.addcmul(torch.addcmul(r0 * r0, r1, r1), r2, r2)
-    a1 = wj * torch.rsqrt(R2)
-    a3 = a1 / R2
-    c16 = 1.0 / (16 * math.pi)
-    eye = torch.eye(3, dtype=r.dtype, device=r.device)
-    ra = r * a3[..., None]
-    ua = (c16 * a1.sum(-1))[..., None, None] * eye
-    raT = ra.transpose(-1, -2)
-    ub = c16 * (raT @ r)
+
+def _workspace(shape, like: Tensor) -> dict[str, Tensor]:
+    """Scratch buffers of one chunk (quadrature points ``shape`` = (Q, *S)), reused across
+    chunks: big fresh allocations are page-faulted on every use and cost as much as the maths."""
+    return {
+        "r": like.new_empty((5,) + shape),
+        "p5": like.new_empty((5,) + shape),
+        "p6": like.new_empty((6,) + shape),
+        "p3": like.new_empty((3,) + shape),
+        "a": like.new_empty(shape),
+        "b": like.new_empty(shape),
+        "c": like.new_empty(shape),
+    }
+
+
+def _kernel_sums(r: Tensor, wj: Tensor, n: Tensor | None, out: Tensor, ws: dict) -> Tensor:
+    """The 17 unscaled kernel sums over the quadrature axis, written into ``out``.
+
+    r (5, Q, *S) = x - xi with its components repeated as _REP (so cross products and the
+    off-diagonal products are slices, not copies), wj (Q, *S) weights x Jacobians, n (5, Q, *S)
+    normals likewise or None (all broadcastable to r's shape), out (17, *S), ws a
+    :func:`_workspace` of r's shape (r may be ws["r"]). Rows of ``out``: [sum a1,
+    sum a3 r_i r_j (ij in _SYM), sum a3 r.n, sum a3 (r x n) (3), sum a3 (r.n / R^2) r_i r_j
+    (ij in _SYM)]; rows 7..16 are zero without normals."""
+    p3, p5, p6 = ws["p3"], ws["p5"], ws["p6"]
+    inv2 = torch.sum(torch.mul(r[0:3], r[0:3], out=p3), 0, out=ws["a"]).reciprocal_()
+    a = torch.sqrt(inv2, out=ws["b"]).mul_(wj)  # a1 = w J / R (sqrt(1/R^2) beats rsqrt)
+    torch.sum(a, 0, out=out[0])
+    a3 = a.mul_(inv2)
+    ar = torch.mul(r, a3, out=p5)
+    torch.mul(ar[0:3], r[0:3], out=p6[0:3])
+    torch.mul(ar[0:3], r[1:4], out=p6[3:6])
+    torch.sum(p6, 1, out=out[1:7])
     if n is None:
-        return ua, ub, None, None
-    RN = raT @ n  # sum a3 r_i n_j
-    s = torch.diagonal(RN, dim1=-2, dim2=-1).sum(-1)
-    ta = -_K3 * (s[..., None, None] * eye - (RN - RN.transpose(-1, -2)))
-    n0, n1, n2 = n.unbind(-1)
-    rn = torch.addcmul(torch.addcmul(r0 * n0, r1, n1), r2, n2)
-    tb = (-3 * _K3) * ((r * (a3 * rn / R2)[..., None]).transpose(-1, -2) @ r)
-    return ua, ub, ta, tb
+        out[7:].zero_()
+        return out
+    rn = torch.sum(torch.mul(r[0:3], n[0:3], out=p3), 0, out=ws["c"])
+    torch.sum(torch.mul(a3, rn, out=p3[0]), 0, out=out[7])
+    cross = torch.mul(ar[1:4], n[2:5], out=p3)
+    cross.addcmul_(ar[2:5], n[1:4], value=-1)  # (a3 r) x n
+    torch.sum(cross, 1, out=out[8:11])
+    p6.mul_(rn.mul_(inv2))
+    torch.sum(p6, 1, out=out[11:17])
+    return out
+
+
+def _block_maps(dtype, device):
+    """Per matrix (U_a, U_b, T_a, T_b): the component row of each of the 9 entries (i, j) of a
+    3 x 3 block and its factor (the kernels' constants and signs)."""
+    c16, k3 = 1.0 / (16 * math.pi), _K3
+    sym = {}
+    for k, (i, j) in enumerate(_SYM):
+        sym[i, j] = sym[j, i] = k
+    ij = [(i, j) for i in range(3) for j in range(3)]
+    # T_a = -K3 (s I - (RN - RN^T)); (RN - RN^T)_01 = x_2, _12 = x_0, _20 = x_1, x = sum a3 r x n
+    anti = {(0, 1): (10, 1), (1, 0): (10, -1), (1, 2): (8, 1), (2, 1): (8, -1),
+            (2, 0): (9, 1), (0, 2): (9, -1)}
+    maps = [
+        ([0] * 9, [c16 if i == j else 0.0 for i, j in ij]),
+        ([1 + sym[i, j] for i, j in ij], [c16] * 9),
+        ([7 if i == j else anti[i, j][0] for i, j in ij],
+         [-k3 if i == j else k3 * anti[i, j][1] for i, j in ij]),
+        ([11 + sym[i, j] for i, j in ij], [-3 * k3] * 9),
+    ]
+    return [(torch.tensor(r, device=device), torch.tensor(f, dtype=dtype, device=device))
+            for r, f in maps]
+
+
+def _to_blocks(c: Tensor, has_t: bool) -> list[Tensor | None]:
+    """Component sums c (17, B, P, E) -> point-major matrices (B, P*3, E*3): U_a, U_b, T_a, T_b
+    (T parts None without normals). One gather and one strided write per matrix."""
+    _, B, P, E = c.shape
+    mats = []
+    for rows, fac in _block_maps(c.dtype, c.device)[:4 if has_t else 2]:
+        out = c.new_empty(B, P, 3, E, 3)
+        torch.mul(c.index_select(0, rows).view(3, 3, B, P, E), fac.view(3, 3, 1, 1, 1),
+                  out=out.permute(2, 4, 0, 1, 3))
+        mats.append(out.view(B, P * 3, E * 3))
+    return mats + [None] * (4 - len(mats))
 
 
 def _gradient_sums(r: Tensor, wj: Tensor, n: Tensor | None):
@@ -94,37 +169,105 @@ def _gradient_sums(r: Tensor, wj: Tensor, n: Tensor | None):
     return out + [torch.einsum("Kq,Kqijk->Kijk", wj, dta), torch.einsum("Kq,Kqijk->Kijk", wj, dtb)]
 
 
-def _gauss_pairs(kind, points, X, orient, b, p, e, level, gradient, has_t):
-    """Integrals for the gathered pairs (b, p, e) (K,) with a level-``level`` composite rule."""
-    d = points.shape[-1]
-    xi, w, N, dN = cached_rule(kind, _BASE[kind], level, points.dtype, points.device)
-    xq, n, jac = _geometry(kind, X[b, e], N, dN, orient[b, e], d)
-    r = xq - points[b, p][:, None]
-    wj = w * jac
-    res = list(_moments(r, wj, n if has_t else None))
-    if gradient:
-        res += _gradient_sums(r, wj, n if has_t else None)
-    return res
+def _geometry_t(kind: str, Xt: Tensor, N: Tensor, dN: Tensor, orient: Tensor):
+    """Component-first :func:`_geometry` for 3D elements Xt (3, k, K): quadrature points
+    (3, Q, K), unit normals (3, Q, K) (None for segments) and Jacobians (Q, K)."""
+    xq = N @ Xt
+    t = dN[:, :, 0] @ Xt
+    if kind == "segment":
+        return xq, None, _norm0(t)
+    s = dN[:, :, 1] @ Xt
+    cr = torch.stack([t[1] * s[2] - t[2] * s[1], t[2] * s[0] - t[0] * s[2],
+                      t[0] * s[1] - t[1] * s[0]])
+    jac = _norm0(cr)
+    return xq, cr * (orient / jac), jac
+
+
+def _norm0(v: Tensor) -> Tensor:
+    """Euclidean norm over the leading 3 components (much faster than vector_norm(dim=0))."""
+    return torch.addcmul(torch.addcmul(v[0] * v[0], v[1], v[1]), v[2], v[2]).sqrt_()
+
+
+def _pair_sums(kind, points, X, orient, b, p, e, n_base, level, gradient, has_t):
+    """Integrals for the gathered pairs (b, p, e) (K,) with a level-``level`` composite rule of
+    ``n_base`` points per direction: (17, K) component sums and, with ``gradient``, the four
+    (K, 3, 3, 3) derivative sums (T parts None without normals)."""
+    xi, w, N, dN = cached_rule(kind, n_base, level, points.dtype, points.device)
+    Q = w.shape[0]
+    K = b.numel()
+    out = points.new_empty(_NCOMP, K)
+    grads = []
+    rep = list(_REP)
+    per = max(1, _CHUNK_SUMS // Q)
+    for s in range(0, K, per):
+        bs, ps, es = b[s:s + per], p[s:s + per], e[s:s + per]
+        xq, n, jac = _geometry_t(kind, X[bs, es].permute(2, 1, 0), N, dN, orient[bs, es])
+        wj = w[:, None] * jac  # (Q, Kc)
+        r = xq - points[bs, ps].T[:, None]  # (3, Q, Kc)
+        n = n if has_t else None
+        _kernel_sums(r[rep], wj, None if n is None else n[rep], out[:, s:s + per],
+                     _workspace(wj.shape, points))
+        if gradient:
+            rk = r.permute(2, 1, 0)
+            g = _gradient_sums(rk, wj.T, None if n is None else n.permute(2, 1, 0))
+            grads = [gv if not grads else (None if gv is None else torch.cat([grads[i], gv]))
+                     for i, gv in enumerate(g)]
+    return out, grads
+
+
+def _dense_sums(kind, points, X, orient, n_base, has_t):
+    """Component sums (17, B, P, E) of every pair with the ``n_base`` rule, in chunks of points."""
+    B, P, _ = points.shape
+    E = X.shape[1]
+    xi, w, N, dN = cached_rule(kind, n_base, 0, points.dtype, points.device)
+    xq, n, jac = _geometry(kind, X, N, dN, orient, 3)  # (B, E, Q, 3), (B, E, Q)
+    Q = w.shape[0]
+    rep = list(_REP)  # components (0, 1, 2, 0, 1), see _kernel_sums
+    xq = xq.permute(3, 2, 0, 1)[rep][:, :, :, None]  # (5, Q, B, 1, E)
+    wj = (w * jac).permute(2, 0, 1)[:, :, None]  # (Q, B, 1, E)
+    nq = n.permute(3, 2, 0, 1)[rep][:, :, :, None] if has_t else None
+    pts = points.permute(2, 0, 1)[rep][:, None, :, :, None]  # (5, 1, B, P, 1)
+    out = points.new_empty(_NCOMP, B, P, E)
+    step = max(1, _CHUNK_SUMS // (B * E * Q))
+    ws = _workspace((Q, B, min(step, P), E), points)
+    for s in range(0, P, step):
+        m = min(step, P - s)
+        w_ = ws if m == ws["a"].shape[2] else _workspace((Q, B, m, E), points)
+        r = torch.sub(xq, pts[:, :, :, s:s + m], out=w_["r"])
+        _kernel_sums(r, wj, nq, out[:, :, s:s + m], w_)
+    return out
 
 
 def gauss_integrals(points, bnd, X, orient, h, dist, collocation, gradient, has_t):
-    """Base Gauss rule on every pair at once, then composite rules on the gathered near pairs."""
+    """Gauss-Legendre integrals of every (point, element) pair as point-major matrices.
+
+    Returns a dict "Ua", "Ub", "Ta", "Tb" (B, P*3, E*3) (T parts only with normals) and, with
+    ``gradient``, "dUa", "dUb", "dTa", "dTb" as (B, P, E, 3, 3, 3) blocks. Self pairs (with
+    ``collocation``) hold finite placeholders: the caller overwrites them.
+
+    Rules: with ``collocation`` (P = E centroids, the large case), faces whose centroid lies
+    farther than ``_MID`` element diameters from the point get the ``_FAR`` rule (2 x 2 points:
+    the error against the 3 x 3 base rule is ~(h / dist)^4 there; the change of A was measured
+    at < 5e-5 relative on a 16 x 16 grid and its slab); the other pairs get the base rule, and
+    pairs within about one element the composite rules (level ceil(log2(c h / dist))). Interior
+    points use the base rule on every pair (then the composite rules).
+    """
     B, P, d = points.shape
     E = bnd.num_elements
     kind = bnd.element_kind
     dtype, dev = points.dtype, points.device
-    xi, w, N, dN = cached_rule(kind, _BASE[kind], 0, dtype, dev)
-    xq, n, jac = _geometry(kind, X, N, dN, orient, d)  # (B, E, Q, d), (B, E, Q)
-    Q = w.shape[0]
-    wj = (w * jac)[:, None].expand(B, P, E, Q).reshape(-1, Q)
-    r = (xq[:, None] - points[:, :, None, None]).reshape(-1, Q, d)
-    nq = None if n is None or not has_t else n[:, None].expand(B, P, E, Q, d).reshape(-1, Q, d)
-    if collocation:  # keep the (later overwritten) self pairs finite
-        eye = torch.eye(E, dtype=torch.bool, device=dev)[None, :, :, None].expand(B, P, E, Q)
-        r = torch.where(eye.reshape(-1, Q)[..., None], 1.0, r)
-    res = list(_moments(r, wj, nq))
-    if gradient:
-        res += _gradient_sums(r, wj, nq)
+    base = _BASE[kind]
+    graded = collocation and not gradient and _FAR[kind] != base
+    comps = _dense_sums(kind, points, X, orient, _FAR[kind] if graded else base, has_t)
+    res = []
+    if gradient:  # derivative parts (interior points only: P is small) in the (K, Q, 3) layout
+        xi, w, N, dN = cached_rule(kind, base, 0, dtype, dev)
+        xq, n, jac = _geometry(kind, X, N, dN, orient, d)
+        Q = w.shape[0]
+        wj = (w * jac)[:, None].expand(B, P, E, Q).reshape(-1, Q)
+        r = (xq[:, None] - points[:, :, None, None]).reshape(-1, Q, d)
+        nq = None if not has_t else n[:, None].expand(B, P, E, Q, d).reshape(-1, Q, d)
+        res = _gradient_sums(r, wj, nq)
     # near pairs: level = ceil(log2(c h / dist)) >= 1
     c = X.mean(2)
     rad = (X - c[:, :, None]).norm(dim=-1).amax(-1)  # (B, E)
@@ -133,33 +276,54 @@ def gauss_integrals(points, bnd, X, orient, h, dist, collocation, gradient, has_
     cand &= bnd.element_mask[:, None, :]
     if collocation:
         cand &= ~torch.eye(E, dtype=torch.bool, device=dev)[None]
+    flat_c = comps.view(_NCOMP, -1)
     bi, pi, ei = torch.nonzero(cand, as_tuple=True)
+    refined = None
     if bi.numel():
         dd = pair_distance(points[bi, pi], X[bi, ei]) if dist is None else dist[bi, pi, ei]
         need = _C[kind] * h[bi, ei] > dd  # the base rule is not enough: refine adaptively
-        bi, pi, ei = bi[need], pi[need], ei[need]
+        if graded:
+            refined = torch.zeros_like(cand)
+            refined[bi[need], pi[need], ei[need]] = True
+        bi, pi, ei, dd = bi[need], pi[need], ei[need], dd[need]
+    if graded:  # pairs within _MID diameters that the composite rules do not take: base rule
+        mid = (dc <= _MID * h[:, None]) & bnd.element_mask[:, None, :]
+        mid &= ~torch.eye(E, dtype=torch.bool, device=dev)[None]
+        if refined is not None:
+            mid &= ~refined
+        mb, mp, me = torch.nonzero(mid, as_tuple=True)
+        per = max(1, _CHUNK // base**2)
+        for s in range(0, mb.numel(), per):
+            j = slice(s, s + per)
+            v, _ = _pair_sums(kind, points, X, orient, mb[j], mp[j], me[j], base, 0, False, has_t)
+            flat_c.index_copy_(1, (mb[j] * P + mp[j]) * E + me[j], v)
     if bi.numel():
         tiny = torch.finfo(dtype).tiny
-        lev = torch.ceil(torch.log2(_C[kind] * h[bi, ei] / dd[need].clamp_min(tiny)))
+        lev = torch.ceil(torch.log2(_C[kind] * h[bi, ei] / dd.clamp_min(tiny)))
         lev = lev.clamp(1, _LMAX[kind]).to(torch.int64)
         flat = (bi * P + pi) * E + ei
         for level in torch.unique(lev).tolist():
             sel = torch.nonzero(lev == level)[:, 0]
-            Qk = cached_rule(kind, _BASE[kind], level, dtype, dev)[1].shape[0]
+            nb, lk = base, level
+            if graded and kind == "quad" and level in _NEAR_GAUSS:
+                nb, lk = _NEAR_GAUSS[level], 0
+            Qk = cached_rule(kind, nb, lk, dtype, dev)[1].shape[0]
             per = max(1, _CHUNK // Qk)
             for s in range(0, sel.numel(), per):
                 j = sel[s:s + per]
-                vals = _gauss_pairs(kind, points, X, orient, bi[j], pi[j], ei[j], level, gradient,
-                                    has_t)
-                for i, v in enumerate(vals):
-                    if v is not None:
-                        res[i] = res[i].index_copy(0, flat[j], v)
-    names = ["Ua", "Ub", "Ta", "Tb"] + (["dUa", "dUb", "dTa", "dTb"] if gradient else [])
-    return {
-        name: v.reshape((B, P, E) + v.shape[1:])
-        for name, v in zip(names, res, strict=True)
-        if v is not None
-    }
+                v, g = _pair_sums(kind, points, X, orient, bi[j], pi[j], ei[j], nb, lk,
+                                  gradient, has_t)
+                flat_c.index_copy_(1, flat[j], v)
+                for i, gv in enumerate(g):
+                    if gv is not None:
+                        res[i] = res[i].index_copy(0, flat[j], gv)
+    out = dict(zip(["Ua", "Ub", "Ta", "Tb"], _to_blocks(comps, has_t), strict=True))
+    out = {k: v for k, v in out.items() if v is not None}
+    if gradient:
+        for name, v in zip(["dUa", "dUb", "dTa", "dTb"], res, strict=True):
+            if v is not None:
+                out[name] = v.reshape((B, P, E) + v.shape[1:])
+    return out
 
 
 def self_terms(bnd: Boundary, curve_radius: Tensor | None):
