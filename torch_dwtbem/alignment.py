@@ -231,32 +231,45 @@ def cyclic_correspondence(
                                    (wc * _channel_sum(current**2))[:, None]], 1), dim=-1)
     fb = torch.fft.rfft(torch.cat([wt[:, None], wt[:, None] * target,
                                    (wt * _channel_sum(target**2))[:, None]], 1), dim=-1).conj()
-    pairs = [(0, 0)] + [(1 + c, 0) for c in range(C)] + [(0, 1 + c) for c in range(C)] + \
-        [(1 + c, 1 + c) for c in range(C)] + [(C + 1, 0), (0, C + 1)]
+    # the spectra products of every needed pair (a, b) of channels, grouped as broadcast
+    # products of channel ranges (no gathers of complex channels):
+    # (0..C+1, 0), (0, 1..C+1), (1 + c, 1 + c), and for max_angle (1, 2), (2, 1)
+    factors = [(fa, fb[:, :1]), (fa[:, :1], fb[:, 1:]), (fa[:, 1:1 + C], fb[:, 1:1 + C])]
     if max_angle is not None:
-        pairs += [(2, 1), (1, 2)]
-    ia, ib = zip(*pairs, strict=True)
-    r = torch.fft.irfft(fa[:, list(ia)] * fb[:, list(ib)], n=N, dim=-1)  # (B, len(pairs), N)
+        factors.append((fa[:, 1:3], fb[:, 1:3].flip(1)))
+    if fa.requires_grad or fb.requires_grad:
+        spec = torch.cat([a * b for a, b in factors], 1)
+    else:  # written into one buffer (a concatenation of complex tensors is slow on CPU)
+        spec = fa.new_empty(B, sum(max(a.shape[1], b.shape[1]) for a, b in factors), fa.shape[-1])
+        at = 0
+        for a, b in factors:
+            n = max(a.shape[1], b.shape[1])
+            torch.mul(a, b, out=spec[:, at:at + n])
+            at += n
+    r = torch.fft.irfft(spec, n=N, dim=-1)  # (B, 3 C + 3 [+ 2], N)
     sw = r[:, 0]
     safe = sw.clamp_min(1e-12 * float(N))
     # the C channels as (B, C, N) slices: one op per term instead of one per channel (the
     # channel sums are written out: a sum over a dim of 2 or 3 is a slow strided reduction)
     sc = r[:, 1:1 + C]  # sum w c
-    st = r[:, 1 + C:1 + 2 * C]  # sum w t
-    cross = r[:, 1 + 2 * C:1 + 3 * C]
-    ecc, ett = r[:, 1 + 3 * C], r[:, 2 + 3 * C]
+    ecc = r[:, 1 + C]  # sum w |c|^2
+    st = r[:, 2 + C:2 + 2 * C]  # sum w t
+    ett = r[:, 2 + 2 * C]
+    cross = r[:, 3 + 2 * C:3 + 3 * C]
     if centre:  # centroids of the overlap at each shift (no bias from a hidden arc)
         cross = cross - sc * st / safe[:, None]
         ecc = ecc - _channel_sum(sc * sc) / safe
         ett = ett - _channel_sum(st * st) / safe
     real = _channel_sum(cross)
-    D = (ecc + ett - 2 * real) / safe
     enough = sw > 0.25 * sw.amax(-1, keepdim=True)
+    D = None
     if max_angle is None:
+        D = (ecc + ett - 2 * real) / safe
         score = torch.where(enough, -D, torch.full_like(D, -float("inf")))
     else:
-        # Im sum conj(t) c = sum t_x c_y - t_y c_x (centred like the real part)
-        imag = r[:, 3 + 3 * C] - r[:, 4 + 3 * C]
+        # Im sum conj(t) c = sum t_x c_y - t_y c_x (centred like the real part): pairs
+        # (2, 1) - (1, 2)
+        imag = r[:, 4 + 3 * C] - r[:, 3 + 3 * C]
         if centre:
             imag = imag - (sc[:, 1] * st[:, 0] - sc[:, 0] * st[:, 1]) / safe
         mag = torch.sqrt(real**2 + imag**2)
@@ -272,8 +285,11 @@ def cyclic_correspondence(
     ok = torch.isfinite(curv) & (curv < 0)
     frac = torch.where(ok, 0.5 * (sm - sp) / torch.where(ok, curv, -torch.ones_like(curv)),
                        torch.zeros_like(s0))
-    return (k[:, 0].to(current.dtype) + frac.clamp(-0.5, 0.5),
-            torch.sqrt(D.gather(1, k)[:, 0].clamp_min(0)))
+    if D is None:  # the distance at the best shift only (the same terms as D[k])
+        Dk = (ecc.gather(1, k) + ett.gather(1, k) - 2 * real.gather(1, k)) / safe.gather(1, k)
+    else:
+        Dk = D.gather(1, k)
+    return k[:, 0].to(current.dtype) + frac.clamp(-0.5, 0.5), torch.sqrt(Dk[:, 0].clamp_min(0))
 
 
 def shift_mask(mask: Tensor, shift: Tensor, *, eps: float = 1e-6) -> Tensor:

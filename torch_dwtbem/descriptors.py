@@ -36,6 +36,7 @@ from ._checks import ShapeError, check_shape
 from .wavelets import (
     _as_levels,
     _dwt1d,
+    _dwt1d_unchecked,
     _dwt2d,
     _idwt1d,
     _idwt2d,
@@ -59,6 +60,35 @@ def _masked_mean(sq: Tensor, w: Tensor) -> Tensor:
     den = w.flatten(1).sum(1)
     ok = den > 0
     return torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), torch.zeros_like(num))
+
+
+_TABLES: dict = {}
+
+
+def _entry_tables(sizes: list[int], levels: int, dtype, device) -> tuple[Tensor, Tensor]:
+    """Per-position scale ``2**(-j/2)`` (n,) and entry indicator (n, J + 1) of the 1D list
+    layout ``[cA_J, cD_J, ..., cD_1]`` with the given sizes (cached; size-only constants,
+    never written to)."""
+    key = ("entries", tuple(sizes), levels, dtype, device)
+    out = _TABLES.get(key)
+    if out is None:
+        scales, rows = [], []
+        for i, n in enumerate(sizes):
+            j = levels if i == 0 else levels - i + 1
+            scales.append(torch.full((n,), 2.0 ** (-0.5 * j), dtype=dtype))
+            rows.append(torch.full((n,), i, dtype=torch.long))
+        ind = torch.nn.functional.one_hot(torch.cat(rows), len(sizes)).to(dtype)
+        out = _TABLES[key] = (torch.cat(scales).to(device), ind.to(device))
+    return out
+
+
+def _default_weights(levels: int, dtype, device) -> Tensor:
+    """``0.5 ** arange(J + 1)`` (cached, never written to)."""
+    key = ("weights", levels, dtype, device)
+    w = _TABLES.get(key)
+    if w is None:
+        w = _TABLES[key] = 0.5 ** torch.arange(levels + 1, dtype=dtype, device=device)
+    return w
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,6 +163,14 @@ class WaveletShape:
             coeffs = _dwt1d(values, levels, path, None, "signal.values")
             masks = propagate_mask1d(mask, levels, dtype=values.dtype)
         return cls(signal, levels, coeffs, masks)
+
+    @classmethod
+    def _from_checked(cls, signal, levels: int, masks: list) -> WaveletShape:
+        """:meth:`from_signal` for a 1D signal whose finite (B, C, N) values, levels and mask
+        were validated by the caller, with the mask already propagated
+        (``propagate_mask1d(signal.mask, levels, dtype=values.dtype)``; internal: the servo
+        decomposes three signals that share one mask)."""
+        return cls(signal, levels, _dwt1d_unchecked(signal.values, levels), list(masks))
 
     # ------------------------------------------------------------------ properties
     @property
@@ -227,6 +265,8 @@ class WaveletShape:
         """
         self._check_other(other)
         J = self.levels
+        if self.dim == 1 and len(self.coeffs) > 1:
+            return self._level_distances1d(other)
         per = self.dim / 2  # exponent of 2 per level
         out = []
         for i, (ca, cb, ma, mb) in enumerate(zip(self.coeffs, other.coeffs, self.masks,
@@ -241,6 +281,28 @@ class WaveletShape:
                 w = ma * mb
             out.append(_safe_sqrt(_masked_mean(sq, w)))
         return torch.stack(out, dim=1)
+
+    def _level_distances1d(self, other: WaveletShape) -> Tensor:
+        """level_distances for 1D shapes with every list entry at once: the entries
+        concatenated along the positions, a per-position scale, and the per-entry masked sums
+        as one product with a (n, J + 1) entry indicator (the same terms as the per-entry
+        loop; the sums may round differently in the last bit)."""
+        a = self.coeffs[0]
+        ca = torch.cat(self.coeffs, -1)  # (B, C, n)
+        cb = torch.cat(other.coeffs, -1)
+        scale, onehot = _entry_tables([c.shape[-1] for c in self.coeffs], self.levels,
+                                      a.dtype, a.device)
+        diff = (ca - cb) * scale
+        sq = diff[:, 0] * diff[:, 0]  # the channel sum written out (a strided dim of 2 or 3)
+        for c in range(1, diff.shape[1]):
+            sq = sq + diff[:, c] * diff[:, c]
+        w = torch.cat(self.masks, -1) * torch.cat(other.masks, -1)  # (B, n)
+        num = (w * sq) @ onehot  # (B, J + 1)
+        den = w @ onehot
+        ok = den > 0
+        mean = torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)),
+                           torch.zeros_like(num))
+        return _safe_sqrt(mean)
 
     def distance(self, other: WaveletShape, weights: Sequence[float] | Tensor | None = None
                  ) -> Tensor:
@@ -259,7 +321,8 @@ class WaveletShape:
         """
         d = self.level_distances(other)
         if weights is None:
-            w = self.default_weights()
+            a = self.coeffs[0]
+            w = _default_weights(self.levels, a.dtype, a.device)
         else:
             w = torch.as_tensor(weights, dtype=d.dtype, device=d.device)
             if w.shape != (self.levels + 1,):

@@ -34,12 +34,20 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from ._checks import ShapeError, check_shape
-from .alignment import Alignment, align, cyclic_correspondence, fourier_shift, shift_mask
+from ._checks import ShapeError, check_power_of_two_divisible, check_shape
+from .alignment import (
+    Alignment,
+    _align,
+    _channel_sum,
+    cyclic_correspondence,
+    fourier_shift,
+    shift_mask,
+)
 from .bem import BEM, Boundary
 from .descriptors import WaveletShape
 from .estimation import PoissonEstimator
 from .signals import ShapeSignal, fill_missing_1d, fill_missing_grid
+from .wavelets import propagate_mask1d
 
 __all__ = ["ServoCommand", "ServoInfo", "ShapeServo", "correspond"]
 
@@ -326,31 +334,55 @@ class ShapeServo(nn.Module):
             self._level = torch.full((B,), self.start_level, dtype=torch.long, device=dev)
             self._since_refine = torch.zeros(B, dtype=torch.long, device=dev)
 
-        alignment = align(current, target, levels=self.levels, allow_scale=self.allow_scale,
-                          max_angle=self.max_angle)
-        cur = correspond(current, target, shift=alignment.shift)
+        # the alignment also returns the correspondence (what :func:`correspond` computes
+        # from its shift: the same shifted values and mask, computed once)
+        alignment, moved, moved_mask = _align(
+            current, target, levels=self.levels, allow_scale=self.allow_scale,
+            max_angle=self.max_angle)
+        if current.kind == "contour":
+            cur = dataclasses.replace(current, values=moved, mask=moved_mask,
+                                      samples_per_segment=None)
+        else:
+            cur = current
         both = cur.mask & target.mask.to(dev)
-        completeness = cur.completeness_relative_to(target) if current.kind != "surface" else \
+        # (aligned carries cur's mask and its completeness relative to the target)
+        completeness = alignment.aligned.completeness if current.kind != "surface" else \
             both.flatten(1).to(dtype).mean(1)
         du = target.values - cur.values  # (B, C, ...) per sample
-        sq = (du**2).sum(1).flatten(1)
+        sq = _channel_sum(du**2).flatten(1)
         w = both.flatten(1).to(dtype)
         error = torch.sqrt((w * sq).sum(1) / w.sum(1).clamp_min(1))
-        du_filled = _fill(du, both, current.kind) if bool((~both).any()) else du
-        cur_shape = WaveletShape.from_signal(dataclasses.replace(cur, mask=both), self.levels)
-        tgt_shape = WaveletShape.from_signal(dataclasses.replace(target, mask=both), self.levels)
+        du_filled = du if bool(both.all()) else _fill(du, both, current.kind)
+        cur_b = dataclasses.replace(cur, mask=both)
+        tgt_b = dataclasses.replace(target, mask=both)
+        du_b = dataclasses.replace(cur, values=du_filled, mask=both)
+        if current.kind == "surface":
+            cur_shape = WaveletShape.from_signal(cur_b, self.levels)
+            tgt_shape = WaveletShape.from_signal(tgt_b, self.levels)
+            du_shape = WaveletShape.from_signal(du_b, self.levels)
+        else:
+            # the three share one mask: propagate it once; the values were checked finite
+            # by the alignment (du and the shifted values follow from them)
+            check_power_of_two_divisible(cur.values.shape[-1], self.levels, "signal.values")
+            masks = propagate_mask1d(both, self.levels, dtype=dtype)
+            cur_shape = WaveletShape._from_checked(cur_b, self.levels, masks)
+            tgt_shape = WaveletShape._from_checked(tgt_b, self.levels, masks)
+            du_shape = WaveletShape._from_checked(du_b, self.levels, masks)
         wavelet_error = cur_shape.distance(tgt_shape)
-        du_shape = WaveletShape.from_signal(
-            dataclasses.replace(cur, values=du_filled, mask=both), self.levels
-        )
 
         nu = self._nu(B, points)
-        predicted = torch.zeros(B, G, d, dtype=dtype, device=dev)
+        levels_now = torch.unique(self._level).tolist()
+        single = len(levels_now) == 1  # every scene at one level: no gathers or scatters
+        if not single:
+            predicted = torch.zeros(B, G, d, dtype=dtype, device=dev)
+            condition = torch.full((B,), float("nan"), dtype=dtype, device=dev)
         omega_bem = torch.zeros(B, G, 1 if d == 2 else 3, dtype=dtype, device=dev)
-        condition = torch.full((B,), float("nan"), dtype=dtype, device=dev)
         step_data = {}
-        for q in torch.unique(self._level).tolist():
-            idx = torch.nonzero(self._level == q).flatten()
+        for q in levels_now:
+            if single:
+                idx = torch.arange(B, device=dev)
+            else:
+                idx = torch.nonzero(self._level == q).flatten()
             shape_q = cur_shape if len(idx) == B else WaveletShape.from_signal(
                 _select(dataclasses.replace(cur, mask=both), idx), self.levels)
             offset = None
@@ -359,8 +391,9 @@ class ShapeServo(nn.Module):
                 boundary, offset = self._boundary(shape_q.nodes(q), current.kind)
             else:
                 boundary = Boundary.from_shape(shape_q, q, threshold=self.node_threshold)
-            du_nodes = du_shape.nodes(q)[idx].reshape(len(idx), -1, d)
-            p = points[idx]
+            du_nodes = du_shape.nodes(q)
+            du_nodes = (du_nodes if single else du_nodes[idx]).reshape(len(idx), -1, d)
+            p = points if single else points[idx]
             if offset is not None:
                 # surfaces: a slab under the seen surface whose underside moves with it; the
                 # gripper's material point is evaluated half-way into the slab, and kept
@@ -370,9 +403,13 @@ class ShapeServo(nn.Module):
             elif current.kind != "surface":
                 p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour")
             parts = self.bem.precompute(boundary, p)
-            A = parts.jacobian(nu[idx])
-            predicted[idx] = (A @ du_nodes.reshape(len(idx), -1, 1)).reshape(len(idx), G, d)
-            condition[idx] = torch.linalg.cond(A.detach())
+            A = parts.jacobian(nu if single else nu[idx])
+            pred = (A @ du_nodes.reshape(len(idx), -1, 1)).reshape(len(idx), G, d)
+            if single:
+                predicted, condition = pred, torch.linalg.cond(A.detach())
+            else:
+                predicted[idx] = pred
+                condition[idx] = torch.linalg.cond(A.detach())
             if self.rotation_source == "bem" and self.rotation_gain > 0:
                 rot = self.bem.rotation(boundary, du_nodes, p)
                 omega_bem[idx] = rot.reshape(len(idx), G, -1)
@@ -407,9 +444,15 @@ class ShapeServo(nn.Module):
         linear = linear * keep[:, None, None]
         angular = angular * (keep[:, None, None] if angular.dim() == 3 else keep[:, None])
         approach = approach * keep[:, None]
-        bad = ~(torch.isfinite(linear).flatten(1).all(1) & torch.isfinite(angular).flatten(1).all(1)
-                & torch.isfinite(approach).flatten(1).all(1))
-        if bool(bad.any()):  # never a non-finite command: hold and say so
+        # a NaN or inf anywhere reaches this sum: the per-scene test runs only when it is not
+        # finite (or overflowed)
+        total = linear.detach().sum() + angular.detach().sum() + approach.detach().sum()
+        bad = None
+        if not math.isfinite(float(total)):
+            bad = ~(torch.isfinite(linear).flatten(1).all(1)
+                    & torch.isfinite(angular).flatten(1).all(1)
+                    & torch.isfinite(approach).flatten(1).all(1))
+        if bad is not None and bool(bad.any()):  # never a non-finite command: hold and say so
             linear = torch.where(bad[:, None, None], torch.zeros_like(linear), linear)
             angular = torch.where(bad.reshape(-1, *[1] * (angular.dim() - 1)),
                                   torch.zeros_like(angular), angular)
@@ -494,14 +537,19 @@ class ShapeServo(nn.Module):
     def _supervise(self, error: Tensor, completeness: Tensor) -> tuple[tuple, tuple]:
         """Per-scene status and reason; updates the level for coarse-to-fine refinement."""
         self._history.append(error.detach())
-        hist = torch.stack(self._history[-(self.stall_window + 1):])  # (k, B)
+        # the window's errors: hist[-i] of the stacked (k, B) window is self._history[-i]
+        n_hist = min(len(self._history), self.stall_window + 1)
         self._since_refine += 1
+        # Python floats once per call (one conversion per tensor, not one per scene)
+        errors, fractions = error.tolist(), completeness.tolist()
+        since = self._since_refine.tolist()
+        past: dict = {}
         status, reason = [], []
         for b in range(error.shape[0]):
-            e = float(error[b])
-            if float(completeness[b]) < self.min_completeness:
+            e = errors[b]
+            if fractions[b] < self.min_completeness:
                 status.append("occluded")
-                reason.append(f"completeness {float(completeness[b]):.2f} below "
+                reason.append(f"completeness {fractions[b]:.2f} below "
                               f"{self.min_completeness:.2f}: holding still")
                 continue
             if e <= self.tolerance:
@@ -512,10 +560,12 @@ class ShapeServo(nn.Module):
                 status.append("timeout")
                 reason.append(f"{self.max_iterations} iterations reached (error {e:.4g})")
                 continue
-            window = int(min(self._since_refine[b], hist.shape[0] - 1))
+            window = int(min(since[b], n_hist - 1))
             stalled = False
             if window >= self.stall_window:
-                old = float(hist[-window - 1, b])
+                if window not in past:
+                    past[window] = self._history[-window - 1].tolist()
+                old = past[window][b]
                 stalled = e > (1 - self.stall_ratio) * old
             if stalled and self.coarse_to_fine and int(self._level[b]) > self.min_level:
                 self._level[b] -= 1
@@ -558,9 +608,7 @@ def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float =
     t = ((rel * seg[:, None]).sum(-1) / (length**2).clamp_min(1e-300)[:, None]).clamp(0, 1)
     foot = a[:, None] + t[..., None] * seg[:, None]
     dist = (points[:, :, None] - foot).norm(dim=-1)  # (B, M, K)
-    k = dist.argmin(-1)
-    nearest = torch.gather(foot, 2, k[..., None, None].expand(-1, -1, 1, foot.shape[-1]))[:, :, 0]
-    dmin = dist.min(-1).values
+    dmin, k = dist.min(-1)
     bad = dmin < h[:, None]
     if closed and points.shape[-1] == 2:
         # winding number: the sum of the angles subtended by the segments
@@ -568,11 +616,17 @@ def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float =
         ang = torch.atan2(ra[..., 0] * rb[..., 1] - ra[..., 1] * rb[..., 0], (ra * rb).sum(-1))
         inside = ang.sum(-1).abs() > torch.pi
         bad = bad | ~inside
+        if not bool(bad.any()):  # the usual case: every point is well inside
+            return points
+        nearest = _nearest(foot, k)
         centroid = nodes.mean(1, keepdim=True)
         # inward = towards the interior: from the boundary point towards the polygon's centroid
         # when outside, away from the boundary when inside
         away = torch.where(inside[..., None], points - nearest, centroid - nearest)
     else:
+        if not bool(bad.any()):
+            return points
+        nearest = _nearest(foot, k)
         away = points - nearest
     norm = away.norm(dim=-1, keepdim=True)
     fallback = torch.zeros_like(away)
@@ -580,6 +634,11 @@ def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float =
     direction = torch.where(norm > 1e-12, away / norm.clamp_min(1e-300), fallback)
     safe = nearest + h[:, None, None] * direction
     return torch.where(bad[..., None], safe, points)
+
+
+def _nearest(foot: Tensor, k: Tensor) -> Tensor:
+    """foot[b, m, k[b, m]]: (B, M, K, d), (B, M) -> (B, M, d)."""
+    return torch.gather(foot, 2, k[..., None, None].expand(-1, -1, 1, foot.shape[-1]))[:, :, 0]
 
 
 def _keep_inside_grid(points: Tensor, grid: Tensor) -> Tensor:

@@ -295,6 +295,18 @@ def _dwt1d(x, levels, path: str, weight: Tensor | None, name: str = "x") -> list
     return out
 
 
+def _dwt1d_unchecked(x: Tensor, levels: int) -> list[Tensor]:
+    """:func:`_dwt1d` with path "auto" for a validated finite real (..., N) tensor and
+    levels (internal hot paths: no checks, no finiteness scan)."""
+    n = x.shape[-1]
+    p = _resolve_path("auto", x.device, x.numel() * n, n, 1)
+    if p == "slice":
+        return _dwt1d_slice(x, levels)
+    if p == "matrix":
+        return _dwt1d_matrix(x, levels)
+    return _dwt1d_conv(x, levels, _pick_weight(None, 1, x))
+
+
 def haar_dwt1d(x: Tensor, levels: int, *, path: Path = "auto") -> list[Tensor]:
     """Multi-level 1D Haar DWT along the last dimension, as ``pywt.wavedec(x, "haar")``.
 
