@@ -41,8 +41,9 @@ _LMAX = {"segment": 11, "triangle": 5, "quad": 5}
 _FAR = {"segment": 6, "triangle": 2, "quad": 2}
 _MID = 3.0
 # collocation near pairs on quads at levels 1 and 2: one n x n Gauss rule instead of the
-# composite (more accurate for these distances, 25 / 64 points instead of 36 / 144)
-_NEAR_GAUSS = {1: 5, 2: 8}
+# composite (16 / 36 points instead of 36 / 144; about as accurate as the base rule is on
+# the pairs just outside the near range, see tests/test_bem_3d.py)
+_NEAR_GAUSS = {1: 4, 2: 6}
 _CHUNK = 1 << 21  # quadrature points per chunk of near-pair kernel evaluations
 _K3 = 1.0 / (8 * math.pi)  # traction prefactor, 3D
 
@@ -192,24 +193,42 @@ def _pair_sums(kind, points, X, orient, b, p, e, n_base, level, gradient, has_t)
     """Integrals for the gathered pairs (b, p, e) (K,) with a level-``level`` composite rule of
     ``n_base`` points per direction: (17, K) component sums and, with ``gradient``, the four
     (K, 3, 3, 3) derivative sums (T parts None without normals)."""
+    B, P, _ = points.shape
+    E, k = X.shape[1], X.shape[2]
     xi, w, N, dN = cached_rule(kind, n_base, level, points.dtype, points.device)
     Q = w.shape[0]
     K = b.numel()
     out = points.new_empty(_NCOMP, K)
     grads = []
     rep = list(_REP)
+    pts = points.reshape(B * P, 3).T[rep]  # (5, B*P)
+    pair_p = b * P + p
+    # the rule's points on every element once, gathered per pair, when there are enough pairs
+    per_element = K * 2 >= B * E
+    if per_element:
+        xq, n, jac = _geometry_t(kind, X.reshape(B * E, k, 3).permute(2, 1, 0), N, dN,
+                                 orient.reshape(-1))
+        xq5, n5, wj_e = xq[rep], (n[rep] if has_t else None), w[:, None] * jac
+        pair_e = b * E + e
     per = max(1, _CHUNK_SUMS // Q)
+    ws = _workspace((Q, min(per, K)), points)
     for s in range(0, K, per):
-        bs, ps, es = b[s:s + per], p[s:s + per], e[s:s + per]
-        xq, n, jac = _geometry_t(kind, X[bs, es].permute(2, 1, 0), N, dN, orient[bs, es])
-        wj = w[:, None] * jac  # (Q, Kc)
-        r = xq - points[bs, ps].T[:, None]  # (3, Q, Kc)
-        n = n if has_t else None
-        _kernel_sums(r[rep], wj, None if n is None else n[rep], out[:, s:s + per],
-                     _workspace(wj.shape, points))
+        j = slice(s, s + per)
+        m = min(per, K - s)
+        w_ = ws if m == ws["a"].shape[1] else _workspace((Q, m), points)
+        if per_element:
+            ie = pair_e[j]
+            xqj, wj = xq5.index_select(2, ie), wj_e.index_select(1, ie)
+            nj = None if n5 is None else n5.index_select(2, ie)
+        else:
+            bs, es = b[j], e[j]
+            xq, n, jac = _geometry_t(kind, X[bs, es].permute(2, 1, 0), N, dN, orient[bs, es])
+            xqj, nj, wj = xq[rep], (n[rep] if has_t else None), w[:, None] * jac
+        r = torch.sub(xqj, pts.index_select(1, pair_p[j])[:, None], out=w_["r"])
+        _kernel_sums(r, wj, nj, out[:, j], w_)
         if gradient:
-            rk = r.permute(2, 1, 0)
-            g = _gradient_sums(rk, wj.T, None if n is None else n.permute(2, 1, 0))
+            g = _gradient_sums(r[:3].permute(2, 1, 0), wj.T,
+                               None if nj is None else nj[:3].permute(2, 1, 0))
             grads = [gv if not grads else (None if gv is None else torch.cat([grads[i], gv]))
                      for i, gv in enumerate(g)]
     return out, grads
@@ -360,24 +379,33 @@ def self_terms(bnd: Boundary, curve_radius: Tensor | None):
         nrm = torch.linalg.cross(X[:, :, 2] - X[:, :, 0], X[:, :, 3] - X[:, :, 1])
     nrm = nrm / nrm.norm(dim=-1, keepdim=True) * bnd.orientation[..., None]
     gq, gw = gauss_legendre(16, dtype=X.dtype, device=X.device)
-    ua = torch.zeros(X.shape[:2] + (3, 3), dtype=X.dtype, device=X.device)
-    ub = torch.zeros_like(ua)
-    ta = torch.zeros_like(ua)
-    for m in range(k):  # loop over the 3 or 4 edges of every face at once
-        v1, v2 = X[:, :, m] - c, X[:, :, (m + 1) % k] - c
-        et = v2 - v1
-        et = et / et.norm(dim=-1, keepdim=True)
-        foot = v1 - (v1 * et).sum(-1, keepdim=True) * et
-        hh = foot.norm(dim=-1)
-        eh = foot / hh[..., None]
-        p1 = torch.atan2((v1 * et).sum(-1), hh)
-        p2 = torch.atan2((v2 * et).sum(-1), hh)
-        ua = ua + (hh * (torch.asinh(torch.tan(p2)) - torch.asinh(torch.tan(p1))))[..., None, None] * eye
-        phi = p1[..., None] + (p2 - p1)[..., None] * gq  # (B, E, q)
-        wq = (p2 - p1)[..., None] * gw
-        e = torch.cos(phi)[..., None] * eh[..., None, :] + torch.sin(phi)[..., None] * et[..., None, :]
-        R = hh[..., None] / torch.cos(phi)
-        ub = ub + torch.einsum("beq,beqi,beqj->beij", wq * R, e, e)
-        en = e[..., :, None] * nrm[:, :, None, None, :]
-        ta = ta + torch.einsum("beq,beqij->beij", wq * torch.log(R), en - en.transpose(-1, -2))
+    # all 3 or 4 edges of every face at once: (B, E, k, ...) sub-triangles (centroid, edge)
+    v1 = X - c[:, :, None]
+    v2 = torch.roll(X, -1, 2) - c[:, :, None]
+    et = v2 - v1
+    et = et / et.norm(dim=-1, keepdim=True)
+    foot = v1 - (v1 * et).sum(-1, keepdim=True) * et
+    hh = foot.norm(dim=-1)
+    eh = foot / hh[..., None]
+    p1 = torch.atan2((v1 * et).sum(-1), hh)
+    p2 = torch.atan2((v2 * et).sum(-1), hh)
+    ua = (hh * (torch.asinh(torch.tan(p2)) - torch.asinh(torch.tan(p1)))).sum(-1)
+    ua = ua[..., None, None] * eye
+    phi = p1[..., None] + (p2 - p1)[..., None] * gq  # (B, E, k, q)
+    wq = (p2 - p1)[..., None] * gw
+    cs, sn = torch.cos(phi), torch.sin(phi)
+    R = hh[..., None] / cs
+    # e(phi) = cos eh + sin et: sum_q w R e e^T from the three angular moments
+    wr = wq * R
+    mcc, mss, mcs = (wr * cs * cs).sum(-1), (wr * sn * sn).sum(-1), (wr * cs * sn).sum(-1)
+    hht = eh[..., :, None] * et[..., None, :]
+    ub = (mcc[..., None, None] * (eh[..., :, None] * eh[..., None, :])
+          + mss[..., None, None] * (et[..., :, None] * et[..., None, :])
+          + mcs[..., None, None] * (hht + hht.transpose(-1, -2))).sum(2)
+    # sum_q w ln R (e n^T - n e^T) with e linear in (cos, sin)
+    wl = wq * torch.log(R)
+    e_ = (wl * cs).sum(-1)[..., None] * eh + (wl * sn).sum(-1)[..., None] * et  # (B, E, k, 3)
+    e_ = e_.sum(2)
+    en = e_[..., :, None] * nrm[..., None, :]
+    ta = en - en.transpose(-1, -2)
     return ua / (16 * math.pi), ub / (16 * math.pi), ta / (8 * math.pi)
