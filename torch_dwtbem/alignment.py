@@ -151,6 +151,14 @@ def _levels_for(n: int, levels: int, min_size: int = 8) -> int:
 _NEIGHBOURS = torch.tensor([[-1, 0, 1]])
 
 
+def _last_sum(x: Tensor) -> Tensor:
+    """(..., d) -> (...): ``x.sum(-1)`` over a small last dim, written out (same values)."""
+    out = x[..., 0]
+    for c in range(1, x.shape[-1]):
+        out = out + x[..., c]
+    return out
+
+
 def _channel_sum(x: Tensor) -> Tensor:
     """(B, C, N) -> (B, N): the sum over a small channel dim written out (the same values
     as ``x.sum(1)``, whose strided reduction over 2 or 3 entries is slow)."""
@@ -544,7 +552,7 @@ def _similarity(
     ``stats=False`` leaves ``residual`` and ``correlation`` as None (not needed there).
     """
     if checked:
-        return _similarity_fit(current, target, weights, allow_scale, stats)
+        return _similarity_fit(current, target, weights, allow_scale, stats, binary=True)
     if current.dim() == 4:  # (B, H, W, d) organised grids
         check_shape(current, ["B", "H", "W", "2|3"], "current")
         check_shape(target, list(current.shape), "target")
@@ -567,22 +575,27 @@ def _similarity(
 
 
 def _similarity_fit(current: Tensor, target: Tensor, w: Tensor, allow_scale: bool,
-                    stats: bool) -> Transform:
-    """The fit of :func:`_similarity` on (B, N, d) points and (B, N) weights (no checks)."""
+                    stats: bool, binary: bool = False) -> Transform:
+    """The fit of :func:`_similarity` on (B, N, d) points and (B, N) weights (no checks;
+    ``binary``: the weights are 0 or 1, so their sum counts the non-zero ones)."""
     d = current.shape[-1]
-    # a similarity in d dims needs at least d non-degenerate points
-    _require_mass((w > 0).to(w.dtype), "weights", minimum=float(d - 1))
     wsum = w.sum(-1)
-    mc = (w[..., None] * current).sum(1) / wsum[:, None]
-    mt = (w[..., None] * target).sum(1) / wsum[:, None]
+    # a similarity in d dims needs at least d non-degenerate points
+    if not binary:
+        _require_mass((w > 0).to(w.dtype), "weights", minimum=float(d - 1))
+    elif bool((wsum <= float(d - 1)).any()):
+        _require_mass(w, "weights", minimum=float(d - 1))  # raises, naming the scenes
+    w3 = w[..., None]
+    mc = (w3 * current).sum(1) / wsum[:, None]
+    mt = (w3 * target).sum(1) / wsum[:, None]
     xc, xt = current - mc[:, None], target - mt[:, None]
-    cov = (w[..., None] * xt).transpose(1, 2) @ xc / wsum[:, None, None]  # (B, d, d)
+    cov = (w3 * xt).transpose(1, 2) @ xc / wsum[:, None, None]  # (B, d, d)
     u, sv, vh = torch.linalg.svd(cov)
     det = torch.linalg.det(u @ vh)
     fix = torch.ones_like(sv)
     fix[:, -1] = torch.sign(det) + (det == 0).to(det.dtype)
     rot = u @ (fix[..., None] * vh)
-    var_c = (w * (xc**2).sum(-1)).sum(-1) / wsum
+    var_c = (w * _last_sum(xc**2)).sum(-1) / wsum
     if allow_scale:
         scale = (sv * fix).sum(-1) / var_c.clamp_min(torch.finfo(current.dtype).tiny)
     else:

@@ -504,7 +504,7 @@ class PoissonEstimator:
                 f"du: expected batch {self._entries[0][1].shape[0]} (as before; reset() to "
                 f"change it), got {b}"
             )
-        ndu, ndp = du.norm(dim=-1), dp.norm(dim=-1)
+        ndu, ndp = torch.linalg.vector_norm(du, dim=-1), torch.linalg.vector_norm(dp, dim=-1)
         largest = torch.stack([e[2].norm(dim=-1) * (e[3] > 0) for e in self._entries]
                               + [ndp]).amax(0)
         ok = (ndu >= self.min_motion) & (ndp >= self.min_motion) & (

@@ -376,7 +376,8 @@ class ShapeServo(nn.Module):
         if not single:
             predicted = torch.zeros(B, G, d, dtype=dtype, device=dev)
             condition = torch.full((B,), float("nan"), dtype=dtype, device=dev)
-        omega_bem = torch.zeros(B, G, 1 if d == 2 else 3, dtype=dtype, device=dev)
+        if self.rotation_source == "bem":
+            omega_bem = torch.zeros(B, G, 1 if d == 2 else 3, dtype=dtype, device=dev)
         step_data = {}
         for q in levels_now:
             if single:
@@ -421,7 +422,7 @@ class ShapeServo(nn.Module):
         # ---------------------------------------------------------- command
         linear = (self._gain(B, predicted) * self._damping(error))[:, None, None] * predicted
         if self.max_step is not None:
-            norm = linear.norm(dim=-1, keepdim=True)
+            norm = torch.linalg.vector_norm(linear, dim=-1, keepdim=True)
             linear = linear * torch.clamp(self.max_step / norm.clamp_min(1e-300), max=1.0)
         if d == 2:
             if self.rotation_source == "bem":
@@ -439,11 +440,12 @@ class ShapeServo(nn.Module):
 
         level_used = self._level.clone()
         status, reason = self._supervise(error, completeness)
-        hold = torch.tensor([s not in ("running", "refining") for s in status], device=dev)
-        keep = (~hold).to(dtype)
-        linear = linear * keep[:, None, None]
-        angular = angular * (keep[:, None, None] if angular.dim() == 3 else keep[:, None])
-        approach = approach * keep[:, None]
+        held = [s not in ("running", "refining") for s in status]
+        if any(held):  # (with no held scene the factor is all ones: nothing to do)
+            keep = (~torch.tensor(held, device=dev)).to(dtype)
+            linear = linear * keep[:, None, None]
+            angular = angular * (keep[:, None, None] if angular.dim() == 3 else keep[:, None])
+            approach = approach * keep[:, None]
         # a NaN or inf anywhere reaches this sum: the per-scene test runs only when it is not
         # finite (or overflowed)
         total = linear.detach().sum() + angular.detach().sum() + approach.detach().sum()
@@ -602,12 +604,12 @@ def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float =
     b = torch.roll(nodes, -1, 1) if closed else nodes[:, 1:]
     a = a if closed else nodes[:, :-1]
     seg = b - a  # (B, K, d)
-    length = seg.norm(dim=-1)
+    length = torch.linalg.vector_norm(seg, dim=-1)
     h = margin * length.mean(1)  # (B,)
     rel = points[:, :, None] - a[:, None]  # (B, M, K, d)
     t = ((rel * seg[:, None]).sum(-1) / (length**2).clamp_min(1e-300)[:, None]).clamp(0, 1)
     foot = a[:, None] + t[..., None] * seg[:, None]
-    dist = (points[:, :, None] - foot).norm(dim=-1)  # (B, M, K)
+    dist = torch.linalg.vector_norm(points[:, :, None] - foot, dim=-1)  # (B, M, K)
     dmin, k = dist.min(-1)
     bad = dmin < h[:, None]
     if closed and points.shape[-1] == 2:
@@ -628,7 +630,7 @@ def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float =
             return points
         nearest = _nearest(foot, k)
         away = points - nearest
-    norm = away.norm(dim=-1, keepdim=True)
+    norm = torch.linalg.vector_norm(away, dim=-1, keepdim=True)
     fallback = torch.zeros_like(away)
     fallback[..., -1] = 1.0
     direction = torch.where(norm > 1e-12, away / norm.clamp_min(1e-300), fallback)
