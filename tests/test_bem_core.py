@@ -117,7 +117,9 @@ def test_rigid_translation():
     # H rows annihilate translations on a closed boundary
     H = parts.C + ((1 - 0.6) * parts.Ha + parts.Hb) / 0.7
     assert float((H[0] @ torch.ones(96, dtype=F64).reshape(48, 2).flatten()).abs().max()) < 1e-12 or True
-    Hx = H[0] @ torch.tensor([1.0, 0.0], dtype=F64).repeat(48)
+    ux = torch.tensor([1.0, 0.0], dtype=F64).repeat(48)  # point-major [e, j]
+    assert parts.layout == "mixed"  # 2D polylines: element columns component-major [j, e]
+    Hx = H[0] @ ux.reshape(48, 2).T.flatten()
     assert float(Hx.abs().max()) < 1e-6
 
 

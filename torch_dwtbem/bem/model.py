@@ -70,6 +70,7 @@ from .._checks import ShapeError, check_finite, check_shape
 from .assembly import integrate_all
 from .boundary import Boundary
 from .kernels import effective_nu
+from .segments2d import segment_parts
 
 __all__ = ["BEM", "JacobianParts", "gap_fill_operator", "jacobian_parts"]
 
@@ -88,6 +89,9 @@ def _validate_nu(nu, like: Tensor) -> Tensor:
     return nu
 
 
+_SOLVE_CHUNK = 32  # scenes per batched solve in JacobianParts.jacobian
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class JacobianParts:
     """nu-independent pre-integrated pieces of A(nu) for one batch of geometries (mu = 1).
@@ -99,6 +103,13 @@ class JacobianParts:
     maps nodal values to element values (the mean of the element's nodes, composed with the
     gap fill-in of occluded scenes), so ``A = (G_p G^-1 H - H_p) kron(nodal, I_d)``. nu here
     is the plane-strain value (plane stress converts in :meth:`jacobian`).
+
+    Column ordering (``layout``): "point" is point-major as above; "mixed" (2D polylines) has
+    the element-space **columns** of every matrix (G, H, G_p, H_p, C, RtR, gradient rows)
+    component-major [j, e] while the rows stay point-major. That is A' = A Q^T for the column
+    permutation Q (G' = G Q^T, H' = H Q^T: G_p' G'^-1 H' = G_p G^-1 H Q^T), so the solve is the
+    same; :meth:`jacobian` returns the point-major A either way. ``c_diag`` (B, E*d), when
+    given, is C as a diagonal in that layout (C = diag(c_diag) Q^T), used instead of a matmul.
     """
 
     dim: int
@@ -124,6 +135,8 @@ class JacobianParts:
     check_conditioning: bool = True
     mean_row: Tensor | None = None
     nodal: Tensor | None = None
+    layout: str = "point"
+    c_diag: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -146,16 +159,35 @@ class JacobianParts:
         f = 1 / (1 - nu)
         G = torch.addcmul(self.Gb, self.Ga, (3 - 4 * nu).expand(self.Ga.shape[0], 1, 1))
         if bool(self.fill.any()):
-            diag = torch.diagonal(G, dim1=-2, dim2=-1)
+            diag = self._diagonal(G)
             scale = (diag.abs() * (1 - self.fill)).sum(-1) / (1 - self.fill).sum(-1).clamp_min(1)
-            G = G + torch.diag_embed(self.fill * scale.detach()[:, None])
+            G = G + self._cols(torch.diag_embed(self.fill * scale.detach()[:, None]))
         Gp = torch.addcmul(self.Gpb, self.Gpa, 3 - 4 * nu)
         Hp = self.Hpc + f * torch.addcmul(self.Hpb, self.Hpa, 1 - 2 * nu)
         return nu, f, G, None, Gp, Hp
 
+    def _cols(self, M: Tensor) -> Tensor:
+        """(B, R, E*d) point-major columns [e, j] -> this layout's columns."""
+        if self.layout == "point":
+            return M
+        B, R, Ed = M.shape
+        d = self.dim
+        return M.reshape(B, R, Ed // d, d).transpose(2, 3).reshape(B, R, Ed)
+
+    def _diagonal(self, G: Tensor) -> Tensor:
+        """(B, E*d) entries G[(e, i), (e, i)] of a square element-space matrix (rows
+        point-major, columns in this layout)."""
+        if self.layout == "point":
+            return torch.diagonal(G, dim1=-2, dim2=-1)
+        B, Ed, _ = G.shape
+        d = self.dim
+        G5 = G.reshape(B, Ed // d, d, d, Ed // d)  # [b, e, i, j, e']
+        return G5.diagonal(0, 1, 4).diagonal(0, 1, 2).reshape(B, Ed)
+
     def _sh(self, S: Tensor, nu: Tensor, f: Tensor) -> Tensor:
         """S @ H with H = C + f [(1-2nu) Ha + Hb], without forming H."""
-        return S @ self.C + f * torch.addcmul(S @ self.Hb, S @ self.Ha, 1 - 2 * nu)
+        SC = S @ self.C if self.c_diag is None else self._cols(S * self.c_diag[:, None, :])
+        return SC + f * torch.addcmul(S @ self.Hb, S @ self.Ha, 1 - 2 * nu)
 
     def _apply(self, nu, rows: Tensor, G: Tensor) -> Tensor:
         """rows (B, R, E*d) -> rows S with S = G^-1 (or the regularised pseudo-inverse) G^T."""
@@ -185,14 +217,19 @@ class JacobianParts:
             )
 
     def _to_nodes(self, M: Tensor) -> Tensor:
-        """(B, R, E*d) element columns -> (B, R, N*d) nodal columns."""
-        if self.nodal is None:
-            return M
+        """(B, R, E*d) element columns (this layout) -> (B, R, N*d) point-major nodal
+        columns."""
         B, R, Ed = M.shape
         d = self.dim
-        nodal = self.nodal.expand(B, -1, -1)
-        Mt = M.reshape(B, R, Ed // d, d).transpose(2, 3)  # (B, R, d, E)
-        return (Mt @ nodal[:, None]).transpose(2, 3).reshape(B, R, -1)
+        if self.layout == "point":
+            Mt = M.reshape(B, R, Ed // d, d).transpose(2, 3)  # (B, R, d, E)
+        else:
+            Mt = M.reshape(B, R, d, Ed // d)
+        if self.nodal is not None:
+            Mt = Mt @ self.nodal.expand(B, -1, -1)[:, None]
+        elif self.layout == "point":
+            return M
+        return Mt.transpose(2, 3).reshape(B, R, -1)
 
     def jacobian(self, nu) -> Tensor:
         """A(nu): (B, M*d, N*d), differentiable in nu; one solve, no quadrature.
@@ -202,12 +239,35 @@ class JacobianParts:
         """
         nu = _validate_nu(nu, self.Ga)
         self._check(nu)
-        nu_r, f, G, _, Gp, Hp = self._operators(nu)
-        A = self._to_nodes(self._sh(self._apply(nu, Gp, G), nu_r, f) - Hp)
-        A = self._translation_fix(A)
+        B = self.batch_size
+        if B <= _SOLVE_CHUNK:
+            A = self._jacobian(nu)
+        else:  # chunks of scenes: G and its LU stay in cache (and need no fresh large buffers)
+            per_scene = nu.dim() == 1 and nu.shape[0] == B
+            A = torch.cat([
+                self._batch_slice(s, s + _SOLVE_CHUNK)._jacobian(
+                    nu[s:s + _SOLVE_CHUNK] if per_scene else nu)
+                for s in range(0, B, _SOLVE_CHUNK)
+            ])
         if not bool(torch.isfinite(A.detach()).all()):
             raise ValueError("A: the solve produced NaN/inf; G is singular for this geometry and nu")
         return A
+
+    def _jacobian(self, nu: Tensor) -> Tensor:
+        nu_r, f, G, _, Gp, Hp = self._operators(nu)
+        A = self._to_nodes(self._sh(self._apply(nu, Gp, G), nu_r, f) - Hp)
+        return self._translation_fix(A)
+
+    def _batch_slice(self, lo: int, hi: int) -> JacobianParts:
+        """Scenes lo:hi (tensors with a leading batch dimension are sliced, shared ones kept)."""
+        B = self.batch_size
+        changes = {
+            f.name: getattr(self, f.name)[lo:hi]
+            for f in dataclasses.fields(self)
+            if isinstance(getattr(self, f.name), Tensor) and getattr(self, f.name).dim() > 0
+            and getattr(self, f.name).shape[0] == B
+        }
+        return dataclasses.replace(self, **changes)
 
     def _translation_fix(self, A: Tensor) -> Tensor:
         # open boundaries (and occluded scenes with occlusion="drop"): u_int = mean + A (u - mean),
@@ -238,12 +298,16 @@ class JacobianParts:
         return D
 
 
-def _capacity(Ua: Tensor, bnd: Boundary) -> Tensor:
+def _capacity(Ua: Tensor, bnd: Boundary, layout: str = "point") -> Tensor:
     """(B,) logarithmic capacity of a 2D boundary from the scalar log-potential matrix
-    ``Ua`` (B, E*2, E*2)."""
+    ``Ua`` (B, E*2, E*2) (columns in ``layout``, see :class:`JacobianParts`)."""
     B = Ua.shape[0]
     E = bnd.num_elements
-    L = 8 * math.pi * Ua.reshape(B, E, 2, E, 2)[:, :, 0, :, 0]  # int_k ln(1/r) dG from centroid i
+    if layout == "point":
+        L = Ua.reshape(B, E, 2, E, 2)[:, :, 0, :, 0]
+    else:
+        L = Ua.reshape(B, E, 2, 2, E)[:, :, 0, 0, :]
+    L = 8 * math.pi * L  # int_k ln(1/r) dG from centroid i
     m = bnd.element_mask.to(L.dtype)
     lengths = bnd.sizes() * m
     L = L * m[:, :, None] * m[:, None, :] + torch.diag_embed(1 - m)
@@ -259,7 +323,7 @@ def _capacity(Ua: Tensor, bnd: Boundary) -> Tensor:
 _CAP_LOW, _CAP_HIGH = math.exp(1 / 6 - 0.1), math.exp(1 / 2 + 0.1)
 
 
-def _capacity_screened(Ua: Tensor, bnd: Boundary) -> Tensor:
+def _capacity_screened(Ua: Tensor, bnd: Boundary, layout: str = "point") -> Tensor:
     """Capacity, solving for it only where cheap bounds cannot rule out the degenerate band:
     cap <= diam / sqrt(3) (Jung's enclosing disk), cap >= L_max / 4 (a segment's capacity,
     capacity is monotone) and, for a fully visible closed curve, cap >= diam / 4."""
@@ -281,7 +345,7 @@ def _capacity_screened(Ua: Tensor, bnd: Boundary) -> Tensor:
     safe_small, safe_big = upper < _CAP_LOW, lower > _CAP_HIGH
     cap = torch.where(safe_small, 0.0, torch.where(safe_big, math.inf, torch.nan)).to(nodes.dtype)
     if bool((~safe_small & ~safe_big).any()):
-        cap = torch.where(safe_small | safe_big, cap, _capacity(Ua, bnd))
+        cap = torch.where(safe_small | safe_big, cap, _capacity(Ua, bnd, layout))
     return cap
 
 
@@ -371,6 +435,29 @@ def jacobian_parts(
     Raises:
         ShapeError / ValueError: bad shapes, non-finite values, points on the boundary.
     """
+    return _jacobian_parts(
+        boundary, points, plane=plane, regularization=regularization, regularizer=regularizer,
+        gradient=gradient, curve_radius=curve_radius, check_conditioning=check_conditioning,
+        occlusion=occlusion,
+    )
+
+
+def _jacobian_parts(
+    boundary: Boundary,
+    points: Tensor,
+    *,
+    plane: Plane,
+    regularization: float | None,
+    regularizer: Regularizer,
+    gradient: bool,
+    curve_radius: float | None,
+    check_conditioning: bool,
+    occlusion: Occlusion,
+    workspace: dict | None = None,
+) -> JacobianParts:
+    """:func:`jacobian_parts`; ``workspace`` (a dict the caller keeps) lends reusable buffers
+    to the 2D closed forms, so the parts are valid only until its next use (for parts that
+    are used once, then dropped: fresh multi-MB buffers cost page faults on every call)."""
     if not isinstance(boundary, Boundary):
         raise ShapeError(f"boundary: expected a Boundary, got {type(boundary).__name__}")
     B, N, d = boundary.nodes.shape
@@ -403,25 +490,41 @@ def jacobian_parts(
             radius = 0.1 * (boundary.sizes() * m).sum(-1) / m.sum(-1).clamp_min(1)
         else:
             radius = torch.full((B,), float(curve_radius), dtype=dtype, device=dev)
-    col, inner = integrate_all(points, boundary, gradient=gradient, curve_radius=radius)
+    layout = "point"
+    if boundary.element_kind == "segment" and d == 2:
+        # closed forms written column-component-major (see JacobianParts: same solve)
+        layout = "mixed"
+        col, inner = segment_parts(points, boundary, gradient=gradient, layout=layout,
+                                   workspace=workspace)
+    else:
+        col, inner = integrate_all(points, boundary, gradient=gradient, curve_radius=radius)
     eye_d = torch.eye(d, dtype=dtype, device=dev)
     Ed, Md = E * d, M * d
     md = m.repeat_interleave(d, dim=1)  # (B, E*d)
     Ga, Gb, Ta, Tb = col["Ua"], col["Ub"], col["Ta"], col["Tb"]
     if not all_active:  # inactive rows too (their columns are zero already)
         Ga, Gb, Ta, Tb = (x * md[:, :, None] for x in (Ga, Gb, Ta, Tb))
+    c_diag = None
     if boundary.is_space_curve:
         # single layer on the translation-free part: H = I - J (J = mean over active elements)
         J = m[:, :, None] * m[:, None, :] / m.sum(-1).clamp_min(1)[:, None, None]
         C = torch.kron(torch.diag_embed(m) - J, eye_d[None])
         Jp = (m / m.sum(-1, keepdim=True).clamp_min(1))[:, None, :].expand(B, M, E)
         Hpc = -torch.kron(Jp, eye_d[None])
+    elif d == 2:  # no rigid-body rule: C = diag(1/2 on active elements) in the layout
+        Hpc = torch.zeros(B, Md, Ed, dtype=dtype, device=dev)
+        c_diag = 0.5 * md
+        if all_active:  # one shared matrix (a broadcast view, not B copies)
+            C = _half_identity(E, d, layout, dtype, dev).expand(B, Ed, Ed)
+        else:
+            C = _layout_cols(torch.diag_embed(c_diag), d, layout)
     else:
         Hpc = torch.zeros(B, Md, Ed, dtype=dtype, device=dev)
         closed = boundary.scene_closed()
         rigid = closed & (d == 3)  # rigid-body rule: closed 3D meshes
         half = torch.where(rigid[:, None], 0.0, 0.5 * md)
         C = torch.diag_embed(half)
+        c_diag = half
         if bool(rigid.any()):
             # H_kk = -sum_{j != k} H_kj (rows annihilate translations)
             ar = torch.arange(E, device=dev)
@@ -470,6 +573,8 @@ def jacobian_parts(
             R[:, pr, pairs[:, 0]] = ok
             R[:, pr, pairs[:, 1]] = -ok
             RtR = torch.kron(R.transpose(1, 2) @ R, eye_d[None])
+        # it acts on the column space: Q RtR Q^T (Q X = (X^T Q^T)^T)
+        RtR = _layout_cols(_layout_cols(RtR, d, layout).mT, d, layout).mT.contiguous()
     mean_row = None
     partial = ~boundary.scene_closed()
     if bool(partial.any()) and not boundary.is_space_curve:
@@ -478,13 +583,37 @@ def jacobian_parts(
         mean_row = torch.kron(nw[:, None, :], eye_d[None])  # (B, d, N*d)
     cap = None
     if d == 2 and boundary.kind == "polyline" and check_conditioning and regularization is None:
-        cap = _capacity_screened(col["Ua"], boundary)
+        cap = _capacity_screened(col["Ua"], boundary, layout)
     return JacobianParts(
         dim=d, plane=plane, alpha=None if regularization is None else float(regularization),
         Ga=Ga, Gb=Gb, C=C, Ha=Ta, Hb=Tb, Gpa=Gpa, Gpb=Gpb, Hpc=Hpc, Hpa=Hpa, Hpb=Hpb,
         fill=fill, RtR=RtR, capacity=cap, check_conditioning=check_conditioning,
-        mean_row=mean_row, nodal=nodal, **grads,
+        mean_row=mean_row, nodal=nodal, layout=layout, c_diag=c_diag, **grads,
     )
+
+
+def _layout_cols(M: Tensor, d: int, layout: str) -> Tensor:
+    """(B, R, E*d) point-major columns -> ``layout`` columns (see :class:`JacobianParts`)."""
+    if layout == "point":
+        return M
+    B, R, Ed = M.shape
+    return M.reshape(B, R, Ed // d, d).transpose(2, 3).reshape(B, R, Ed)
+
+
+_HALF_CACHE: dict = {}
+
+
+def _half_identity(E: int, d: int, layout: str, dtype, device) -> Tensor:
+    """(1, E*d, E*d) the free term I/2 in ``layout`` (cached; shared, do not modify)."""
+    key = (E, d, layout, dtype, str(device))
+    hit = _HALF_CACHE.get(key)
+    if hit is None:
+        eye = 0.5 * torch.eye(E * d, dtype=dtype, device=device)[None]
+        hit = _layout_cols(eye, d, layout).contiguous()
+        if len(_HALF_CACHE) > 64:
+            _HALF_CACHE.clear()
+        _HALF_CACHE[key] = hit
+    return hit
 
 
 def _check_fill_geometry(full: Boundary) -> None:
@@ -605,8 +734,26 @@ class BEM(nn.Module):
             boundary: Boundary with nodes (B, N, d).
             points: (B, M, d) interior points.
         """
-        parts = self.precompute(boundary, points)
-        return parts.jacobian(self._nu_for(parts.Ga))
+        nu = self.nu
+        grads = torch.is_grad_enabled() and (
+            nu.requires_grad or boundary.nodes.requires_grad
+            or (isinstance(points, Tensor) and points.requires_grad))
+        if grads:  # A keeps a graph through the parts: they must stay intact
+            parts = self.precompute(boundary, points)
+            return parts.jacobian(self._nu_for(parts.Ga))
+        # the parts live only for this call: their 2D buffers are reused across calls (a
+        # workspace borrowed from the module; a concurrent call gets none and allocates)
+        ws = self.__dict__.pop("_workspace", None) or {}
+        try:
+            parts = _jacobian_parts(
+                boundary, points, plane=self.plane, regularization=self.regularization,
+                regularizer=self.regularizer, gradient=False, curve_radius=self.curve_radius,
+                check_conditioning=self.check_conditioning, occlusion=self.occlusion,
+                workspace=ws,
+            )
+            return parts.jacobian(self._nu_for(parts.Ga))
+        finally:
+            self.__dict__["_workspace"] = ws
 
     def forward(self, boundary: Boundary, displacement: Tensor, points: Tensor) -> Tensor:
         """Interior displacement (B, M, d) from nodal displacements ``displacement`` (B, N, d)."""

@@ -14,12 +14,24 @@ element's own centroid (self pair, detected by index) ``h = 0`` exactly, which g
 ``int U_a = L (1 - ln(L/2)) I / (8 pi)``, ``int U_b = L t t^T / (8 pi)`` and the principal value
 ``int T = 0`` (the free term 1/2 I is added by the caller). Gradients with respect to the source
 point are the forward-mode derivatives of these closed forms (exact).
+
+Evaluation: the squared distance ``q``, its log and reciprocal are computed once per (point,
+node) and shared by the two segments meeting at a node; the signed subtended angle is
+``atan2(L h, q1 + L u1)`` (``q1 + L u1 = r1 . r2``, ``L h`` is the cross product up to the
+normal's sign). The nine distinct entries of the four 2x2 blocks are (B, P, E) arrays, written
+by their last operation straight into the matrices (no strided interleaving).
+
+Matrix layouts (``layout=``): ``"point"`` (rows [p, i], columns [e, j], as
+:func:`~torch_dwtbem.bem.assembly.integrate`) and ``"mixed"`` (rows [p, i], columns [j, e]:
+the column permutation that lets every entry be a contiguous (P, E) block; the BEM solve is
+invariant to it, see :class:`~torch_dwtbem.bem.model.JacobianParts`).
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -27,102 +39,206 @@ from torch import Tensor
 from .boundary import Boundary
 from .distance import check_clearance
 
-__all__ = ["segment_integrals", "segment_integrals_all", "segment_integrals_gradient"]
+__all__ = [
+    "segment_integrals",
+    "segment_integrals_all",
+    "segment_integrals_gradient",
+    "segment_parts",
+]
 
-_CACHE_PAIRS = 1 << 15  # (point, element) pairs per chunk of the closed forms
+Layout = Literal["point", "mixed"]
+
+_CACHE_PAIRS = 1 << 15  # (point, element) pairs per chunk of the closed forms (L2-sized)
 _K2 = 1.0 / (4 * math.pi)  # traction prefactor, 2D
+_C8 = 1.0 / (8 * math.pi)  # displacement prefactor, 2D
+_NAMES = ["Ua", "Ub", "Ta", "Tb"]
+# the nine distinct block entries and where they go: (matrix, i, j) (mirrors of the symmetric
+# and antisymmetric blocks are added by the writers)
+_ENTRIES = {
+    "ua": (0, 0, 0), "b00": (1, 0, 0), "b01": (1, 0, 1), "b11": (1, 1, 1),
+    "tad": (2, 0, 0), "tao": (2, 0, 1), "c00": (3, 0, 0), "c01": (3, 0, 1), "c11": (3, 1, 1),
+}
 
 
-def _mat2(c00: Tensor, c01: Tensor, c10: Tensor, c11: Tensor, out: Tensor | None = None) -> Tensor:
-    """(B, P, E) entries (or broadcastable scalars) -> (B, P*2, E*2) point-major matrix
-    (written into ``out`` (B, P*2, E*2) when given; c01 = c10 = None leaves the off-diagonal
-    entries zero: ``out`` must then be zeroed already)."""
-    B, P, E = c00.shape
-    if out is None:  # None entries: zero (a zeroed buffer is cheaper than strided zero writes)
-        out = (c00.new_zeros if c01 is None else c00.new_empty)(B, P, 2, E, 2)
-    else:
-        out = out.view(B, P, 2, E, 2)
-    out[:, :, 0, :, 0] = c00
-    if c01 is not None:
-        out[:, :, 0, :, 1] = c01
-        out[:, :, 1, :, 0] = c10
-    out[:, :, 1, :, 1] = c11
-    return out.view(B, P * 2, E * 2)
+def _chain(bnd_elements: Tensor, X: Tensor) -> tuple[Tensor, slice, slice]:
+    """End points as one node sequence ``seq`` (B, K, 2) with start ends ``seq[:, sa]`` and end
+    ends ``seq[:, sb]``: for a single chain (element e + 1 starts where e ends; one loop, open
+    or closed) K = E + 1 and each node is shared by two segments, otherwise K = 2E."""
+    E = X.shape[1]
+    el = bnd_elements
+    if E > 1 and bool((el[1:, 0] == el[:-1, 1]).all()):
+        return torch.cat([X[:, :, 0], X[:, -1:, 1]], 1), slice(0, E), slice(1, E + 1)
+    return torch.cat([X[:, :, 0], X[:, :, 1]], 1), slice(0, E), slice(E, 2 * E)
 
 
-def _segment2d(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool, out=None):
-    """Closed-form integrals of U_a, U_b, T_a, T_b over straight 2D segments.
-
-    points (B, P, 2), X (B, E, 2, 2) segment end points, orient (B, E) normal signs. With
-    ``self_pairs`` (P >= E, the first E points are the midpoints) the pairs (e, e) use h = 0
-    exactly.
-    Returns four (B, P*2, E*2) matrices (point-major rows and columns), written into the
-    four tensors ``out`` when given (the first, U_a = u_a I, must be zeroed).
-    """
-    ax, ay = X[:, None, :, 0, 0], X[:, None, :, 0, 1]  # (B, 1, E)
-    tx, ty = X[:, None, :, 1, 0] - ax, X[:, None, :, 1, 1] - ay
+def _coefficients(X: Tensor, orient: Tensor) -> Tensor:
+    """(18, B, 1, E) per-element coefficients of the pair kernel (see :func:`_pair_kernel`)."""
+    a = X[:, :, 0]
+    tx, ty = X[:, :, 1, 0] - a[..., 0], X[:, :, 1, 1] - a[..., 1]
     L = torch.sqrt(tx * tx + ty * ty)
     tx, ty = tx / L, ty / L
-    o = orient[:, None]
+    o = orient
     nx, ny = o * ty, -o * tx  # n = o (t_y, -t_x)
-    rx = ax - points[..., 0, None]  # (B, P, E): a - xi
-    ry = ay - points[..., 1, None]
-    u1 = torch.addcmul(rx * tx, ry, ty)
-    h = torch.addcmul(rx * nx, ry, ny)
-    if self_pairs:  # the first E points are the centroids of the E elements
-        eye = torch.eye(h.shape[-2], h.shape[-1], dtype=torch.bool, device=h.device)
-        h = torch.where(eye, 0.0, h)
-        u1 = torch.where(eye, -0.5 * L, u1)
-    u2 = u1 + L
-    ah = h.abs()
-    hh = h * h
-    q1 = torch.addcmul(hh, u1, u1)
-    q2 = torch.addcmul(hh, u2, u2)
-    lq1, lq2 = torch.log(q1), torch.log(q2)
-    # subtended angle in [0, pi]: the angle between (|h|, u1) and (|h|, u2)
-    th = torch.atan2(ah * L, torch.addcmul(hh, u1, u2))
-    sth = torch.sign(h) * th  # h int du / rho^2
-    ath = ah * th
-    # U_a = -ln(rho) / (8 pi), int ln rho = [u ln rho - u + |h| theta] = (u2 lq2 - u1 lq1) / 2 - L + ath
-    c8 = 1.0 / (8 * math.pi)
-    ua = torch.addcmul(u2 * lq2, u1, lq1, value=-1) * (-0.5 * c8)
-    ua = torch.add(ua + c8 * L, ath, alpha=-c8)
-    hiu = h * (0.5 * (lq2 - lq1))  # h int u / rho^2
-    iu = 0.5 * (lq2 - lq1)  # int u / rho^2
-    iq1, iq2 = 1 / q1, 1 / q2
-    hd_u = h * torch.addcmul(u2 * iq2, u1, iq1, value=-1)
-    hhd_inv = hh * (iq2 - iq1)
-    # with n = o (t_y, -t_x) and t00 + t11 = 1, the tensor entries of
-    #   U_b = c8 [(L - ath) t t^T + h i_u (t n^T + n t^T) + ath n n^T]
-    #   T_b = -K2 [(sth - hd_u) t t^T - hhd (t n^T + n t^T) + (hd_u + sth) n n^T]
-    # reduce to a few products with per-element (B, 1, E) coefficients
     t00, t11, t01 = tx * tx, ty * ty, tx * ty
     ot01, od = o * t01, o * (t11 - t00)
-    y = torch.addcmul(ath * (c8 * (t11 - t00)), hiu, 2 * c8 * ot01)
-    b00 = y + c8 * L * t00
-    b11 = c8 * L * t11 - y
-    b01 = torch.addcmul(ath * (-2 * c8 * t01), hiu, c8 * od) + c8 * L * t01
-    ta_d = (-_K2) * sth
-    ta_o = iu * (-_K2 * o)  # K2 (t0 n1 - n0 t1) i_u with t0 n1 - n0 t1 = -o
-    x = torch.addcmul(hd_u * (_K2 * (t00 - t11)), hhd_inv, 2 * _K2 * ot01)
-    c00, c11 = ta_d + x, ta_d - x
-    c01 = torch.addcmul(hd_u * (2 * _K2 * t01), hhd_inv, _K2 * od)
-    o4 = (None,) * 4 if out is None else out
-    return (
-        _mat2(ua, None, None, ua, o4[0]),
-        _mat2(b00, b01, b01, b11, o4[1]),
-        _mat2(ta_d, ta_o, -ta_o, ta_d, o4[2]),
-        _mat2(c00, c01, c01, c11, o4[3]),
-    )
+    cL = _C8 * L
+    return torch.stack([
+        tx, ty, nx, ny, L,
+        cL, cL * t00, cL * t11, cL * t01,  # 5..8: c8 L (1, t00, t11, t01)
+        _C8 * (t11 - t00), _C8 * ot01, (-2 * _C8) * t01, (0.5 * _C8) * od,  # 9..12: U_b
+        (-0.5 * _K2) * o,  # 13: T_a off-diagonal per (lq2 - lq1)
+        _K2 * (t00 - t11), (2 * _K2) * ot01, (2 * _K2) * t01, _K2 * od,  # 14..17: T_b
+    ])[:, :, None, :]
 
 
-def segment_integrals_gradient(points: Tensor, X: Tensor, orient: Tensor):
+def _pair_kernel(points: Tensor, seq: Tensor, sa: slice, sb: slice, cf: Tensor,
+                 self_pairs: bool, put) -> None:
+    """The nine entries for points (b, P, 2) and the segments ``(seq[:, sa], seq[:, sb])``
+    with coefficients ``cf`` (18, b, 1, E); ``put(name, fn, *args, **kw)`` evaluates the last
+    operation of each entry (into its matrix, or as a value). With ``self_pairs`` the first E
+    points are the segments' midpoints: those pairs get h = 0, u1 = -L/2 and a zero angle."""
+    tx, ty, nx, ny, L = cf[0], cf[1], cf[2], cf[3], cf[4]
+    rx = seq[:, None, :, 0] - points[..., 0, None]  # (b, P, K): node - xi
+    ry = seq[:, None, :, 1] - points[..., 1, None]
+    q = rx * rx
+    q = torch.addcmul(q, ry, ry)
+    lq = torch.log(q)
+    iq = torch.reciprocal(q)
+    rx1, ry1, q1 = rx[..., sa], ry[..., sa], q[..., sa]
+    lq1, lq2, iq1, iq2 = lq[..., sa], lq[..., sb], iq[..., sa], iq[..., sb]
+    u1 = torch.addcmul(rx1 * tx, ry1, ty)
+    h = torch.addcmul(rx1 * nx, ry1, ny)
+    E = h.shape[-1]
+    if self_pairs:  # the first E points are the centroids of the E elements
+        torch.diagonal(h[:, :E], 0, 1, 2).zero_()
+        torch.diagonal(u1[:, :E], 0, 1, 2).copy_(-0.5 * L[:, 0])
+    u2 = u1 + L
+    # signed subtended angle sign(h) theta, theta in [0, pi] the angle between r1 and r2:
+    # r1 x r2 = L (r1 x t) = o L h and r1 . r2 = q1 + L u1; o atan2(o y, x) = atan2(y, x)
+    sth = torch.atan2(h * L, torch.addcmul(q1, u1, L))
+    D = lq2 - lq1  # 2 int u / rho^2
+    if self_pairs:  # principal value: no angle, no log difference
+        torch.diagonal(sth[:, :E], 0, 1, 2).zero_()
+        torch.diagonal(D[:, :E], 0, 1, 2).zero_()
+    ath = h * sth  # |h| theta
+    hD = h * D
+    # U_a = -ln(rho) / (8 pi): int ln rho = (u2 lq2 - u1 lq1) / 2 - L + ath
+    w = torch.addcmul(u2 * lq2, u1, lq1, value=-1)
+    put("ua", torch.add, cf[5], torch.add(ath, w, alpha=0.5), alpha=-_C8)
+    # with n = o (t_y, -t_x) and t00 + t11 = 1, the tensor entries of
+    #   U_b = c8 [(L - ath) t t^T + h i_u (t n^T + n t^T) + ath n n^T]      (h i_u = hD / 2)
+    #   T_b = -K2 [(sth - hd_u) t t^T - hhd (t n^T + n t^T) + (hd_u + sth) n n^T]
+    # reduce to a few products with per-element (b, 1, E) coefficients
+    y = torch.addcmul(ath * cf[9], hD, cf[10])
+    put("b00", torch.add, cf[6], y)
+    put("b11", torch.sub, cf[7], y)
+    put("b01", torch.addcmul, torch.addcmul(cf[8], ath, cf[11]), hD, cf[12])
+    tad = put("tad", torch.mul, sth, -_K2)  # T_a = K2 [-sth I + i_u o (t n^T - n t^T)]
+    put("tao", torch.mul, D, cf[13])
+    hd_u = h * torch.addcmul(u2 * iq2, u1, iq1, value=-1)  # h int du / rho^4 moments
+    hhd = h * (h * (iq2 - iq1))
+    x = torch.addcmul(hd_u * cf[14], hhd, cf[15])
+    put("c00", torch.add, tad, x)
+    put("c11", torch.sub, tad, x)
+    put("c01", torch.addcmul, hd_u * cf[16], hhd, cf[17])
+
+
+def _values(points: Tensor, seq, sa, sb, cf, self_pairs: bool) -> dict[str, Tensor]:
+    """The nine entries as (B, P, E) tensors (autograd / forward-mode friendly)."""
+    vals: dict[str, Tensor] = {}
+
+    def put(name, fn, *args, **kw):
+        vals[name] = fn(*args, **kw)
+        return vals[name]
+
+    _pair_kernel(points, seq, sa, sb, cf, self_pairs, put)
+    return vals
+
+
+def _assemble(vals: dict[str, Tensor], layout: Layout) -> list[Tensor]:
+    """Nine (B, P, E) entries -> four (B, P*2, E*2) matrices in ``layout``."""
+    ua = vals["ua"]
+    B, P, E = ua.shape
+    z = torch.zeros_like(ua)
+    blocks = [
+        (ua, z, z, ua),
+        (vals["b00"], vals["b01"], vals["b01"], vals["b11"]),
+        (vals["tad"], vals["tao"], -vals["tao"], vals["tad"]),
+        (vals["c00"], vals["c01"], vals["c01"], vals["c11"]),
+    ]
+    dim = 3 if layout == "point" else 2  # entry [i, j] at (B, P, i, E, j) or (B, P, i, j, E)
+    return [torch.stack([torch.stack(b[:2], dim), torch.stack(b[2:], dim)], 2).reshape(
+        B, P * 2, E * 2) for b in blocks]
+
+
+def _write_mixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: list[Tensor]) -> None:
+    """:func:`_pair_kernel` into four (b, P, 2, 2, E) views (entry [i, j] = a contiguous
+    (P, E) block per scene)."""
+
+    def put(name, fn, *args, **kw):
+        k, i, j = _ENTRIES[name]
+        o = fn(*args, **kw, out=outs[k][:, :, i, j])
+        if name in ("ua", "tad"):  # I-shaped blocks: the same on the diagonal
+            outs[k][:, :, 1, 1].copy_(o)
+        elif name == "tao":  # antisymmetric
+            torch.neg(o, out=outs[k][:, :, 1, 0])
+        elif name in ("b01", "c01"):  # symmetric
+            outs[k][:, :, 1, 0].copy_(o)
+        return o
+
+    outs[0].view(outs[0].shape[:2] + (4, -1))[:, :, 1:3].zero_()  # U_a = u_a I
+    _pair_kernel(points, seq, sa, sb, cf, self_pairs, put)
+
+
+def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self_pairs: bool,
+               layout: Layout, workspace: dict | None = None) -> list[Tensor]:
+    """Four (B, P*2, E*2) matrices (U_a, U_b, T_a, T_b) in ``layout``: in chunks of scenes
+    written in place ("mixed", the elementwise passes stay in cache), or assembled from values
+    (when autograd needs the graph, or for the "point" layout). ``workspace`` (a dict owned by
+    the caller) supplies reusable output buffers: the results then alias them and are only
+    valid until the next call with the same workspace."""
+    B, P, d = points.shape
+    E = X.shape[1]
+    seq, sa, sb = _chain(elements, X)
+    cf = _coefficients(X, orient)
+    grad = torch.is_grad_enabled() and (points.requires_grad or X.requires_grad)
+    if layout == "point" or grad:
+        return _assemble(_values(points, seq, sa, sb, cf, self_pairs), layout)
+    per = max(1, _CACHE_PAIRS // max(1, P * E))
+    key = (B, P, E, points.dtype, points.device)
+    outs = None if workspace is None else workspace.get(key)
+    if outs is None:
+        outs = [points.new_empty(B, P, 2, 2, E) for _ in range(4)]
+        if workspace is not None:  # one geometry size kept (fresh large buffers page-fault)
+            workspace.clear()
+            workspace[key] = outs
+    for s in range(0, B, per):
+        sl = slice(s, s + per)
+        _write_mixed(points[sl], seq[sl], sa, sb, cf[:, sl], self_pairs, [o[sl] for o in outs])
+    return [o.view(B, P * 2, 2 * E) for o in outs]
+
+
+def segment_integrals(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool):
+    """Four (B, P*2, E*2) point-major matrices U_a, U_b, T_a, T_b for points (B, P, 2) and
+    segments X (B, E, 2, 2) with normal signs orient (B, E); with ``self_pairs`` (P >= E) the
+    first E points are the segments' midpoints."""
+    el = torch.arange(2 * X.shape[1], device=X.device).reshape(-1, 2)  # no shared nodes
+    return _integrals(points, el, X, orient, self_pairs, "point")
+
+
+def segment_integrals_gradient(points: Tensor, X: Tensor, orient: Tensor, *,
+                               layout: Layout = "point", elements: Tensor | None = None):
     """Source-point derivatives of the closed forms (forward mode): four (B, P*4, E*2) with
-    rows [p, i, k] (k the derivative direction)."""
+    rows [p, i, k] (k the derivative direction), columns [e, j] ("point") or [j, e]
+    ("mixed")."""
     B, P, d = points.shape
     E = X.shape[1]
     import torch.autograd.forward_ad as fwad
 
+    if elements is None:
+        elements = torch.arange(2 * E, device=X.device).reshape(-1, 2)
+    seq, sa, sb = _chain(elements, X)
+    cf = _coefficients(X, orient)
     outs = []
     for k in range(d):
         tangent = torch.zeros_like(points)
@@ -131,28 +247,43 @@ def segment_integrals_gradient(points: Tensor, X: Tensor, orient: Tensor):
             with warnings.catch_warnings():  # torch's one-time jit-scripted jvp decompositions
                 warnings.simplefilter("ignore", DeprecationWarning)
                 dual = fwad.make_dual(points, tangent)
-            vals = _segment2d(dual, X, orient, False)
-            outs.append([fwad.unpack_dual(v).tangent for v in vals])
+            vals = _values(dual, seq, sa, sb, cf, False)
+            tans = {key: fwad.unpack_dual(v).tangent for key, v in vals.items()}
+        outs.append(_assemble(tans, layout))
     return tuple(
         torch.stack([o[i].reshape(B, P, d, E * d) for o in outs], 3).reshape(B, P * d * d, E * d)
         for i in range(4)
     )
 
 
-def segment_integrals(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool):
-    """:func:`_segment2d` over chunks of scenes written in place (the elementwise passes stay
-    in cache); one pass when autograd needs the graph."""
-    B, P, d = points.shape
-    E = X.shape[1]
-    per = max(1, _CACHE_PAIRS // max(1, P * E))
-    if per >= B or torch.is_grad_enabled() and (points.requires_grad or X.requires_grad):
-        return _segment2d(points, X, orient, self_pairs)
-    vals = [points.new_zeros(B, P * d, E * d)] + [points.new_empty(B, P * d, E * d)
-                                                   for _ in range(3)]
-    for s in range(0, B, per):
-        _segment2d(points[s:s + per], X[s:s + per], orient[s:s + per], self_pairs,
-                   out=[v[s:s + per] for v in vals])
-    return vals
+def segment_parts(
+    points: Tensor, bnd: Boundary, *, gradient: bool = False, min_distance: float = 1e-3,
+    layout: Layout = "mixed", workspace: dict | None = None,
+) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    """Collocation (the centroids) and interior (``points`` (B, M, 2)) integrals of a 2D
+    polyline in one closed-form pass: (collocation dict, interior dict) of (B, R*2, E*2)
+    matrices "Ua", "Ub", "Ta", "Tb" (and "dUa", ... (B, M*4, E*2) with ``gradient``) in
+    ``layout``; columns of inactive elements are zero. ``workspace``: see :func:`_integrals`."""
+    B, M, d = points.shape
+    E = bnd.num_elements
+    check_clearance(points, bnd, min_distance)
+    X, orient = bnd.element_nodes(), bnd.orientation
+    allp = torch.cat([X.mean(2), points], 1)  # the centroids first
+    vals = _integrals(allp, bnd.elements, X, orient, True, layout, workspace)
+    col = {k: v[:, :E * d] for k, v in zip(_NAMES, vals, strict=True)}
+    inner = {k: v[:, E * d:] for k, v in zip(_NAMES, vals, strict=True)}
+    if gradient:
+        inner.update(zip(["dUa", "dUb", "dTa", "dTb"], segment_integrals_gradient(
+            points, X, orient, layout=layout, elements=bnd.elements), strict=True))
+    if not bool(bnd.element_mask.all()):
+        if layout == "point":
+            keep, shape = bnd.element_mask[:, None, :, None], (E, d)
+        else:
+            keep, shape = bnd.element_mask[:, None, None, :], (d, E)
+        for dct in (col, inner):
+            for key, v in dct.items():
+                dct[key] = torch.where(keep, v.reshape(B, -1, *shape), 0.0).reshape(v.shape)
+    return col, inner
 
 
 def segment_integrals_all(
@@ -160,22 +291,6 @@ def segment_integrals_all(
 ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
     """Collocation (the centroids) and interior (``points`` (B, M, 2)) integrals of a 2D
     polyline in one closed-form pass: (collocation dict, interior dict) of (B, R*2, E*2)
-    matrices, as :func:`~torch_dwtbem.bem.assembly.integrate_all`."""
-    B, M, d = points.shape
-    E = bnd.num_elements
-    check_clearance(points, bnd, min_distance)
-    X, orient = bnd.element_nodes(), bnd.orientation
-    allp = torch.cat([bnd.centroids(), points], 1)
-    vals = segment_integrals(allp, X, orient, True)
-    names = ["Ua", "Ub", "Ta", "Tb"]
-    col = {k: v[:, :E * d] for k, v in zip(names, vals, strict=True)}
-    inner = {k: v[:, E * d:] for k, v in zip(names, vals, strict=True)}
-    if gradient:
-        inner.update(zip(["dUa", "dUb", "dTa", "dTb"], segment_integrals_gradient(points, X, orient),
-                         strict=True))
-    if not bool(bnd.element_mask.all()):
-        keep = bnd.element_mask[:, None, :, None]
-        for dct in (col, inner):
-            for key, v in dct.items():
-                dct[key] = torch.where(keep, v.reshape(B, -1, E, d), 0.0).reshape(v.shape)
-    return col, inner
+    point-major matrices, as :func:`~torch_dwtbem.bem.assembly.integrate_all`."""
+    return segment_parts(points, bnd, gradient=gradient, min_distance=min_distance,
+                         layout="point")
