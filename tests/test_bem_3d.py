@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
 
 from torch_dwtbem.bem import BEM, Boundary
@@ -174,3 +177,99 @@ def test_from_shape_surface_orientation():
     nrm = torch.linalg.cross(x[:, :, 2] - x[:, :, 0], x[:, :, 3] - x[:, :, 1]) * b.orientation[..., None]
     assert bool((nrm[..., 2] < 0).all())
     assert int((~b.element_mask).sum()) == 1 and not bool(b.element_mask[0, 0])
+
+
+# ----------------------------------------------------------------------------- quadrature internals
+def _quads(K, gen):
+    """K random, slightly warped bilinear quads (K, 4, 3) of size ~1 and points ~2 away."""
+    base = torch.tensor([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=F64)
+    X = base + 0.15 * torch.randn(K, 4, 3, generator=gen, dtype=F64)
+    p = X.mean(1) + torch.randn(K, 3, generator=gen, dtype=F64) * 2
+    return X, p
+
+
+def test_component_kernel_sums_match_kelvin_parts():
+    """The 17 component sums (gauss_pairs) == the Gauss sum of the kernels module's U, T parts."""
+    from torch_dwtbem.bem import gauss_pairs as gp
+    from torch_dwtbem.bem.kernels import kelvin_displacement_parts, kelvin_traction_parts
+    from torch_dwtbem.bem.quadrature import cached_rule
+
+    gen = torch.Generator().manual_seed(3)
+    K = 40
+    X, p = _quads(K, gen)
+    orient = torch.where(torch.rand(1, K, generator=gen) < 0.5, -1.0, 1.0).to(F64)
+    b = torch.zeros(K, dtype=torch.int64)
+    idx = torch.arange(K)
+    for n_base, level in ((3, 0), (2, 0), (3, 1)):
+        comps, _ = gp._pair_sums("quad", p[None], X[None], orient, b, idx, idx, n_base, level,
+                                 False, True)
+        got = gp._to_blocks(comps.view(17, 1, 1, K), True)  # (1, 3, K*3) each
+        _, w, N, dN = cached_rule("quad", n_base, level, F64, "cpu")
+        xq, n, jac = gp._geometry("quad", X, N, dN, orient[0], 3)  # (K, Q, 3)
+        r = xq - p[:, None]
+        wj = (w * jac)[..., None, None]
+        want = [(wj * v).sum(1) for v in kelvin_displacement_parts(r) + kelvin_traction_parts(r, n)]
+        for g_, w_ in zip(got, want, strict=True):
+            blocks = g_.view(3, K, 3).permute(1, 0, 2)
+            torch.testing.assert_close(blocks, w_, rtol=1e-12, atol=1e-14)
+
+
+def _flat_square_self_ub(n):
+    """int over the unit square of r r^T / r^3 about its centre: four Duffy triangles, n^2 points
+    (the 1/r singularity is removed by the Duffy Jacobian), an independent reference."""
+    x, w = np.polynomial.legendre.leggauss(n)
+    x, w = (x + 1) / 2, w / 2
+    out = np.zeros((3, 3))
+    corners = [(0, 0), (1, 0), (1, 1), (0, 1)]
+    for m in range(4):
+        (s1, t1), (s2, t2) = corners[m], corners[(m + 1) % 4]
+        for u, wu in zip(x, w, strict=True):
+            for v, wv in zip(x, w, strict=True):
+                s = 0.5 + u * ((s1 - 0.5) + v * (s2 - s1))
+                t = 0.5 + u * ((t1 - 0.5) + v * (t2 - t1))
+                det = abs((s1 - 0.5) * (t2 - t1) - (t1 - 0.5) * (s2 - s1)) * u
+                r = np.array([s - 0.5, t - 0.5, 0.0])
+                out += wu * wv * det * np.outer(r, r) / np.linalg.norm(r) ** 3
+    return torch.tensor(out, dtype=F64) / (16 * math.pi)
+
+
+def test_flat_self_terms_against_duffy_reference():
+    from torch_dwtbem.bem import gauss_pairs as gp
+
+    nodes = torch.tensor([[[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]], dtype=F64)
+    b = Boundary.mesh(nodes, torch.tensor([[0, 1, 2, 3]]))
+    ua, ub, ta = gp.self_terms(b, None)
+    want = _flat_square_self_ub(24)
+    torch.testing.assert_close(ub[0, 0], want, rtol=1e-10, atol=1e-12)
+    # int dA / r over the unit square about its centre = 4 asinh(1)
+    torch.testing.assert_close(ua[0, 0], torch.eye(3, dtype=F64) * 4 * math.asinh(1.0) / (16 * math.pi),
+                               rtol=1e-12, atol=0)
+    torch.testing.assert_close(ta[0, 0], torch.zeros(3, 3, dtype=F64), rtol=0, atol=1e-14)
+
+
+def test_graded_collocation_rule_close_to_base_rule():
+    """The far (2 x 2) and near (single Gauss) collocation rules change A by < 1e-4 against the
+    base rule everywhere, on a warped 10 x 10 grid and on its slab."""
+    from torch_dwtbem.bem import gauss_pairs as gp
+
+    y, x = torch.meshgrid(torch.linspace(0, 0.08, 10, dtype=F64),
+                          torch.linspace(0, 0.1, 10, dtype=F64), indexing="ij")
+    grid = torch.stack([x, y, 0.01 * torch.sin(20 * x) * torch.cos(15 * y)], -1)[None]
+    bem = BEM(0.4, learnable=False)
+    p = torch.tensor([[[0.05, 0.04, -0.01], [0.03, 0.05, -0.012]]], dtype=F64)
+    slab = Boundary.slab(grid, torch.tensor([[0.0, 0.0, -0.02]], dtype=F64))
+    ids = torch.arange(100).reshape(10, 10)
+    faces = torch.stack([ids[:-1, :-1], ids[1:, :-1], ids[1:, 1:], ids[:-1, 1:]], -1).reshape(-1, 4)
+    sheet = Boundary.mesh(grid.reshape(1, -1, 3), faces)
+    for bnd in (sheet, slab):
+        A = bem.jacobian(bnd, p)
+        far, near = dict(gp._FAR), dict(gp._NEAR_GAUSS)
+        gp._FAR["quad"] = gp._BASE["quad"]
+        gp._NEAR_GAUSS.clear()
+        try:
+            A0 = bem.jacobian(bnd, p)
+        finally:
+            gp._FAR.update(far)
+            gp._NEAR_GAUSS.update(near)
+        assert float((A - A0).abs().max() / A0.abs().max()) < 1e-4
+        assert not torch.equal(A, A0)  # the graded rule was in use

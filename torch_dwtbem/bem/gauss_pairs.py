@@ -41,9 +41,9 @@ _LMAX = {"segment": 11, "triangle": 5, "quad": 5}
 _FAR = {"segment": 6, "triangle": 2, "quad": 2}
 _MID = 3.0
 # collocation near pairs on quads at levels 1 and 2: one n x n Gauss rule instead of the
-# composite (16 / 36 points instead of 36 / 144; about as accurate as the base rule is on
-# the pairs just outside the near range, see tests/test_bem_3d.py)
-_NEAR_GAUSS = {1: 4, 2: 6}
+# composite: 25 / 64 points instead of 36 / 144, about as accurate on flat faces (the
+# distances these levels cover); deeper levels keep the composite rules
+_NEAR_GAUSS = {1: 5, 2: 8}
 _CHUNK = 1 << 21  # quadrature points per chunk of near-pair kernel evaluations
 _K3 = 1.0 / (8 * math.pi)  # traction prefactor, 3D
 
@@ -149,14 +149,13 @@ def _block_maps(dtype, device):
 
 def _to_blocks(c: Tensor, has_t: bool) -> list[Tensor | None]:
     """Component sums c (17, B, P, E) -> point-major matrices (B, P*3, E*3): U_a, U_b, T_a, T_b
-    (T parts None without normals). One gather and one strided write per matrix."""
+    (T parts None without normals)."""
     _, B, P, E = c.shape
     mats = []
     for rows, fac in _block_maps(c.dtype, c.device)[:4 if has_t else 2]:
-        out = c.new_empty(B, P, 3, E, 3)
-        torch.mul(c.index_select(0, rows).view(3, 3, B, P, E), fac.view(3, 3, 1, 1, 1),
-                  out=out.permute(2, 4, 0, 1, 3))
-        mats.append(out.view(B, P * 3, E * 3))
+        m = c.index_select(0, rows).view(3, 3, B, P, E).mul_(fac.view(3, 3, 1, 1, 1))
+        # one permuting copy (a strided write of the product is 3x slower for large P, E)
+        mats.append(m.permute(2, 3, 0, 4, 1).reshape(B, P * 3, E * 3))
     return mats + [None] * (4 - len(mats))
 
 
