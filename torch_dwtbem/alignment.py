@@ -148,7 +148,15 @@ def _levels_for(n: int, levels: int, min_size: int = 8) -> int:
     return j
 
 
-_NEIGHBOURS = torch.tensor([[-1, 0, 1]])
+_NEIGHBOURS: dict = {}
+
+
+def _neighbours(device: torch.device) -> Tensor:
+    """The offsets [[-1, 0, 1]] (int64) on ``device`` (cached, never written to)."""
+    t = _NEIGHBOURS.get(device)
+    if t is None:
+        t = _NEIGHBOURS[device] = torch.tensor([[-1, 0, 1]], device=device)
+    return t
 
 
 def _last_sum(x: Tensor) -> Tensor:
@@ -226,6 +234,14 @@ def cyclic_correspondence(
         shift (B,) fractional samples (``current[n + shift]`` matches ``target[n]``) and
         the weighted RMS distance (B,) at the best integer shift (rotation kept).
     """
+    return _cyclic_correspondence(current, target, weights, target_weights,
+                                  max_angle=max_angle, centre=centre, rms=True)
+
+
+def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weights, *,
+                           max_angle: float | None, centre: bool, rms: bool):
+    """:func:`cyclic_correspondence`; ``rms=False`` returns (shift, None) (the alignment
+    does not use the distance)."""
     B, C, N = current.shape
     if max_angle is not None and C != 2:
         raise ShapeError(f"current: expected (B, 2, N) with max_angle, got {tuple(current.shape)}")
@@ -287,17 +303,20 @@ def cyclic_correspondence(
                             torch.full_like(mag, -float("inf")))
     k = score.argmax(-1, keepdim=True)  # (B, 1)
     # the best score and its two neighbours in one gather
-    three = score.gather(1, torch.remainder(k + _NEIGHBOURS.to(k.device), N))
+    three = score.gather(1, torch.remainder(k + _neighbours(k.device), N))
     sm, s0, sp = three[:, 0], three[:, 1], three[:, 2]
     curv = sm - 2 * s0 + sp
     ok = torch.isfinite(curv) & (curv < 0)
     frac = torch.where(ok, 0.5 * (sm - sp) / torch.where(ok, curv, -torch.ones_like(curv)),
                        torch.zeros_like(s0))
+    shift = k[:, 0].to(current.dtype) + frac.clamp(-0.5, 0.5)
+    if not rms:
+        return shift, None
     if D is None:  # the distance at the best shift only (the same terms as D[k])
         Dk = (ecc.gather(1, k) + ett.gather(1, k) - 2 * real.gather(1, k)) / safe.gather(1, k)
     else:
         Dk = D.gather(1, k)
-    return k[:, 0].to(current.dtype) + frac.clamp(-0.5, 0.5), torch.sqrt(Dk[:, 0].clamp_min(0))
+    return shift, torch.sqrt(Dk[:, 0].clamp_min(0))
 
 
 def shift_mask(mask: Tensor, shift: Tensor, *, eps: float = 1e-6) -> Tensor:
@@ -857,7 +876,8 @@ def _align(current, target, *, levels: int = 3, refine: bool = True,
     d = values.shape[1]
     scale_on = (d == 2) if allow_scale is None else bool(allow_scale)
     if current.kind == "contour" and max_angle is not None:
-        shift, _ = cyclic_correspondence(values, tvalues, mc, mt, max_angle=max_angle)
+        shift, _ = _cyclic_correspondence(values, tvalues, mc, mt, max_angle=max_angle,
+                                          centre=True, rms=False)
         moved = fourier_shift(values, shift)
         mask = shift_mask(mc, shift)
         both = mask & mt
