@@ -389,3 +389,74 @@ def test_regularised_reproduces_translation_and_mu_free(occluded):
     mu = 37.0
     q = dataclasses.replace(p, Ga=p.Ga * mu, Gb=p.Gb * mu, Gpa=p.Gpa * mu, Gpb=p.Gpb * mu)
     torch.testing.assert_close(q.jacobian(0.35), p.jacobian(0.35), rtol=1e-9, atol=1e-11)
+
+
+def test_polyline_checks_name_the_scene():
+    pts = blob(16)
+    fold = pts.clone()
+    fold[5] = pts[3]  # segment 4->5 runs back over 3->4
+    with pytest.raises(ShapeError, match="fold.*scene 1"):
+        Boundary.polyline(torch.stack([pts, fold]), True)
+    dup = torch.cat([pts[:5], pts[4:5], pts[5:]])
+    ok = torch.cat([pts[:5], 0.5 * (pts[4:5] + pts[5:6]), pts[5:]])
+    with pytest.raises(ShapeError, match="zero-length element 4 in scene 1"):
+        Boundary.polyline(torch.stack([ok, dup]), True)
+    # a masked zero-length element is not an error
+    mask = torch.ones(2, 17, dtype=torch.bool)
+    mask[1, 4] = False
+    Boundary.polyline(torch.stack([ok, dup]), True, element_mask=mask)
+
+
+def test_clearance_threshold_and_scene():
+    """Points near a segment's interior (not a node) raise with the scene index; points just
+    outside the clearance band do not."""
+    nodes = ring(32, 40.0)
+    b = Boundary.polyline(nodes[None].expand(2, 32, 2).contiguous(), True)
+    mid = 0.5 * (nodes[3] + nodes[4])
+    seg = nodes[4] - nodes[3]
+    L = float(seg.norm())
+    inward = torch.tensor([-seg[1], seg[0]], dtype=F64) / L  # counter-clockwise ring: left
+    safe = torch.stack([torch.zeros(2, dtype=F64), mid + 2e-3 * L * inward])
+    near = torch.stack([torch.zeros(2, dtype=F64), mid + 5e-4 * L * inward])
+    BEM(nu=0.3, learnable=False).jacobian(b, safe[None].expand(2, 2, 2))
+    pts = torch.stack([safe, near])
+    with pytest.raises(ValueError, match="point 1 of scene 1 .* element 3"):
+        BEM(nu=0.3, learnable=False).jacobian(b, pts)
+
+
+def test_reused_buffers_do_not_leak_between_calls():
+    """BEM.jacobian without autograd reuses its closed-form buffers: results of earlier calls
+    stay intact and equal the fresh precompute path."""
+    bem = BEM(nu=0.3, learnable=False)
+    b1 = Boundary.polyline(blob(32)[None], True)
+    b2 = Boundary.polyline(1.3 * blob(32)[None].flip(1), True)
+    A1 = bem.jacobian(b1, PTS[None])
+    A1c = A1.clone()
+    A2 = bem.jacobian(b2, PTS[None])
+    torch.testing.assert_close(A1, A1c, rtol=0, atol=0)
+    torch.testing.assert_close(A1, jacobian_parts(b1, PTS[None]).jacobian(0.3), rtol=1e-12, atol=0)
+    torch.testing.assert_close(A2, jacobian_parts(b2, PTS[None]).jacobian(0.3), rtol=1e-12, atol=0)
+    # learnable: the graph keeps its own buffers (gradients after a later call are intact)
+    bl = BEM(nu=0.3)
+    g1 = torch.autograd.grad(bl.jacobian(b1, PTS[None]).sum(), bl.raw_nu)[0]
+    A = bl.jacobian(b1, PTS[None])
+    bl.jacobian(b2, PTS[None])
+    torch.testing.assert_close(torch.autograd.grad(A.sum(), bl.raw_nu)[0], g1)
+
+
+def test_batched_solve_chunks_match_per_scene():
+    """Batches above the solve chunk (per-scene nu, occluded scenes) equal scene-by-scene."""
+    B = 40
+    g = torch.Generator().manual_seed(3)
+    nodes = blob(24)[None] * (1 + 0.2 * torch.rand(B, 1, 1, generator=g, dtype=F64))
+    mask = torch.ones(B, 24, dtype=torch.bool)
+    mask[::3, 5:9] = False
+    b = Boundary.polyline(nodes, True, element_mask=mask)
+    nu = 0.1 + 0.35 * torch.rand(B, generator=g, dtype=F64)
+    pts = PTS[None].expand(B, -1, -1)
+    for occ in ("fill", "drop"):
+        A = jacobian_parts(b, pts, occlusion=occ).jacobian(nu)
+        for s in (0, 3, 33, 39):
+            bs = Boundary.polyline(nodes[s:s + 1], True, element_mask=mask[s:s + 1])
+            ref = jacobian_parts(bs, pts[s:s + 1], occlusion=occ).jacobian(nu[s:s + 1])
+            torch.testing.assert_close(A[s:s + 1], ref, rtol=1e-12, atol=1e-14)

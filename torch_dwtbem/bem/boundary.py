@@ -123,7 +123,7 @@ class Boundary:
             orient = sign.to(nodes.dtype)[:, element_loop] if len(counts) > 1 else (
                 sign.to(nodes.dtype).expand(B, E))
         b = cls(nodes, elements, mask, bool(closed), "polyline", element_loop, orient)
-        b._validate_polyline(counts)
+        b._validate_polyline(counts, all_active=True if element_mask is None else None)
         return b
 
     @classmethod
@@ -327,20 +327,57 @@ class Boundary:
         )
 
     # ------------------------------------------------------------------ validation
-    def _validate_polyline(self, counts) -> None:
+    def _validate_polyline(self, counts, all_active: bool | None = None) -> None:
+        """Raise ShapeError on zero-length segments, fold-backs and (2D closed) crossings.
+
+        The common case (a valid polyline) costs one host sync: the per-element tests and the
+        star-shape test are reduced together, and only a failure re-runs them one by one for
+        the message. ``all_active``: the element mask is known to be all True."""
         x = self.element_nodes()  # (B, E, 2, d)
         tang = x[:, :, 1] - x[:, :, 0]
-        length = tang.norm(dim=-1)
+        length = torch.linalg.vector_norm(tang, dim=-1)
         mask = self.element_mask
-        scale = (self.nodes.amax(1) - self.nodes.amin(1)).norm(dim=-1)[:, None]
+        if all_active is None:
+            all_active = bool(mask.all())
+        scale = torch.linalg.vector_norm(self.nodes.amax(1) - self.nodes.amin(1), dim=-1)[:, None]
+        bad = length <= 1e-12 * scale
+        if not all_active:
+            bad = bad & mask
+        bad = bad.any()
+        pairs = self.adjacency()  # consecutive elements: j starts where i ends
+        if pairs.numel():
+            i, j = pairs[:, 0], pairs[:, 1]
+            # cos(t_i, t_j) < -0.999 without the division (lengths are nonzero unless raised)
+            fold = (tang[:, i] * tang[:, j]).sum(-1) < -0.999 * (length[:, i] * length[:, j])
+            if not all_active:
+                fold = fold & mask[:, i] & mask[:, j]
+            bad = bad | fold.any()
+        E = self.num_elements
+        star_case = self.dim == 2 and self.closed and len(counts) == 1 and all_active
+        if star_case:
+            bad_any, star = torch.stack([bad, _star_shaped_scenes(x).all()]).tolist()
+        else:
+            bad_any, star = bool(bad), False
+        if bad_any:
+            self._raise_invalid(x, tang, length, scale, pairs)
+        if star:
+            return  # simple by construction: no O(E^2) crossing test needed
+        if self.dim == 2 and self.closed and E <= _CROSSING_MAX_ELEMENTS:
+            # all-pairs crossing test, in batch chunks of bounded memory (skipped for very long
+            # polylines: consecutive fold-backs are still caught above)
+            per = max(1, _CROSSING_CHUNK // (E * E))
+            for s in range(0, self.batch_size, per):
+                _check_no_crossing(x[s:s + per], self.elements, mask[s:s + per], offset=s)
+
+    def _raise_invalid(self, x, tang, length, scale, pairs) -> None:
+        """The per-element tests of :meth:`_validate_polyline` one by one, with messages."""
+        mask = self.element_mask
         if bool(((length <= 1e-12 * scale) & mask).any()):
             b, e = [int(v) for v in torch.nonzero((length <= 1e-12 * scale) & mask)[0]]
             raise ShapeError(
                 f"nodes: expected distinct consecutive nodes, got a zero-length element {e} in scene {b}"
             )
         unit = tang / length.clamp_min(torch.finfo(length.dtype).tiny)[..., None]
-        # consecutive elements: j starts where i ends
-        pairs = self.adjacency()
         if pairs.numel():
             i, j = pairs[:, 0], pairs[:, 1]
             cos = (unit[:, i] * unit[:, j]).sum(-1)
@@ -351,15 +388,6 @@ class Boundary:
                     "nodes: expected a polyline without fold-backs, got consecutive segments "
                     f"{int(i[p])} and {int(j[p])} in scene {b} folding back (crossing consecutive nodes)"
                 )
-        E = self.num_elements
-        if self.dim == 2 and self.closed and len(counts) == 1 and _star_shaped(x, mask):
-            return  # simple by construction: no O(E^2) crossing test needed
-        if self.dim == 2 and self.closed and E <= _CROSSING_MAX_ELEMENTS:
-            # all-pairs crossing test, in batch chunks of bounded memory (skipped for very long
-            # polylines: consecutive fold-backs are still caught above)
-            per = max(1, _CROSSING_CHUNK // (E * E))
-            for s in range(0, self.batch_size, per):
-                _check_no_crossing(x[s:s + per], self.elements, mask[s:s + per], offset=s)
 
 
 @functools.lru_cache(maxsize=64)
@@ -430,21 +458,18 @@ def _element_mask(mask, B: int, E: int, device) -> Tensor:
     return check_mask(mask, (B, E), "element_mask").to(device)
 
 
-def _star_shaped(x: Tensor, mask: Tensor) -> bool:
-    """True when every scene's closed loop (segments x (B, E, 2, 2), all active) is
+def _star_shaped_scenes(x: Tensor) -> Tensor:
+    """(B,) bool: the scene's closed loop (segments x (B, E, 2, 2), all active) is
     star-shaped about its vertex mean c: every segment turns strictly the same way about c and
     the turns add up to one full turn. Then each ray from c meets the loop exactly once, so
     the loop is simple (an O(E) sufficient test; False means "run the full test")."""
-    if not bool(mask.all()):
-        return False
     c = x[:, :, 0].mean(1, keepdim=True)  # (B, 1, 2)
     a, b = x[:, :, 0] - c, x[:, :, 1] - c
     cr = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
     dot = (a * b).sum(-1)
     sign = torch.sign(cr[:, :1])
     turn = torch.atan2(cr, dot).sum(-1).abs()  # (B,) total turn, 2 pi once around
-    ok = ((cr * sign) > 0).all(-1) & ((turn - 2 * math.pi).abs() < 1e-6)
-    return bool(ok.all())
+    return ((cr * sign) > 0).all(-1) & ((turn - 2 * math.pi).abs() < 1e-6)
 
 
 def _check_no_crossing(x: Tensor, elements: Tensor, mask: Tensor, offset: int = 0) -> None:

@@ -7,7 +7,7 @@ from torch import Tensor
 
 from .boundary import Boundary
 
-__all__ = ["check_clearance", "pair_distance", "point_element_distance"]
+__all__ = ["check_clearance", "check_segment_clearance", "pair_distance", "point_element_distance"]
 
 
 def pair_distance(p: Tensor, x: Tensor) -> Tensor:
@@ -57,3 +57,31 @@ def check_clearance(points: Tensor, bnd: Boundary, min_distance: float) -> Tenso
             f"{min_distance:g} element sizes"
         )
     return dist
+
+
+def check_segment_clearance(points: Tensor, bnd: Boundary, min_distance: float) -> None:
+    """:func:`check_clearance` for segment elements without the distances: the same test
+    ``|p - foot| < min_distance L`` in squared form on (B, P, E) components (one host sync);
+    a hit re-runs :func:`check_clearance` for the message."""
+    x = bnd.element_nodes()  # (B, E, 2, d)
+    d = x.shape[-1]
+    # per coordinate k: rel_k = p_k - a_k (B, P, E), ab_k (B, 1, E)
+    ab = [(x[:, :, 1, k] - x[:, :, 0, k])[:, None] for k in range(d)]
+    rel = [points[:, :, k, None] - x[:, None, :, 0, k] for k in range(d)]
+    ab2 = _dot(ab, ab)  # squared length (= squared diameter)
+    s = (_dot(rel, ab) / ab2.clamp_min(torch.finfo(x.dtype).tiny)).clamp_(0, 1)
+    off = [torch.addcmul(r, s, v, value=-1) for r, v in zip(rel, ab, strict=True)]
+    off2 = _dot(off, off)
+    near = off2 < (min_distance * min_distance) * ab2
+    if not bool(bnd.element_mask.all()):
+        near = near & bnd.element_mask[:, None, :]
+    if bool(near.any()):
+        check_clearance(points, bnd, min_distance)
+
+
+def _dot(u: list[Tensor], v: list[Tensor]) -> Tensor:
+    """sum_k u_k v_k of per-coordinate tensors (broadcasting)."""
+    out = u[0] * v[0]
+    for a, b in zip(u[1:], v[1:], strict=True):
+        out = torch.addcmul(out, a, b)
+    return out

@@ -37,7 +37,7 @@ import torch
 from torch import Tensor
 
 from .boundary import Boundary
-from .distance import check_clearance
+from .distance import check_segment_clearance
 
 __all__ = [
     "segment_integrals",
@@ -266,7 +266,7 @@ def segment_parts(
     ``layout``; columns of inactive elements are zero. ``workspace``: see :func:`_integrals`."""
     B, M, d = points.shape
     E = bnd.num_elements
-    check_clearance(points, bnd, min_distance)
+    check_segment_clearance(points, bnd, min_distance)
     X, orient = bnd.element_nodes(), bnd.orientation
     allp = torch.cat([X.mean(2), points], 1)  # the centroids first
     vals = _integrals(allp, bnd.elements, X, orient, True, layout, workspace)
