@@ -3,6 +3,7 @@
     python benchmarks/results.py                 # all rows (about an hour on 2 CPU cores)
     python benchmarks/results.py --only contour  # rows whose name contains "contour"
     python benchmarks/results.py --jobs 2        # two runs at a time
+    python benchmarks/results.py --rows contour,surface   # exactly these rows
 
 Each run writes docs/results/<name>.json, .md and .png; the script then rebuilds
 docs/results.md from all JSON files present (runs missing a file are listed as not run).
@@ -47,6 +48,10 @@ RUNS: dict[str, tuple[str, list[str]]] = {
     "methods_contour_rot30": ("methods", ["--modality", "contour", "--rotation", "30",
                                           "--method", "dwt-bem", "--method", "fft",
                                           "--method", "dwt-jac"]),
+    # the paper's rotation finding: targets rotated by 30 to 45 degrees (random sense)
+    "methods_contour_rot30plus": ("methods", ["--modality", "contour", "--rotation", "45",
+                                              "--min-rotation", "30", "--method", "dwt-bem",
+                                              "--method", "fft", "--method", "dwt-jac"]),
     "methods_contour_occ40": ("methods", ["--modality", "contour", "--occlusion", "0.4",
                                           "--method", "dwt-bem", "--method", "fft",
                                           "--method", "dwt-jac"]),
@@ -106,13 +111,19 @@ def write_markdown() -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="", help="run rows whose name contains this")
+    parser.add_argument("--rows", default="", help="comma-separated row names to run")
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--scenes", type=int, default=20)
     parser.add_argument("--max-iters", type=int, default=60)
     parser.add_argument("--markdown-only", action="store_true")
     a = parser.parse_args()
     if not a.markdown_only:
-        todo = [(n, args) for n, (_, args) in RUNS.items() if a.only in n]
+        rows = [r for r in a.rows.split(",") if r]
+        unknown = sorted(set(rows) - set(RUNS))
+        if unknown:
+            parser.error(f"--rows: unknown rows {unknown}; known: {sorted(RUNS)}")
+        todo = [(n, args) for n, (_, args) in RUNS.items()
+                if (n in rows if rows else a.only in n)]
         with ThreadPoolExecutor(a.jobs) as pool:
             codes = list(pool.map(lambda t: run(t[0], t[1], a.scenes, a.max_iters), todo))
         if any(codes):
