@@ -610,7 +610,11 @@ def _similarity_fit(current: Tensor, target: Tensor, w: Tensor, allow_scale: boo
     xc, xt = current - mc[:, None], target - mt[:, None]
     cov = (w3 * xt).transpose(1, 2) @ xc / wsum[:, None, None]  # (B, d, d)
     u, sv, vh = torch.linalg.svd(cov)
-    det = torch.linalg.det(u @ vh)
+    uv = u @ vh
+    if d == 2:  # only sign(det) and det == 0 are used: the 2x2 formula gives the same +-1
+        det = uv[:, 0, 0] * uv[:, 1, 1] - uv[:, 0, 1] * uv[:, 1, 0]
+    else:
+        det = torch.linalg.det(uv)
     fix = torch.ones_like(sv)
     fix[:, -1] = torch.sign(det) + (det == 0).to(det.dtype)
     rot = u @ (fix[..., None] * vh)
