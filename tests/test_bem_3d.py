@@ -203,14 +203,20 @@ def test_component_kernel_sums_match_kelvin_parts():
     for n_base, level in ((3, 0), (2, 0), (3, 1)):
         comps, _ = gp._pair_sums("quad", p[None], X[None], orient, b, idx, idx, n_base, level,
                                  False, True)
-        got = gp._to_blocks(comps.view(17, 1, 1, K), True)  # (1, 3, K*3) each
+        rows = [torch.zeros(1, 1, 3, K, 3, dtype=F64) for _ in range(4)]
+        gp._write_rows(comps.view(17, 1, 1, K), rows, 0, True)
+        pairs = [torch.zeros(1, 1, 3, K, 3, dtype=F64) for _ in range(4)]
+        gp._write_pairs(comps, pairs, b, b, idx, True)
+        for a_, b_ in zip(rows, pairs, strict=True):
+            torch.testing.assert_close(a_, b_, rtol=0, atol=0)
+        got = rows
         _, w, N, dN = cached_rule("quad", n_base, level, F64, "cpu")
         xq, n, jac = gp._geometry("quad", X, N, dN, orient[0], 3)  # (K, Q, 3)
         r = xq - p[:, None]
         wj = (w * jac)[..., None, None]
         want = [(wj * v).sum(1) for v in kelvin_displacement_parts(r) + kelvin_traction_parts(r, n)]
         for g_, w_ in zip(got, want, strict=True):
-            blocks = g_.view(3, K, 3).permute(1, 0, 2)
+            blocks = g_[0, 0].permute(1, 0, 2)
             torch.testing.assert_close(blocks, w_, rtol=1e-12, atol=1e-14)
 
 

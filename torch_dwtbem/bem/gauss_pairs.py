@@ -18,6 +18,7 @@ Singular self terms in 3D (collocation at the element's own centroid), method.md
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -85,8 +86,8 @@ def _workspace(shape, like: Tensor) -> dict[str, Tensor]:
     chunks: big fresh allocations are page-faulted on every use and cost as much as the maths."""
     return {
         "r": like.new_empty((5,) + shape),
+        "f": like.new_empty((_NCOMP,) + shape),
         "p5": like.new_empty((5,) + shape),
-        "p6": like.new_empty((6,) + shape),
         "p3": like.new_empty((3,) + shape),
         "a": like.new_empty(shape),
         "b": like.new_empty(shape),
@@ -102,29 +103,27 @@ def _kernel_sums(r: Tensor, wj: Tensor, n: Tensor | None, out: Tensor, ws: dict)
     normals likewise or None (all broadcastable to r's shape), out (17, *S), ws a
     :func:`_workspace` of r's shape (r may be ws["r"]). Rows of ``out``: [sum a1,
     sum a3 r_i r_j (ij in _SYM), sum a3 r.n, sum a3 (r x n) (3), sum a3 (r.n / R^2) r_i r_j
-    (ij in _SYM)]; rows 7..16 are zero without normals."""
-    p3, p5, p6 = ws["p3"], ws["p5"], ws["p6"]
+    (ij in _SYM)]; rows 7..16 are zero without normals. The 17 summands are written into one
+    buffer and summed over the quadrature axis at once."""
+    f, p3 = ws["f"], ws["p3"]
     inv2 = torch.sum(torch.mul(r[0:3], r[0:3], out=p3), 0, out=ws["a"]).reciprocal_()
-    a = torch.sqrt(inv2, out=ws["b"]).mul_(wj)  # a1 = w J / R (sqrt(1/R^2) beats rsqrt)
-    torch.sum(a, 0, out=out[0])
-    a3 = a.mul_(inv2)
-    ar = torch.mul(r, a3, out=p5)
-    torch.mul(ar[0:3], r[0:3], out=p6[0:3])
-    torch.mul(ar[0:3], r[1:4], out=p6[3:6])
-    torch.sum(p6, 1, out=out[1:7])
+    torch.sqrt(inv2, out=f[0]).mul_(wj)  # a1 = w J / R (sqrt(1/R^2) beats rsqrt)
+    a3 = torch.mul(f[0], inv2, out=ws["b"])
+    ar = torch.mul(r, a3, out=ws["p5"])
+    torch.mul(ar[0:3], r[0:3], out=f[1:4])
+    torch.mul(ar[0:3], r[1:4], out=f[4:7])
     if n is None:
+        torch.sum(f[0:7], 1, out=out[0:7])
         out[7:].zero_()
         return out
     rn = torch.sum(torch.mul(r[0:3], n[0:3], out=p3), 0, out=ws["c"])
-    torch.sum(torch.mul(a3, rn, out=p3[0]), 0, out=out[7])
-    cross = torch.mul(ar[1:4], n[2:5], out=p3)
-    cross.addcmul_(ar[2:5], n[1:4], value=-1)  # (a3 r) x n
-    torch.sum(cross, 1, out=out[8:11])
-    p6.mul_(rn.mul_(inv2))
-    torch.sum(p6, 1, out=out[11:17])
-    return out
+    torch.mul(a3, rn, out=f[7])
+    torch.mul(ar[1:4], n[2:5], out=f[8:11]).addcmul_(ar[2:5], n[1:4], value=-1)  # (a3 r) x n
+    torch.mul(f[1:7], rn.mul_(inv2), out=f[11:17])
+    return torch.sum(f, 1, out=out)
 
 
+@functools.lru_cache(maxsize=16)
 def _block_maps(dtype, device):
     """Per matrix (U_a, U_b, T_a, T_b): the component row of each of the 9 entries (i, j) of a
     3 x 3 block and its factor (the kernels' constants and signs)."""
@@ -147,16 +146,30 @@ def _block_maps(dtype, device):
             for r, f in maps]
 
 
-def _to_blocks(c: Tensor, has_t: bool) -> list[Tensor | None]:
-    """Component sums c (17, B, P, E) -> point-major matrices (B, P*3, E*3): U_a, U_b, T_a, T_b
-    (T parts None without normals)."""
-    _, B, P, E = c.shape
-    mats = []
-    for rows, fac in _block_maps(c.dtype, c.device)[:4 if has_t else 2]:
-        m = c.index_select(0, rows).view(3, 3, B, P, E).mul_(fac.view(3, 3, 1, 1, 1))
-        # one permuting copy (a strided write of the product is 3x slower for large P, E)
-        mats.append(m.permute(2, 3, 0, 4, 1).reshape(B, P * 3, E * 3))
-    return mats + [None] * (4 - len(mats))
+def _maps(c: Tensor, has_t: bool):
+    return _block_maps(c.dtype, str(c.device))[:4 if has_t else 2]
+
+
+def _write_rows(c: Tensor, mats: list[Tensor], s: int, has_t: bool) -> None:
+    """Component sums c (17, B, m, E) of points s:s+m -> rows of the matrices (B, P, 3, E, 3)."""
+    _, B, m, E = c.shape
+    for (rows, fac), M in zip(_maps(c, has_t), mats, strict=False):
+        blk = c.index_select(0, rows).view(3, 3, B, m, E).permute(2, 3, 0, 4, 1)
+        torch.mul(blk, fac.view(3, 1, 3), out=M[:, s:s + m])
+
+
+def _write_pairs(c: Tensor, mats: list[Tensor], b: Tensor, p: Tensor, e: Tensor,
+                 has_t: bool) -> None:
+    """Component sums c (17, K) of the pairs (b, p, e) -> their blocks of the matrices."""
+    K = c.shape[1]
+    _, P, _, E, _ = mats[0].shape
+    # flat positions of the 9 entries [b, p, i, e, j] of every pair (one 1-D index_copy_)
+    ij = torch.arange(3, device=c.device)
+    base = (b * P + p) * (9 * E) + e * 3
+    flat = (base[:, None, None] + ij[:, None] * (3 * E) + ij).reshape(-1)
+    for (rows, fac), M in zip(_maps(c, has_t), mats, strict=False):
+        blk = (c.index_select(0, rows) * fac[:, None]).view(9, K).T
+        M.view(-1).index_copy_(0, flat, blk.reshape(-1))
 
 
 def _gradient_sums(r: Tensor, wj: Tensor, n: Tensor | None):
@@ -233,8 +246,9 @@ def _pair_sums(kind, points, X, orient, b, p, e, n_base, level, gradient, has_t)
     return out, grads
 
 
-def _dense_sums(kind, points, X, orient, n_base, has_t):
-    """Component sums (17, B, P, E) of every pair with the ``n_base`` rule, in chunks of points."""
+def _dense_blocks(kind, points, X, orient, n_base, has_t) -> list[Tensor]:
+    """Matrices (B, P, 3, E, 3) (U_a, U_b and, with normals, T_a, T_b) of every pair with the
+    ``n_base`` rule, in chunks of points: each chunk's sums go to its rows while in cache."""
     B, P, _ = points.shape
     E = X.shape[1]
     xi, w, N, dN = cached_rule(kind, n_base, 0, points.dtype, points.device)
@@ -245,15 +259,19 @@ def _dense_sums(kind, points, X, orient, n_base, has_t):
     wj = (w * jac).permute(2, 0, 1)[:, :, None]  # (Q, B, 1, E)
     nq = n.permute(3, 2, 0, 1)[rep][:, :, :, None] if has_t else None
     pts = points.permute(2, 0, 1)[rep][:, None, :, :, None]  # (5, 1, B, P, 1)
-    out = points.new_empty(_NCOMP, B, P, E)
+    mats = [points.new_empty(B, P, 3, E, 3) for _ in range(4 if has_t else 2)]
     step = max(1, _CHUNK_SUMS // (B * E * Q))
     ws = _workspace((Q, B, min(step, P), E), points)
+    ws["out"] = points.new_empty(_NCOMP, B, min(step, P), E)
     for s in range(0, P, step):
         m = min(step, P - s)
-        w_ = ws if m == ws["a"].shape[2] else _workspace((Q, B, m, E), points)
+        w_ = ws
+        if m != ws["a"].shape[2]:
+            w_ = _workspace((Q, B, m, E), points)
+            w_["out"] = points.new_empty(_NCOMP, B, m, E)
         r = torch.sub(xq, pts[:, :, :, s:s + m], out=w_["r"])
-        _kernel_sums(r, wj, nq, out[:, :, s:s + m], w_)
-    return out
+        _write_rows(_kernel_sums(r, wj, nq, w_["out"], w_), mats, s, has_t)
+    return mats
 
 
 def gauss_integrals(points, bnd, X, orient, h, dist, collocation, gradient, has_t):
@@ -276,7 +294,7 @@ def gauss_integrals(points, bnd, X, orient, h, dist, collocation, gradient, has_
     dtype, dev = points.dtype, points.device
     base = _BASE[kind]
     graded = collocation and not gradient and _FAR[kind] != base
-    comps = _dense_sums(kind, points, X, orient, _FAR[kind] if graded else base, has_t)
+    mats = _dense_blocks(kind, points, X, orient, _FAR[kind] if graded else base, has_t)
     res = []
     if gradient:  # derivative parts (interior points only: P is small) in the (K, Q, 3) layout
         xi, w, N, dN = cached_rule(kind, base, 0, dtype, dev)
@@ -294,7 +312,6 @@ def gauss_integrals(points, bnd, X, orient, h, dist, collocation, gradient, has_
     cand &= bnd.element_mask[:, None, :]
     if collocation:
         cand &= ~torch.eye(E, dtype=torch.bool, device=dev)[None]
-    flat_c = comps.view(_NCOMP, -1)
     bi, pi, ei = torch.nonzero(cand, as_tuple=True)
     refined = None
     if bi.numel():
@@ -314,7 +331,7 @@ def gauss_integrals(points, bnd, X, orient, h, dist, collocation, gradient, has_
         for s in range(0, mb.numel(), per):
             j = slice(s, s + per)
             v, _ = _pair_sums(kind, points, X, orient, mb[j], mp[j], me[j], base, 0, False, has_t)
-            flat_c.index_copy_(1, (mb[j] * P + mp[j]) * E + me[j], v)
+            _write_pairs(v, mats, mb[j], mp[j], me[j], has_t)
     if bi.numel():
         tiny = torch.finfo(dtype).tiny
         lev = torch.ceil(torch.log2(_C[kind] * h[bi, ei] / dd.clamp_min(tiny)))
@@ -331,12 +348,11 @@ def gauss_integrals(points, bnd, X, orient, h, dist, collocation, gradient, has_
                 j = sel[s:s + per]
                 v, g = _pair_sums(kind, points, X, orient, bi[j], pi[j], ei[j], nb, lk,
                                   gradient, has_t)
-                flat_c.index_copy_(1, flat[j], v)
+                _write_pairs(v, mats, bi[j], pi[j], ei[j], has_t)
                 for i, gv in enumerate(g):
                     if gv is not None:
                         res[i] = res[i].index_copy(0, flat[j], gv)
-    out = dict(zip(["Ua", "Ub", "Ta", "Tb"], _to_blocks(comps, has_t), strict=True))
-    out = {k: v for k, v in out.items() if v is not None}
+    out = {k: M.view(B, P * 3, E * 3) for k, M in zip(["Ua", "Ub", "Ta", "Tb"], mats, strict=False)}
     if gradient:
         for name, v in zip(["dUa", "dUb", "dTa", "dTb"], res, strict=True):
             if v is not None:
