@@ -75,10 +75,10 @@ def _check_finite_cheap(x: Tensor, name: str) -> None:
 def _sum_squares(x: Tensor, dim: int) -> Tensor:
     """``(x * x).sum(dim)`` for a small dim (2 or 3) as explicit products: a reduction over
     a dim of 2 costs a strided pass per element in torch (about 10x slower for big batches)."""
-    parts = x.unbind(dim)
-    out = parts[0] * parts[0]
+    parts = (x * x).unbind(dim)  # one contiguous square, then the (strided) adds
+    out = parts[0]
     for p in parts[1:]:
-        out = out + p * p
+        out = out + p
     return out
 
 
@@ -516,7 +516,8 @@ class ShapeSignal:
                 if anchors is not None:
                     anchors = torch.where(anchors == P, torch.zeros_like(anchors), anchors)
             x, y = points[..., 0], points[..., 1]
-            area = 0.5 * (x * torch.roll(y, -1, 1) - torch.roll(x, -1, 1) * y).sum(1)
+            nxt_pts = torch.roll(points, -1, 1)  # one roll of both coordinates
+            area = 0.5 * (x * nxt_pts[..., 1] - nxt_pts[..., 0] * y).sum(1)
             if not bool((area != 0).all()):
                 raise ShapeError(f"{name}: expected a contour enclosing a non-zero area, got a "
                                  "degenerate (zero-area) outline")
