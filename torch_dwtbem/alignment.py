@@ -126,8 +126,9 @@ def _omega(n: int, dtype: torch.dtype, device: torch.device) -> Tensor:
     key = (n, dtype, device)
     omega = _OMEGA_CACHE.get(key)
     if omega is None:
-        f = torch.arange(n // 2 + 1, device=device, dtype=dtype)
-        omega = _OMEGA_CACHE[key] = (2.0 * math.pi / n) * f
+        with torch.inference_mode(False):  # a normal tensor, usable by autograd later
+            f = torch.arange(n // 2 + 1, device=device, dtype=dtype)
+            omega = _OMEGA_CACHE[key] = (2.0 * math.pi / n) * f
     return omega
 
 
@@ -136,7 +137,8 @@ def _arange(n: int, device: torch.device) -> Tensor:
     key = (n, device)
     ar = _ARANGE_CACHE.get(key)
     if ar is None:
-        ar = _ARANGE_CACHE[key] = torch.arange(n, device=device)
+        with torch.inference_mode(False):
+            ar = _ARANGE_CACHE[key] = torch.arange(n, device=device)
     return ar
 
 
@@ -155,7 +157,8 @@ def _neighbours(device: torch.device) -> Tensor:
     """The offsets [[-1, 0, 1]] (int64) on ``device`` (cached, never written to)."""
     t = _NEIGHBOURS.get(device)
     if t is None:
-        t = _NEIGHBOURS[device] = torch.tensor([[-1, 0, 1]], device=device)
+        with torch.inference_mode(False):
+            t = _NEIGHBOURS[device] = torch.tensor([[-1, 0, 1]], device=device)
     return t
 
 

@@ -72,6 +72,12 @@ def _entry_tables(sizes: list[int], levels: int, dtype, device) -> tuple[Tensor,
     key = ("entries", tuple(sizes), levels, dtype, device)
     out = _TABLES.get(key)
     if out is None:
+        return _make_entry_tables(key, sizes, levels, dtype, device)
+    return out
+
+
+def _make_entry_tables(key, sizes, levels, dtype, device) -> tuple[Tensor, Tensor]:
+    with torch.inference_mode(False):  # normal tensors, usable by autograd later
         scales, rows = [], []
         for i, n in enumerate(sizes):
             j = levels if i == 0 else levels - i + 1
@@ -87,7 +93,8 @@ def _default_weights(levels: int, dtype, device) -> Tensor:
     key = ("weights", levels, dtype, device)
     w = _TABLES.get(key)
     if w is None:
-        w = _TABLES[key] = 0.5 ** torch.arange(levels + 1, dtype=dtype, device=device)
+        with torch.inference_mode(False):
+            w = _TABLES[key] = 0.5 ** torch.arange(levels + 1, dtype=dtype, device=device)
     return w
 
 

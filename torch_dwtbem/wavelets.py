@@ -98,7 +98,9 @@ def _cached_filters(kind: int, dtype: torch.dtype, device: torch.device) -> Tens
     key = (kind, dtype, device)
     w = _FILTER_CACHE.get(key)
     if w is None:
-        w = (haar_filters1d if kind == 1 else haar_filters2d)(dtype, device)
+        # a normal tensor even when first built under inference_mode (autograd may save it)
+        with torch.inference_mode(False):
+            w = (haar_filters1d if kind == 1 else haar_filters2d)(dtype, device)
         _FILTER_CACHE[key] = w
     return w
 
@@ -116,8 +118,10 @@ def _analysis_matrix(n: int, levels: int, dtype: torch.dtype, device: torch.devi
     key = (n, levels, dtype, device)
     m = _MATRIX_CACHE.get(key)
     if m is None:
-        eye = torch.eye(n, dtype=torch.float64)
-        m = torch.cat(_dwt1d_slice(eye, levels), dim=-1).to(dtype=dtype, device=device)
+        # a normal tensor even when first built under inference_mode (autograd may save it)
+        with torch.inference_mode(False):
+            eye = torch.eye(n, dtype=torch.float64)
+            m = torch.cat(_dwt1d_slice(eye, levels), dim=-1).to(dtype=dtype, device=device)
         _MATRIX_CACHE[key] = m
     return m
 
