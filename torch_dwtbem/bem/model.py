@@ -84,7 +84,7 @@ def _validate_nu(nu, like: Tensor) -> Tensor:
     if nu.dim() > 1:
         raise ShapeError(f"nu: expected a scalar or (B,), got {tuple(nu.shape)}")
     v = nu.detach()
-    if not bool(torch.isfinite(v).all()) or bool(((v < 0) | (v >= 0.5)).any()):
+    if not bool(((v >= 0) & (v < 0.5)).all()):  # also False for NaN
         raise ValueError(f"nu: expected Poisson's ratio in [0, 0.5), got {v.cpu().tolist()}")
     return nu
 
@@ -110,6 +110,9 @@ class JacobianParts:
     permutation Q (G' = G Q^T, H' = H Q^T: G_p' G'^-1 H' = G_p G^-1 H Q^T), so the solve is the
     same; :meth:`jacobian` returns the point-major A either way. ``c_diag`` (B, E*d), when
     given, is C as a diagonal in that layout (C = diag(c_diag) Q^T), used instead of a matmul.
+    ``capacity_safe``: every scene's capacity was screened out of the degenerate band for all
+    nu (the per-call check is skipped); ``has_fill``: ``fill`` has a nonzero entry (None:
+    look).
     """
 
     dim: int
@@ -137,6 +140,8 @@ class JacobianParts:
     nodal: Tensor | None = None
     layout: str = "point"
     c_diag: Tensor | None = None
+    capacity_safe: bool = False
+    has_fill: bool | None = None
 
     @property
     def batch_size(self) -> int:
@@ -158,7 +163,7 @@ class JacobianParts:
         nu = nu.reshape(-1, 1, 1)
         f = 1 / (1 - nu)
         G = torch.addcmul(self.Gb, self.Ga, (3 - 4 * nu).expand(self.Ga.shape[0], 1, 1))
-        if bool(self.fill.any()):
+        if self.has_fill if self.has_fill is not None else bool(self.fill.any()):
             diag = self._diagonal(G)
             scale = (diag.abs() * (1 - self.fill)).sum(-1) / (1 - self.fill).sum(-1).clamp_min(1)
             G = G + self._cols(torch.diag_embed(self.fill * scale.detach()[:, None]))
@@ -201,7 +206,8 @@ class JacobianParts:
         return torch.linalg.solve(M.mT, rows.mT).mT @ Gt
 
     def _check(self, nu: Tensor) -> None:
-        if not self.check_conditioning or self.capacity is None or self.alpha is not None:
+        if (not self.check_conditioning or self.capacity is None or self.alpha is not None
+                or self.capacity_safe):
             return
         nu_e = effective_nu(nu.detach(), self.plane).reshape(-1)
         r_deg = torch.exp(1 / (2 * (3 - 4 * nu_e)))
@@ -323,30 +329,38 @@ def _capacity(Ua: Tensor, bnd: Boundary, layout: str = "point") -> Tensor:
 _CAP_LOW, _CAP_HIGH = math.exp(1 / 6 - 0.1), math.exp(1 / 2 + 0.1)
 
 
-def _capacity_screened(Ua: Tensor, bnd: Boundary, layout: str = "point") -> Tensor:
+def _capacity_screened(Ua: Tensor, bnd: Boundary, layout: str = "point",
+                       all_active: bool | None = None) -> tuple[Tensor, bool]:
     """Capacity, solving for it only where cheap bounds cannot rule out the degenerate band:
     cap <= diam / sqrt(3) (Jung's enclosing disk), cap >= L_max / 4 (a segment's capacity,
-    capacity is monotone) and, for a fully visible closed curve, cap >= diam / 4."""
+    capacity is monotone) and, for a fully visible closed curve, cap >= diam / 4. Returns
+    (cap (B,), True when every scene was screened out: cap is then 0 or inf)."""
     nodes = bnd.nodes
     m = bnd.element_mask
-    if bool(m.all()):
-        lo, hi = nodes.amin(1), nodes.amax(1)
+    if all_active is None:
+        all_active = bool(m.all())
+    if all_active:
+        lo, hi = torch.aminmax(nodes, dim=1)
     else:
         X = bnd.element_nodes()
         active = m[..., None, None]
         big = torch.finfo(nodes.dtype).max
         lo = torch.where(active, X, big).amin((1, 2))
         hi = torch.where(active, X, -big).amax((1, 2))
-    diag = (hi - lo).norm(dim=-1)  # >= diam >= diag / sqrt(2)
+    diag = torch.linalg.vector_norm(hi - lo, dim=-1)  # >= diam >= diag / sqrt(2)
     upper = diag / math.sqrt(3)
-    lower = (bnd.sizes() * m).amax(-1) / 4
-    full = bnd.scene_closed()
-    lower = torch.where(full, torch.maximum(lower, diag / (4 * math.sqrt(2))), lower)
+    lower = (bnd.sizes() if all_active else bnd.sizes() * m).amax(-1) / 4
+    if bnd.closed and all_active:
+        lower = torch.maximum(lower, diag / (4 * math.sqrt(2)))
+    elif bnd.closed:
+        lower = torch.where(bnd.scene_closed(), torch.maximum(lower, diag / (4 * math.sqrt(2))),
+                            lower)
     safe_small, safe_big = upper < _CAP_LOW, lower > _CAP_HIGH
     cap = torch.where(safe_small, 0.0, torch.where(safe_big, math.inf, torch.nan)).to(nodes.dtype)
-    if bool((~safe_small & ~safe_big).any()):
-        cap = torch.where(safe_small | safe_big, cap, _capacity(Ua, bnd, layout))
-    return cap
+    safe = safe_small | safe_big
+    if bool(safe.all()):
+        return cap, True
+    return torch.where(safe, cap, _capacity(Ua, bnd, layout)), False
 
 
 def _visible_nodes(bnd: Boundary) -> Tensor:
@@ -474,16 +488,16 @@ def _jacobian_parts(
     dtype, dev = points.dtype, points.device
     P = boundary.averaging_matrix()[None]  # (1, E, N)
     nodal = P
-    if occlusion == "fill" and not bool(boundary.element_mask.all()):
+    all_active = bool(boundary.element_mask.all())
+    if occlusion == "fill" and not all_active:
         F = gap_fill_operator(boundary)
         full = dataclasses.replace(boundary, element_mask=torch.ones_like(boundary.element_mask))
         _check_fill_geometry(full)
-        boundary, nodal = full, P @ F
+        boundary, nodal, all_active = full, P @ F, True
     E = boundary.num_elements
     M = points.shape[1]
     mask = boundary.element_mask
     m = mask.to(dtype)
-    all_active = bool(mask.all())
     radius = None
     if boundary.is_space_curve:
         if curve_radius is None:
@@ -495,7 +509,7 @@ def _jacobian_parts(
         # closed forms written column-component-major (see JacobianParts: same solve)
         layout = "mixed"
         col, inner = segment_parts(points, boundary, gradient=gradient, layout=layout,
-                                   workspace=workspace)
+                                   workspace=workspace, all_active=all_active)
     else:
         col, inner = integrate_all(points, boundary, gradient=gradient, curve_radius=radius)
     eye_d = torch.eye(d, dtype=dtype, device=dev)
@@ -577,18 +591,20 @@ def _jacobian_parts(
         RtR = _layout_cols(_layout_cols(RtR, d, layout).mT, d, layout).mT.contiguous()
     mean_row = None
     partial = ~boundary.scene_closed()
-    if bool(partial.any()) and not boundary.is_space_curve:
+    if (not (boundary.closed and all_active) and not boundary.is_space_curve
+            and bool(partial.any())):
         w = (m * partial[:, None].to(dtype)) / m.sum(-1, keepdim=True).clamp_min(1)  # (B, E)
         nw = (w[:, None, :] @ nodal.expand(B, -1, -1))[:, 0]  # (B, N): weights of the mean
         mean_row = torch.kron(nw[:, None, :], eye_d[None])  # (B, d, N*d)
-    cap = None
+    cap, cap_safe = None, False
     if d == 2 and boundary.kind == "polyline" and check_conditioning and regularization is None:
-        cap = _capacity_screened(col["Ua"], boundary, layout)
+        cap, cap_safe = _capacity_screened(col["Ua"], boundary, layout, all_active)
     return JacobianParts(
         dim=d, plane=plane, alpha=None if regularization is None else float(regularization),
         Ga=Ga, Gb=Gb, C=C, Ha=Ta, Hb=Tb, Gpa=Gpa, Gpb=Gpb, Hpc=Hpc, Hpa=Hpa, Hpb=Hpb,
         fill=fill, RtR=RtR, capacity=cap, check_conditioning=check_conditioning,
-        mean_row=mean_row, nodal=nodal, layout=layout, c_diag=c_diag, **grads,
+        mean_row=mean_row, nodal=nodal, layout=layout, c_diag=c_diag, capacity_safe=cap_safe,
+        has_fill=not all_active, **grads,
     )
 
 

@@ -97,7 +97,8 @@ def _pair_kernel(points: Tensor, seq: Tensor, sa: slice, sb: slice, cf: Tensor,
     with coefficients ``cf`` (18, b, 1, E); ``put(name, fn, *args, **kw)`` evaluates the last
     operation of each entry (into its matrix, or as a value). With ``self_pairs`` the first E
     points are the segments' midpoints: those pairs get h = 0, u1 = -L/2 and a zero angle."""
-    tx, ty, nx, ny, L = cf[0], cf[1], cf[2], cf[3], cf[4]
+    cf = cf.unbind(0)  # one op for the 18 views
+    tx, ty, nx, ny, L = cf[:5]
     rx = seq[:, None, :, 0] - points[..., 0, None]  # (b, P, K): node - xi
     ry = seq[:, None, :, 1] - points[..., 1, None]
     q = rx * rx
@@ -171,22 +172,29 @@ def _assemble(vals: dict[str, Tensor], layout: Layout) -> list[Tensor]:
         B, P * 2, E * 2) for b in blocks]
 
 
-def _write_mixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: list[Tensor]) -> None:
+def _write_mixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: list[Tensor],
+                 fresh: bool = True) -> None:
     """:func:`_pair_kernel` into four (b, P, 2, 2, E) views (entry [i, j] = a contiguous
-    (P, E) block per scene)."""
+    (P, E) block per scene). ``fresh``: the buffers are new (the zero blocks of U_a are then
+    written; reused buffers keep them: nothing else writes there)."""
+
+    b, P = outs[0].shape[:2]
+    blocks = [o.view(b, P, 4, -1).unbind(2) for o in outs]  # entries 00, 01, 10, 11
 
     def put(name, fn, *args, **kw):
         k, i, j = _ENTRIES[name]
-        o = fn(*args, **kw, out=outs[k][:, :, i, j])
+        blk = blocks[k]
+        o = fn(*args, **kw, out=blk[2 * i + j])
         if name in ("ua", "tad"):  # I-shaped blocks: the same on the diagonal
-            outs[k][:, :, 1, 1].copy_(o)
+            blk[3].copy_(o)
         elif name == "tao":  # antisymmetric
-            torch.neg(o, out=outs[k][:, :, 1, 0])
+            torch.neg(o, out=blk[2])
         elif name in ("b01", "c01"):  # symmetric
-            outs[k][:, :, 1, 0].copy_(o)
+            blk[2].copy_(o)
         return o
 
-    outs[0].view(outs[0].shape[:2] + (4, -1))[:, :, 1:3].zero_()  # U_a = u_a I
+    if fresh:
+        outs[0].view(b, P, 4, -1)[:, :, 1:3].zero_()  # U_a = u_a I
     _pair_kernel(points, seq, sa, sb, cf, self_pairs, put)
 
 
@@ -207,14 +215,16 @@ def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self
     per = max(1, _CACHE_PAIRS // max(1, P * E))
     key = (B, P, E, points.dtype, points.device)
     outs = None if workspace is None else workspace.get(key)
-    if outs is None:
+    fresh = outs is None
+    if fresh:
         outs = [points.new_empty(B, P, 2, 2, E) for _ in range(4)]
         if workspace is not None:  # one geometry size kept (fresh large buffers page-fault)
             workspace.clear()
             workspace[key] = outs
     for s in range(0, B, per):
         sl = slice(s, s + per)
-        _write_mixed(points[sl], seq[sl], sa, sb, cf[:, sl], self_pairs, [o[sl] for o in outs])
+        _write_mixed(points[sl], seq[sl], sa, sb, cf[:, sl], self_pairs, [o[sl] for o in outs],
+                     fresh)
     return [o.view(B, P * 2, 2 * E) for o in outs]
 
 
@@ -258,12 +268,13 @@ def segment_integrals_gradient(points: Tensor, X: Tensor, orient: Tensor, *,
 
 def segment_parts(
     points: Tensor, bnd: Boundary, *, gradient: bool = False, min_distance: float = 1e-3,
-    layout: Layout = "mixed", workspace: dict | None = None,
+    layout: Layout = "mixed", workspace: dict | None = None, all_active: bool | None = None,
 ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
     """Collocation (the centroids) and interior (``points`` (B, M, 2)) integrals of a 2D
     polyline in one closed-form pass: (collocation dict, interior dict) of (B, R*2, E*2)
     matrices "Ua", "Ub", "Ta", "Tb" (and "dUa", ... (B, M*4, E*2) with ``gradient``) in
-    ``layout``; columns of inactive elements are zero. ``workspace``: see :func:`_integrals`."""
+    ``layout``; columns of inactive elements are zero. ``workspace``: see :func:`_integrals`;
+    ``all_active``: the element mask is known to be all True (None: look)."""
     B, M, d = points.shape
     E = bnd.num_elements
     check_segment_clearance(points, bnd, min_distance)
@@ -275,7 +286,9 @@ def segment_parts(
     if gradient:
         inner.update(zip(["dUa", "dUb", "dTa", "dTb"], segment_integrals_gradient(
             points, X, orient, layout=layout, elements=bnd.elements), strict=True))
-    if not bool(bnd.element_mask.all()):
+    if all_active is None:
+        all_active = bool(bnd.element_mask.all())
+    if not all_active:
         if layout == "point":
             keep, shape = bnd.element_mask[:, None, :, None], (E, d)
         else:
