@@ -126,13 +126,19 @@ def _cumulative_length(points: Tensor, closed: bool) -> tuple[Tensor, Tensor]:
     else:
         ext = torch.cat([points, points[:, :1]], dim=1) if closed else points
         diff = ext[:, 1:] - ext[:, :-1]
-    sq = _sum_squares(diff, -1)
-    if sq.requires_grad:
+    if diff.requires_grad:
+        sq = _sum_squares(diff, -1)
         # sqrt has an infinite derivative at 0: guard zero-length segments (derivative 0)
         zero = sq <= 0
         seg = torch.where(zero, torch.zeros_like(sq), torch.sqrt(torch.where(zero, 1.0, sq)))
-    else:  # the same values (sqrt(0) = 0) in one op
-        seg = torch.sqrt(sq)
+    else:
+        # the same values (sqrt(0) = 0) computed in place in this function's temporaries:
+        # fresh large buffers cost more than the arithmetic for big batches
+        parts = diff.mul_(diff).unbind(-1)
+        seg = parts[0] + parts[1]
+        for part in parts[2:]:
+            seg += part
+        seg.sqrt_()
     if seg.requires_grad:
         cum = torch.cat([torch.zeros_like(seg[:, :1]), torch.cumsum(seg, dim=1)], dim=1)
     else:  # s_0 = 0, then the running sum written in place (no concatenation copy)
@@ -517,7 +523,11 @@ class ShapeSignal:
                     anchors = torch.where(anchors == P, torch.zeros_like(anchors), anchors)
             x, y = points[..., 0], points[..., 1]
             nxt_pts = torch.roll(points, -1, 1)  # one roll of both coordinates
-            area = 0.5 * (x * nxt_pts[..., 1] - nxt_pts[..., 0] * y).sum(1)
+            if points.requires_grad:
+                area = 0.5 * (x * nxt_pts[..., 1] - nxt_pts[..., 0] * y).sum(1)
+            else:  # the same products, in the rolled copy (no further large temporaries)
+                xy, yx = nxt_pts[..., 1].mul_(x), nxt_pts[..., 0].mul_(y)
+                area = 0.5 * xy.sub_(yx).sum(1)
             if not bool((area != 0).all()):
                 raise ShapeError(f"{name}: expected a contour enclosing a non-zero area, got a "
                                  "degenerate (zero-area) outline")
