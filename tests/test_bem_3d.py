@@ -204,7 +204,7 @@ def test_component_kernel_sums_match_kelvin_parts():
         comps, _ = gp._pair_sums("quad", p[None], X[None], orient, b, idx, idx, n_base, level,
                                  False, True)
         rows = [torch.zeros(1, 1, 3, K, 3, dtype=F64) for _ in range(4)]
-        gp._write_rows(comps.view(17, 1, 1, K), rows, 0, True)
+        gp._write_rows(comps.view(17, 1, 1, K), rows, 0, True, torch.empty(9, 1, 1, K, dtype=F64))
         pairs = [torch.zeros(1, 1, 3, K, 3, dtype=F64) for _ in range(4)]
         gp._write_pairs(comps, pairs, b, b, idx, True)
         for a_, b_ in zip(rows, pairs, strict=True):

@@ -150,12 +150,13 @@ def _maps(c: Tensor, has_t: bool):
     return _block_maps(c.dtype, str(c.device))[:4 if has_t else 2]
 
 
-def _write_rows(c: Tensor, mats: list[Tensor], s: int, has_t: bool) -> None:
-    """Component sums c (17, B, m, E) of points s:s+m -> rows of the matrices (B, P, 3, E, 3)."""
+def _write_rows(c: Tensor, mats: list[Tensor], s: int, has_t: bool, buf: Tensor) -> None:
+    """Component sums c (17, B, m, E) of points s:s+m -> rows of the matrices (B, P, 3, E, 3);
+    buf (9, B, m, E) scratch."""
     _, B, m, E = c.shape
     for (rows, fac), M in zip(_maps(c, has_t), mats, strict=False):
-        blk = c.index_select(0, rows).view(3, 3, B, m, E).permute(2, 3, 0, 4, 1)
-        torch.mul(blk, fac.view(3, 1, 3), out=M[:, s:s + m])
+        blk = torch.index_select(c, 0, rows, out=buf).mul_(fac.view(9, 1, 1, 1))
+        M[:, s:s + m].copy_(blk.view(3, 3, B, m, E).permute(2, 3, 0, 4, 1))
 
 
 def _write_pairs(c: Tensor, mats: list[Tensor], b: Tensor, p: Tensor, e: Tensor,
@@ -213,14 +214,17 @@ def _pair_sums(kind, points, X, orient, b, p, e, n_base, level, gradient, has_t)
     out = points.new_empty(_NCOMP, K)
     grads = []
     rep = list(_REP)
-    pts = points.reshape(B * P, 3).T[rep]  # (5, B*P)
+    pts = points.reshape(B * P, 3)[:, rep]  # (B*P, 5): rows gather fast
     pair_p = b * P + p
     # the rule's points on every element once, gathered per pair, when there are enough pairs
     per_element = K * 2 >= B * E
     if per_element:
         xq, n, jac = _geometry_t(kind, X.reshape(B * E, k, 3).permute(2, 1, 0), N, dN,
                                  orient.reshape(-1))
-        xq5, n5, wj_e = xq[rep], (n[rep] if has_t else None), w[:, None] * jac
+        # element-major rows (B*E, 5*Q) so that the per-pair gathers copy contiguous rows
+        xq_rows = xq[rep].permute(2, 0, 1).reshape(B * E, 5 * Q)
+        n_rows = n[rep].permute(2, 0, 1).reshape(B * E, 5 * Q) if has_t else None
+        wj_rows = (w[:, None] * jac).T.contiguous()  # (B*E, Q)
         pair_e = b * E + e
     per = max(1, _CHUNK_SUMS // Q)
     ws = _workspace((Q, min(per, K)), points)
@@ -230,13 +234,17 @@ def _pair_sums(kind, points, X, orient, b, p, e, n_base, level, gradient, has_t)
         w_ = ws if m == ws["a"].shape[1] else _workspace((Q, m), points)
         if per_element:
             ie = pair_e[j]
-            xqj, wj = xq5.index_select(2, ie), wj_e.index_select(1, ie)
-            nj = None if n5 is None else n5.index_select(2, ie)
+            xqj = xq_rows.index_select(0, ie).view(m, 5, Q).permute(1, 2, 0)
+            wj = wj_rows.index_select(0, ie).T
+            nj = None
+            if n_rows is not None:
+                nj = w_["p5"].new_empty(5, Q, m)
+                nj.copy_(n_rows.index_select(0, ie).view(m, 5, Q).permute(1, 2, 0))
         else:
             bs, es = b[j], e[j]
             xq, n, jac = _geometry_t(kind, X[bs, es].permute(2, 1, 0), N, dN, orient[bs, es])
             xqj, nj, wj = xq[rep], (n[rep] if has_t else None), w[:, None] * jac
-        r = torch.sub(xqj, pts.index_select(1, pair_p[j])[:, None], out=w_["r"])
+        r = torch.sub(xqj, pts.index_select(0, pair_p[j]).T[:, None], out=w_["r"])
         _kernel_sums(r, wj, nj, out[:, j], w_)
         if gradient:
             g = _gradient_sums(r[:3].permute(2, 1, 0), wj.T,
@@ -263,14 +271,16 @@ def _dense_blocks(kind, points, X, orient, n_base, has_t) -> list[Tensor]:
     step = max(1, _CHUNK_SUMS // (B * E * Q))
     ws = _workspace((Q, B, min(step, P), E), points)
     ws["out"] = points.new_empty(_NCOMP, B, min(step, P), E)
+    ws["sel"] = points.new_empty(9, B, min(step, P), E)
     for s in range(0, P, step):
         m = min(step, P - s)
         w_ = ws
         if m != ws["a"].shape[2]:
             w_ = _workspace((Q, B, m, E), points)
             w_["out"] = points.new_empty(_NCOMP, B, m, E)
+            w_["sel"] = points.new_empty(9, B, m, E)
         r = torch.sub(xq, pts[:, :, :, s:s + m], out=w_["r"])
-        _write_rows(_kernel_sums(r, wj, nq, w_["out"], w_), mats, s, has_t)
+        _write_rows(_kernel_sums(r, wj, nq, w_["out"], w_), mats, s, has_t, w_["sel"])
     return mats
 
 
