@@ -104,24 +104,25 @@ class Boundary:
         elements, element_loop = _polyline_topology(tuple(counts), bool(closed), str(nodes.device))
         E = elements.shape[0]
         mask = _element_mask(element_mask, B, E, nodes.device)
-        orient = torch.ones(B, E, dtype=nodes.dtype, device=nodes.device)
         if d == 2 and closed:
             x = nodes[..., 0]
             y = nodes[..., 1]
             nxt = elements[:, 1]
             cross = x * y[:, nxt] - y * x[:, nxt]  # (B, N): element e starts at node e
-            if len(counts) == 1:
-                area = 0.5 * cross.sum(-1, keepdim=True)
+            if len(counts) == 1:  # one loop: it is the outer boundary
+                area = cross.sum(-1, keepdim=True)  # twice the signed area
+                orient = torch.where(area >= 0, 1.0, -1.0).to(nodes.dtype).expand(B, E)
             else:
                 area = torch.zeros(B, len(counts), dtype=nodes.dtype, device=nodes.device)
                 area.index_add_(1, element_loop, 0.5 * cross)
-            outer = area.abs().argmax(-1, keepdim=True)
-            want = torch.where(
-                torch.arange(len(counts), device=nodes.device)[None] == outer, 1.0, -1.0
-            )
-            sign = torch.where(area >= 0, 1.0, -1.0) * want  # flip where the sign is wrong
-            orient = sign.to(nodes.dtype)[:, element_loop] if len(counts) > 1 else (
-                sign.to(nodes.dtype).expand(B, E))
+                outer = area.abs().argmax(-1, keepdim=True)
+                want = torch.where(
+                    torch.arange(len(counts), device=nodes.device)[None] == outer, 1.0, -1.0
+                )
+                sign = torch.where(area >= 0, 1.0, -1.0) * want  # flip where the sign is wrong
+                orient = sign.to(nodes.dtype)[:, element_loop]
+        else:
+            orient = torch.ones(B, E, dtype=nodes.dtype, device=nodes.device)
         b = cls(nodes, elements, mask, bool(closed), "polyline", element_loop, orient)
         b._validate_polyline(counts, all_active=True if element_mask is None else None)
         return b

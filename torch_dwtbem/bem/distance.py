@@ -59,11 +59,14 @@ def check_clearance(points: Tensor, bnd: Boundary, min_distance: float) -> Tenso
     return dist
 
 
-def check_segment_clearance(points: Tensor, bnd: Boundary, min_distance: float) -> None:
+def check_segment_clearance(points: Tensor, bnd: Boundary, min_distance: float,
+                            x: Tensor | None = None) -> None:
     """:func:`check_clearance` for segment elements without the distances: the same test
     ``|p - foot| < min_distance L`` in squared form on (B, P, E) components (one host sync);
-    a hit re-runs :func:`check_clearance` for the message."""
-    x = bnd.element_nodes()  # (B, E, 2, d)
+    a hit re-runs :func:`check_clearance` for the message. ``x``: ``bnd.element_nodes()``
+    when the caller has it."""
+    if x is None:
+        x = bnd.element_nodes()  # (B, E, 2, d)
     d = x.shape[-1]
     # per coordinate k: rel_k = p_k - a_k (B, P, E), ab_k (B, 1, E)
     ab = [(x[:, :, 1, k] - x[:, :, 0, k])[:, None] for k in range(d)]

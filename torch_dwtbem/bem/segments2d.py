@@ -48,7 +48,7 @@ __all__ = [
 
 Layout = Literal["point", "mixed"]
 
-_CACHE_PAIRS = 1 << 15  # (point, element) pairs per chunk of the closed forms (L2-sized)
+_CACHE_PAIRS = 1 << 14  # (point, element) pairs per chunk of the closed forms (L2-sized)
 _K2 = 1.0 / (4 * math.pi)  # traction prefactor, 2D
 _C8 = 1.0 / (8 * math.pi)  # displacement prefactor, 2D
 _NAMES = ["Ua", "Ub", "Ta", "Tb"]
@@ -66,29 +66,51 @@ def _chain(bnd_elements: Tensor, X: Tensor) -> tuple[Tensor, slice, slice]:
     or closed) K = E + 1 and each node is shared by two segments, otherwise K = 2E."""
     E = X.shape[1]
     el = bnd_elements
-    if E > 1 and bool((el[1:, 0] == el[:-1, 1]).all()):
+    hit = _CHAIN_CACHE.get(id(el))
+    if hit is None or hit[0] is not el:  # keyed by the (shared, cached) topology tensor
+        if len(_CHAIN_CACHE) > 64:
+            _CHAIN_CACHE.clear()
+        hit = (el, E > 1 and bool((el[1:, 0] == el[:-1, 1]).all()))
+        _CHAIN_CACHE[id(el)] = hit
+    if hit[1]:
         return torch.cat([X[:, :, 0], X[:, -1:, 1]], 1), slice(0, E), slice(1, E + 1)
     return torch.cat([X[:, :, 0], X[:, :, 1]], 1), slice(0, E), slice(E, 2 * E)
 
 
+_CHAIN_CACHE: dict = {}
+
+
+_COEF_SCALE: dict = {}
+
+
 def _coefficients(X: Tensor, orient: Tensor) -> Tensor:
-    """(18, B, 1, E) per-element coefficients of the pair kernel (see :func:`_pair_kernel`)."""
+    """(18, B, 1, E) per-element coefficients of the pair kernel (see :func:`_pair_kernel`):
+    13 distinct products of the unit tangent t, length L and normal sign o, stacked (with
+    repeats) and scaled by constants in one multiplication."""
     a = X[:, :, 0]
-    tx, ty = X[:, :, 1, 0] - a[..., 0], X[:, :, 1, 1] - a[..., 1]
-    L = torch.sqrt(tx * tx + ty * ty)
-    tx, ty = tx / L, ty / L
+    t = X[:, :, 1] - a
+    L = torch.linalg.vector_norm(t, dim=-1)
+    tx, ty = (t / L[..., None]).unbind(-1)
     o = orient
-    nx, ny = o * ty, -o * tx  # n = o (t_y, -t_x)
     t00, t11, t01 = tx * tx, ty * ty, tx * ty
-    ot01, od = o * t01, o * (t11 - t00)
-    cL = _C8 * L
-    return torch.stack([
-        tx, ty, nx, ny, L,
-        cL, cL * t00, cL * t11, cL * t01,  # 5..8: c8 L (1, t00, t11, t01)
-        _C8 * (t11 - t00), _C8 * ot01, (-2 * _C8) * t01, (0.5 * _C8) * od,  # 9..12: U_b
-        (-0.5 * _K2) * o,  # 13: T_a off-diagonal per (lq2 - lq1)
-        _K2 * (t00 - t11), (2 * _K2) * ot01, (2 * _K2) * t01, _K2 * od,  # 14..17: T_b
-    ])[:, :, None, :]
+    dt = t11 - t00
+    ot01, od = o * t01, o * dt
+    base = torch.stack([
+        tx, ty, o * ty, o * tx, L,  # 0..4: tx, ty, nx = o ty, ny = -o tx, L
+        L, L * t00, L * t11, L * t01,  # 5..8: c8 L (1, t00, t11, t01)
+        dt, ot01, t01, od,  # 9..12: U_b
+        o,  # 13: T_a off-diagonal per (lq2 - lq1)
+        dt, ot01, t01, od,  # 14..17: T_b
+    ])
+    key = (X.dtype, str(X.device))
+    scale = _COEF_SCALE.get(key)
+    if scale is None:
+        c8, k2 = _C8, _K2
+        scale = torch.tensor([1, 1, 1, -1, 1, c8, c8, c8, c8, c8, c8, -2 * c8, 0.5 * c8,
+                              -0.5 * k2, -k2, 2 * k2, 2 * k2, k2], dtype=X.dtype,
+                             device=X.device)[:, None, None]
+        _COEF_SCALE[key] = scale
+    return (base * scale)[:, :, None, :]
 
 
 def _pair_kernel(points: Tensor, seq: Tensor, sa: slice, sb: slice, cf: Tensor,
@@ -221,7 +243,9 @@ def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self
         if workspace is not None:  # one geometry size kept (fresh large buffers page-fault)
             workspace.clear()
             workspace[key] = outs
-    for s in range(0, B, per):
+    if per >= B:
+        _write_mixed(points, seq, sa, sb, cf, self_pairs, outs, fresh)
+    for s in range(0, B, per) if per < B else ():
         sl = slice(s, s + per)
         _write_mixed(points[sl], seq[sl], sa, sb, cf[:, sl], self_pairs, [o[sl] for o in outs],
                      fresh)
@@ -277,8 +301,8 @@ def segment_parts(
     ``all_active``: the element mask is known to be all True (None: look)."""
     B, M, d = points.shape
     E = bnd.num_elements
-    check_segment_clearance(points, bnd, min_distance)
     X, orient = bnd.element_nodes(), bnd.orientation
+    check_segment_clearance(points, bnd, min_distance, X)
     allp = torch.cat([X.mean(2), points], 1)  # the centroids first
     vals = _integrals(allp, bnd.elements, X, orient, True, layout, workspace)
     col = {k: v[:, :E * d] for k, v in zip(_NAMES, vals, strict=True)}
