@@ -257,16 +257,20 @@ def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weig
     fa = torch.fft.rfft(torch.cat([wc[:, None], wc[:, None] * current,
                                    (wc * _channel_sum(current**2))[:, None]], 1), dim=-1)
     fb = torch.fft.rfft(torch.cat([wt[:, None], wt[:, None] * target,
-                                   (wt * _channel_sum(target**2))[:, None]], 1), dim=-1).conj()
+                                   (wt * _channel_sum(target**2))[:, None]], 1), dim=-1)
     # the spectra products of every needed pair (a, b) of channels, grouped as broadcast
     # products of channel ranges (no gathers of complex channels):
     # (0..C+1, 0), (0, 1..C+1), (1 + c, 1 + c), and for max_angle (1, 2), (2, 1)
     factors = [(fa, fb[:, :1]), (fa[:, :1], fb[:, 1:]), (fa[:, 1:1 + C], fb[:, 1:1 + C])]
     if max_angle is not None:
-        factors.append((fa[:, 1:3], fb[:, 1:3].flip(1)))
+        factors += [(fa[:, 1:2], fb[:, 2:3]), (fa[:, 2:3], fb[:, 1:2])]
     if fa.requires_grad or fb.requires_grad:
-        spec = torch.cat([a * b for a, b in factors], 1)
-    else:  # written into one buffer (a concatenation of complex tensors is slow on CPU)
+        spec = torch.cat([a * b.conj() for a, b in factors], 1)
+    else:
+        # conj(fb) in place (the sign of the imaginary parts: the same values as .conj(),
+        # whose lazy conjugate bit would be resolved by a copy in every product), and the
+        # products written into one buffer (a concatenation of complex tensors is slow)
+        torch.view_as_real(fb)[..., 1].neg_()
         spec = fa.new_empty(B, sum(max(a.shape[1], b.shape[1]) for a, b in factors), fa.shape[-1])
         at = 0
         for a, b in factors:
