@@ -35,3 +35,27 @@ def test_slab_reproduces_translation_and_linear_field_inside():
     u = bem(b, b.nodes @ E.T, p)
     want = p @ E.T
     assert float((u - want).norm() / want.norm()) < 0.05
+
+
+def test_slab_jacobian_differentiable_in_the_geometry():
+    """With nodes requiring grad the quadrature runs without out=/in-place kernels: same A as
+    the fast path, and d(sum w A)/d(node) matches central finite differences."""
+    grid = _grid(3, 4)
+    off = torch.tensor([[0.0, 0.0, -0.02]], dtype=D)
+    p = torch.tensor([[[0.05, 0.04, -0.01]]], dtype=D)
+    bem = BEM(0.4, learnable=False)
+    wts = torch.randn(3, 24 * 3, generator=torch.Generator().manual_seed(1), dtype=D)
+
+    def f(x):
+        return (bem.jacobian(Boundary.slab(x, off), p)[0] * wts).sum()
+
+    x = grid.clone().requires_grad_(True)
+    val = f(x)
+    (g,) = torch.autograd.grad(val, x)
+    with torch.no_grad():
+        torch.testing.assert_close(val, f(grid), rtol=1e-13, atol=0)
+        for idx in ((0, 1, 2, 2), (0, 0, 1, 0), (0, 2, 3, 1)):
+            e = torch.zeros_like(grid)
+            e[idx] = 1e-6
+            fd = (f(grid + e) - f(grid - e)) / 2e-6
+            torch.testing.assert_close(g[idx], fd, rtol=1e-4, atol=1e-6)

@@ -123,6 +123,28 @@ def _kernel_sums(r: Tensor, wj: Tensor, n: Tensor | None, out: Tensor, ws: dict)
     return torch.sum(f, 1, out=out)
 
 
+def _kernel_sums_graph(r: Tensor, wj: Tensor, n: Tensor | None) -> Tensor:
+    """:func:`_kernel_sums` without ``out=`` and in-place ops, for autograd through the
+    geometry (same formulas): returns (17, *S)."""
+    inv2 = 1 / (r[0:3] * r[0:3]).sum(0)
+    a1 = torch.sqrt(inv2) * wj
+    a3 = a1 * inv2
+    ar = r * a3
+    rows = [a1[None], ar[0:3] * r[0:3], ar[0:3] * r[1:4]]
+    if n is None:
+        f = torch.cat(rows).sum(1)
+        return torch.cat([f, f.new_zeros((_NCOMP - 7,) + f.shape[1:])])
+    rn = (r[0:3] * n[0:3]).sum(0)
+    rows += [(a3 * rn)[None], ar[1:4] * n[2:5] - ar[2:5] * n[1:4], rows[1] * (rn * inv2),
+             rows[2] * (rn * inv2)]
+    return torch.cat(rows).sum(1)
+
+
+def _graph(*ts: Tensor) -> bool:
+    """True when autograd must see the quadrature (then no ``out=`` / in-place kernels)."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in ts)
+
+
 @functools.lru_cache(maxsize=16)
 def _block_maps(dtype, device):
     """Per matrix (U_a, U_b, T_a, T_b): the component row of each of the 9 entries (i, j) of a
@@ -155,7 +177,10 @@ def _write_rows(c: Tensor, mats: list[Tensor], s: int, has_t: bool, buf: Tensor)
     buf (9, B, m, E) scratch."""
     _, B, m, E = c.shape
     for (rows, fac), M in zip(_maps(c, has_t), mats, strict=False):
-        blk = torch.index_select(c, 0, rows, out=buf).mul_(fac.view(9, 1, 1, 1))
+        if c.requires_grad:
+            blk = c.index_select(0, rows) * fac.view(9, 1, 1, 1)
+        else:
+            blk = torch.index_select(c, 0, rows, out=buf).mul_(fac.view(9, 1, 1, 1))
         M[:, s:s + m].copy_(blk.view(3, 3, B, m, E).permute(2, 3, 0, 4, 1))
 
 
@@ -244,8 +269,13 @@ def _pair_sums(kind, points, X, orient, b, p, e, n_base, level, gradient, has_t)
             bs, es = b[j], e[j]
             xq, n, jac = _geometry_t(kind, X[bs, es].permute(2, 1, 0), N, dN, orient[bs, es])
             xqj, nj, wj = xq[rep], (n[rep] if has_t else None), w[:, None] * jac
-        r = torch.sub(xqj, pts.index_select(0, pair_p[j]).T[:, None], out=w_["r"])
-        _kernel_sums(r, wj, nj, out[:, j], w_)
+        pj = pts.index_select(0, pair_p[j]).T[:, None]
+        if _graph(xqj, wj, pj):
+            r = xqj - pj
+            out[:, j] = _kernel_sums_graph(r, wj, nj)
+        else:
+            r = torch.sub(xqj, pj, out=w_["r"])
+            _kernel_sums(r, wj, nj, out[:, j], w_)
         if gradient:
             g = _gradient_sums(r[:3].permute(2, 1, 0), wj.T,
                                None if nj is None else nj[:3].permute(2, 1, 0))
@@ -268,6 +298,7 @@ def _dense_blocks(kind, points, X, orient, n_base, has_t) -> list[Tensor]:
     nq = n.permute(3, 2, 0, 1)[rep][:, :, :, None] if has_t else None
     pts = points.permute(2, 0, 1)[rep][:, None, :, :, None]  # (5, 1, B, P, 1)
     mats = [points.new_empty(B, P, 3, E, 3) for _ in range(4 if has_t else 2)]
+    graph = _graph(xq, wj, pts)
     step = max(1, _CHUNK_SUMS // (B * E * Q))
     ws = _workspace((Q, B, min(step, P), E), points)
     ws["out"] = points.new_empty(_NCOMP, B, min(step, P), E)
@@ -279,8 +310,12 @@ def _dense_blocks(kind, points, X, orient, n_base, has_t) -> list[Tensor]:
             w_ = _workspace((Q, B, m, E), points)
             w_["out"] = points.new_empty(_NCOMP, B, m, E)
             w_["sel"] = points.new_empty(9, B, m, E)
-        r = torch.sub(xq, pts[:, :, :, s:s + m], out=w_["r"])
-        _write_rows(_kernel_sums(r, wj, nq, w_["out"], w_), mats, s, has_t, w_["sel"])
+        if graph:
+            c = _kernel_sums_graph(xq - pts[:, :, :, s:s + m], wj, nq)
+        else:
+            r = torch.sub(xq, pts[:, :, :, s:s + m], out=w_["r"])
+            c = _kernel_sums(r, wj, nq, w_["out"], w_)
+        _write_rows(c, mats, s, has_t, w_["sel"])
     return mats
 
 
