@@ -304,3 +304,20 @@ def test_propagate_mask_bad_input():
         propagate_mask1d(torch.tensor([0.0, float("nan")]), 1)
     with pytest.raises(ShapeError, match=r"mask \(height\)"):
         propagate_mask2d(torch.ones(6, 8, dtype=torch.bool), 2)
+
+
+def test_cached_matrix_first_built_in_inference_mode_supports_autograd():
+    """The cached Haar analysis matrix (and conv filters) may first be built under
+    torch.inference_mode; later differentiable calls must still work, and the gradient of
+    sum(cA) is the analysis matrix's first-level column sums (checked against PyWavelets)."""
+    n = 48  # a size no other test uses, so the cache entry is created here
+    with torch.inference_mode():
+        haar_dwt1d(torch.ones(1, n, dtype=torch.float64), 3, path="matrix")
+        haar_dwt1d(torch.ones(1, n, dtype=torch.float64), 3, path="conv")
+    for path in ("matrix", "conv"):
+        x = torch.randn(2, n, dtype=torch.float64, requires_grad=True)
+        cA = haar_dwt1d(x, 3, path=path)[0]
+        cA.sum().backward()
+        # d sum(cA_3) / dx = 2**(-3/2) for every sample (each sample is in one block)
+        want = pywt.wavedec(np.ones(n), "haar", level=3)[0].sum() / n
+        np.testing.assert_allclose(x.grad.numpy(), np.full((2, n), want), rtol=1e-12)
