@@ -112,7 +112,8 @@ class JacobianParts:
     given, is C as a diagonal in that layout (C = diag(c_diag) Q^T), used instead of a matmul.
     ``capacity_safe``: every scene's capacity was screened out of the degenerate band for all
     nu (the per-call check is skipped); ``has_fill``: ``fill`` has a nonzero entry (None:
-    look).
+    look); ``nodal_cols`` (B or 1, E*d, N*d): element columns of this layout to point-major
+    nodal columns, i.e. ``nodal`` as one matrix (optional: a matmul instead of reshapes).
     """
 
     dim: int
@@ -142,6 +143,7 @@ class JacobianParts:
     c_diag: Tensor | None = None
     capacity_safe: bool = False
     has_fill: bool | None = None
+    nodal_cols: Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -162,12 +164,13 @@ class JacobianParts:
         nu = effective_nu(nu, self.plane)
         nu = nu.reshape(-1, 1, 1)
         f = 1 / (1 - nu)
-        G = torch.addcmul(self.Gb, self.Ga, (3 - 4 * nu).expand(self.Ga.shape[0], 1, 1))
+        s = 3 - 4 * nu
+        G = torch.addcmul(self.Gb, self.Ga, s.expand(self.Ga.shape[0], 1, 1))
         if self.has_fill if self.has_fill is not None else bool(self.fill.any()):
             diag = self._diagonal(G)
             scale = (diag.abs() * (1 - self.fill)).sum(-1) / (1 - self.fill).sum(-1).clamp_min(1)
             G = G + self._cols(torch.diag_embed(self.fill * scale.detach()[:, None]))
-        Gp = torch.addcmul(self.Gpb, self.Gpa, 3 - 4 * nu)
+        Gp = torch.addcmul(self.Gpb, self.Gpa, s)
         Hp = self.Hpc + f * torch.addcmul(self.Hpb, self.Hpa, 1 - 2 * nu)
         return nu, f, G, None, Gp, Hp
 
@@ -227,6 +230,11 @@ class JacobianParts:
         columns."""
         B, R, Ed = M.shape
         d = self.dim
+        K = self.nodal_cols
+        if K is not None:
+            if K.shape[0] == 1:  # shared: one GEMM over all rows
+                return (M.reshape(B * R, Ed) @ K[0]).reshape(B, R, -1)
+            return M @ K
         if self.layout == "point":
             Mt = M.reshape(B, R, Ed // d, d).transpose(2, 3)  # (B, R, d, E)
         else:
@@ -486,7 +494,8 @@ def _jacobian_parts(
     effective_nu(0.0, plane)
     points = points.to(boundary.nodes.dtype)
     dtype, dev = points.dtype, points.device
-    P = boundary.averaging_matrix()[None]  # (1, E, N)
+    avg = boundary.averaging_matrix()  # (E, N), cached per topology
+    P = avg[None]  # (1, E, N)
     nodal = P
     all_active = bool(boundary.element_mask.all())
     if occlusion == "fill" and not all_active:
@@ -590,9 +599,8 @@ def _jacobian_parts(
         # it acts on the column space: Q RtR Q^T (Q X = (X^T Q^T)^T)
         RtR = _layout_cols(_layout_cols(RtR, d, layout).mT, d, layout).mT.contiguous()
     mean_row = None
-    partial = ~boundary.scene_closed()
     if (not (boundary.closed and all_active) and not boundary.is_space_curve
-            and bool(partial.any())):
+            and bool((partial := ~boundary.scene_closed()).any())):
         w = (m * partial[:, None].to(dtype)) / m.sum(-1, keepdim=True).clamp_min(1)  # (B, E)
         nw = (w[:, None, :] @ nodal.expand(B, -1, -1))[:, 0]  # (B, N): weights of the mean
         mean_row = torch.kron(nw[:, None, :], eye_d[None])  # (B, d, N*d)
@@ -604,7 +612,8 @@ def _jacobian_parts(
         Ga=Ga, Gb=Gb, C=C, Ha=Ta, Hb=Tb, Gpa=Gpa, Gpb=Gpb, Hpc=Hpc, Hpa=Hpa, Hpb=Hpb,
         fill=fill, RtR=RtR, capacity=cap, check_conditioning=check_conditioning,
         mean_row=mean_row, nodal=nodal, layout=layout, c_diag=c_diag, capacity_safe=cap_safe,
-        has_fill=not all_active, **grads,
+        has_fill=not all_active, nodal_cols=_nodal_cols(nodal, d, layout, avg if nodal is P else None),
+        **grads,
     )
 
 
@@ -617,6 +626,28 @@ def _layout_cols(M: Tensor, d: int, layout: str) -> Tensor:
 
 
 _HALF_CACHE: dict = {}
+_NODAL_CACHE: dict = {}
+
+
+def _nodal_cols(nodal: Tensor, d: int, layout: str, shared: Tensor | None) -> Tensor | None:
+    """(B or 1, E*d, N*d) ``kron(nodal, I_d)`` with rows in ``layout``'s column order and
+    point-major columns (mixed layout only); cached when ``nodal`` is ``shared[None]`` (the
+    cached averaging matrix)."""
+    if layout == "point":
+        return None
+    hit = None if shared is None else _NODAL_CACHE.get(id(shared))
+    if hit is not None and hit[0] is shared:
+        return hit[1]
+    Bn, E, N = nodal.shape
+    K = nodal.new_zeros(Bn, d, E, N, d)
+    for j in range(d):
+        K[:, j, :, :, j] = nodal
+    K = K.reshape(Bn, d * E, N * d)
+    if shared is not None:
+        if len(_NODAL_CACHE) > 64:
+            _NODAL_CACHE.clear()
+        _NODAL_CACHE[id(shared)] = (shared, K)
+    return K
 
 
 def _half_identity(E: int, d: int, layout: str, dtype, device) -> Tensor:
@@ -749,6 +780,10 @@ class BEM(nn.Module):
         Args:
             boundary: Boundary with nodes (B, N, d).
             points: (B, M, d) interior points.
+
+        When no gradient is needed (``learnable=False`` or under ``torch.no_grad()``), the
+        module keeps the 2D closed-form buffers between calls (about 4 x B x (E + M) x 4E
+        floats) instead of allocating them anew: the parts never leave this call.
         """
         nu = self.nu
         grads = torch.is_grad_enabled() and (
