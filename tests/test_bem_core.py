@@ -444,8 +444,11 @@ def test_reused_buffers_do_not_leak_between_calls():
     torch.testing.assert_close(torch.autograd.grad(A.sum(), bl.raw_nu)[0], g1)
 
 
-def test_batched_solve_chunks_match_per_scene():
+def test_batched_solve_chunks_match_per_scene(monkeypatch):
     """Batches above the solve chunk (per-scene nu, occluded scenes) equal scene-by-scene."""
+    from torch_dwtbem.bem import model
+
+    monkeypatch.setattr(model, "_SOLVE_CHUNK", 16)  # 40 scenes: chunks 16, 16, 8
     B = 40
     g = torch.Generator().manual_seed(3)
     nodes = blob(24)[None] * (1 + 0.2 * torch.rand(B, 1, 1, generator=g, dtype=F64))

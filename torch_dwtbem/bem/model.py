@@ -89,7 +89,7 @@ def _validate_nu(nu, like: Tensor) -> Tensor:
     return nu
 
 
-_SOLVE_CHUNK = 32  # scenes per batched solve in JacobianParts.jacobian
+_SOLVE_CHUNK = 64  # scenes per batched solve in JacobianParts.jacobian
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
