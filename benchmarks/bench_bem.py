@@ -5,6 +5,7 @@ Prints, float64 on CPU (issue 3 targets in brackets):
 - 2D contour, 32 nodes, 3 gripper points, one scene       (<= 1 ms median)
 - the same, batched B = 256                                (>= 10,000 Jacobians/s)
 - 3D 16 x 16 surface grid (225 quads), 3 points, one scene (<= 10 ms)
+- 3D slab of that grid (510 quads, the servo's surface body), 3 points (no target, no reference)
 
 each timed as ``BEM.jacobian(Boundary..., points)`` (boundary construction and validation
 included) and as ``precompute`` + ``JacobianParts.jacobian(nu)``, against a plain NumPy
@@ -264,6 +265,20 @@ def main() -> None:
     print(f"  BEM.jacobian (incl. Boundary)     {t_full * 1e3:8.2f} ms   x{t_np3 / t_full:7.1f} vs NumPy")
     print(f"  parts.jacobian(nu) only           {t_nu * 1e3:8.2f} ms   x{t_np3 / t_nu:7.1f}")
     print(f"  NumPy reference (one run)         {t_np3 * 1e3:8.1f} ms")
+
+    # 3D slab: the closed body the servo builds every step for surface feedback (the grid, a
+    # copy moved by the offset and side walls: 510 quads); no NumPy reference (minutes)
+    grid = sn.reshape(1, 16, 16, 3)
+    offset = torch.tensor([[0.0, 0.0, -0.05]], dtype=torch.float64)
+    bsl = Boundary.slab(grid, offset)
+    t_full = median_time(lambda: bem.jacobian(Boundary.slab(grid, offset), POINTS_3D[None]),
+                         max(3, R // 5), warmup=1)
+    psl = bem.precompute(bsl, POINTS_3D[None])
+    t_nu = median_time(lambda: psl.jacobian(nu_t), max(3, R // 5), warmup=1)
+    print(f"\n3D slab of the 16 x 16 grid ({bsl.num_elements} quads, closed), 3 points   "
+          "(the servo's surface step)")
+    print(f"  BEM.jacobian (incl. Boundary)     {t_full * 1e3:8.2f} ms")
+    print(f"  parts.jacobian(nu) only           {t_nu * 1e3:8.2f} ms")
 
 
 if __name__ == "__main__":

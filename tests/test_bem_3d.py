@@ -264,10 +264,12 @@ def test_graded_collocation_rule_close_to_base_rule():
     bem = BEM(0.4, learnable=False)
     p = torch.tensor([[[0.05, 0.04, -0.01], [0.03, 0.05, -0.012]]], dtype=F64)
     slab = Boundary.slab(grid, torch.tensor([[0.0, 0.0, -0.02]], dtype=F64))
+    # side walls 0.05 high on 0.01 wide faces: elongated quads (per-direction splits)
+    thick = Boundary.slab(grid, torch.tensor([[0.0, 0.0, -0.05]], dtype=F64))
     ids = torch.arange(100).reshape(10, 10)
     faces = torch.stack([ids[:-1, :-1], ids[1:, :-1], ids[1:, 1:], ids[:-1, 1:]], -1).reshape(-1, 4)
     sheet = Boundary.mesh(grid.reshape(1, -1, 3), faces)
-    for bnd in (sheet, slab):
+    for bnd in (sheet, slab, thick):
         A = bem.jacobian(bnd, p)
         far, near = dict(gp._FAR), dict(gp._NEAR_GAUSS)
         gp._FAR["quad"] = gp._BASE["quad"]
@@ -279,3 +281,22 @@ def test_graded_collocation_rule_close_to_base_rule():
             gp._NEAR_GAUSS.update(near)
         assert float((A - A0).abs().max() / A0.abs().max()) < 1e-4
         assert not torch.equal(A, A0)  # the graded rule was in use
+
+
+def test_anisotropic_quad_rule():
+    """rule("quad", n, (ls, lt)): 2^ls x 2^lt sub-squares; (L, L) is the level-L rule; exact for
+    polynomials of degree 2n - 1 per direction."""
+    from torch_dwtbem.bem.quadrature import rule
+
+    for L in (0, 2):
+        for a, b in zip(rule("quad", 3, L), rule("quad", 3, (L, L)), strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+    xi, w = rule("quad", 3, (1, 3))
+    assert xi.shape == (2 * 8 * 9, 2)
+    s, t = xi[:, 0], xi[:, 1]
+    torch.testing.assert_close((w * s**5 * t**4).sum(), torch.tensor(1 / 30, dtype=F64),
+                               rtol=1e-14, atol=0)
+    # sub-squares: a kink at t = 1/8 is integrated exactly only with 8 splits along t
+    torch.testing.assert_close((w * (t - 0.125).abs()).sum(),
+                               torch.tensor((0.125**2 + 0.875**2) / 2, dtype=F64),
+                               rtol=1e-14, atol=0)

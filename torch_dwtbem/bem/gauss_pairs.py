@@ -6,6 +6,16 @@ gathered (by level) and re-integrated with a composite rule whose subdivision le
 the point approaches the element (level k splits the element into 2^k segments / 4^k faces;
 k = ceil(log2(c h / dist)), h the element diameter).
 
+Collocation rows of faces (P = E, the large case) are graded by distance: 2 x 2 points on
+the faces whose centroid is farther than 3 diameters, the base rule (gathered) within, and at
+near levels 1 and 2 of quads a single 5 x 5 / 8 x 8 Gauss rule instead of the composite one.
+Against the base rule everywhere this changes A by 2.5e-6 (16 x 16 grid), 5.8e-6 (its slab)
+and 2.9e-5 (icosphere, 320 triangles) relative to max |A|. Interior rows keep the base rule.
+
+The kernels are summed component-wise (17 independent sums per pair, see _kernel_sums) over
+component-first arrays in chunks that stay in cache, with reused scratch buffers, and each
+chunk is written straight into the point-major matrices.
+
 Singular self terms in 3D (collocation at the element's own centroid), method.md section 5:
 
 - 3D flat face: polar integration about the centroid, per sub-triangle (centroid, edge):
@@ -41,9 +51,10 @@ _LMAX = {"segment": 11, "triangle": 5, "quad": 5}
 # collocation pairs farther than _MID element diameters (centroid distance): _FAR-point rule
 _FAR = {"segment": 6, "triangle": 2, "quad": 2}
 _MID = 3.0
-# collocation near pairs on quads at levels 1 and 2: one n x n Gauss rule instead of the
-# composite: 25 / 64 points instead of 36 / 144, about as accurate on flat faces (the
-# distances these levels cover); deeper levels keep the composite rules
+# collocation near pairs on (near-)square quads at levels 1 and 2: one n x n Gauss rule
+# instead of the composite: 25 / 64 points instead of 36 / 144, about as accurate on flat
+# faces at the distances these levels cover; elongated faces and deeper levels get composite
+# rules split per direction (_split_levels)
 _NEAR_GAUSS = {1: 5, 2: 8}
 _CHUNK = 1 << 21  # quadrature points per chunk of near-pair kernel evaluations
 _K3 = 1.0 / (8 * math.pi)  # traction prefactor, 3D
@@ -319,6 +330,23 @@ def _dense_blocks(kind, points, X, orient, n_base, has_t) -> list[Tensor]:
     return mats
 
 
+def _split_levels(Xp: Tensor, dd: Tensor, lev: Tensor) -> Tensor:
+    """Per-direction composite levels of quads Xp (K, 4, 3) at distance dd (K,) with isotropic
+    level lev (K,): 4 ds + dt (int64) with ls = lev - ds, lt = lev - dt, ds, dt in [0, 3].
+    Direction s splits until its sub-length is below dist / (c sqrt 2) (so a square face keeps
+    lev), never beyond lev."""
+    tiny = torch.finfo(dd.dtype).tiny
+    Ls = torch.maximum((Xp[:, 1] - Xp[:, 0]).norm(dim=-1), (Xp[:, 2] - Xp[:, 3]).norm(dim=-1))
+    Lt = torch.maximum((Xp[:, 3] - Xp[:, 0]).norm(dim=-1), (Xp[:, 2] - Xp[:, 1]).norm(dim=-1))
+    c = _C["quad"] * math.sqrt(2)
+
+    def drop(L):
+        lv = torch.ceil(torch.log2(c * L / dd.clamp_min(tiny))).clamp_min(0).to(torch.int64)
+        return (lev - torch.minimum(lv, lev)).clamp(0, 3)
+
+    return drop(Ls) * 4 + drop(Lt)
+
+
 def gauss_integrals(points, bnd, X, orient, h, dist, collocation, gradient, has_t):
     """Gauss-Legendre integrals of every (point, element) pair as point-major matrices.
 
@@ -328,8 +356,8 @@ def gauss_integrals(points, bnd, X, orient, h, dist, collocation, gradient, has_
 
     Rules: with ``collocation`` (P = E centroids, the large case), faces whose centroid lies
     farther than ``_MID`` element diameters from the point get the ``_FAR`` rule (2 x 2 points:
-    the error against the 3 x 3 base rule is ~(h / dist)^4 there; the change of A was measured
-    at < 5e-5 relative on a 16 x 16 grid and its slab); the other pairs get the base rule, and
+    the error against the 3 x 3 base rule is ~(h / dist)^4 there; see the module docstring for
+    the measured change of A); the other pairs get the base rule, and
     pairs within about one element the composite rules (level ceil(log2(c h / dist))). Interior
     points use the base rule on every pair (then the composite rules).
     """
@@ -382,11 +410,19 @@ def gauss_integrals(points, bnd, X, orient, h, dist, collocation, gradient, has_
         lev = torch.ceil(torch.log2(_C[kind] * h[bi, ei] / dd.clamp_min(tiny)))
         lev = lev.clamp(1, _LMAX[kind]).to(torch.int64)
         flat = (bi * P + pi) * E + ei
-        for level in torch.unique(lev).tolist():
-            sel = torch.nonzero(lev == level)[:, 0]
+        key = lev
+        if graded and kind == "quad":
+            # deeper levels: split each direction by its own length (elongated faces, e.g. a
+            # slab's side walls, need no fine split across); square faces: the same rule
+            key = lev * 16 + _split_levels(X[bi, ei], dd, lev)
+        for kv in torch.unique(key).tolist():
+            sel = torch.nonzero(key == kv)[:, 0]
+            level = kv // 16 if key is not lev else kv
             nb, lk = base, level
-            if graded and kind == "quad" and level in _NEAR_GAUSS:
-                nb, lk = _NEAR_GAUSS[level], 0
+            if graded and kind == "quad" and level in _NEAR_GAUSS and kv % 16 == 0:
+                nb, lk = _NEAR_GAUSS[level], 0  # (near-)square faces only
+            elif graded and kind == "quad":
+                lk = (level - (kv % 16) // 4, level - kv % 4)
             Qk = cached_rule(kind, nb, lk, dtype, dev)[1].shape[0]
             per = max(1, _CHUNK // Qk)
             for s in range(0, sel.numel(), per):

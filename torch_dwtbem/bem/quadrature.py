@@ -40,10 +40,12 @@ def _rule_np(kind: str, n: int, level: int) -> tuple[np.ndarray, np.ndarray]:
         pts = (starts[:, None] + x[None, :] / m).reshape(-1, 1)
         wts = np.tile(w / m, m)
         return pts, wts
-    if kind == "quad":
-        s1, w1 = _rule_np("segment", n, level)
-        s, t = np.meshgrid(s1[:, 0], s1[:, 0], indexing="ij")
-        return np.stack([s.ravel(), t.ravel()], -1), np.outer(w1, w1).ravel()
+    if kind == "quad":  # level (ls, lt): 2^ls x 2^lt squares (anisotropic), or one level
+        ls, lt = level if isinstance(level, tuple) else (level, level)
+        s1, w1 = _rule_np("segment", n, ls)
+        t1, v1 = _rule_np("segment", n, lt)
+        s, t = np.meshgrid(s1[:, 0], t1[:, 0], indexing="ij")
+        return np.stack([s.ravel(), t.ravel()], -1), np.outer(w1, v1).ravel()
     if kind == "triangle":
         # collapsed rule on the reference triangle (area 1/2)
         u, v = np.meshgrid(x, x, indexing="ij")
@@ -67,6 +69,8 @@ def _rule_np(kind: str, n: int, level: int) -> tuple[np.ndarray, np.ndarray]:
 
 def rule(kind: str, n: int, level: int = 0, *, dtype=torch.float64, device=None):
     """Composite reference rule: (points (Q, p), weights (Q,)), p = 1 (segment) or 2.
+
+    ``level`` may be a pair (ls, lt) for quads: 2^ls x 2^lt sub-squares (elongated faces).
 
     The weights integrate over the reference element (sum 1 for segment and quad, 1/2 for the
     triangle); multiply by the physical Jacobian at each point.
