@@ -119,50 +119,64 @@ def _pair_kernel(points: Tensor, seq: Tensor, sa: slice, sb: slice, cf: Tensor,
     with coefficients ``cf`` (18, b, 1, E); ``put(name, fn, *args, **kw)`` evaluates the last
     operation of each entry (into its matrix, or as a value). With ``self_pairs`` the first E
     points are the segments' midpoints: those pairs get h = 0, u1 = -L/2 and a zero angle."""
+    # temporaries are dropped (del) as soon as they are used up: fewer live (b, P, E) arrays,
+    # so the allocator hands the same cache-resident blocks back
     cf = cf.unbind(0)  # one op for the 18 views
     tx, ty, nx, ny, L = cf[:5]
     rx = seq[:, None, :, 0] - points[..., 0, None]  # (b, P, K): node - xi
     ry = seq[:, None, :, 1] - points[..., 1, None]
     q = rx * rx
     q = torch.addcmul(q, ry, ry)
-    lq = torch.log(q)
-    iq = torch.reciprocal(q)
-    rx1, ry1, q1 = rx[..., sa], ry[..., sa], q[..., sa]
-    lq1, lq2, iq1, iq2 = lq[..., sa], lq[..., sb], iq[..., sa], iq[..., sb]
+    rx1, ry1 = rx[..., sa], ry[..., sa]
     u1 = torch.addcmul(rx1 * tx, ry1, ty)
     h = torch.addcmul(rx1 * nx, ry1, ny)
+    del rx, ry, rx1, ry1
     E = h.shape[-1]
     if self_pairs:  # the first E points are the centroids of the E elements
         torch.diagonal(h[:, :E], 0, 1, 2).zero_()
         torch.diagonal(u1[:, :E], 0, 1, 2).copy_(-0.5 * L[:, 0])
-    u2 = u1 + L
     # signed subtended angle sign(h) theta, theta in [0, pi] the angle between r1 and r2:
     # r1 x r2 = L (r1 x t) = o L h and r1 . r2 = q1 + L u1; o atan2(o y, x) = atan2(y, x)
-    sth = torch.atan2(h * L, torch.addcmul(q1, u1, L))
+    sth = torch.atan2(h * L, torch.addcmul(q[..., sa], u1, L))
+    lq = torch.log(q)
+    iq = torch.reciprocal(q)
+    del q
+    lq1, lq2 = lq[..., sa], lq[..., sb]
+    u2 = u1 + L
     D = lq2 - lq1  # 2 int u / rho^2
     if self_pairs:  # principal value: no angle, no log difference
         torch.diagonal(sth[:, :E], 0, 1, 2).zero_()
         torch.diagonal(D[:, :E], 0, 1, 2).zero_()
     ath = h * sth  # |h| theta
-    hD = h * D
     # U_a = -ln(rho) / (8 pi): int ln rho = (u2 lq2 - u1 lq1) / 2 - L + ath
     w = torch.addcmul(u2 * lq2, u1, lq1, value=-1)
+    del lq, lq1, lq2
     put("ua", torch.add, cf[5], torch.add(ath, w, alpha=0.5), alpha=-_C8)
+    del w
     # with n = o (t_y, -t_x) and t00 + t11 = 1, the tensor entries of
     #   U_b = c8 [(L - ath) t t^T + h i_u (t n^T + n t^T) + ath n n^T]      (h i_u = hD / 2)
     #   T_b = -K2 [(sth - hd_u) t t^T - hhd (t n^T + n t^T) + (hd_u + sth) n n^T]
     # reduce to a few products with per-element (b, 1, E) coefficients
+    hD = h * D
     y = torch.addcmul(ath * cf[9], hD, cf[10])
     put("b00", torch.add, cf[6], y)
     put("b11", torch.sub, cf[7], y)
+    del y
     put("b01", torch.addcmul, torch.addcmul(cf[8], ath, cf[11]), hD, cf[12])
+    del ath, hD
     tad = put("tad", torch.mul, sth, -_K2)  # T_a = K2 [-sth I + i_u o (t n^T - n t^T)]
+    del sth
     put("tao", torch.mul, D, cf[13])
+    del D
+    iq1, iq2 = iq[..., sa], iq[..., sb]
     hd_u = h * torch.addcmul(u2 * iq2, u1, iq1, value=-1)  # h int du / rho^4 moments
+    del u1, u2
     hhd = h * (h * (iq2 - iq1))
+    del iq, iq1, iq2, h
     x = torch.addcmul(hd_u * cf[14], hhd, cf[15])
     put("c00", torch.add, tad, x)
     put("c11", torch.sub, tad, x)
+    del x
     put("c01", torch.addcmul, hd_u * cf[16], hhd, cf[17])
 
 
