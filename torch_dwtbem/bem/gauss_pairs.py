@@ -7,10 +7,13 @@ the point approaches the element (level k splits the element into 2^k segments /
 k = ceil(log2(c h / dist)), h the element diameter).
 
 Collocation rows of faces (P = E, the large case) are graded by distance: 2 x 2 points on
-the faces whose centroid is farther than 3 diameters, the base rule (gathered) within, and at
-near levels 1 and 2 of quads a single 5 x 5 / 8 x 8 Gauss rule instead of the composite one.
-Against the base rule everywhere this changes A by 2.5e-6 (16 x 16 grid), 5.8e-6 (its slab)
-and 2.9e-5 (icosphere, 320 triangles) relative to max |A|. Interior rows keep the base rule.
+the faces whose centroid is farther than 3 diameters, the base rule (gathered) within; at near
+levels 1 and 2 of near-square quads a single 5 x 5 / 8 x 8 Gauss rule replaces the composite
+one, and elsewhere the composite rules of quads split each direction by its own length
+(elongated faces such as a slab's side walls need no fine split across). Against the base
+rule everywhere this changes A by 2.5e-6 (16 x 16 grid), 5.8e-6 / 5.2e-6 / 2.9e-6 (its slab,
+offsets 0.02 / 0.028 / 0.05) and 2.9e-5 (icosphere, 320 triangles) relative to max |A|.
+Interior rows keep the previous rules (same values to round-off).
 
 The kernels are summed component-wise (17 independent sums per pair, see _kernel_sums) over
 component-first arrays in chunks that stay in cache, with reused scratch buffers, and each
