@@ -407,20 +407,22 @@ def test_polyline_checks_name_the_scene():
     Boundary.polyline(torch.stack([ok, dup]), True, element_mask=mask)
 
 
-def test_clearance_threshold_and_scene():
+@pytest.mark.parametrize("B", [2, 70])  # both evaluation paths of the clearance test
+def test_clearance_threshold_and_scene(B):
     """Points near a segment's interior (not a node) raise with the scene index; points just
     outside the clearance band do not."""
     nodes = ring(32, 40.0)
-    b = Boundary.polyline(nodes[None].expand(2, 32, 2).contiguous(), True)
+    b = Boundary.polyline(nodes[None].expand(B, 32, 2).contiguous(), True)
     mid = 0.5 * (nodes[3] + nodes[4])
     seg = nodes[4] - nodes[3]
     L = float(seg.norm())
     inward = torch.tensor([-seg[1], seg[0]], dtype=F64) / L  # counter-clockwise ring: left
     safe = torch.stack([torch.zeros(2, dtype=F64), mid + 2e-3 * L * inward])
     near = torch.stack([torch.zeros(2, dtype=F64), mid + 5e-4 * L * inward])
-    BEM(nu=0.3, learnable=False).jacobian(b, safe[None].expand(2, 2, 2))
-    pts = torch.stack([safe, near])
-    with pytest.raises(ValueError, match="point 1 of scene 1 .* element 3"):
+    BEM(nu=0.3, learnable=False).jacobian(b, safe[None].expand(B, 2, 2))
+    pts = safe[None].repeat(B, 1, 1)
+    pts[B - 1] = near
+    with pytest.raises(ValueError, match=f"point 1 of scene {B - 1} .* element 3"):
         BEM(nu=0.3, learnable=False).jacobian(b, pts)
 
 

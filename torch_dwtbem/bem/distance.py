@@ -67,15 +67,24 @@ def check_segment_clearance(points: Tensor, bnd: Boundary, min_distance: float,
     when the caller has it."""
     if x is None:
         x = bnd.element_nodes()  # (B, E, 2, d)
-    d = x.shape[-1]
-    # per coordinate k: rel_k = p_k - a_k (B, P, E), ab_k (B, 1, E)
-    ab = [(x[:, :, 1, k] - x[:, :, 0, k])[:, None] for k in range(d)]
-    rel = [points[:, :, k, None] - x[:, None, :, 0, k] for k in range(d)]
-    ab2 = _dot(ab, ab)  # squared length (= squared diameter)
-    s = (_dot(rel, ab) / ab2.clamp_min(torch.finfo(x.dtype).tiny)).clamp_(0, 1)
-    off = [torch.addcmul(r, s, v, value=-1) for r, v in zip(rel, ab, strict=True)]
-    off2 = _dot(off, off)
-    near = off2 < (min_distance * min_distance) * ab2
+    tiny = torch.finfo(x.dtype).tiny
+    k2 = min_distance * min_distance
+    if points.shape[0] * points.shape[1] * x.shape[1] < 4096:  # few pairs: fewest operations
+        a = x[:, None, :, 0]  # (B, 1, E, d)
+        ab = x[:, None, :, 1] - a
+        rel = points[:, :, None] - a  # (B, P, E, d)
+        ab2 = torch.linalg.vecdot(ab, ab)  # (B, 1, E): squared length (= squared diameter)
+        s = (torch.linalg.vecdot(rel, ab) / ab2.clamp_min(tiny)).clamp_(0, 1)
+        off = torch.addcmul(rel, s[..., None], ab, value=-1)
+        near = torch.linalg.vecdot(off, off) < k2 * ab2
+    else:  # many pairs: per-coordinate (B, P, E) arrays (no reductions over a size-d dim)
+        d = x.shape[-1]
+        ab = [(x[:, :, 1, k] - x[:, :, 0, k])[:, None] for k in range(d)]  # (B, 1, E)
+        rel = [points[:, :, k, None] - x[:, None, :, 0, k] for k in range(d)]  # (B, P, E)
+        ab2 = _dot(ab, ab)
+        s = (_dot(rel, ab) / ab2.clamp_min(tiny)).clamp_(0, 1)
+        off = [torch.addcmul(r, s, v, value=-1) for r, v in zip(rel, ab, strict=True)]
+        near = _dot(off, off) < k2 * ab2
     if not bool(bnd.element_mask.all()):
         near = near & bnd.element_mask[:, None, :]
     if bool(near.any()):

@@ -195,7 +195,7 @@ class JacobianParts:
     def _sh(self, S: Tensor, nu: Tensor, f: Tensor) -> Tensor:
         """S @ H with H = C + f [(1-2nu) Ha + Hb], without forming H."""
         SC = S @ self.C if self.c_diag is None else self._cols(S * self.c_diag[:, None, :])
-        return SC + f * torch.addcmul(S @ self.Hb, S @ self.Ha, 1 - 2 * nu)
+        return SC + f * torch.addcmul(torch.bmm(S, self.Hb), torch.bmm(S, self.Ha), 1 - 2 * nu)
 
     def _apply(self, nu, rows: Tensor, G: Tensor) -> Tensor:
         """rows (B, R, E*d) -> rows S with S = G^-1 (or the regularised pseudo-inverse) G^T."""
@@ -233,7 +233,7 @@ class JacobianParts:
         K = self.nodal_cols
         if K is not None:
             if K.shape[0] == 1:  # shared: one GEMM over all rows
-                return (M.reshape(B * R, Ed) @ K[0]).reshape(B, R, -1)
+                return torch.mm(M.reshape(B * R, Ed), K[0]).reshape(B, R, -1)
             return M @ K
         if self.layout == "point":
             Mt = M.reshape(B, R, Ed // d, d).transpose(2, 3)  # (B, R, d, E)
