@@ -254,8 +254,17 @@ class Boundary:
         return self.kind == "polyline" and self.dim == 3
 
     def element_nodes(self) -> Tensor:
-        """(B, E, k, d) node positions of every element."""
-        return self.nodes[:, self.elements]
+        """(B, E, k, d) node positions of every element (do not modify the result in place:
+        for 2D polylines it is kept for the next call while the nodes are unchanged)."""
+        nodes = self.nodes
+        if self.kind != "polyline" or nodes.shape[-1] != 2 or nodes.requires_grad:
+            return nodes[:, self.elements]
+        hit = self.__dict__.get("_element_nodes")  # (nodes version, X); not a dataclass field
+        if hit is not None and hit[0] == nodes._version:
+            return hit[1]
+        X = nodes[:, self.elements]
+        self.__dict__["_element_nodes"] = (nodes._version, X)
+        return X
 
     def centroids(self) -> Tensor:
         """(B, E, d) collocation points (mean of the element's nodes; for a flat quad equal to

@@ -208,14 +208,20 @@ def _assemble(vals: dict[str, Tensor], layout: Layout) -> list[Tensor]:
         B, P * 2, E * 2) for b in blocks]
 
 
+def _blocks(outs: list[Tensor]) -> list[tuple[Tensor, ...]]:
+    """The four (b, P, E) entry views 00, 01, 10, 11 of each (b, P, 2, 2, E) buffer."""
+    b, P = outs[0].shape[:2]
+    return [o.view(b, P, 4, -1).unbind(2) for o in outs]
+
+
 def _write_mixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: list[Tensor],
-                 fresh: bool = True) -> None:
+                 fresh: bool = True, blocks=None) -> None:
     """:func:`_pair_kernel` into four (b, P, 2, 2, E) views (entry [i, j] = a contiguous
     (P, E) block per scene). ``fresh``: the buffers are new (the zero blocks of U_a are then
-    written; reused buffers keep them: nothing else writes there)."""
-
-    b, P = outs[0].shape[:2]
-    blocks = [o.view(b, P, 4, -1).unbind(2) for o in outs]  # entries 00, 01, 10, 11
+    written; reused buffers keep them: nothing else writes there). ``blocks``: the
+    :func:`_blocks` views when the caller has them."""
+    if blocks is None:
+        blocks = _blocks(outs)
 
     def put(name, fn, *args, **kw):
         k, i, j = _ENTRIES[name]
@@ -230,7 +236,7 @@ def _write_mixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: list[T
         return o
 
     if fresh:
-        outs[0].view(b, P, 4, -1)[:, :, 1:3].zero_()  # U_a = u_a I
+        outs[0].view(outs[0].shape[:2] + (4, -1))[:, :, 1:3].zero_()  # U_a = u_a I
     _pair_kernel(points, seq, sa, sb, cf, self_pairs, put)
 
 
@@ -250,20 +256,22 @@ def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self
         return _assemble(_values(points, seq, sa, sb, cf, self_pairs), layout)
     per = max(1, _CACHE_PAIRS // max(1, P * E))
     key = (B, P, E, points.dtype, points.device)
-    outs = None if workspace is None else workspace.get(key)
-    fresh = outs is None
-    if fresh:
+    hit = None if workspace is None else workspace.get(key)
+    fresh = hit is None
+    if fresh:  # buffers, their entry views and their matrix views
         outs = [points.new_empty(B, P, 2, 2, E) for _ in range(4)]
+        hit = (outs, _blocks(outs), [o.view(B, P * 2, 2 * E) for o in outs])
         if workspace is not None:  # one geometry size kept (fresh large buffers page-fault)
             workspace.clear()
-            workspace[key] = outs
+            workspace[key] = hit
+    outs, blocks, mats = hit
     if per >= B:
-        _write_mixed(points, seq, sa, sb, cf, self_pairs, outs, fresh)
+        _write_mixed(points, seq, sa, sb, cf, self_pairs, outs, fresh, blocks)
     for s in range(0, B, per) if per < B else ():
         sl = slice(s, s + per)
         _write_mixed(points[sl], seq[sl], sa, sb, cf[:, sl], self_pairs, [o[sl] for o in outs],
                      fresh)
-    return [o.view(B, P * 2, 2 * E) for o in outs]
+    return list(mats)
 
 
 def segment_integrals(points: Tensor, X: Tensor, orient: Tensor, self_pairs: bool):
