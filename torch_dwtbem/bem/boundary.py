@@ -349,15 +349,22 @@ class Boundary:
         mask = self.element_mask
         if all_active is None:
             all_active = bool(mask.all())
-        scale = torch.linalg.vector_norm(self.nodes.amax(1) - self.nodes.amin(1), dim=-1)[:, None]
+        lo, hi = torch.aminmax(self.nodes, dim=1)
+        scale = torch.linalg.vector_norm(hi - lo, dim=-1)[:, None]
         bad = length <= 1e-12 * scale
         if not all_active:
             bad = bad & mask
         bad = bad.any()
         pairs = self.adjacency()  # consecutive elements: j starts where i ends
-        if pairs.numel():
+        # cos(t_i, t_j) < -0.999 without the division (lengths are nonzero unless raised)
+        if self.closed and len(counts) == 1:  # pairs (e, e + 1 mod E): rolls, no gathers
+            fold = torch.linalg.vecdot(tang, tang.roll(-1, 1)) < -0.999 * (
+                length * length.roll(-1, 1))
+            if not all_active:
+                fold = fold & mask & mask.roll(-1, 1)
+            bad = bad | fold.any()
+        elif pairs.numel():
             i, j = pairs[:, 0], pairs[:, 1]
-            # cos(t_i, t_j) < -0.999 without the division (lengths are nonzero unless raised)
             fold = (tang[:, i] * tang[:, j]).sum(-1) < -0.999 * (length[:, i] * length[:, j])
             if not all_active:
                 fold = fold & mask[:, i] & mask[:, j]
@@ -476,7 +483,7 @@ def _star_shaped_scenes(x: Tensor) -> Tensor:
     c = x[:, :, 0].mean(1, keepdim=True)  # (B, 1, 2)
     a, b = x[:, :, 0] - c, x[:, :, 1] - c
     cr = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    dot = (a * b).sum(-1)
+    dot = torch.linalg.vecdot(a, b)
     sign = torch.sign(cr[:, :1])
     turn = torch.atan2(cr, dot).sum(-1).abs()  # (B,) total turn, 2 pi once around
     return ((cr * sign) > 0).all(-1) & ((turn - 2 * math.pi).abs() < 1e-6)
