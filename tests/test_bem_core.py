@@ -465,3 +465,22 @@ def test_batched_solve_chunks_match_per_scene(monkeypatch):
             bs = Boundary.polyline(nodes[s:s + 1], True, element_mask=mask[s:s + 1])
             ref = jacobian_parts(bs, pts[s:s + 1], occlusion=occ).jacobian(nu[s:s + 1])
             torch.testing.assert_close(A[s:s + 1], ref, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_nonfinite_jacobian_raises(bad):
+    """A non-finite entry anywhere in A (here through one bad pre-integrated entry, in a batch
+    solved in chunks) raises instead of returning NaN/inf."""
+    import dataclasses
+
+    from torch_dwtbem.bem import model
+
+    B = 70  # above the solve chunk: the check sees the concatenated chunks
+    nodes = blob(16)[None].expand(B, 16, 2).contiguous()
+    p = jacobian_parts(Boundary.polyline(nodes, True), PTS[None].expand(B, 3, 2))
+    assert B > model._SOLVE_CHUNK
+    gpa = p.Gpa.clone()
+    gpa[B - 1, 2, 5] = bad
+    with pytest.raises(ValueError, match="NaN/inf"):
+        dataclasses.replace(p, Gpa=gpa).jacobian(0.3)
+    assert bool(torch.isfinite(p.jacobian(0.3)).all())

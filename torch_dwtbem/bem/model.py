@@ -263,7 +263,8 @@ class JacobianParts:
                     nu[s:s + _SOLVE_CHUNK] if per_scene else nu)
                 for s in range(0, B, _SOLVE_CHUNK)
             ])
-        if not bool(torch.isfinite(A.detach()).all()):
+        # a NaN or inf entry makes the sum non-finite (finite entries of A cannot overflow it)
+        if not math.isfinite(float(A.detach().sum())):
             raise ValueError("A: the solve produced NaN/inf; G is singular for this geometry and nu")
         return A
 
@@ -364,7 +365,8 @@ def _capacity_screened(Ua: Tensor, bnd: Boundary, layout: str = "point",
         lower = torch.where(bnd.scene_closed(), torch.maximum(lower, diag / (4 * math.sqrt(2))),
                             lower)
     safe_small, safe_big = upper < _CAP_LOW, lower > _CAP_HIGH
-    cap = torch.where(safe_small, 0.0, torch.where(safe_big, math.inf, torch.nan)).to(nodes.dtype)
+    cap = torch.full_like(diag, math.nan).masked_fill_(safe_big, math.inf).masked_fill_(
+        safe_small, 0.0)
     safe = safe_small | safe_big
     if bool(safe.all()):
         return cap, True
@@ -523,7 +525,7 @@ def _jacobian_parts(
         col, inner = integrate_all(points, boundary, gradient=gradient, curve_radius=radius)
     eye_d = torch.eye(d, dtype=dtype, device=dev)
     Ed, Md = E * d, M * d
-    md = m.repeat_interleave(d, dim=1)  # (B, E*d)
+    md = m.new_ones(B, E * d) if all_active else m.repeat_interleave(d, dim=1)  # (B, E*d)
     Ga, Gb, Ta, Tb = col["Ua"], col["Ub"], col["Ta"], col["Tb"]
     if not all_active:  # inactive rows too (their columns are zero already)
         Ga, Gb, Ta, Tb = (x * md[:, :, None] for x in (Ga, Gb, Ta, Tb))
