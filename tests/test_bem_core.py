@@ -484,3 +484,20 @@ def test_nonfinite_jacobian_raises(bad):
     with pytest.raises(ValueError, match="NaN/inf"):
         dataclasses.replace(p, Gpa=gpa).jacobian(0.3)
     assert bool(torch.isfinite(p.jacobian(0.3)).all())
+
+
+def test_inference_mode_and_in_place_node_updates():
+    """2D polylines under inference_mode work (no version counter there), and in-place updates
+    of a Boundary's nodes are seen by the next Jacobian (no stale element geometry)."""
+    pts = PTS[None]
+    ref = jacobian_parts(Boundary.polyline(blob(24)[None], True), pts).jacobian(0.3)
+    with torch.inference_mode():
+        A = BEM(nu=0.3, learnable=False).jacobian(Boundary.polyline(blob(24)[None], True), pts)
+    torch.testing.assert_close(A, ref, rtol=1e-12, atol=0)
+    nodes = blob(24)[None].clone()
+    b = Boundary.polyline(nodes, True)
+    bem = BEM(nu=0.3, learnable=False)
+    bem.jacobian(b, pts)
+    nodes.mul_(1.2)
+    ref2 = jacobian_parts(Boundary.polyline(nodes.clone(), True), pts).jacobian(0.3)
+    torch.testing.assert_close(bem.jacobian(b, pts), ref2, rtol=1e-12, atol=0)

@@ -257,7 +257,8 @@ class Boundary:
         """(B, E, k, d) node positions of every element (do not modify the result in place:
         for 2D polylines it is kept for the next call while the nodes are unchanged)."""
         nodes = self.nodes
-        if self.kind != "polyline" or nodes.shape[-1] != 2 or nodes.requires_grad:
+        if (self.kind != "polyline" or nodes.shape[-1] != 2 or nodes.requires_grad
+                or nodes.is_inference()):  # (inference tensors have no version counter)
             return nodes[:, self.elements]
         hit = self.__dict__.get("_element_nodes")  # (nodes version, X); not a dataclass field
         if hit is not None and hit[0] == nodes._version:
