@@ -498,6 +498,8 @@ def test_inference_mode_and_in_place_node_updates():
     b = Boundary.polyline(nodes, True)
     bem = BEM(nu=0.3, learnable=False)
     bem.jacobian(b, pts)
-    nodes.mul_(1.2)
+    A0 = bem.jacobian(b, pts)
+    nodes[..., 0].mul_(1.3)  # a stretch (A is invariant to uniform scaling only)
     ref2 = jacobian_parts(Boundary.polyline(nodes.clone(), True), pts).jacobian(0.3)
+    assert float((ref2 - A0).abs().max()) > 1e-3
     torch.testing.assert_close(bem.jacobian(b, pts), ref2, rtol=1e-12, atol=0)
