@@ -184,6 +184,31 @@ def test_rotation_from_the_bem_field():
     assert float(cmd_t.angular.detach().abs().max()) < 1e-6
 
 
+def test_bem_rotation_per_scene_nu_and_mixed_levels():
+    # one nu per scene (as with the estimator) and scenes at different levels: each scene's
+    # local rotation is computed with its own nu and level, as if it ran alone
+    theta = math.radians(10)
+    cur = cat(contour(), contour(bump=0.02), contour())
+    tgt = cat(contour(angle=theta), contour(angle=-theta, bump=0.02), contour(angle=2 * theta))
+    nus = torch.tensor([0.1, 0.3, 0.45], dtype=D)
+    servo = ShapeServo(levels=3, rotation_gain=1.0, rotation_source="bem", nu=nus,
+                       adapt_gain=False, estimator=None)
+    servo(cur, tgt, grippers(3))  # sets up the per-scene levels
+    servo._level = torch.tensor([3, 2, 3])
+    cmd, info = servo(cur, tgt, grippers(3))
+    assert info.level.tolist() == [3, 2, 3]
+    for b in range(3):
+        alone = ShapeServo(levels=3, level=int(info.level[b]), coarse_to_fine=False,
+                           rotation_gain=1.0, rotation_source="bem", nu=float(nus[b]),
+                           adapt_gain=False, estimator=None)
+        one = lambda s, b=b: ShapeSignal(s.values[b:b + 1], s.mask[b:b + 1],  # noqa: E731
+                                         s.completeness[b:b + 1], s.kind)
+        cmd_b, _ = alone(one(cur), one(tgt), grippers(1))
+        torch.testing.assert_close(cmd.angular[b:b + 1].detach(), cmd_b.angular.detach(),
+                                   rtol=1e-9, atol=1e-12)
+    assert float(cmd.angular[0].mean()) > 0 > float(cmd.angular[1].mean())
+
+
 def test_scale_drives_the_approach():
     cmd, info = ShapeServo(levels=3, scale_gain=2.0)(contour(), contour(scale=1.05), grippers())
     assert float(info.alignment.scale[0]) == pytest.approx(1.05, rel=1e-3)

@@ -43,7 +43,7 @@ from .alignment import (
     fourier_shift,
     shift_mask,
 )
-from .bem import BEM, Boundary
+from .bem import BEM, Boundary, local_rotation
 from .descriptors import WaveletShape
 from .estimation import PoissonEstimator
 from .signals import ShapeSignal, fill_missing_1d, fill_missing_grid
@@ -403,16 +403,21 @@ class ShapeServo(nn.Module):
                 p = _keep_inside_grid(p, shape_q.nodes(q)) + 0.5 * offset[:, None]
             elif current.kind != "surface":
                 p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour")
-            parts = self.bem.precompute(boundary, p)
-            A = parts.jacobian(nu if single else nu[idx])
+            bem_rotation = self.rotation_source == "bem" and self.rotation_gain > 0
+            parts = self.bem.precompute(boundary, p, gradient=bem_rotation)
+            nu_q = nu if single else nu[idx]
+            A = parts.jacobian(nu_q)
             pred = (A @ du_nodes.reshape(len(idx), -1, 1)).reshape(len(idx), G, d)
             if single:
                 predicted, condition = pred, torch.linalg.cond(A.detach())
             else:
                 predicted[idx] = pred
                 condition[idx] = torch.linalg.cond(A.detach())
-            if self.rotation_source == "bem" and self.rotation_gain > 0:
-                rot = self.bem.rotation(boundary, du_nodes, p)
+            if bem_rotation:
+                # the local rotation of the predicted field at the grippers, with this group's
+                # own nu (one per scene when the estimator runs)
+                grad = parts.gradient_operator(nu_q) @ du_nodes.reshape(len(idx), -1, 1)
+                rot = local_rotation(grad.reshape(len(idx), G, d, d))
                 omega_bem[idx] = rot.reshape(len(idx), G, -1)
             step_data[q] = (idx, parts, du_nodes.new_tensor(0) if offset is None else offset,
                             boundary.nodes.detach())

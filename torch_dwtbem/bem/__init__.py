@@ -14,7 +14,7 @@ from .kernels import (
     kelvin_traction_gradient_parts,
     kelvin_traction_parts,
 )
-from .model import BEM, JacobianParts, gap_fill_operator, jacobian_parts
+from .model import BEM, JacobianParts, gap_fill_operator, jacobian_parts, local_rotation
 
 __all__ = [
     "BEM",
@@ -22,6 +22,7 @@ __all__ = [
     "JacobianParts",
     "gap_fill_operator",
     "jacobian_parts",
+    "local_rotation",
     "KelvinDisplacement",
     "KelvinTraction",
     "effective_nu",

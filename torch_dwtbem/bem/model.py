@@ -72,7 +72,7 @@ from .boundary import Boundary
 from .kernels import effective_nu
 from .segments2d import segment_parts
 
-__all__ = ["BEM", "JacobianParts", "gap_fill_operator", "jacobian_parts"]
+__all__ = ["BEM", "JacobianParts", "gap_fill_operator", "jacobian_parts", "local_rotation"]
 
 Plane = Literal["strain", "stress"]
 Regularizer = Literal["difference", "identity"]
@@ -678,6 +678,17 @@ def _check_fill_geometry(full: Boundary) -> None:
         )
 
 
+def local_rotation(gradient: Tensor) -> Tensor:
+    """Half the curl of a displacement gradient ``du_i/dx_k`` (..., d, d): (...,) in 2D (the
+    counter-clockwise angle, rad, for small displacements), (..., 3) in 3D (axis-angle)."""
+    g = gradient
+    if g.shape[-1] == 2:
+        return 0.5 * (g[..., 1, 0] - g[..., 0, 1])
+    return 0.5 * torch.stack(
+        [g[..., 2, 1] - g[..., 1, 2], g[..., 0, 2] - g[..., 2, 0], g[..., 1, 0] - g[..., 0, 1]], -1
+    )
+
+
 class BEM(nn.Module):
     """Boundary element model of a linear elastic body: the stiffness-free Jacobian A(nu).
 
@@ -830,12 +841,7 @@ class BEM(nn.Module):
     def rotation(self, boundary: Boundary, displacement: Tensor, points: Tensor) -> Tensor:
         """Local rotation (half the curl) of the displacement field at the points: (B, M) in 2D
         (counter-clockwise angle, rad, for small displacements), (B, M, 3) in 3D."""
-        g = self.displacement_gradient(boundary, displacement, points)
-        if g.shape[-1] == 2:
-            return 0.5 * (g[..., 1, 0] - g[..., 0, 1])
-        return 0.5 * torch.stack(
-            [g[..., 2, 1] - g[..., 1, 2], g[..., 0, 2] - g[..., 2, 0], g[..., 1, 0] - g[..., 0, 1]], -1
-        )
+        return local_rotation(self.displacement_gradient(boundary, displacement, points))
 
     def extra_repr(self) -> str:
         nu = self.nu.detach()
