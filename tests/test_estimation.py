@@ -94,6 +94,36 @@ def test_chebyshev_surrogate_matches_exact():
         torch.testing.assert_close(pred(nu_t), want, atol=1e-6 * float(want.abs().max()), rtol=0)
 
 
+@pytest.mark.parametrize("scale", [False, True])
+@pytest.mark.parametrize("beta", [0.0, 0.2])
+def test_stacked_surrogate_window_equals_step_by_step(scale, beta):
+    # a window of surrogates on the same nodes is evaluated in one fused pass: the objective,
+    # residuals and gain equal the step-by-step evaluation to round-off (the fused reduction
+    # over the Chebyshev nodes may add in another order)
+    from torch_dwtbem.estimation import _golden, _Problem
+
+    gen = torch.Generator().manual_seed(11)
+    parts, dus, dps = make_steps(TRUE, k=5, gen=gen, noise=0.05, gain=1.7)
+    fns = [ChebyshevPrediction(p, du, (0.0, 0.4999), 8) for p, du in zip(parts, dus, strict=True)]
+    ws = [torch.rand(3, generator=gen, dtype=torch.float64) for _ in fns]
+    ws[2] = ws[2] * torch.tensor([1.0, 0.0, 1.0], dtype=torch.float64)  # a skipped step
+    prior = torch.full((3,), 0.4, dtype=torch.float64)
+    fused = _Problem(fns, dus, dps, ws, prior, beta, scale)
+    plain = _Problem(fns, dus, dps, ws, prior, beta, scale)
+    plain.stacked = None
+    assert fused.stacked is not None
+    for nu in (0.0, 0.1234, 0.3, 0.4999):
+        nu_t = torch.full((3,), nu, dtype=torch.float64)
+        r1, s1 = fused.residuals(nu_t)
+        r2, s2 = plain.residuals(nu_t)
+        torch.testing.assert_close(r1, r2, rtol=1e-12, atol=1e-15)
+        torch.testing.assert_close(s1, s2, rtol=1e-12, atol=0)
+    # the search on either gives the same estimate
+    lo, hi = torch.zeros(3, dtype=torch.float64), torch.full((3,), 0.4999, dtype=torch.float64)
+    torch.testing.assert_close(_golden(fused, lo, hi, 24, 9), _golden(plain, lo, hi, 24, 9),
+                               rtol=0, atol=1e-8)
+
+
 def test_joint_gain_estimate():
     gen = torch.Generator().manual_seed(2)
     parts, dus, dps = make_steps(TRUE, gen=gen, gain=2.0)

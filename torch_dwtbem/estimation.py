@@ -85,13 +85,23 @@ class ChebyshevPrediction:
                 for nu in nus
             ])  # (J, B, m)
 
-    def __call__(self, nu: Tensor) -> Tensor:
-        """nu (B,) -> (B, m)."""
+    def weights(self, nu: Tensor) -> Tensor:
+        """(J, B) barycentric weights at nu (B,): the prediction is sum_j c_j v_j / sum_j c_j
+        (a node hit exactly gets weight 1, the others 0)."""
         x = (2 * (nu - self.lo) / (self.hi - self.lo) - 1)[None]  # (1, B)
         d = x - self.x[:, None]  # (J, B)
         exact = d == 0
         d = torch.where(exact, torch.ones_like(d), d)
-        c = torch.where(exact.any(0, keepdim=True), exact.to(d.dtype), self.w[:, None] / d)
+        return torch.where(exact.any(0, keepdim=True), exact.to(d.dtype), self.w[:, None] / d)
+
+    def same_nodes(self, other: ChebyshevPrediction) -> bool:
+        """True when ``other`` interpolates on the same nodes (order and bounds), so one set
+        of weights serves both."""
+        return (self.lo, self.hi) == (other.lo, other.hi) and self.x.shape == other.x.shape
+
+    def __call__(self, nu: Tensor) -> Tensor:
+        """nu (B,) -> (B, m)."""
+        c = self.weights(nu)
         return (c[..., None] * self.values).sum(0) / c.sum(0)[..., None]
 
 
@@ -113,8 +123,22 @@ class _Problem:
         self.prior, self.beta, self.estimate_scale = prior, beta, estimate_scale
         norm = sum(w * (dp**2).sum(-1) for w, dp in zip(weights, dps, strict=True))
         self.norm = norm.clamp_min(torch.finfo(norm.dtype).tiny)
+        # a window of surrogates on the same nodes: one weight vector and one fused pass per
+        # objective evaluation instead of one interpolation per step (the search makes ~40)
+        self.stacked = None
+        first = fns[0] if fns else None
+        if isinstance(first, ChebyshevPrediction) and all(
+            isinstance(f, ChebyshevPrediction) and first.same_nodes(f)
+            and f.values.shape == first.values.shape for f in fns
+        ):
+            self.stacked = torch.stack([f.values for f in fns], 1)  # (J, K, B, m)
+            self.DP, self.W = torch.stack(dps), torch.stack(weights)  # (K, B, m), (K, B)
 
-    def _predictions(self, nu: Tensor) -> list[Tensor]:
+    def _predictions(self, nu: Tensor) -> list[Tensor] | Tensor:
+        """A(nu) du of every step: K tensors (B, m), or one (K, B, m) for a stacked window."""
+        if self.stacked is not None:
+            c = self.fns[0].weights(nu)  # (J, B)
+            return (c[:, None, :, None] * self.stacked).sum(0) / c.sum(0)[None, :, None]
         out = []
         for fn, du, dp in zip(self.fns, self.dus, self.dps, strict=True):
             if isinstance(fn, ChebyshevPrediction):
@@ -131,9 +155,15 @@ class _Problem:
             out.append((a @ du[..., None]).squeeze(-1))
         return out
 
-    def scale_of(self, preds: list[Tensor]) -> Tensor:
+    def scale_of(self, preds: list[Tensor] | Tensor) -> Tensor:
+        """(B,) least-squares gain of the predictions (K tensors (B, m), or (K, B, m) for a
+        stacked window), 1 unless ``estimate_scale``."""
         if not self.estimate_scale:
             return torch.ones_like(self.norm)
+        if isinstance(preds, Tensor):  # stacked: the same sums over the steps, in one pass
+            num = (self.W * (preds * self.DP).sum(-1)).sum(0)
+            den = (self.W * (preds**2).sum(-1)).sum(0)
+            return num / den.clamp_min(torch.finfo(den.dtype).tiny)
         num = sum(w * (p * dp).sum(-1) for w, p, dp in zip(self.w, preds, self.dps, strict=True))
         den = sum(w * (p**2).sum(-1) for w, p in zip(self.w, preds, strict=True))
         return num / den.clamp_min(torch.finfo(den.dtype).tiny)
@@ -143,6 +173,13 @@ class _Problem:
         preds = self._predictions(nu)
         s = self.scale_of(preds)
         root = torch.sqrt(self.norm)
+        if isinstance(preds, Tensor):  # stacked window (K, B, m) -> (B, K*m), steps in order
+            r = torch.sqrt(self.W)[..., None] * (self.DP - s[None, :, None] * preds) \
+                / root[None, :, None]
+            parts = [r.permute(1, 0, 2).reshape(r.shape[1], -1)]
+            if self.beta > 0:
+                parts.append((math.sqrt(self.beta) * (nu - self.prior))[:, None])
+            return torch.cat(parts, -1) if len(parts) > 1 else parts[0], s
         parts = [
             torch.sqrt(w)[:, None] * (dp - s[:, None] * p) / root[:, None]
             for w, p, dp in zip(self.w, preds, self.dps, strict=True)
