@@ -83,7 +83,13 @@ def write_markdown() -> None:
              "ground-truth errors from the simulator (image-space rows in px at 1280 x 720: "
              "contours at their best cyclic shift, curves sample by sample; 3D rows in mm, "
              "RMS over the surface nodes). Times are per scene on this 2-core CPU machine with "
-             "one torch thread: the batch's controller time divided by the number of scenes.", ""]
+             "one torch thread: the batch's controller time divided by the number of scenes. "
+             "The speed work of the second session (BEM assembly, servo step, nu estimator) "
+             "left every closed-loop number bit-identical for 2D feedback and changed A by "
+             "at most ~1e-5 relative in 3D. The surface rows, methods_contour and the new "
+             "methods_contour_rot30plus (before the estimator's share of it) were run after "
+             "it; the other contour and curve rows keep the larger time columns measured "
+             "before it.", ""]
     for section, title in SECTIONS.items():
         lines += [f"## {title}", ""]
         for name, (sec, args) in RUNS.items():
