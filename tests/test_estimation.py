@@ -264,3 +264,10 @@ def test_with_real_bem():
     want = (parts[0].jacobian(nu_t) @ dus[0][..., None])[..., 0]
     got = est._entries[0][0](nu_t)
     torch.testing.assert_close(got, want, atol=1e-5 * float(want.abs().max()), rtol=0)
+
+
+def test_steps_of_different_gripper_counts_are_refused():
+    gen = torch.Generator().manual_seed(5)
+    parts, dus, dps = make_steps(TRUE, k=2, gen=gen)
+    with pytest.raises(ShapeError, match="same size"):
+        estimate_nu(parts, dus, [dps[0], dps[1][:, :4]])

@@ -116,13 +116,14 @@ def _flat(x, name: str, batch: int | None) -> Tensor:
 
 
 class _Problem:
-    """Window data for one estimate: Jacobian sources, motions, per-step weights (K, B)."""
+    """Window data for one estimate: Jacobian sources, motions (K, B, m), weights (K, B)."""
 
     def __init__(self, fns, dus, dps, weights, prior, beta, estimate_scale):
-        self.fns, self.dus, self.dps, self.w = fns, dus, dps, weights
+        self.fns, self.dus = fns, dus
         self.prior, self.beta, self.estimate_scale = prior, beta, estimate_scale
         norm = sum(w * (dp**2).sum(-1) for w, dp in zip(weights, dps, strict=True))
         self.norm = norm.clamp_min(torch.finfo(norm.dtype).tiny)
+        self.DP, self.W = torch.stack(dps), torch.stack(weights)  # (K, B, m), (K, B)
         # a window of surrogates on the same nodes: one weight vector and one fused pass per
         # objective evaluation instead of one interpolation per step (the search makes ~40)
         self.stacked = None
@@ -132,61 +133,47 @@ class _Problem:
             and f.values.shape == first.values.shape for f in fns
         ):
             self.stacked = torch.stack([f.values for f in fns], 1)  # (J, K, B, m)
-            self.DP, self.W = torch.stack(dps), torch.stack(weights)  # (K, B, m), (K, B)
 
-    def _predictions(self, nu: Tensor) -> list[Tensor] | Tensor:
-        """A(nu) du of every step: K tensors (B, m), or one (K, B, m) for a stacked window."""
+    def _predictions(self, nu: Tensor) -> Tensor:
+        """(K, B, m): A(nu) du of every step."""
         if self.stacked is not None:
             c = self.fns[0].weights(nu)  # (J, B)
             return (c[:, None, :, None] * self.stacked).sum(0) / c.sum(0)[None, :, None]
         out = []
-        for fn, du, dp in zip(self.fns, self.dus, self.dps, strict=True):
+        m = self.DP.shape[-1]
+        for fn, du in zip(self.fns, self.dus, strict=True):
             if isinstance(fn, ChebyshevPrediction):
                 out.append(fn(nu))
                 continue
             a = _jacobian(fn, nu)
-            if a.dim() != 3 or a.shape[0] != du.shape[0] or a.shape[1:] != (
-                dp.shape[1], du.shape[1]
-            ):
+            if a.dim() != 3 or a.shape[0] != du.shape[0] or a.shape[1:] != (m, du.shape[1]):
                 raise ShapeError(
-                    f"jacobian: expected ({du.shape[0]}, {dp.shape[1]}, {du.shape[1]}), "
+                    f"jacobian: expected ({du.shape[0]}, {m}, {du.shape[1]}), "
                     f"got {tuple(a.shape)}"
                 )
             out.append((a @ du[..., None]).squeeze(-1))
-        return out
+        return torch.stack(out)
 
-    def scale_of(self, preds: list[Tensor] | Tensor) -> Tensor:
-        """(B,) least-squares gain of the predictions (K tensors (B, m), or (K, B, m) for a
-        stacked window), 1 unless ``estimate_scale``."""
+    def scale_of(self, preds: Tensor) -> Tensor:
+        """(B,) least-squares gain of the predictions (K, B, m), 1 unless ``estimate_scale``."""
         if not self.estimate_scale:
             return torch.ones_like(self.norm)
-        if isinstance(preds, Tensor):  # stacked: the same sums over the steps, in one pass
-            num = (self.W * (preds * self.DP).sum(-1)).sum(0)
-            den = (self.W * (preds**2).sum(-1)).sum(0)
-            return num / den.clamp_min(torch.finfo(den.dtype).tiny)
-        num = sum(w * (p * dp).sum(-1) for w, p, dp in zip(self.w, preds, self.dps, strict=True))
-        den = sum(w * (p**2).sum(-1) for w, p in zip(self.w, preds, strict=True))
+        num = (self.W * (preds * self.DP).sum(-1)).sum(0)
+        den = (self.W * (preds**2).sum(-1)).sum(0)
         return num / den.clamp_min(torch.finfo(den.dtype).tiny)
 
     def residuals(self, nu: Tensor) -> tuple[Tensor, Tensor]:
-        """Stacked weighted residuals (B, R) whose squared norm is the objective; and s."""
+        """Stacked weighted residuals (B, K*m [+ 1]) whose squared norm is the objective
+        (steps in order, then the prior term); and s."""
         preds = self._predictions(nu)
         s = self.scale_of(preds)
         root = torch.sqrt(self.norm)
-        if isinstance(preds, Tensor):  # stacked window (K, B, m) -> (B, K*m), steps in order
-            r = torch.sqrt(self.W)[..., None] * (self.DP - s[None, :, None] * preds) \
-                / root[None, :, None]
-            parts = [r.permute(1, 0, 2).reshape(r.shape[1], -1)]
-            if self.beta > 0:
-                parts.append((math.sqrt(self.beta) * (nu - self.prior))[:, None])
-            return torch.cat(parts, -1) if len(parts) > 1 else parts[0], s
-        parts = [
-            torch.sqrt(w)[:, None] * (dp - s[:, None] * p) / root[:, None]
-            for w, p, dp in zip(self.w, preds, self.dps, strict=True)
-        ]
+        r = torch.sqrt(self.W)[..., None] * (self.DP - s[None, :, None] * preds) \
+            / root[None, :, None]
+        r = r.permute(1, 0, 2).reshape(r.shape[1], -1)
         if self.beta > 0:
-            parts.append((math.sqrt(self.beta) * (nu - self.prior))[:, None])
-        return torch.cat(parts, -1), s
+            r = torch.cat([r, (math.sqrt(self.beta) * (nu - self.prior))[:, None]], -1)
+        return r, s
 
     def objective(self, nu: Tensor) -> Tensor:
         r, _ = self.residuals(nu)
@@ -329,6 +316,9 @@ def estimate_nu(
     b = dus[0].shape[0]
     dus = [_flat(du, f"du_list[{i}]", b) for i, du in enumerate(dus)]
     dps = [_flat(dp, f"dp_list[{i}]", b).to(dus[0]) for i, dp in enumerate(dp_list)]
+    if any(dp.shape != dps[0].shape for dp in dps):
+        raise ShapeError("dp_list: expected every step's (B, M*d) of the same size, got "
+                         f"{[tuple(dp.shape) for dp in dps]}")
     like = dus[0]
     if not like.is_floating_point():
         raise ShapeError(f"du_list[0]: expected a floating tensor, got {like.dtype}")
