@@ -376,6 +376,7 @@ class ShapeServo(nn.Module):
         if not single:
             predicted = torch.zeros(B, G, d, dtype=dtype, device=dev)
             condition = torch.full((B,), float("nan"), dtype=dtype, device=dev)
+        bem_rotation = self.rotation_source == "bem" and self.rotation_gain > 0
         if self.rotation_source == "bem":
             omega_bem = torch.zeros(B, G, 1 if d == 2 else 3, dtype=dtype, device=dev)
         step_data = {}
@@ -403,7 +404,6 @@ class ShapeServo(nn.Module):
                 p = _keep_inside_grid(p, shape_q.nodes(q)) + 0.5 * offset[:, None]
             elif current.kind != "surface":
                 p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour")
-            bem_rotation = self.rotation_source == "bem" and self.rotation_gain > 0
             parts = self.bem.precompute(boundary, p, gradient=bem_rotation)
             nu_q = nu if single else nu[idx]
             A = parts.jacobian(nu_q)
