@@ -26,6 +26,8 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import ShapeError, check_finite
+from .bem.model import JacobianParts
+from .bem.prediction import predict_motion
 
 __all__ = ["ChebyshevPrediction", "NuEstimate", "PoissonEstimator", "estimate_nu"]
 
@@ -80,10 +82,13 @@ class ChebyshevPrediction:
         nus = self.lo + (self.hi - self.lo) * 0.5 * (self.x + 1)
         b = du.shape[0]
         with torch.no_grad():
-            self.values = torch.stack([
-                (_jacobian(jacobian_fn, nu.expand(b)) @ du[..., None]).squeeze(-1)
-                for nu in nus
-            ])  # (J, B, m)
+            if isinstance(jacobian_fn, JacobianParts):  # one batched solve, A never formed
+                self.values = predict_motion(jacobian_fn, nus, du)  # (J, B, m)
+            else:
+                self.values = torch.stack([
+                    (_jacobian(jacobian_fn, nu.expand(b)) @ du[..., None]).squeeze(-1)
+                    for nu in nus
+                ])  # (J, B, m)
 
     def weights(self, nu: Tensor) -> Tensor:
         """(J, B) barycentric weights at nu (B,): the prediction is sum_j c_j v_j / sum_j c_j
