@@ -116,13 +116,23 @@ def _check_anchors(anchors, B: int, P: int, device) -> Tensor | None:
 
 
 # ----------------------------------------------------------------------------- 1D kernels
-def _cumulative_length(points: Tensor, closed: bool) -> tuple[Tensor, Tensor]:
-    """Segment lengths (B, S) and cumulative arc length (B, S + 1), s_0 = 0."""
+def _closed_diff(points: Tensor) -> Tensor:
+    """``roll(points, -1, 1) - points`` (B, P, C), the closing segment written in place: no
+    (B, P + 1, C) copy of the points."""
+    diff = torch.empty_like(points)
+    torch.sub(points[:, 1:], points[:, :-1], out=diff[:, :-1])
+    torch.sub(points[:, :1], points[:, -1:], out=diff[:, -1:])
+    return diff
+
+
+def _cumulative_length(points: Tensor, closed: bool, diff: Tensor | None = None
+                       ) -> tuple[Tensor, Tensor]:
+    """Segment lengths (B, S) and cumulative arc length (B, S + 1), s_0 = 0.
+
+    ``diff``: closed, no autograd: the segment vectors from :func:`_closed_diff` (computed
+    by the caller already; overwritten here)."""
     if closed and not points.requires_grad:
-        # the closing segment written in place: no (B, P + 1, C) copy of the points
-        diff = torch.empty_like(points)
-        torch.sub(points[:, 1:], points[:, :-1], out=diff[:, :-1])
-        torch.sub(points[:, :1], points[:, -1:], out=diff[:, -1:])
+        diff = _closed_diff(points) if diff is None else diff
     else:
         ext = torch.cat([points, points[:, :1]], dim=1) if closed else points
         diff = ext[:, 1:] - ext[:, :-1]
@@ -159,6 +169,14 @@ def _interp_at(points: Tensor, cum: Tensor, seg: Tensor, t: Tensor, closed: bool
     frac = torch.where(length > 0, frac, torch.zeros_like(frac))
     B, P, C = points.shape
     nxt = (idx + 1) % P if closed else (idx + 1).clamp(max=P - 1)
+    if C == 2 and points.dtype in (torch.float32, torch.float64) and points.stride(-1) == 1 \
+            and points.stride(-2) == 2:
+        # a 2D point as one complex number: one gather of 16 (8) bytes per sample (the same
+        # values as the row gather below, faster)
+        cv = torch.view_as_complex(points)
+        a = torch.view_as_real(cv.gather(1, idx))
+        b = torch.view_as_real(cv.gather(1, nxt))
+        return a + frac.unsqueeze(-1) * (b - a), idx
     # rows of the flattened (B P, C) points: a row gather copies C contiguous values, where
     # a gather with an index expanded over C is a slow strided kernel
     flat = points.reshape(B * P, C)
@@ -227,7 +245,7 @@ def segment_allocation(points, n_samples: int, anchors, *, closed: bool) -> Tens
 
 def resample_polyline(points: Tensor, n_samples: int, *, closed: bool,
                       anchors: Tensor | None = None,
-                      samples_per_segment: Tensor | None = None):
+                      samples_per_segment: Tensor | None = None, _diff: Tensor | None = None):
     """Arc-length resampling of a batched polyline (no validation: internal kernel).
 
     Args:
@@ -240,10 +258,12 @@ def resample_polyline(points: Tensor, n_samples: int, *, closed: bool,
     Returns:
         values (B, N, C), segment index (B, N) of the input segment each sample lies in,
         segment lengths (B, S_in), the allocation (B, S) or None.
+
+    (``_diff``: internal, see :func:`_cumulative_length`.)
     """
     B = points.shape[0]
     N = n_samples
-    seg, cum = _cumulative_length(points, closed)
+    seg, cum = _cumulative_length(points, closed, _diff)
     if anchors is None and samples_per_segment is None:
         # one segment [0, L]: t = 0 + k / N * (L - 0), without the knot tensors
         k = torch.arange(N, device=points.device, dtype=points.dtype)
@@ -505,7 +525,23 @@ class ShapeSignal:
             raise ShapeError(f"{name}: expected at least {minimum} points for a {kind}, "
                              f"got {P} in shape {tuple(points.shape)}")
         n_samples = _check_n_samples(n_samples)
-        _check_finite_cheap(points, name)
+        diff = None
+        if closed and not points.requires_grad:
+            # a duplicated end point is dropped (only if every batch element repeats it; a
+            # NaN never compares equal, so every non-finite point stays in)
+            dup = P > 4 and bool((points[:, -1] == points[:, 0]).all())
+            used = points[:, :-1] if dup else points
+            # the segment vectors (reused for the arc lengths) and one (B, 2, 2) product:
+            # M = [[sum x dx, sum x dy], [sum y dx, sum y dy]]; the shoelace area is
+            # (M01 - M10) / 2 (x_i y_i+1 - x_i+1 y_i = x_i dy_i - y_i dx_i). A NaN or inf
+            # point makes its term, so M, non-finite: the full finiteness scan runs only
+            # then (or on overflow), as in _check_finite_cheap
+            diff = _closed_diff(used)
+            moments = used.mT @ diff
+            if not math.isfinite(float(moments.sum())):
+                check_finite(points, name)
+        else:
+            _check_finite_cheap(points, name)
         vis = check_mask(mask, (B, P), "mask")
         if vis is not None:
             vis = vis.to(points.device)
@@ -514,20 +550,23 @@ class ShapeSignal:
 
         if closed:
             # drop a duplicated end point (only if every batch element repeats it)
-            if P > 4 and bool((points[:, -1] == points[:, 0]).all()):
+            if diff is not None:
+                dup_end = dup
+            else:
+                dup_end = P > 4 and bool((points[:, -1] == points[:, 0]).all())
+            if dup_end:
                 points = points[:, :-1]
                 P -= 1
                 if vis is not None:
                     vis = vis[:, :-1]
                 if anchors is not None:
                     anchors = torch.where(anchors == P, torch.zeros_like(anchors), anchors)
-            x, y = points[..., 0], points[..., 1]
-            nxt_pts = torch.roll(points, -1, 1)  # one roll of both coordinates
-            if points.requires_grad:
+            if diff is not None:
+                area = 0.5 * (moments[:, 0, 1] - moments[:, 1, 0])
+            else:
+                x, y = points[..., 0], points[..., 1]
+                nxt_pts = torch.roll(points, -1, 1)  # one roll of both coordinates
                 area = 0.5 * (x * nxt_pts[..., 1] - nxt_pts[..., 0] * y).sum(1)
-            else:  # the same products, in the rolled copy (no further large temporaries)
-                xy, yx = nxt_pts[..., 1].mul_(x), nxt_pts[..., 0].mul_(y)
-                area = 0.5 * xy.sub_(yx).sum(1)
             if not bool((area != 0).all()):
                 raise ShapeError(f"{name}: expected a contour enclosing a non-zero area, got a "
                                  "degenerate (zero-area) outline")
@@ -537,6 +576,7 @@ class ShapeSignal:
                 perm = torch.where(rev.unsqueeze(1), torch.remainder(-ar, P).expand(B, P),
                                    ar.expand(B, P))
                 points = torch.gather(points, 1, perm.unsqueeze(-1).expand(-1, -1, 2))
+                diff = None  # (of the old order)
                 if vis is not None:
                     vis = torch.gather(vis, 1, perm)
             if anchors is not None:  # new position of the original index i
@@ -545,6 +585,7 @@ class ShapeSignal:
                 shift = anchors[:, :1]
                 idx = torch.remainder(ar.expand(B, P) + shift, P)
                 points = torch.gather(points, 1, idx.unsqueeze(-1).expand(-1, -1, 2))
+                diff = None
                 if vis is not None:
                     vis = torch.gather(vis, 1, idx)
                 anchors = torch.remainder(anchors - shift, P)
@@ -570,7 +611,8 @@ class ShapeSignal:
             spg = spg.to(device=dev, dtype=torch.long)
 
         values, seg_idx, seg_len, counts = resample_polyline(
-            points, n_samples, closed=closed, anchors=anchors, samples_per_segment=spg)
+            points, n_samples, closed=closed, anchors=anchors, samples_per_segment=spg,
+            _diff=diff)
 
         if vis is None:
             smask = torch.ones(B, n_samples, dtype=torch.bool, device=dev)
