@@ -91,13 +91,16 @@ class ChebyshevPrediction:
                 ])  # (J, B, m)
 
     def weights(self, nu: Tensor) -> Tensor:
-        """(J, B) barycentric weights at nu (B,): the prediction is sum_j c_j v_j / sum_j c_j
-        (a node hit exactly gets weight 1, the others 0)."""
+        """(J, B) barycentric weights at nu (B,) (or (J, ..., B) at nu (..., B)): the
+        prediction is sum_j c_j v_j / sum_j c_j (a node hit exactly gets weight 1, the others
+        0)."""
         x = (2 * (nu - self.lo) / (self.hi - self.lo) - 1)[None]  # (1, B)
-        d = x - self.x[:, None]  # (J, B)
+        shape = (-1,) + (1,) * nu.dim()
+        d = x - self.x.reshape(shape)  # (J, B) (or (J, ..., B))
         exact = d == 0
         d = torch.where(exact, torch.ones_like(d), d)
-        return torch.where(exact.any(0, keepdim=True), exact.to(d.dtype), self.w[:, None] / d)
+        return torch.where(exact.any(0, keepdim=True), exact.to(d.dtype),
+                           self.w.reshape(shape) / d)
 
     def same_nodes(self, other: ChebyshevPrediction) -> bool:
         """True when ``other`` interpolates on the same nodes (order and bounds), so one set
@@ -138,6 +141,15 @@ class _Problem:
             and f.values.shape == first.values.shape for f in fns
         ):
             self.stacked = torch.stack([f.values for f in fns], 1)  # (J, K, B, m)
+        # the objective of a stacked window is a quadratic form in the normalised barycentric
+        # weights c: with P_k = sum_j c_j v_jk, sum_k W_k |DP_k - s P_k|^2 = |DP|^2_W
+        # - 2 s c.alpha + s^2 c^T Gamma c, so the search's ~40 evaluations cost O(J^2 B) each
+        # (alpha_j = sum_k W_k v_jk.DP_k, Gamma_jl = sum_k W_k v_jk.v_lk)
+        self.alpha = self.gamma = None
+        if self.stacked is not None:
+            self.alpha = torch.einsum("kb,jkbm,kbm->jb", self.W, self.stacked, self.DP)
+            self.gamma = torch.einsum("kb,jkbm,lkbm->jlb", self.W, self.stacked, self.stacked)
+            self.dp2 = norm  # sum_k W_k |DP_k|^2
 
     def _predictions(self, nu: Tensor) -> Tensor:
         """(K, B, m): A(nu) du of every step."""
@@ -181,15 +193,34 @@ class _Problem:
         return r, s
 
     def objective(self, nu: Tensor) -> Tensor:
-        r, _ = self.residuals(nu)
-        return (r**2).sum(-1)
+        """nu (..., B) -> (..., B) the objective (normalised data term + prior); leading
+        dimensions only for a stacked window."""
+        if self.gamma is None:
+            r, _ = self.residuals(nu)
+            return (r**2).sum(-1)
+        c = self.fns[0].weights(nu)  # (J, ..., B)
+        c = c / c.sum(0)
+        num = (c * self.alpha.reshape(self.alpha.shape[:1] + (1,) * (nu.dim() - 1)
+                                      + self.alpha.shape[1:])).sum(0)  # (..., B)
+        den = torch.einsum("j...b,jlb,l...b->...b", c, self.gamma, c)
+        if self.estimate_scale:
+            s = num / den.clamp_min(torch.finfo(den.dtype).tiny)
+        else:
+            s = torch.ones_like(num)
+        out = (self.dp2 - 2 * s * num + s * s * den) / self.norm
+        if self.beta > 0:
+            out = out + self.beta * (nu - self.prior) ** 2
+        return out
 
 
 def _golden(problem: _Problem, lo: Tensor, hi: Tensor, iterations: int, grid: int) -> Tensor:
     """Vectorised bounded 1-D search: a coarse grid, then golden section around its best."""
     ts = torch.linspace(0.0, 1.0, grid, dtype=lo.dtype, device=lo.device)
     nus = lo[None] + (hi - lo)[None] * ts[:, None]  # (G, B)
-    vals = torch.stack([problem.objective(nu) for nu in nus])
+    if problem.gamma is not None:  # the whole grid in one evaluation
+        vals = problem.objective(nus)
+    else:
+        vals = torch.stack([problem.objective(nu) for nu in nus])
     best = vals.argmin(0)
     a = nus.gather(0, (best - 1).clamp_min(0)[None])[0]
     b = nus.gather(0, (best + 1).clamp_max(grid - 1)[None])[0]
