@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import ShapeError, check_finite, check_shape
-from .signals import _check_finite_cheap
+from .signals import _check_finite_cheap, _derived
 
 __all__ = [
     "Alignment",
@@ -117,6 +117,9 @@ def _corr(u: Tensor, v: Tensor) -> Tensor:
 
 
 _OMEGA_CACHE: dict = {}
+# the unit-weight shortcut of the rotation-bounded correspondence (see
+# _bounded_shift_observed): off, its shifts differ from the masked path by ~1e-12 samples
+_OBSERVED_FAST = False
 _ARANGE_CACHE: dict = {}
 
 
@@ -248,6 +251,9 @@ def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weig
     B, C, N = current.shape
     if max_angle is not None and C != 2:
         raise ShapeError(f"current: expected (B, 2, N) with max_angle, got {tuple(current.shape)}")
+    if _OBSERVED_FAST and max_angle is not None and centre and 0 <= max_angle <= math.pi \
+            and _all_ones(weights) and _all_ones(target_weights):
+        return _bounded_shift_observed(current, target, float(max_angle), rms)
     wc = torch.ones(B, N, dtype=current.dtype, device=current.device) if weights is None \
         else weights.to(current.dtype)
     wt = torch.ones_like(wc) if target_weights is None else target_weights.to(current.dtype)
@@ -256,8 +262,20 @@ def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weig
     # r[k] = sum_n a[n + k] b[n] = irfft(A conj(B)); one batched rfft per side
     fa = torch.fft.rfft(torch.cat([wc[:, None], wc[:, None] * current,
                                    (wc * _channel_sum(current**2))[:, None]], 1), dim=-1)
-    fb = torch.fft.rfft(torch.cat([wt[:, None], wt[:, None] * target,
-                                   (wt * _channel_sum(target**2))[:, None]], 1), dim=-1)
+
+    def target_spectrum():
+        fb = torch.fft.rfft(torch.cat([wt[:, None], wt[:, None] * target,
+                                       (wt * _channel_sum(target**2))[:, None]], 1), dim=-1)
+        if not fb.requires_grad:
+            # conj(fb) in place (the sign of the imaginary parts: the same values as
+            # .conj(), whose lazy conjugate bit would be resolved by a copy in every product)
+            torch.view_as_real(fb)[..., 1].neg_()
+        return fb
+
+    # (a servo's target, and so its spectrum, is the same every control step)
+    tw = (target,) if target_weights is None else (target, target_weights)
+    fb = _derived(("cyclic_target_spectrum", wt.dtype, N, target_weights is None), tw,
+                  target_spectrum)
     # the spectra products of every needed pair (a, b) of channels, grouped as broadcast
     # products of channel ranges (no gathers of complex channels):
     # (0..C+1, 0), (0, 1..C+1), (1 + c, 1 + c), and for max_angle (1, 2), (2, 1)
@@ -265,12 +283,11 @@ def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weig
     if max_angle is not None:
         factors += [(fa[:, 1:2], fb[:, 2:3]), (fa[:, 2:3], fb[:, 1:2])]
     if fa.requires_grad or fb.requires_grad:
-        spec = torch.cat([a * b.conj() for a, b in factors], 1)
+        # (fb holds conj(fb) unless it requires grad)
+        spec = torch.cat([a * (b.conj() if fb.requires_grad else b) for a, b in factors], 1)
     else:
-        # conj(fb) in place (the sign of the imaginary parts: the same values as .conj(),
-        # whose lazy conjugate bit would be resolved by a copy in every product), and the
-        # products written into one buffer (a concatenation of complex tensors is slow)
-        torch.view_as_real(fb)[..., 1].neg_()
+        # (fb holds conj(fb) already) the products written into one buffer (a
+        # concatenation of complex tensors is slow)
         spec = fa.new_empty(B, sum(max(a.shape[1], b.shape[1]) for a, b in factors), fa.shape[-1])
         at = 0
         for a, b in factors:
@@ -303,11 +320,46 @@ def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weig
         imag = r[:, 4 + 3 * C] - r[:, 3 + 3 * C]
         if centre:
             imag = imag - (sc[:, 1] * st[:, 0] - sc[:, 0] * st[:, 1]) / safe
-        mag = torch.sqrt(real**2 + imag**2)
-        excess = (torch.atan2(imag, real).abs() - float(max_angle)).clamp_min(0)
         norm = torch.sqrt((ecc * ett).clamp_min(0)).clamp_min(1e-300)
-        score = torch.where(enough, mag * torch.cos(excess.clamp(max=torch.pi)) / norm,
-                            torch.full_like(mag, -float("inf")))
+        score = torch.where(enough, _bounded_score(real, imag, float(max_angle)) / norm,
+                            torch.full_like(real, -float("inf")))
+    shift, k = _peak(score, current.dtype)
+    if not rms:
+        return shift, None
+    if D is None:  # the distance at the best shift only (the same terms as D[k])
+        Dk = (ecc.gather(1, k) + ett.gather(1, k) - 2 * real.gather(1, k)) / safe.gather(1, k)
+    else:
+        Dk = D.gather(1, k)
+    return shift, torch.sqrt(Dk[:, 0].clamp_min(0))
+
+
+def _all_ones(w: Tensor | None) -> bool:
+    """True for None or weights (B, N) that are all 1 (True)."""
+    if w is None:
+        return True
+    return bool(w.all()) if w.dtype == torch.bool else bool((w == 1).all())
+
+
+def _bounded_score(real: Tensor, imag: Tensor, max_angle: float) -> Tensor:
+    """``|rho| cos(max(|arg rho| - a, 0))`` of ``rho = real + i imag`` (any shape).
+
+    Written without the angle: ``|arg rho| <= a`` is ``real >= |rho| cos a`` (cos falls on
+    [0, pi]) and ``|rho| cos(|arg rho| - a) = real cos a + |imag| sin a``; the same values up
+    to rounding as through atan2 and cos (the two branches agree on the boundary). For
+    ``a`` outside [0, pi] the angle form (an excess beyond pi counts as pi).
+    """
+    mag = torch.sqrt(real**2 + imag**2)
+    if not 0 <= max_angle <= math.pi:
+        excess = (torch.atan2(imag, real).abs() - max_angle).clamp_min(0)
+        return mag * torch.cos(excess.clamp(max=torch.pi))
+    ca, sa = math.cos(max_angle), math.sin(max_angle)
+    return torch.where(real >= mag * ca, mag, real * ca + imag.abs() * sa)
+
+
+def _peak(score: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """Best cyclic shift of scores (B, N): the integer argmax plus a parabola through it and
+    its two neighbours (within half a sample); returns the shift (B,) and the argmax (B, 1)."""
+    N = score.shape[-1]
     k = score.argmax(-1, keepdim=True)  # (B, 1)
     # the best score and its two neighbours in one gather
     three = score.gather(1, torch.remainder(k + _neighbours(k.device), N))
@@ -316,13 +368,34 @@ def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weig
     ok = torch.isfinite(curv) & (curv < 0)
     frac = torch.where(ok, 0.5 * (sm - sp) / torch.where(ok, curv, -torch.ones_like(curv)),
                        torch.zeros_like(s0))
-    shift = k[:, 0].to(current.dtype) + frac.clamp(-0.5, 0.5)
+    shift = k[:, 0].to(dtype) + frac.clamp(-0.5, 0.5)
+    return shift, k
+
+
+def _bounded_shift_observed(current: Tensor, target: Tensor, max_angle: float, rms: bool):
+    """:func:`_cyclic_correspondence` with ``max_angle`` in [0, pi], centring, and every
+    sample observed on both sides (unit weights).
+
+    The overlap at every shift is then the whole outline, so its centroids are the plain
+    means and the centred energies are constants: only the complex correlation of the
+    centred outlines ``rho[k] = sum_n conj(t[n]) c[n + k]`` (x + i y) varies with the shift,
+    one complex FFT per side and one inverse (the masked path needs 11 real correlations).
+    The same scores as that path up to rounding.
+    """
+    N = current.shape[-1]
+    c = current - current.mean(-1, keepdim=True)
+    t = target - target.mean(-1, keepdim=True)
+    zc = torch.complex(c[:, 0], c[:, 1])
+    zt = torch.complex(t[:, 0], t[:, 1])
+    rho = torch.fft.ifft(torch.fft.fft(zc) * torch.fft.fft(zt).conj())  # (B, N)
+    real, imag = rho.real, rho.imag
+    ecc = _channel_sum(c * c).sum(-1, keepdim=True)  # (B, 1)
+    ett = _channel_sum(t * t).sum(-1, keepdim=True)
+    norm = torch.sqrt(ecc * ett).clamp_min(1e-300)
+    shift, k = _peak(_bounded_score(real, imag, max_angle) / norm, current.dtype)
     if not rms:
         return shift, None
-    if D is None:  # the distance at the best shift only (the same terms as D[k])
-        Dk = (ecc.gather(1, k) + ett.gather(1, k) - 2 * real.gather(1, k)) / safe.gather(1, k)
-    else:
-        Dk = D.gather(1, k)
+    Dk = (ecc + ett - 2 * real.gather(1, k)) / N
     return shift, torch.sqrt(Dk[:, 0].clamp_min(0))
 
 

@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import weakref
 from dataclasses import dataclass
 from typing import Literal
 
@@ -62,6 +63,36 @@ __all__ = ["ShapeSignal", "resample_polyline", "segment_allocation", "fill_missi
            "fill_missing_grid"]
 
 Kind = Literal["contour", "curve", "surface"]
+
+
+# ----------------------------------------------------------------------------- caches
+_DERIVED: dict = {}
+
+
+def _derived(tag, tensors: tuple, compute):
+    """``compute()``, a function of ``tensors`` only, whose value often repeats across calls
+    (a servo's fixed target), cached while they are the very same, unmodified tensors.
+
+    The entry holds weak references to the tensors and their version counters (bumped by
+    every in-place change), so a freed tensor, a new tensor at the same address, or an
+    in-place update all recompute. Tensors that require grad (the result would carry a stale
+    graph) and inference tensors (no version counter) are not cached. ``tag`` names the
+    quantity (include every option of ``compute`` in it). Callers never write to results.
+    """
+    if any(x.requires_grad or x.is_inference() for x in tensors):
+        return compute()
+    entry = _DERIVED.get(tag)
+    if entry is not None:
+        refs, versions, value = entry
+        if all(r() is x and x._version == v for r, x, v in zip(refs, tensors, versions,
+                                                               strict=True)):
+            return value
+    value = compute()
+    if len(_DERIVED) > 64:  # (a few tags in use; never grows without bound)
+        _DERIVED.clear()
+    _DERIVED[tag] = (tuple(weakref.ref(x) for x in tensors),
+                     tuple(x._version for x in tensors), value)
+    return value
 
 
 # ----------------------------------------------------------------------------- validation
@@ -501,9 +532,15 @@ class ShapeSignal:
         if target.batch_size not in (1, self.batch_size):
             raise ShapeError(f"target: expected batch size 1 or {self.batch_size}, "
                              f"got {target.batch_size}")
-        tv = target.values.to(self.values.dtype)
-        w = _area_weights(tv) if self.kind == "surface" else _length_weights(tv, self.closed)
-        w = w.to(self.values.device)
+        dtype, device, kind = self.values.dtype, self.values.device, self.kind
+
+        def weights() -> Tensor:
+            tv = target.values.to(dtype)
+            w = _area_weights(tv) if kind == "surface" else _length_weights(tv, kind == "contour")
+            return w.to(device)
+
+        # (a target's weights are the same every control step)
+        w = _derived(("length_weights", kind, dtype, device), (target.values,), weights)
         num = (w * self.mask.to(w.dtype)).flatten(1).sum(1)
         den = w.flatten(1).sum(1).expand(num.shape)
         fallback = self.mask.to(w.dtype).flatten(1).mean(1)
