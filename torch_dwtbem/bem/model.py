@@ -90,6 +90,9 @@ def _validate_nu(nu, like: Tensor) -> Tensor:
 
 
 _SOLVE_CHUNK = 64  # scenes per batched solve in JacobianParts.jacobian
+# reusable (G, pivots, info) buffers of JacobianParts._jacobian_inplace, by (B, E*d, dtype,
+# device); taken out while in use (a concurrent call finds none and allocates)
+_SCRATCH: dict = {}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -269,9 +272,61 @@ class JacobianParts:
         return A
 
     def _jacobian(self, nu: Tensor) -> Tensor:
+        if self.alpha is None and not (torch.is_grad_enabled() and (
+                nu.requires_grad or self.Ga.requires_grad or self.Gb.requires_grad)):
+            A = self._jacobian_inplace(nu)
+            if A is not None:
+                return A
         nu_r, f, G, _, Gp, Hp = self._operators(nu)
         A = self._to_nodes(self._sh(self._apply(nu, Gp, G), nu_r, f) - Hp)
         return self._translation_fix(A)
+
+    def _jacobian_inplace(self, nu: Tensor) -> Tensor | None:
+        """:meth:`_jacobian` without autograd and regularisation, the same operations on
+        reused buffers: G is formed in a scratch buffer and LU-factored in place (a fresh
+        (64, 64, 64) G and the LU's copy of it page-fault on every call; the factorisation and
+        the triangular solves are those of ``torch.linalg.solve(G.mT, rows.mT)``, which
+        factors ``G.mT`` as given). None when G is singular (the caller's path raises)."""
+        nu_r = effective_nu(nu, self.plane).reshape(-1, 1, 1)
+        f = 1 / (1 - nu_r)
+        s = 3 - 4 * nu_r
+        B, Ed, _ = self.Ga.shape
+        key = (B, Ed, self.Ga.dtype, self.Ga.device)
+        bufs = _SCRATCH.pop(key, None)
+        if bufs is None:
+            bufs = (self.Ga.new_empty(B, Ed, Ed),
+                    torch.empty(B, Ed, dtype=torch.int32, device=self.Ga.device),
+                    torch.empty(B, dtype=torch.int32, device=self.Ga.device))
+        G, piv, info = bufs
+        try:
+            torch.addcmul(self.Gb, self.Ga, s.expand(B, 1, 1), out=G)
+            if self.has_fill if self.has_fill is not None else bool(self.fill.any()):
+                diag = self._diagonal(G)
+                keep = 1 - self.fill
+                scale = (diag.abs() * keep).sum(-1) / keep.sum(-1).clamp_min(1)
+                self._diagonal_view(G).add_((self.fill * scale[:, None]).reshape(
+                    self._diagonal_view(G).shape))
+            Gp = torch.addcmul(self.Gpb, self.Gpa, s)
+            Hp = self.Hpc + f * torch.addcmul(self.Hpb, self.Hpa, 1 - 2 * nu_r)
+            Gt = G.mT  # column-major: factored where it lies (LU is the input, no copy)
+            torch.linalg.lu_factor_ex(Gt, out=(Gt, piv, info))
+            if bool(info.any()):
+                return None
+            S = torch.linalg.lu_solve(Gt, piv, Gp.mT).mT
+            A = self._to_nodes(self._sh(S, nu_r, f) - Hp)
+        finally:
+            if len(_SCRATCH) > 8:
+                _SCRATCH.clear()
+            _SCRATCH[key] = bufs
+        return self._translation_fix(A)
+
+    def _diagonal_view(self, G: Tensor) -> Tensor:
+        """The entries of :meth:`_diagonal` as a view of G: (B, E*d) ("point") or (B, E, d)."""
+        if self.layout == "point":
+            return torch.diagonal(G, dim1=-2, dim2=-1)
+        B, Ed, _ = G.shape
+        d = self.dim
+        return G.view(B, Ed // d, d, d, Ed // d).diagonal(0, 1, 4).diagonal(0, 1, 2)
 
     def _batch_slice(self, lo: int, hi: int) -> JacobianParts:
         """Scenes lo:hi (tensors with a leading batch dimension are sliced, shared ones kept)."""
