@@ -689,25 +689,31 @@ def _similarity_fit(current: Tensor, target: Tensor, w: Tensor, allow_scale: boo
     mt = (w3 * target).sum(1) / wsum[:, None]
     xc, xt = current - mc[:, None], target - mt[:, None]
     cov = (w3 * xt).transpose(1, 2) @ xc / wsum[:, None, None]  # (B, d, d)
-    u, sv, vh = torch.linalg.svd(cov)
-    uv = u @ vh
-    if d == 2:  # only sign(det) and det == 0 are used: the 2x2 formula gives the same +-1
-        det = uv[:, 0, 0] * uv[:, 1, 1] - uv[:, 0, 1] * uv[:, 1, 0]
+    if d == 2:
+        # closed form (no SVD): with cov = [[a, b], [c, e]] the proper rotation by th
+        # maximises tr(R^T cov) = (a + e) cos th + (c - b) sin th, so th = atan2(c - b, a + e),
+        # and the maximum sqrt((a + e)^2 + (c - b)^2) = s1 + sign(det cov) s2 is the sum of
+        # the singular values with the reflection fix (|M|_F^2 + 2 det M = (s1 +- s2)^2).
+        # The same rotation and scale as the SVD route up to rounding (cov = 0: th = 0, R = I)
+        cos_part = cov[:, 0, 0] + cov[:, 1, 1]
+        sin_part = cov[:, 1, 0] - cov[:, 0, 1]
+        angle = torch.atan2(sin_part, cos_part)
+        rot = _rot2(angle)
+        strength = torch.sqrt(cos_part**2 + sin_part**2)
     else:
-        det = torch.linalg.det(uv)
-    fix = torch.ones_like(sv)
-    fix[:, -1] = torch.sign(det) + (det == 0).to(det.dtype)
-    rot = u @ (fix[..., None] * vh)
+        u, sv, vh = torch.linalg.svd(cov)
+        det = torch.linalg.det(u @ vh)
+        fix = torch.ones_like(sv)
+        fix[:, -1] = torch.sign(det) + (det == 0).to(det.dtype)
+        rot = u @ (fix[..., None] * vh)
+        strength = (sv * fix).sum(-1)
+        angle = torch.zeros_like(wsum)
     var_c = (w * _last_sum(xc**2)).sum(-1) / wsum
     if allow_scale:
-        scale = (sv * fix).sum(-1) / var_c.clamp_min(torch.finfo(current.dtype).tiny)
+        scale = strength / var_c.clamp_min(torch.finfo(current.dtype).tiny)
     else:
         scale = torch.ones_like(wsum)
     trans = mt - scale[:, None] * (rot @ mc[..., None]).squeeze(-1)
-    if d == 2:
-        angle = torch.atan2(rot[:, 1, 0], rot[:, 0, 0])
-    else:
-        angle = torch.zeros_like(wsum)
     if not stats:
         return Transform(rot, trans, scale, torch.zeros_like(wsum), angle, None, None)
     moved = scale[:, None, None] * xc @ rot.transpose(1, 2)

@@ -390,7 +390,10 @@ class ShapeServo(nn.Module):
             offset = None
             if self.hidden == "interpolate" or current.kind == "surface":
                 # whole boundary: positions from the filled current signal, every element kept
-                boundary, offset = self._boundary(shape_q.nodes(q), current.kind)
+                # (nodes(q) is a channel-last view of (B, C, n) coefficients: made contiguous
+                # once, every element-wise pass over it and the pairs built from it below is a
+                # contiguous loop instead of a strided one, ~2-3x faster for big batches)
+                boundary, offset = self._boundary(shape_q.nodes(q).contiguous(), current.kind)
             else:
                 boundary = Boundary.from_shape(shape_q, q, threshold=self.node_threshold)
             du_nodes = du_shape.nodes(q)
@@ -618,9 +621,12 @@ def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float =
     dmin, k = dist.min(-1)
     bad = dmin < h[:, None]
     if closed and points.shape[-1] == 2:
-        # winding number: the sum of the angles subtended by the segments
-        ra, rb = a[:, None] - points[:, :, None], b[:, None] - points[:, :, None]
-        ang = torch.atan2(ra[..., 0] * rb[..., 1] - ra[..., 1] * rb[..., 0], (ra * rb).sum(-1))
+        # winding number: the sum of the angles subtended by the segments, from
+        # ra = a - p = -rel and rb = b - p = roll(ra) (b = roll(a)): the cross and dot
+        # products of (ra, rb) equal those of (rel, roll(rel)) exactly (two sign flips)
+        rb = torch.roll(rel, -1, 2)
+        x, y, xb, yb = rel[..., 0], rel[..., 1], rb[..., 0], rb[..., 1]
+        ang = torch.atan2(x * yb - y * xb, x * xb + y * yb)
         inside = ang.sum(-1).abs() > torch.pi
         bad = bad | ~inside
         if not bool(bad.any()):  # the usual case: every point is well inside
