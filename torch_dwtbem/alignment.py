@@ -117,9 +117,6 @@ def _corr(u: Tensor, v: Tensor) -> Tensor:
 
 
 _OMEGA_CACHE: dict = {}
-# the unit-weight shortcut of the rotation-bounded correspondence (see
-# _bounded_shift_observed): off, its shifts differ from the masked path by ~1e-12 samples
-_OBSERVED_FAST = False
 _ARANGE_CACHE: dict = {}
 
 
@@ -251,9 +248,6 @@ def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weig
     B, C, N = current.shape
     if max_angle is not None and C != 2:
         raise ShapeError(f"current: expected (B, 2, N) with max_angle, got {tuple(current.shape)}")
-    if _OBSERVED_FAST and max_angle is not None and centre and 0 <= max_angle <= math.pi \
-            and _all_ones(weights) and _all_ones(target_weights):
-        return _bounded_shift_observed(current, target, float(max_angle), rms)
     wc = torch.ones(B, N, dtype=current.dtype, device=current.device) if weights is None \
         else weights.to(current.dtype)
     wt = torch.ones_like(wc) if target_weights is None else target_weights.to(current.dtype)
@@ -333,19 +327,13 @@ def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weig
     return shift, torch.sqrt(Dk[:, 0].clamp_min(0))
 
 
-def _all_ones(w: Tensor | None) -> bool:
-    """True for None or weights (B, N) that are all 1 (True)."""
-    if w is None:
-        return True
-    return bool(w.all()) if w.dtype == torch.bool else bool((w == 1).all())
-
-
 def _bounded_score(real: Tensor, imag: Tensor, max_angle: float) -> Tensor:
     """``|rho| cos(max(|arg rho| - a, 0))`` of ``rho = real + i imag`` (any shape).
 
     Written without the angle: ``|arg rho| <= a`` is ``real >= |rho| cos a`` (cos falls on
-    [0, pi]) and ``|rho| cos(|arg rho| - a) = real cos a + |imag| sin a``; the same values up
-    to rounding as through atan2 and cos (the two branches agree on the boundary). For
+    [0, pi]) and ``|rho| cos(|arg rho| - a) = real cos a + |imag| sin a``: inside the cone
+    exactly ``|rho|`` as before, outside the same up to rounding as through atan2 and cos
+    (the two branches agree on the boundary); two fewer transcendental passes. For
     ``a`` outside [0, pi] the angle form (an excess beyond pi counts as pi).
     """
     mag = torch.sqrt(real**2 + imag**2)
@@ -370,33 +358,6 @@ def _peak(score: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
                        torch.zeros_like(s0))
     shift = k[:, 0].to(dtype) + frac.clamp(-0.5, 0.5)
     return shift, k
-
-
-def _bounded_shift_observed(current: Tensor, target: Tensor, max_angle: float, rms: bool):
-    """:func:`_cyclic_correspondence` with ``max_angle`` in [0, pi], centring, and every
-    sample observed on both sides (unit weights).
-
-    The overlap at every shift is then the whole outline, so its centroids are the plain
-    means and the centred energies are constants: only the complex correlation of the
-    centred outlines ``rho[k] = sum_n conj(t[n]) c[n + k]`` (x + i y) varies with the shift,
-    one complex FFT per side and one inverse (the masked path needs 11 real correlations).
-    The same scores as that path up to rounding.
-    """
-    N = current.shape[-1]
-    c = current - current.mean(-1, keepdim=True)
-    t = target - target.mean(-1, keepdim=True)
-    zc = torch.complex(c[:, 0], c[:, 1])
-    zt = torch.complex(t[:, 0], t[:, 1])
-    rho = torch.fft.ifft(torch.fft.fft(zc) * torch.fft.fft(zt).conj())  # (B, N)
-    real, imag = rho.real, rho.imag
-    ecc = _channel_sum(c * c).sum(-1, keepdim=True)  # (B, 1)
-    ett = _channel_sum(t * t).sum(-1, keepdim=True)
-    norm = torch.sqrt(ecc * ett).clamp_min(1e-300)
-    shift, k = _peak(_bounded_score(real, imag, max_angle) / norm, current.dtype)
-    if not rms:
-        return shift, None
-    Dk = (ecc + ett - 2 * real.gather(1, k)) / N
-    return shift, torch.sqrt(Dk[:, 0].clamp_min(0))
 
 
 def shift_mask(mask: Tensor, shift: Tensor, *, eps: float = 1e-6) -> Tensor:

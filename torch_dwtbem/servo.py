@@ -297,7 +297,9 @@ class ShapeServo(nn.Module):
             raise ShapeError(f"target: expected batch size 1 or {B}, got {target.batch_size}")
         d = 3 if current.kind == "surface" else current.values.shape[1]
         check_shape(gripper_points, [B, "G", d], "gripper_points")
-        if not bool(torch.isfinite(gripper_points).all()):
+        # a NaN or inf anywhere reaches the sum: the element-wise test runs only then
+        if not math.isfinite(float(gripper_points.detach().sum())) \
+                and not bool(torch.isfinite(gripper_points).all()):
             raise ShapeError("gripper_points: expected finite values, got NaN or inf")
         return d
 
@@ -352,7 +354,8 @@ class ShapeServo(nn.Module):
         sq = _channel_sum(du**2).flatten(1)
         w = both.flatten(1).to(dtype)
         error = torch.sqrt((w * sq).sum(1) / w.sum(1).clamp_min(1))
-        du_filled = du if bool(both.all()) else _fill(du, both, current.kind)
+        observed = bool(both.all())
+        du_filled = du if observed else _fill(du, both, current.kind)
         cur_b = dataclasses.replace(cur, mask=both)
         tgt_b = dataclasses.replace(target, mask=both)
         du_b = dataclasses.replace(cur, values=du_filled, mask=both)
@@ -364,7 +367,8 @@ class ShapeServo(nn.Module):
             # the three share one mask: propagate it once; the values were checked finite
             # by the alignment (du and the shifted values follow from them)
             check_power_of_two_divisible(cur.values.shape[-1], self.levels, "signal.values")
-            masks = propagate_mask1d(both, self.levels, dtype=dtype)
+            masks = _unit_masks(both, self.levels, dtype) if observed else \
+                propagate_mask1d(both, self.levels, dtype=dtype)
             cur_shape = WaveletShape._from_checked(cur_b, self.levels, masks)
             tgt_shape = WaveletShape._from_checked(tgt_b, self.levels, masks)
             du_shape = WaveletShape._from_checked(du_b, self.levels, masks)
@@ -597,6 +601,28 @@ class ShapeServo(nn.Module):
         return (f"levels={self.levels}, level={self.start_level}, gain={self.gain}, "
                 f"max_step={self.max_step}, tolerance={self.tolerance}, "
                 f"estimator={self.estimator is not None}")
+
+
+_UNIT_MASKS: dict = {}
+
+
+def _unit_masks(mask: Tensor, levels: int, dtype: torch.dtype) -> list[Tensor]:
+    """``propagate_mask1d(mask, levels, dtype=dtype)`` of an all-True (B, N) mask: every
+    block fully observed, ones (the same values: (1 + 1) / 2 = 1); cached per shape, dtype
+    and device (never written to)."""
+    key = (tuple(mask.shape), levels, dtype, mask.device)
+    masks = _UNIT_MASKS.get(key)
+    if masks is None:
+        B, N = mask.shape
+        with torch.inference_mode(False):  # normal tensors, usable by autograd later
+            masks = [torch.ones(B, N >> levels, dtype=dtype, device=mask.device)]
+            masks += [torch.ones(B, N >> j, dtype=dtype, device=mask.device)
+                      for j in range(levels, 0, -1)]
+        masks[1] = masks[0]  # (the first two entries are one tensor, as propagate_mask1d's)
+        if len(_UNIT_MASKS) > 32:
+            _UNIT_MASKS.clear()
+        _UNIT_MASKS[key] = masks
+    return masks
 
 
 def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float = 0.5) -> Tensor:
