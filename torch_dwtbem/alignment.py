@@ -250,7 +250,6 @@ def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weig
         raise ShapeError(f"current: expected (B, 2, N) with max_angle, got {tuple(current.shape)}")
     wc = torch.ones(B, N, dtype=current.dtype, device=current.device) if weights is None \
         else weights.to(current.dtype)
-    wt = torch.ones_like(wc) if target_weights is None else target_weights.to(current.dtype)
 
     # every sum runs over the overlap of the two masks at shift k: cyclic correlations
     # r[k] = sum_n a[n + k] b[n] = irfft(A conj(B)); one batched rfft per side
@@ -258,6 +257,7 @@ def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weig
                                    (wc * _channel_sum(current**2))[:, None]], 1), dim=-1)
 
     def target_spectrum():
+        wt = torch.ones_like(wc) if target_weights is None else target_weights.to(wc.dtype)
         fb = torch.fft.rfft(torch.cat([wt[:, None], wt[:, None] * target,
                                        (wt * _channel_sum(target**2))[:, None]], 1), dim=-1)
         if not fb.requires_grad:
@@ -268,7 +268,7 @@ def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weig
 
     # (a servo's target, and so its spectrum, is the same every control step)
     tw = (target,) if target_weights is None else (target, target_weights)
-    fb = _derived(("cyclic_target_spectrum", wt.dtype, N, target_weights is None), tw,
+    fb = _derived(("cyclic_target_spectrum", wc.dtype, N, target_weights is None), tw,
                   target_spectrum)
     # the spectra products of every needed pair (a, b) of channels, grouped as broadcast
     # products of channel ranges (no gathers of complex channels):
@@ -354,8 +354,7 @@ def _peak(score: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
     sm, s0, sp = three[:, 0], three[:, 1], three[:, 2]
     curv = sm - 2 * s0 + sp
     ok = torch.isfinite(curv) & (curv < 0)
-    frac = torch.where(ok, 0.5 * (sm - sp) / torch.where(ok, curv, -torch.ones_like(curv)),
-                       torch.zeros_like(s0))
+    frac = torch.where(ok, 0.5 * (sm - sp) / torch.where(ok, curv, -1.0), 0.0)
     shift = k[:, 0].to(dtype) + frac.clamp(-0.5, 0.5)
     return shift, k
 
@@ -379,7 +378,7 @@ def shift_mask(mask: Tensor, shift: Tensor, *, eps: float = 1e-6) -> Tensor:
     frac = s - k
     idx = (_arange(n, mask.device)[None, :] + k.to(torch.int64)[:, None]) % n
     lo = mask.gather(1, idx)
-    hi = mask.gather(1, (idx + 1) % n)
+    hi = lo.roll(-1, 1)  # mask[(idx + 1) % n]: idx[j + 1] = (idx[j] + 1) % n
     integer = (frac.abs() <= eps)[:, None]
     return lo & (hi | integer)
 

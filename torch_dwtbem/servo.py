@@ -375,7 +375,7 @@ class ShapeServo(nn.Module):
         wavelet_error = cur_shape.distance(tgt_shape)
 
         nu = self._nu(B, points)
-        levels_now = torch.unique(self._level).tolist()
+        levels_now = [int(self._level[0])] if B == 1 else torch.unique(self._level).tolist()
         single = len(levels_now) == 1  # every scene at one level: no gathers or scatters
         if not single:
             predicted = torch.zeros(B, G, d, dtype=dtype, device=dev)
@@ -460,7 +460,8 @@ class ShapeServo(nn.Module):
             approach = approach * keep[:, None]
         # a NaN or inf anywhere reaches this sum: the per-scene test runs only when it is not
         # finite (or overflowed)
-        total = linear.detach().sum() + angular.detach().sum() + approach.detach().sum()
+        total = torch.cat([linear.detach().flatten(), angular.detach().flatten(),
+                           approach.detach().flatten()]).sum()
         bad = None
         if not math.isfinite(float(total)):
             bad = ~(torch.isfinite(linear).flatten(1).all(1)

@@ -189,6 +189,24 @@ def _cumulative_length(points: Tensor, closed: bool, diff: Tensor | None = None
     return seg, cum
 
 
+_FRACTIONS: dict = {}
+
+
+def _sample_fractions(N: int, closed: bool, dtype, device) -> Tensor:
+    """``k / N`` for k = 0..N-1 (closed; open: positions ``k N / (N - 1)``, both end points
+    samples), (N,); cached per size, dtype and device (a size-only constant, never written
+    to)."""
+    key = (N, closed, dtype, device)
+    out = _FRACTIONS.get(key)
+    if out is None:
+        with torch.inference_mode(False):
+            k = torch.arange(N, device=device, dtype=dtype)
+            if not closed:
+                k = k * (N / (N - 1))
+            out = _FRACTIONS[key] = k / N
+    return out
+
+
 def _interp_at(points: Tensor, cum: Tensor, seg: Tensor, t: Tensor, closed: bool):
     """Points at arc length t (B, N); return values (B, N, C) and segment index (B, N)."""
     S = seg.shape[1]
@@ -196,8 +214,8 @@ def _interp_at(points: Tensor, cum: Tensor, seg: Tensor, t: Tensor, closed: bool
     idx = idx.clamp(0, S - 1)
     s0 = torch.gather(cum, 1, idx)
     length = torch.gather(seg, 1, idx)
-    frac = (t - s0) / torch.where(length > 0, length, torch.ones_like(length))
-    frac = torch.where(length > 0, frac, torch.zeros_like(frac))
+    positive = length > 0
+    frac = torch.where(positive, (t - s0) / torch.where(positive, length, 1.0), 0.0)
     B, P, C = points.shape
     nxt = (idx + 1) % P if closed else (idx + 1).clamp(max=P - 1)
     if C == 2 and points.dtype in (torch.float32, torch.float64) and points.stride(-1) == 1 \
@@ -297,11 +315,8 @@ def resample_polyline(points: Tensor, n_samples: int, *, closed: bool,
     seg, cum = _cumulative_length(points, closed, _diff)
     if anchors is None and samples_per_segment is None:
         # one segment [0, L]: t = 0 + k / N * (L - 0), without the knot tensors
-        k = torch.arange(N, device=points.device, dtype=points.dtype)
-        if not closed:
-            k = k * (N / (N - 1))  # sample positions in [0, N]: both end points are samples
         L = cum[:, -1:]
-        t = k / N * L
+        t = _sample_fractions(N, closed, points.dtype, points.device) * L
         t = torch.remainder(t, L) if closed else torch.minimum(t, L)
         values, idx = _interp_at(points, cum, seg, t, closed)
         return values, idx, seg, None
@@ -608,8 +623,9 @@ class ShapeSignal:
                 raise ShapeError(f"{name}: expected a contour enclosing a non-zero area, got a "
                                  "degenerate (zero-area) outline")
             rev = area < 0
-            ar = torch.arange(P, device=dev)
-            if bool(rev.any()):  # (the identity permutation would copy the points unchanged)
+            reverse = bool(rev.any())  # (else the identity permutation: nothing to do)
+            ar = torch.arange(P, device=dev) if reverse or anchors is not None else None
+            if reverse:
                 perm = torch.where(rev.unsqueeze(1), torch.remainder(-ar, P).expand(B, P),
                                    ar.expand(B, P))
                 points = torch.gather(points, 1, perm.unsqueeze(-1).expand(-1, -1, 2))
