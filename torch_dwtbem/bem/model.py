@@ -84,12 +84,40 @@ def _validate_nu(nu, like: Tensor) -> Tensor:
     if nu.dim() > 1:
         raise ShapeError(f"nu: expected a scalar or (B,), got {tuple(nu.shape)}")
     v = nu.detach()
-    if not bool(((v >= 0) & (v < 0.5)).all()):  # also False for NaN
+    if v.numel() == 1:  # one host read instead of three reductions
+        x = float(v)
+        ok = 0 <= x < 0.5  # also False for NaN
+    else:
+        ok = bool(((v >= 0) & (v < 0.5)).all())
+    if not ok:
         raise ValueError(f"nu: expected Poisson's ratio in [0, 0.5), got {v.cpu().tolist()}")
     return nu
 
 
 _SOLVE_CHUNK = 64  # scenes per batched solve in JacobianParts.jacobian
+_NU_CONST: dict = {}
+
+
+def _nu_consts(like: Tensor) -> tuple[Tensor, Tensor]:
+    """(3,) [1, 1, 3] and [1, 2, 4] on ``like``'s device/dtype (cached)."""
+    key = (like.dtype, str(like.device))
+    hit = _NU_CONST.get(key)
+    if hit is None:
+        hit = tuple(torch.tensor(v, dtype=like.dtype, device=like.device)
+                    for v in ([1.0, 1.0, 3.0], [1.0, 2.0, 4.0]))
+        _NU_CONST[key] = hit
+    return hit
+
+
+def _premix_factors(nu: Tensor) -> tuple[Tensor, Tensor]:
+    """(3 - 4 nu, 1 - 2 nu) as (B | 1, 1, 1) for plane-strain nu () or (B,) (the values of
+    :meth:`JacobianParts._jacobian_inplace`)."""
+    nu_r = nu.reshape(-1, 1, 1)
+    base, mult = _nu_consts(nu_r)
+    c = torch.addcmul(base, nu_r[..., None], mult, value=-1)
+    return c[..., 2], c[..., 1]
+
+
 # reusable (G, pivots, info) buffers of JacobianParts._jacobian_inplace, by (B, E*d, dtype,
 # device); taken out while in use (a concurrent call finds none and allocates)
 _SCRATCH: dict = {}
@@ -147,6 +175,8 @@ class JacobianParts:
     capacity_safe: bool = False
     has_fill: bool | None = None
     nodal_cols: Tensor | None = None
+    hpc_zero: bool = False
+    premixed: bool = False
 
     @property
     def batch_size(self) -> int:
@@ -195,10 +225,13 @@ class JacobianParts:
         G5 = G.reshape(B, Ed // d, d, d, Ed // d)  # [b, e, i, j, e']
         return G5.diagonal(0, 1, 4).diagonal(0, 1, 2).reshape(B, Ed)
 
-    def _sh(self, S: Tensor, nu: Tensor, f: Tensor) -> Tensor:
-        """S @ H with H = C + f [(1-2nu) Ha + Hb], without forming H."""
+    def _sh(self, S: Tensor, nu: Tensor, f: Tensor, k: Tensor | None = None) -> Tensor:
+        """S @ H with H = C + f [(1-2nu) Ha + Hb], without forming H (``k``: 1 - 2 nu when
+        the caller has it)."""
         SC = S @ self.C if self.c_diag is None else self._cols(S * self.c_diag[:, None, :])
-        return SC + f * torch.addcmul(torch.bmm(S, self.Hb), torch.bmm(S, self.Ha), 1 - 2 * nu)
+        if k is None:
+            k = 1 - 2 * nu
+        return SC + f * torch.addcmul(torch.bmm(S, self.Hb), torch.bmm(S, self.Ha), k)
 
     def _apply(self, nu, rows: Tensor, G: Tensor) -> Tensor:
         """rows (B, R, E*d) -> rows S with S = G^-1 (or the regularised pseudo-inverse) G^T."""
@@ -272,6 +305,8 @@ class JacobianParts:
         return A
 
     def _jacobian(self, nu: Tensor) -> Tensor:
+        if self.premixed:
+            return self._jacobian_premixed(nu)
         if self.alpha is None and not (torch.is_grad_enabled() and (
                 nu.requires_grad or self.Ga.requires_grad or self.Gb.requires_grad)):
             A = self._jacobian_inplace(nu)
@@ -288,8 +323,36 @@ class JacobianParts:
         the triangular solves are those of ``torch.linalg.solve(G.mT, rows.mT)``, which
         factors ``G.mT`` as given). None when G is singular (the caller's path raises)."""
         nu_r = effective_nu(nu, self.plane).reshape(-1, 1, 1)
-        f = 1 / (1 - nu_r)
-        s = 3 - 4 * nu_r
+        # 1 - nu, 1 - 2 nu, 3 - 4 nu in one operation (nu * 2^k is exact: the same values as
+        # the separate expressions of _operators)
+        base, mult = _nu_consts(nu_r)
+        c = torch.addcmul(base, nu_r[..., None], mult, value=-1)  # (B | 1, 1, 1, 3)
+        f = torch.reciprocal(c[..., 0])
+        k, s = c[..., 1], c[..., 2]
+        B = self.batch_size
+        key, bufs = self._scratch()
+        G, piv, info = bufs
+        try:
+            torch.addcmul(self.Gb, self.Ga, s.expand(B, 1, 1), out=G)
+            if self.has_fill if self.has_fill is not None else bool(self.fill.any()):
+                self._fill_diagonal(G)
+            Gp = torch.addcmul(self.Gpb, self.Gpa, s)
+            Hp = f * torch.addcmul(self.Hpb, self.Hpa, k)
+            if not self.hpc_zero:
+                Hp = self.Hpc + Hp
+            Gt = G.mT  # column-major: factored where it lies (LU is the input, no copy)
+            torch.linalg.lu_factor_ex(Gt, out=(Gt, piv, info))
+            if bool(info.any()):
+                return None
+            S = torch.linalg.lu_solve(Gt, piv, Gp.mT).mT
+            A = self._to_nodes(self._sh(S, nu_r, f, k) - Hp)
+        finally:
+            self._unscratch(key, bufs)
+        return self._translation_fix(A)
+
+    def _scratch(self):
+        """(G (B, E*d, E*d), pivots, info) buffers, taken out of :data:`_SCRATCH` (give them
+        back with :meth:`_unscratch`)."""
         B, Ed, _ = self.Ga.shape
         key = (B, Ed, self.Ga.dtype, self.Ga.device)
         bufs = _SCRATCH.pop(key, None)
@@ -297,27 +360,50 @@ class JacobianParts:
             bufs = (self.Ga.new_empty(B, Ed, Ed),
                     torch.empty(B, Ed, dtype=torch.int32, device=self.Ga.device),
                     torch.empty(B, dtype=torch.int32, device=self.Ga.device))
-        G, piv, info = bufs
+        return key, bufs
+
+    @staticmethod
+    def _unscratch(key, bufs) -> None:
+        if len(_SCRATCH) > 8:
+            _SCRATCH.clear()
+        _SCRATCH[key] = bufs
+
+    def _fill_diagonal(self, G: Tensor) -> None:
+        """The diagonal fill of :meth:`_operators` (hidden elements' rows), in place."""
+        diag = self._diagonal(G)
+        keep = 1 - self.fill
+        scale = (diag.abs() * keep).sum(-1) / keep.sum(-1).clamp_min(1)
+        view = self._diagonal_view(G)
+        view.add_((self.fill * scale[:, None]).reshape(view.shape))
+
+    def _jacobian_premixed(self, nu: Tensor) -> Tensor:
+        """:meth:`_jacobian_inplace` of ``premixed`` parts (for the nu they were mixed with):
+        G is a copy of the premixed rows (the values ``addcmul(Gb, Ga, s)`` gives)."""
+        nu_r = effective_nu(nu, self.plane).reshape(-1, 1, 1)
+        base, mult = _nu_consts(nu_r)
+        c = torch.addcmul(base, nu_r[..., None], mult, value=-1)
+        f = torch.reciprocal(c[..., 0])
+        k = c[..., 1]
+        key, (G, piv, info) = self._scratch()
+        fill = self.has_fill if self.has_fill is not None else bool(self.fill.any())
         try:
-            torch.addcmul(self.Gb, self.Ga, s.expand(B, 1, 1), out=G)
-            if self.has_fill if self.has_fill is not None else bool(self.fill.any()):
-                diag = self._diagonal(G)
-                keep = 1 - self.fill
-                scale = (diag.abs() * keep).sum(-1) / keep.sum(-1).clamp_min(1)
-                self._diagonal_view(G).add_((self.fill * scale[:, None]).reshape(
-                    self._diagonal_view(G).shape))
-            Gp = torch.addcmul(self.Gpb, self.Gpa, s)
-            Hp = self.Hpc + f * torch.addcmul(self.Hpb, self.Hpa, 1 - 2 * nu_r)
-            Gt = G.mT  # column-major: factored where it lies (LU is the input, no copy)
+            G.copy_(self.Ga)
+            if fill:
+                self._fill_diagonal(G)
+            Hp = f * torch.addcmul(self.Hpb, self.Hpa, k)
+            if not self.hpc_zero:
+                Hp = self.Hpc + Hp
+            Gt = G.mT
             torch.linalg.lu_factor_ex(Gt, out=(Gt, piv, info))
-            if bool(info.any()):
-                return None
-            S = torch.linalg.lu_solve(Gt, piv, Gp.mT).mT
-            A = self._to_nodes(self._sh(S, nu_r, f) - Hp)
+            if bool(info.any()):  # singular: linalg.solve's error, on the same G
+                G.copy_(self.Ga)
+                if fill:
+                    self._fill_diagonal(G)
+                torch.linalg.solve(G.mT, self.Gpa.mT)
+            S = torch.linalg.lu_solve(Gt, piv, self.Gpa.mT).mT
+            A = self._to_nodes(self._sh(S, nu_r, f, k) - Hp)
         finally:
-            if len(_SCRATCH) > 8:
-                _SCRATCH.clear()
-            _SCRATCH[key] = bufs
+            self._unscratch(key, (G, piv, info))
         return self._translation_fix(A)
 
     def _diagonal_view(self, G: Tensor) -> Tensor:
@@ -393,12 +479,9 @@ def _capacity(Ua: Tensor, bnd: Boundary, layout: str = "point") -> Tensor:
 _CAP_LOW, _CAP_HIGH = math.exp(1 / 6 - 0.1), math.exp(1 / 2 + 0.1)
 
 
-def _capacity_screened(Ua: Tensor, bnd: Boundary, layout: str = "point",
-                       all_active: bool | None = None) -> tuple[Tensor, bool]:
-    """Capacity, solving for it only where cheap bounds cannot rule out the degenerate band:
-    cap <= diam / sqrt(3) (Jung's enclosing disk), cap >= L_max / 4 (a segment's capacity,
-    capacity is monotone) and, for a fully visible closed curve, cap >= diam / 4. Returns
-    (cap (B,), True when every scene was screened out: cap is then 0 or inf)."""
+def _capacity_bounds(bnd: Boundary, all_active: bool | None = None) -> tuple[Tensor, bool]:
+    """The cheap bounds of :func:`_capacity_screened`: (cap (B,) = 0 / inf where screened
+    out, NaN elsewhere; True when every scene is screened out)."""
     nodes = bnd.nodes
     m = bnd.element_mask
     if all_active is None:
@@ -422,10 +505,19 @@ def _capacity_screened(Ua: Tensor, bnd: Boundary, layout: str = "point",
     safe_small, safe_big = upper < _CAP_LOW, lower > _CAP_HIGH
     cap = torch.full_like(diag, math.nan).masked_fill_(safe_big, math.inf).masked_fill_(
         safe_small, 0.0)
-    safe = safe_small | safe_big
-    if bool(safe.all()):
+    return cap, bool((safe_small | safe_big).all())
+
+
+def _capacity_screened(Ua: Tensor, bnd: Boundary, layout: str = "point",
+                       all_active: bool | None = None) -> tuple[Tensor, bool]:
+    """Capacity, solving for it only where cheap bounds cannot rule out the degenerate band:
+    cap <= diam / sqrt(3) (Jung's enclosing disk), cap >= L_max / 4 (a segment's capacity,
+    capacity is monotone) and, for a fully visible closed curve, cap >= diam / 4. Returns
+    (cap (B,), True when every scene was screened out: cap is then 0 or inf)."""
+    cap, safe_all = _capacity_bounds(bnd, all_active)
+    if safe_all:
         return cap, True
-    return torch.where(safe, cap, _capacity(Ua, bnd, layout)), False
+    return torch.where(torch.isnan(cap), _capacity(Ua, bnd, layout), cap), False
 
 
 def _visible_nodes(bnd: Boundary) -> Tensor:
@@ -533,10 +625,14 @@ def _jacobian_parts(
     check_conditioning: bool,
     occlusion: Occlusion,
     workspace: dict | None = None,
+    premix_nu: Tensor | None = None,
 ) -> JacobianParts:
     """:func:`jacobian_parts`; ``workspace`` (a dict the caller keeps) lends reusable buffers
     to the 2D closed forms, so the parts are valid only until its next use (for parts that
-    are used once, then dropped: fresh multi-MB buffers cost page faults on every call)."""
+    are used once, then dropped: fresh multi-MB buffers cost page faults on every call).
+    ``premix_nu`` (a valid nu, () or (B,)): 2D polylines without gradient rows and
+    regularisation, whose capacity is screened out, get ``premixed`` parts for this nu only
+    (see :class:`JacobianParts`); others are built as usual."""
     if not isinstance(boundary, Boundary):
         raise ShapeError(f"boundary: expected a Boundary, got {type(boundary).__name__}")
     B, N, d = boundary.nodes.shape
@@ -571,13 +667,25 @@ def _jacobian_parts(
         else:
             radius = torch.full((B,), float(curve_radius), dtype=dtype, device=dev)
     layout = "point"
+    premix = bounds = None
+    cap_check = (d == 2 and boundary.kind == "polyline" and check_conditioning
+                 and regularization is None)
     if boundary.element_kind == "segment" and d == 2:
         # closed forms written column-component-major (see JacobianParts: same solve)
         layout = "mixed"
+        if (premix_nu is not None and not gradient and regularization is None
+                and (premix_nu.numel() == 1 or tuple(premix_nu.shape) == (B,))):
+            bounds = _capacity_bounds(boundary, all_active) if cap_check else None
+            if bounds is None or bounds[1]:
+                premix = _premix_factors(effective_nu(premix_nu.to(dtype), plane))[0]
         col, inner = segment_parts(points, boundary, gradient=gradient, layout=layout,
-                                   workspace=workspace, all_active=all_active)
+                                   workspace=workspace, all_active=all_active,
+                                   premix=premix)
     else:
         col, inner = integrate_all(points, boundary, gradient=gradient, curve_radius=radius)
+    if premix is not None:  # s Ua + Ub in the Ua slots; the Ub slots alias them
+        col["Ua"] = col["Ub"] = col.pop("U")
+        inner["Ua"] = inner["Ub"] = inner.pop("U")
     eye_d = torch.eye(d, dtype=dtype, device=dev)
     Ed, Md = E * d, M * d
     md = m.new_ones(B, E * d) if all_active else m.repeat_interleave(d, dim=1)  # (B, E*d)
@@ -662,7 +770,9 @@ def _jacobian_parts(
         nw = (w[:, None, :] @ nodal.expand(B, -1, -1))[:, 0]  # (B, N): weights of the mean
         mean_row = torch.kron(nw[:, None, :], eye_d[None])  # (B, d, N*d)
     cap, cap_safe = None, False
-    if d == 2 and boundary.kind == "polyline" and check_conditioning and regularization is None:
+    if premix is not None and cap_check:  # screened out before the premix (no U_a alone)
+        cap, cap_safe = bounds
+    elif cap_check:
         cap, cap_safe = _capacity_screened(col["Ua"], boundary, layout, all_active)
     return JacobianParts(
         dim=d, plane=plane, alpha=None if regularization is None else float(regularization),
@@ -670,6 +780,7 @@ def _jacobian_parts(
         fill=fill, RtR=RtR, capacity=cap, check_conditioning=check_conditioning,
         mean_row=mean_row, nodal=nodal, layout=layout, c_diag=c_diag, capacity_safe=cap_safe,
         has_fill=not all_active, nodal_cols=_nodal_cols(nodal, d, layout, avg if nodal is P else None),
+        hpc_zero=d == 2 and not boundary.is_space_curve, premixed=premix is not None,
         **grads,
     )
 
@@ -863,14 +974,21 @@ class BEM(nn.Module):
         # the parts live only for this call: their 2D buffers are reused across calls (a
         # workspace borrowed from the module; a concurrent call gets none and allocates)
         ws = self.__dict__.pop("_workspace", None) or {}
+        premix_nu = None
+        if isinstance(boundary, Boundary) and self.regularization is None:
+            premix_nu = self._nu_for(boundary.nodes)
+            try:  # an invalid nu is left to the usual path (and its errors)
+                _validate_nu(premix_nu, premix_nu)
+            except ValueError:
+                premix_nu = None
         try:
             parts = _jacobian_parts(
                 boundary, points, plane=self.plane, regularization=self.regularization,
                 regularizer=self.regularizer, gradient=False, curve_radius=self.curve_radius,
                 check_conditioning=self.check_conditioning, occlusion=self.occlusion,
-                workspace=ws,
+                workspace=ws, premix_nu=premix_nu,
             )
-            return parts.jacobian(self._nu_for(parts.Ga))
+            return parts.jacobian(premix_nu if parts.premixed else self._nu_for(parts.Ga))
         finally:
             self.__dict__["_workspace"] = ws
 

@@ -240,31 +240,78 @@ def _write_mixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: list[T
     _pair_kernel(points, seq, sa, sb, cf, self_pairs, put)
 
 
+def _write_premixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: list[Tensor],
+                    s: Tensor) -> None:
+    """:func:`_pair_kernel` with U premixed for one nu into three (b, P, 2, 2, E) views:
+    ``outs[0] = s U_a + U_b`` (s = 3 - 4 nu, (b | 1, 1, 1)), entry by entry with the
+    operations of ``addcmul(U_b, U_a, s)`` (the same values), then T_a and T_b as
+    :func:`_write_mixed` (12 writes per pair instead of 14)."""
+    blocks = _blocks(outs)
+    vals: dict[str, Tensor] = {}
+
+    def put(name, fn, *args, **kw):
+        if name in ("ua", "b00", "b11"):
+            o = vals[name] = fn(*args, **kw)
+            return o
+        if name == "b01":  # U_a has no off-diagonal: b01 + 0 s = b01
+            g = blocks[0]
+            o = fn(*args, **kw, out=g[1])
+            g[2].copy_(o)
+            ua = vals.pop("ua")
+            torch.addcmul(vals.pop("b00"), ua, s, out=g[0])
+            torch.addcmul(vals.pop("b11"), ua, s, out=g[3])
+            return o
+        k, i, j = _ENTRIES[name]
+        blk = blocks[k - 1]
+        o = fn(*args, **kw, out=blk[2 * i + j])
+        if name == "tad":
+            blk[3].copy_(o)
+        elif name == "tao":
+            torch.neg(o, out=blk[2])
+        elif name == "c01":
+            blk[2].copy_(o)
+        return o
+
+    _pair_kernel(points, seq, sa, sb, cf, self_pairs, put)
+
+
 def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self_pairs: bool,
-               layout: Layout, workspace: dict | None = None) -> list[Tensor]:
+               layout: Layout, workspace: dict | None = None,
+               premix: Tensor | None = None) -> list[Tensor]:
     """Four (B, P*2, E*2) matrices (U_a, U_b, T_a, T_b) in ``layout``: in chunks of scenes
     written in place ("mixed", the elementwise passes stay in cache), or assembled from values
     (when autograd needs the graph, or for the "point" layout). ``workspace`` (a dict owned by
     the caller) supplies reusable output buffers: the results then alias them and are only
-    valid until the next call with the same workspace."""
+    valid until the next call with the same workspace. ``premix`` (s = 3 - 4 nu, (B | 1, 1,
+    1); "mixed", no autograd): three matrices ``s U_a + U_b``, T_a, T_b instead (see
+    :func:`_write_premixed`)."""
     B, P, d = points.shape
     E = X.shape[1]
     seq, sa, sb = _chain(elements, X)
     cf = _coefficients(X, orient)
     grad = torch.is_grad_enabled() and (points.requires_grad or X.requires_grad)
     if layout == "point" or grad:
+        assert premix is None, "premix: mixed layout without autograd only"
         return _assemble(_values(points, seq, sa, sb, cf, self_pairs), layout)
     per = max(1, _CACHE_PAIRS // max(1, P * E))
-    key = (B, P, E, points.dtype, points.device)
+    # premixed buffers have no zero blocks to keep: their own key
+    key = (B, P, E, points.dtype, points.device, premix is not None)
     hit = None if workspace is None else workspace.get(key)
     fresh = hit is None
     if fresh:  # buffers, their entry views and their matrix views
-        outs = [points.new_empty(B, P, 2, 2, E) for _ in range(4)]
+        outs = [points.new_empty(B, P, 2, 2, E) for _ in range(4 if premix is None else 3)]
         hit = (outs, _blocks(outs), [o.view(B, P * 2, 2 * E) for o in outs])
         if workspace is not None:  # one geometry size kept (fresh large buffers page-fault)
             workspace.clear()
             workspace[key] = hit
     outs, blocks, mats = hit
+    if premix is not None:
+        per_scene = premix.shape[0] > 1
+        for c in range(0, B, per):
+            sl = slice(c, c + per)
+            _write_premixed(points[sl], seq[sl], sa, sb, cf[:, sl], self_pairs,
+                            [o[sl] for o in outs], premix[sl] if per_scene else premix)
+        return list(mats)
     if per >= B:
         _write_mixed(points, seq, sa, sb, cf, self_pairs, outs, fresh, blocks)
     for s in range(0, B, per) if per < B else ():
@@ -315,20 +362,24 @@ def segment_integrals_gradient(points: Tensor, X: Tensor, orient: Tensor, *,
 def segment_parts(
     points: Tensor, bnd: Boundary, *, gradient: bool = False, min_distance: float = 1e-3,
     layout: Layout = "mixed", workspace: dict | None = None, all_active: bool | None = None,
+    premix: Tensor | None = None,
 ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
     """Collocation (the centroids) and interior (``points`` (B, M, 2)) integrals of a 2D
     polyline in one closed-form pass: (collocation dict, interior dict) of (B, R*2, E*2)
     matrices "Ua", "Ub", "Ta", "Tb" (and "dUa", ... (B, M*4, E*2) with ``gradient``) in
     ``layout``; columns of inactive elements are zero. ``workspace``: see :func:`_integrals`;
-    ``all_active``: the element mask is known to be all True (None: look)."""
+    ``all_active``: the element mask is known to be all True (None: look). ``premix``
+    (s = 3 - 4 nu, see :func:`_integrals`): the dicts hold "U" = s Ua + Ub, "Ta", "Tb"
+    instead (mixed layout, no gradient rows)."""
     B, M, d = points.shape
     E = bnd.num_elements
     X, orient = bnd.element_nodes(), bnd.orientation
     check_segment_clearance(points, bnd, min_distance, X)
     allp = torch.cat([X.mean(2), points], 1)  # the centroids first
-    vals = _integrals(allp, bnd.elements, X, orient, True, layout, workspace)
-    col = {k: v[:, :E * d] for k, v in zip(_NAMES, vals, strict=True)}
-    inner = {k: v[:, E * d:] for k, v in zip(_NAMES, vals, strict=True)}
+    vals = _integrals(allp, bnd.elements, X, orient, True, layout, workspace, premix)
+    names = _NAMES if premix is None else ["U", "Ta", "Tb"]
+    col = {k: v[:, :E * d] for k, v in zip(names, vals, strict=True)}
+    inner = {k: v[:, E * d:] for k, v in zip(names, vals, strict=True)}
     if gradient:
         inner.update(zip(["dUa", "dUb", "dTa", "dTb"], segment_integrals_gradient(
             points, X, orient, layout=layout, elements=bnd.elements), strict=True))
