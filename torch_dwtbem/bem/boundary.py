@@ -267,6 +267,24 @@ class Boundary:
         self.__dict__["_element_nodes"] = (nodes._version, X)
         return X
 
+    def _segment_geometry(self) -> tuple[Tensor, Tensor, Tensor]:
+        """Polylines: (tangents (B, E, d) = end - start, lengths (B, E), bounding-box
+        diagonal (B, 1) of the nodes), kept for 2D polylines like :meth:`element_nodes` (the
+        validation, the capacity screen and the closed forms share them; do not modify)."""
+        hit = self.__dict__.get("_segment_geometry_cache")
+        nodes = self.nodes
+        if hit is not None and hit[0] == nodes._version and hit[1] is self.element_nodes():
+            return hit[2]
+        x = self.element_nodes()
+        tang = x[:, :, 1] - x[:, :, 0]
+        length = torch.linalg.vector_norm(tang, dim=-1)
+        lo, hi = torch.aminmax(nodes, dim=1)
+        scale = torch.linalg.vector_norm(hi - lo, dim=-1)[:, None]
+        out = (tang, length, scale)
+        if "_element_nodes" in self.__dict__:  # cacheable (see element_nodes)
+            self.__dict__["_segment_geometry_cache"] = (nodes._version, x, out)
+        return out
+
     def centroids(self) -> Tensor:
         """(B, E, d) collocation points (mean of the element's nodes; for a flat quad equal to
         the parametric centre)."""
@@ -274,6 +292,8 @@ class Boundary:
 
     def sizes(self) -> Tensor:
         """(B, E) segment length or face area."""
+        if self.element_kind == "segment" and "_element_nodes" in self.__dict__:
+            return self._segment_geometry()[1]  # the same norm, kept
         x = self.element_nodes()
         if self.element_kind == "segment":
             return (x[:, :, 1] - x[:, :, 0]).norm(dim=-1)
@@ -345,13 +365,10 @@ class Boundary:
         star-shape test are reduced together, and only a failure re-runs them one by one for
         the message. ``all_active``: the element mask is known to be all True."""
         x = self.element_nodes()  # (B, E, 2, d)
-        tang = x[:, :, 1] - x[:, :, 0]
-        length = torch.linalg.vector_norm(tang, dim=-1)
+        tang, length, scale = self._segment_geometry()
         mask = self.element_mask
         if all_active is None:
             all_active = bool(mask.all())
-        lo, hi = torch.aminmax(self.nodes, dim=1)
-        scale = torch.linalg.vector_norm(hi - lo, dim=-1)[:, None]
         bad = length <= 1e-12 * scale
         if not all_active:
             bad = bad & mask

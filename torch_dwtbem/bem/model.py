@@ -486,15 +486,19 @@ def _capacity_bounds(bnd: Boundary, all_active: bool | None = None) -> tuple[Ten
     m = bnd.element_mask
     if all_active is None:
         all_active = bool(m.all())
-    if all_active:
-        lo, hi = torch.aminmax(nodes, dim=1)
+    if all_active and bnd.element_kind == "segment" and "_element_nodes" in bnd.__dict__:
+        diag = bnd._segment_geometry()[2][:, 0]  # the same norm, kept from the validation
     else:
-        X = bnd.element_nodes()
-        active = m[..., None, None]
-        big = torch.finfo(nodes.dtype).max
-        lo = torch.where(active, X, big).amin((1, 2))
-        hi = torch.where(active, X, -big).amax((1, 2))
-    diag = torch.linalg.vector_norm(hi - lo, dim=-1)  # >= diam >= diag / sqrt(2)
+        if all_active:
+            lo, hi = torch.aminmax(nodes, dim=1)
+        else:
+            X = bnd.element_nodes()
+            active = m[..., None, None]
+            big = torch.finfo(nodes.dtype).max
+            lo = torch.where(active, X, big).amin((1, 2))
+            hi = torch.where(active, X, -big).amax((1, 2))
+        diag = torch.linalg.vector_norm(hi - lo, dim=-1)
+    # diag >= diam >= diag / sqrt(2)
     upper = diag / math.sqrt(3)
     lower = (bnd.sizes() if all_active else bnd.sizes() * m).amax(-1) / 4
     if bnd.closed and all_active:
@@ -686,9 +690,10 @@ def _jacobian_parts(
     if premix is not None:  # s Ua + Ub in the Ua slots; the Ub slots alias them
         col["Ua"] = col["Ub"] = col.pop("U")
         inner["Ua"] = inner["Ub"] = inner.pop("U")
-    eye_d = torch.eye(d, dtype=dtype, device=dev)
+    eye_d = _cached_eye(d, dtype, dev)
     Ed, Md = E * d, M * d
-    md = m.new_ones(B, E * d) if all_active else m.repeat_interleave(d, dim=1)  # (B, E*d)
+    # (B, E*d) element mask per component; all active: broadcast views of cached constants
+    md = _const(1.0, dtype, dev).expand(B, Ed) if all_active else m.repeat_interleave(d, dim=1)
     Ga, Gb, Ta, Tb = col["Ua"], col["Ub"], col["Ta"], col["Tb"]
     if not all_active:  # inactive rows too (their columns are zero already)
         Ga, Gb, Ta, Tb = (x * md[:, :, None] for x in (Ga, Gb, Ta, Tb))
@@ -700,8 +705,8 @@ def _jacobian_parts(
         Jp = (m / m.sum(-1, keepdim=True).clamp_min(1))[:, None, :].expand(B, M, E)
         Hpc = -torch.kron(Jp, eye_d[None])
     elif d == 2:  # no rigid-body rule: C = diag(1/2 on active elements) in the layout
-        Hpc = torch.zeros(B, Md, Ed, dtype=dtype, device=dev)
-        c_diag = 0.5 * md
+        Hpc = _const(0.0, dtype, dev).expand(B, Md, Ed)  # zero (a broadcast view)
+        c_diag = _const(0.5, dtype, dev).expand(B, Ed) if all_active else 0.5 * md
         if all_active:  # one shared matrix (a broadcast view, not B copies)
             C = _half_identity(E, d, layout, dtype, dev).expand(B, Ed, Ed)
         else:
@@ -748,7 +753,7 @@ def _jacobian_parts(
             if gradient:
                 grads["Hda"] = corrected(grads["Hda"], 0.0)
                 grads["Hdb"] = corrected(grads["Hdb"], 0.0)
-    fill = 1 - md
+    fill = _const(0.0, dtype, dev).expand(B, Ed) if all_active else 1 - md
     RtR = None
     if regularization is not None:
         if regularizer == "identity":
@@ -795,6 +800,25 @@ def _layout_cols(M: Tensor, d: int, layout: str) -> Tensor:
 
 _HALF_CACHE: dict = {}
 _NODAL_CACHE: dict = {}
+_CONST_CACHE: dict = {}
+
+
+def _const(value: float, dtype, device) -> Tensor:
+    """A 0-d constant (cached; shared: expand it, never write to it)."""
+    key = (value, dtype, str(device))
+    hit = _CONST_CACHE.get(key)
+    if hit is None:
+        hit = _CONST_CACHE[key] = torch.tensor(value, dtype=dtype, device=device)
+    return hit
+
+
+def _cached_eye(d: int, dtype, device) -> Tensor:
+    """(d, d) identity (cached; shared, do not modify)."""
+    key = ("eye", d, dtype, str(device))
+    hit = _CONST_CACHE.get(key)
+    if hit is None:
+        hit = _CONST_CACHE[key] = torch.eye(d, dtype=dtype, device=device)
+    return hit
 
 
 def _nodal_cols(nodal: Tensor, d: int, layout: str, shared: Tensor | None) -> Tensor | None:

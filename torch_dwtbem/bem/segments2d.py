@@ -83,13 +83,17 @@ _CHAIN_CACHE: dict = {}
 _COEF_SCALE: dict = {}
 
 
-def _coefficients(X: Tensor, orient: Tensor) -> Tensor:
+def _coefficients(X: Tensor, orient: Tensor, geometry=None) -> Tensor:
     """(18, B, 1, E) per-element coefficients of the pair kernel (see :func:`_pair_kernel`):
     13 distinct products of the unit tangent t, length L and normal sign o, stacked (with
-    repeats) and scaled by constants in one multiplication."""
-    a = X[:, :, 0]
-    t = X[:, :, 1] - a
-    L = torch.linalg.vector_norm(t, dim=-1)
+    repeats) and scaled by constants in one multiplication. ``geometry``: (t, L) as
+    computed here, when the caller has them (:meth:`Boundary._segment_geometry`)."""
+    if geometry is None:
+        a = X[:, :, 0]
+        t = X[:, :, 1] - a
+        L = torch.linalg.vector_norm(t, dim=-1)
+    else:
+        t, L = geometry
     tx, ty = (t / L[..., None]).unbind(-1)
     o = orient
     t00, t11, t01 = tx * tx, ty * ty, tx * ty
@@ -277,18 +281,18 @@ def _write_premixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: lis
 
 def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self_pairs: bool,
                layout: Layout, workspace: dict | None = None,
-               premix: Tensor | None = None) -> list[Tensor]:
+               premix: Tensor | None = None, geometry=None) -> list[Tensor]:
     """Four (B, P*2, E*2) matrices (U_a, U_b, T_a, T_b) in ``layout``: in chunks of scenes
     written in place ("mixed", the elementwise passes stay in cache), or assembled from values
     (when autograd needs the graph, or for the "point" layout). ``workspace`` (a dict owned by
     the caller) supplies reusable output buffers: the results then alias them and are only
     valid until the next call with the same workspace. ``premix`` (s = 3 - 4 nu, (B | 1, 1,
     1); "mixed", no autograd): three matrices ``s U_a + U_b``, T_a, T_b instead (see
-    :func:`_write_premixed`)."""
+    :func:`_write_premixed`). ``geometry``: see :func:`_coefficients`."""
     B, P, d = points.shape
     E = X.shape[1]
     seq, sa, sb = _chain(elements, X)
-    cf = _coefficients(X, orient)
+    cf = _coefficients(X, orient, geometry)
     grad = torch.is_grad_enabled() and (points.requires_grad or X.requires_grad)
     if layout == "point" or grad:
         assert premix is None, "premix: mixed layout without autograd only"
@@ -376,7 +380,10 @@ def segment_parts(
     X, orient = bnd.element_nodes(), bnd.orientation
     check_segment_clearance(points, bnd, min_distance, X)
     allp = torch.cat([X.mean(2), points], 1)  # the centroids first
-    vals = _integrals(allp, bnd.elements, X, orient, True, layout, workspace, premix)
+    geometry = None
+    if "_element_nodes" in bnd.__dict__:  # kept tangents and lengths (not under autograd)
+        geometry = bnd._segment_geometry()[:2]
+    vals = _integrals(allp, bnd.elements, X, orient, True, layout, workspace, premix, geometry)
     names = _NAMES if premix is None else ["U", "Ta", "Tb"]
     col = {k: v[:, :E * d] for k, v in zip(names, vals, strict=True)}
     inner = {k: v[:, E * d:] for k, v in zip(names, vals, strict=True)}
