@@ -925,15 +925,19 @@ def _align(current, target, *, levels: int = 3, refine: bool = True,
     mt = target.mask.to(device=values.device, dtype=torch.bool)
     d = values.shape[1]
     scale_on = (d == 2) if allow_scale is None else bool(allow_scale)
+    checked = False
     if current.kind == "contour" and max_angle is not None:
         shift, _ = _cyclic_correspondence(values, tvalues, mc, mt, max_angle=max_angle,
                                           centre=True, rms=False)
         moved = fourier_shift(values, shift)
         mask = shift_mask(mc, shift)
-        both = mask & mt
-        tr = _similarity(moved.transpose(1, 2), tvalues.transpose(1, 2), both.to(values.dtype),
+        both = (mask & mt).to(values.dtype)
+        # (the fit refuses fewer than d observed pairs: the overlap's mass test below is
+        # implied)
+        tr = _similarity(moved.transpose(1, 2), tvalues.transpose(1, 2), both,
                          allow_scale=scale_on, name="align", checked=True, stats=False)
         tr = tr._replace(shift=shift)
+        checked = True
     elif current.kind == "contour":
         tr = align_contours(
             values.transpose(1, 2), tvalues.transpose(1, 2), mc.to(values.dtype),
@@ -956,8 +960,9 @@ def _align(current, target, *, levels: int = 3, refine: bool = True,
     flat = moved.reshape(moved.shape[0], d, -1)
     out = tr.scale[:, None, None] * (tr.rotation @ flat) + tr.translation[..., None]
     out = out.reshape(moved.shape)
-    both = both.to(values.dtype)
-    _require_mass(both, "mask (overlap of current and target)")
+    if not checked:
+        both = both.to(values.dtype)
+        _require_mass(both, "mask (overlap of current and target)")
     score = _approx_ncc(out, tvalues, both, levels)
     diff = _channel_sum((out - tvalues) ** 2).reshape(both.shape)
     residual = torch.sqrt((both * diff).reshape(both.shape[0], -1).sum(-1)
