@@ -465,3 +465,40 @@ def test_align_signal_errors():
         align(c, ShapeSignal.contour(_outline(1), 128))
     with pytest.raises(ShapeError, match="ShapeSignal"):
         align(c, torch.zeros(1, 2, 64))
+
+
+def test_fixed_target_caches_follow_in_place_updates():
+    """A target's correspondence spectrum and length weights are cached per unmodified
+    tensor: an in-place change of the same target tensor must give what a fresh copy gives."""
+    from torch_dwtbem.alignment import cyclic_correspondence
+
+    t = torch.arange(N, dtype=torch.float64) * (2 * math.pi / N)
+    cur = bumpy(t)[None].transpose(1, 2).contiguous()  # (1, 2, N)
+    tgt = cur.roll(7, -1).clone()
+    mask = torch.ones(1, N, dtype=torch.bool)
+    mask[:, 40:90] = False
+    tmask = torch.ones(1, N, dtype=torch.bool)
+    first, _ = cyclic_correspondence(cur, tgt, mask, tmask, max_angle=1.0)
+    again, _ = cyclic_correspondence(cur, tgt, mask, tmask, max_angle=1.0)
+    assert torch.equal(first, again)
+    tgt.copy_(cur.roll(-12, -1) * 1.5)  # in place: the version counter moves
+    updated, _ = cyclic_correspondence(cur, tgt, mask, tmask, max_angle=1.0)
+    fresh, _ = cyclic_correspondence(cur, tgt.clone(), mask, tmask, max_angle=1.0)
+    assert torch.equal(updated, fresh)
+    assert abs(float(updated - first)) > 10  # the shift really changed (-7 -> 12)
+    tmask[:, :N // 2] = False  # the target's weights in place
+    masked, _ = cyclic_correspondence(cur, tgt, mask, tmask, max_angle=1.0)
+    fresh, _ = cyclic_correspondence(cur, tgt.clone(), mask, tmask.clone(), max_angle=1.0)
+    assert torch.equal(masked, fresh)
+    if ShapeSignal is None:
+        return
+    sig = ShapeSignal(cur, mask, torch.ones(1, dtype=torch.float64), "contour")
+    target = ShapeSignal(tgt, torch.ones(1, N, dtype=torch.bool), torch.ones(1,
+                         dtype=torch.float64), "contour")
+    before = sig.completeness_relative_to(target)
+    with torch.no_grad():
+        tgt[..., 40:90] *= 3.0  # longer hidden arc on the target: less observed
+    after = sig.completeness_relative_to(target)
+    reference = sig.completeness_relative_to(
+        ShapeSignal(tgt.clone(), target.mask, target.completeness, "contour"))
+    assert torch.equal(after, reference) and float(after) < float(before)

@@ -75,8 +75,10 @@ def _derived(tag, tensors: tuple, compute):
 
     The entry holds weak references to the tensors and their version counters (bumped by
     every in-place change), so a freed tensor, a new tensor at the same address, or an
-    in-place update all recompute. Tensors that require grad (the result would carry a stale
-    graph) and inference tensors (no version counter) are not cached. ``tag`` names the
+    in-place update all recompute (writes that bypass the version counter, through
+    ``.data`` or a NumPy array sharing the memory, are not seen: pass a new tensor then).
+    Tensors that require grad (the result would carry a stale graph) and inference tensors
+    (no version counter) are not cached. ``tag`` names the
     quantity (include every option of ``compute`` in it). Callers never write to results.
     """
     if any(x.requires_grad or x.is_inference() for x in tensors):
