@@ -125,6 +125,8 @@ class Boundary:
             orient = torch.ones(B, E, dtype=nodes.dtype, device=nodes.device)
         b = cls(nodes, elements, mask, bool(closed), "polyline", element_loop, orient)
         b._validate_polyline(counts, all_active=True if element_mask is None else None)
+        if element_mask is None and not mask.is_inference():  # known all True (see all_active)
+            b.__dict__["_all_active"] = mask._version
         return b
 
     @classmethod
@@ -345,6 +347,15 @@ class Boundary:
         same = ks[1:] == ks[:-1]
         return torch.stack([os[:-1][same], os[1:][same]], -1)
 
+    def all_active(self) -> bool:
+        """Every element of every scene is active (one host read, or none for a polyline
+        built without a mask whose mask was not modified since)."""
+        known = self.__dict__.get("_all_active")
+        if known is not None and not self.element_mask.is_inference() and (
+                known == self.element_mask._version):
+            return True
+        return bool(self.element_mask.all())
+
     def scene_closed(self) -> Tensor:
         """(B,) bool: closed and with every element active (the rigid-body rule applies)."""
         return self.element_mask.all(-1) & self.closed
@@ -390,7 +401,8 @@ class Boundary:
         E = self.num_elements
         star_case = self.dim == 2 and self.closed and len(counts) == 1 and all_active
         if star_case:
-            bad_any, star = torch.stack([bad, _star_shaped_scenes(x).all()]).tolist()
+            # one closed loop from Boundary.polyline: element e runs from node e to e + 1
+            bad_any, star = torch.stack([bad, _star_shaped_scenes(x, True).all()]).tolist()
         else:
             bad_any, star = bool(bad), False
         if bad_any:
@@ -493,18 +505,21 @@ def _element_mask(mask, B: int, E: int, device) -> Tensor:
     return check_mask(mask, (B, E), "element_mask").to(device)
 
 
-def _star_shaped_scenes(x: Tensor) -> Tensor:
+def _star_shaped_scenes(x: Tensor, chained: bool = False) -> Tensor:
     """(B,) bool: the scene's closed loop (segments x (B, E, 2, 2), all active) is
     star-shaped about its vertex mean c: every segment turns strictly the same way about c and
     the turns add up to one full turn. Then each ray from c meets the loop exactly once, so
-    the loop is simple (an O(E) sufficient test; False means "run the full test")."""
+    the loop is simple (an O(E) sufficient test; False means "run the full test").
+    ``chained``: segment e + 1 starts where segment e ends (the ends are then a roll)."""
     c = x[:, :, 0].mean(1, keepdim=True)  # (B, 1, 2)
-    a, b = x[:, :, 0] - c, x[:, :, 1] - c
-    cr = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    a = x[:, :, 0] - c
+    b = a.roll(-1, 1) if chained else x[:, :, 1] - c  # (segment e ends where e + 1 starts)
+    (ax, ay), (bx, by) = a.unbind(-1), b.unbind(-1)
+    cr = ax * by - ay * bx
     dot = torch.linalg.vecdot(a, b)
-    sign = torch.sign(cr[:, :1])
+    lo, hi = torch.aminmax(cr, dim=-1)  # all of one strict sign (NaN: False)
     turn = torch.atan2(cr, dot).sum(-1).abs()  # (B,) total turn, 2 pi once around
-    return ((cr * sign) > 0).all(-1) & ((turn - 2 * math.pi).abs() < 1e-6)
+    return ((lo > 0) | (hi < 0)) & ((turn - 2 * math.pi).abs() < 1e-6)
 
 
 def _check_no_crossing(x: Tensor, elements: Tensor, mask: Tensor, offset: int = 0) -> None:

@@ -654,7 +654,7 @@ def _jacobian_parts(
     avg = boundary.averaging_matrix()  # (E, N), cached per topology
     P = avg[None]  # (1, E, N)
     nodal = P
-    all_active = bool(boundary.element_mask.all())
+    all_active = boundary.all_active()
     if occlusion == "fill" and not all_active:
         F = gap_fill_operator(boundary)
         full = dataclasses.replace(boundary, element_mask=torch.ones_like(boundary.element_mask))

@@ -245,12 +245,14 @@ def _write_mixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: list[T
 
 
 def _write_premixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: list[Tensor],
-                    s: Tensor) -> None:
+                    s: Tensor, blocks=None) -> None:
     """:func:`_pair_kernel` with U premixed for one nu into three (b, P, 2, 2, E) views:
     ``outs[0] = s U_a + U_b`` (s = 3 - 4 nu, (b | 1, 1, 1)), entry by entry with the
     operations of ``addcmul(U_b, U_a, s)`` (the same values), then T_a and T_b as
-    :func:`_write_mixed` (12 writes per pair instead of 14)."""
-    blocks = _blocks(outs)
+    :func:`_write_mixed` (12 writes per pair instead of 14). ``blocks``: the
+    :func:`_blocks` views when the caller has them."""
+    if blocks is None:
+        blocks = _blocks(outs)
     vals: dict[str, Tensor] = {}
 
     def put(name, fn, *args, **kw):
@@ -309,12 +311,15 @@ def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self
             workspace.clear()
             workspace[key] = hit
     outs, blocks, mats = hit
-    if premix is not None:
+    if premix is not None and per >= B:
+        _write_premixed(points, seq, sa, sb, cf, self_pairs, outs, premix, blocks)
+    elif premix is not None:
         per_scene = premix.shape[0] > 1
         for c in range(0, B, per):
             sl = slice(c, c + per)
             _write_premixed(points[sl], seq[sl], sa, sb, cf[:, sl], self_pairs,
                             [o[sl] for o in outs], premix[sl] if per_scene else premix)
+    if premix is not None:
         return list(mats)
     if per >= B:
         _write_mixed(points, seq, sa, sb, cf, self_pairs, outs, fresh, blocks)
