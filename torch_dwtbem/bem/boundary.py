@@ -271,20 +271,21 @@ class Boundary:
 
     def _segment_geometry(self) -> tuple[Tensor, Tensor, Tensor]:
         """Polylines: (tangents (B, E, d) = end - start, lengths (B, E), bounding-box
-        diagonal (B, 1) of the nodes), kept for 2D polylines like :meth:`element_nodes` (the
-        validation, the capacity screen and the closed forms share them; do not modify)."""
-        hit = self.__dict__.get("_segment_geometry_cache")
-        nodes = self.nodes
-        if hit is not None and hit[0] == nodes._version and hit[1] is self.element_nodes():
-            return hit[2]
+        diagonal (B, 1) of the nodes); kept with the element geometry of 2D polylines (see
+        :meth:`element_nodes`: the validation, the capacity screen and the closed forms share
+        them; do not modify)."""
         x = self.element_nodes()
+        hit = self.__dict__.get("_segment_geometry_cache")
+        if hit is not None and hit[0] is x:
+            return hit[1]
         tang = x[:, :, 1] - x[:, :, 0]
         length = torch.linalg.vector_norm(tang, dim=-1)
-        lo, hi = torch.aminmax(nodes, dim=1)
+        lo, hi = torch.aminmax(self.nodes, dim=1)
         scale = torch.linalg.vector_norm(hi - lo, dim=-1)[:, None]
         out = (tang, length, scale)
-        if "_element_nodes" in self.__dict__:  # cacheable (see element_nodes)
-            self.__dict__["_segment_geometry_cache"] = (nodes._version, x, out)
+        kept = self.__dict__.get("_element_nodes")
+        if kept is not None and kept[1] is x:  # x is the kept (current) element geometry
+            self.__dict__["_segment_geometry_cache"] = (x, out)
         return out
 
     def centroids(self) -> Tensor:
@@ -294,8 +295,8 @@ class Boundary:
 
     def sizes(self) -> Tensor:
         """(B, E) segment length or face area."""
-        if self.element_kind == "segment" and "_element_nodes" in self.__dict__:
-            return self._segment_geometry()[1]  # the same norm, kept
+        if self.element_kind == "segment" and self.kind == "polyline" and self.dim == 2:
+            return self._segment_geometry()[1]  # the same norm (kept)
         x = self.element_nodes()
         if self.element_kind == "segment":
             return (x[:, :, 1] - x[:, :, 0]).norm(dim=-1)

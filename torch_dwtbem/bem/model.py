@@ -318,8 +318,8 @@ class JacobianParts:
 
     def _jacobian_inplace(self, nu: Tensor) -> Tensor | None:
         """:meth:`_jacobian` without autograd and regularisation, the same operations on
-        reused buffers: G is formed in a scratch buffer and LU-factored in place (a fresh
-        (64, 64, 64) G and the LU's copy of it page-fault on every call; the factorisation and
+        reused buffers: G is formed in a scratch buffer and LU-factored in place (instead of a
+        fresh (64, 64, 64) G per solve chunk and the LU's copy of it; the factorisation and
         the triangular solves are those of ``torch.linalg.solve(G.mT, rows.mT)``, which
         factors ``G.mT`` as given). None when G is singular (the caller's path raises)."""
         nu_r = effective_nu(nu, self.plane).reshape(-1, 1, 1)
@@ -486,8 +486,8 @@ def _capacity_bounds(bnd: Boundary, all_active: bool | None = None) -> tuple[Ten
     m = bnd.element_mask
     if all_active is None:
         all_active = bool(m.all())
-    if all_active and bnd.element_kind == "segment" and "_element_nodes" in bnd.__dict__:
-        diag = bnd._segment_geometry()[2][:, 0]  # the same norm, kept from the validation
+    if all_active and bnd.element_kind == "segment" and bnd.dim == 2:
+        diag = bnd._segment_geometry()[2][:, 0]  # the same norm (kept from the validation)
     else:
         if all_active:
             lo, hi = torch.aminmax(nodes, dim=1)

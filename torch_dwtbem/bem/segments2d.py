@@ -114,7 +114,7 @@ def _coefficients(X: Tensor, orient: Tensor, geometry=None) -> Tensor:
                               -0.5 * k2, -k2, 2 * k2, 2 * k2, k2], dtype=X.dtype,
                              device=X.device)[:, None, None]
         _COEF_SCALE[key] = scale
-    return (base * scale)[:, :, None, :]
+    return base.mul_(scale)[:, :, None, :]  # (the stack is a fresh temporary)
 
 
 def _pair_kernel(points: Tensor, seq: Tensor, sa: slice, sb: slice, cf: Tensor,
@@ -297,7 +297,8 @@ def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self
     cf = _coefficients(X, orient, geometry)
     grad = torch.is_grad_enabled() and (points.requires_grad or X.requires_grad)
     if layout == "point" or grad:
-        assert premix is None, "premix: mixed layout without autograd only"
+        if premix is not None:
+            raise ValueError("premix: the mixed layout without autograd only")
         return _assemble(_values(points, seq, sa, sb, cf, self_pairs), layout)
     per = max(1, _CACHE_PAIRS // max(1, P * E))
     # premixed buffers have no zero blocks to keep: their own key
@@ -385,9 +386,7 @@ def segment_parts(
     X, orient = bnd.element_nodes(), bnd.orientation
     check_segment_clearance(points, bnd, min_distance, X)
     allp = torch.cat([X.mean(2), points], 1)  # the centroids first
-    geometry = None
-    if "_element_nodes" in bnd.__dict__:  # kept tangents and lengths (not under autograd)
-        geometry = bnd._segment_geometry()[:2]
+    geometry = bnd._segment_geometry()[:2]  # (kept from the validation)
     vals = _integrals(allp, bnd.elements, X, orient, True, layout, workspace, premix, geometry)
     names = _NAMES if premix is None else ["U", "Ta", "Tb"]
     col = {k: v[:, :E * d] for k, v in zip(names, vals, strict=True)}
