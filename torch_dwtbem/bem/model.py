@@ -109,6 +109,34 @@ def _nu_consts(like: Tensor) -> tuple[Tensor, Tensor]:
     return hit
 
 
+_PIPELINE_SCENES = 64  # about this many scenes per chunk of BEM.jacobian's 2D pipeline
+
+
+def _pipeline_chunk(boundary: Boundary, points) -> int | None:
+    """Scenes per chunk of :meth:`BEM.jacobian` for a large, fully visible batch of 2D
+    polylines (None: one pass): a whole multiple of the closed forms' chunk."""
+    B = boundary.batch_size
+    if (B <= _PIPELINE_SCENES or boundary.kind != "polyline" or boundary.dim != 2
+            or not isinstance(points, Tensor) or points.dim() != 3
+            or points.shape[0] != B or points.shape[2] != 2 or not boundary.all_active()):
+        return None
+    from . import segments2d
+
+    E = boundary.num_elements
+    per = max(1, segments2d._CACHE_PAIRS // max(1, (E + points.shape[1]) * E))
+    chunk = per * max(1, _PIPELINE_SCENES // per)
+    return chunk if chunk < B else None
+
+
+def _scene_slice(bnd: Boundary, lo: int, hi: int) -> Boundary:
+    """Scenes lo:hi of a Boundary (shared topology; a known all-active mask stays known)."""
+    sub = dataclasses.replace(bnd, nodes=bnd.nodes[lo:hi], element_mask=bnd.element_mask[lo:hi],
+                              orientation=bnd.orientation[lo:hi])
+    if bnd.all_active():
+        sub.__dict__["_all_active"] = sub.element_mask._version
+    return sub
+
+
 def _premix_factors(nu: Tensor) -> tuple[Tensor, Tensor]:
     """(3 - 4 nu, 1 - 2 nu) as (B | 1, 1, 1) for plane-strain nu () or (B,) (the values of
     :meth:`JacobianParts._jacobian_inplace`)."""
@@ -1006,15 +1034,33 @@ class BEM(nn.Module):
             except ValueError:
                 premix_nu = None
         try:
-            parts = _jacobian_parts(
-                boundary, points, plane=self.plane, regularization=self.regularization,
-                regularizer=self.regularizer, gradient=False, curve_radius=self.curve_radius,
-                check_conditioning=self.check_conditioning, occlusion=self.occlusion,
-                workspace=ws, premix_nu=premix_nu,
-            )
-            return parts.jacobian(premix_nu if parts.premixed else self._nu_for(parts.Ga))
+            chunk = _pipeline_chunk(boundary, points) if premix_nu is not None else None
+            if chunk is None:
+                return self._jacobian_nograd(boundary, points, ws, premix_nu)
+            # large batches: closed forms and solve per chunk of scenes in one workspace, so
+            # the closed forms write and the solve reads cache-resident buffers (scenes are
+            # independent, and the chunks are whole multiples of the closed forms' own
+            # chunks: the same values)
+            per_scene = premix_nu.dim() == 1 and premix_nu.shape[0] > 1
+            B = boundary.batch_size
+            return torch.cat([
+                self._jacobian_nograd(_scene_slice(boundary, lo, lo + chunk),
+                                      points[lo:lo + chunk], ws,
+                                      premix_nu[lo:lo + chunk] if per_scene else premix_nu)
+                for lo in range(0, B, chunk)
+            ])
         finally:
             self.__dict__["_workspace"] = ws
+
+    def _jacobian_nograd(self, boundary, points, ws: dict, premix_nu) -> Tensor:
+        parts = _jacobian_parts(
+            boundary, points, plane=self.plane, regularization=self.regularization,
+            regularizer=self.regularizer, gradient=False, curve_radius=self.curve_radius,
+            check_conditioning=self.check_conditioning, occlusion=self.occlusion,
+            workspace=ws, premix_nu=premix_nu,
+        )
+        # premix_nu: this module's nu in the parts' dtype (and this chunk's scenes)
+        return parts.jacobian(self._nu_for(parts.Ga) if premix_nu is None else premix_nu)
 
     def forward(self, boundary: Boundary, displacement: Tensor, points: Tensor) -> Tensor:
         """Interior displacement (B, M, d) from nodal displacements ``displacement`` (B, N, d)."""

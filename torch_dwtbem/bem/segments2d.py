@@ -302,8 +302,10 @@ def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self
         return _assemble(_values(points, seq, sa, sb, cf, self_pairs), layout)
     per = max(1, _CACHE_PAIRS // max(1, P * E))
     # premixed buffers have no zero blocks to keep: their own key
-    key = (B, P, E, points.dtype, points.device, premix is not None)
+    key = (P, E, points.dtype, points.device, premix is not None)
     hit = None if workspace is None else workspace.get(key)
+    if hit is not None and hit[0][0].shape[0] < B:
+        hit = None
     fresh = hit is None
     if fresh:  # buffers, their entry views and their matrix views
         outs = [points.new_empty(B, P, 2, 2, E) for _ in range(4 if premix is None else 3)]
@@ -312,6 +314,10 @@ def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self
             workspace.clear()
             workspace[key] = hit
     outs, blocks, mats = hit
+    if outs[0].shape[0] > B:  # a smaller batch: the first B scenes of the kept buffers
+        outs = [o[:B] for o in outs]
+        blocks = [[v[:B] for v in blk] for blk in blocks]
+        mats = [m[:B] for m in mats]
     if premix is not None and per >= B:
         _write_premixed(points, seq, sa, sb, cf, self_pairs, outs, premix, blocks)
     elif premix is not None:
