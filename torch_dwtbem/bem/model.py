@@ -1043,12 +1043,15 @@ class BEM(nn.Module):
             # chunks: the same values)
             per_scene = premix_nu.dim() == 1 and premix_nu.shape[0] > 1
             B = boundary.batch_size
-            return torch.cat([
-                self._jacobian_nograd(_scene_slice(boundary, lo, lo + chunk),
-                                      points[lo:lo + chunk], ws,
-                                      premix_nu[lo:lo + chunk] if per_scene else premix_nu)
-                for lo in range(0, B, chunk)
-            ])
+            try:
+                return torch.cat([
+                    self._jacobian_nograd(_scene_slice(boundary, lo, lo + chunk),
+                                          points[lo:lo + chunk], ws,
+                                          premix_nu[lo:lo + chunk] if per_scene else premix_nu)
+                    for lo in range(0, B, chunk)
+                ])
+            except (ValueError, RuntimeError):  # the whole batch again: its errors name scenes
+                return self._jacobian_nograd(boundary, points, ws, premix_nu)
         finally:
             self.__dict__["_workspace"] = ws
 
