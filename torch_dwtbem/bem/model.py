@@ -134,6 +134,13 @@ def _scene_slice(bnd: Boundary, lo: int, hi: int) -> Boundary:
                               orientation=bnd.orientation[lo:hi])
     if bnd.all_active():
         sub.__dict__["_all_active"] = sub.element_mask._version
+    kept = bnd.__dict__.get("_element_nodes")
+    if kept is not None and kept[0] == bnd.nodes._version:  # the kept geometry, sliced
+        X = kept[1][lo:hi]
+        sub.__dict__["_element_nodes"] = (sub.nodes._version, X)
+        geo = bnd.__dict__.get("_segment_geometry_cache")
+        if geo is not None and geo[0] is kept[1]:
+            sub.__dict__["_segment_geometry_cache"] = (X, tuple(v[lo:hi] for v in geo[1]))
     return sub
 
 
