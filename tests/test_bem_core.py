@@ -436,8 +436,11 @@ def test_reused_buffers_do_not_leak_between_calls():
     A1c = A1.clone()
     A2 = bem.jacobian(b2, PTS[None])
     torch.testing.assert_close(A1, A1c, rtol=0, atol=0)
-    torch.testing.assert_close(A1, jacobian_parts(b1, PTS[None]).jacobian(0.3), rtol=1e-12, atol=0)
-    torch.testing.assert_close(A2, jacobian_parts(b2, PTS[None]).jacobian(0.3), rtol=1e-12, atol=0)
+    # atol: round-off of a different summation order (BEM.jacobian mixes H before the
+    # product with G^-1; entries near 0 move by ~1e-19 against entries of order 1)
+    for A, b in ((A1, b1), (A2, b2)):
+        ref = jacobian_parts(b, PTS[None]).jacobian(0.3)
+        torch.testing.assert_close(A, ref, rtol=1e-12, atol=1e-15 * float(ref.abs().max()))
     # learnable: the graph keeps its own buffers (gradients after a later call are intact)
     bl = BEM(nu=0.3)
     g1 = torch.autograd.grad(bl.jacobian(b1, PTS[None]).sum(), bl.raw_nu)[0]
@@ -493,7 +496,8 @@ def test_inference_mode_and_in_place_node_updates():
     ref = jacobian_parts(Boundary.polyline(blob(24)[None], True), pts).jacobian(0.3)
     with torch.inference_mode():
         A = BEM(nu=0.3, learnable=False).jacobian(Boundary.polyline(blob(24)[None], True), pts)
-    torch.testing.assert_close(A, ref, rtol=1e-12, atol=0)
+    # atol: round-off of a different summation order (H mixed before the product, in BEM)
+    torch.testing.assert_close(A, ref, rtol=1e-12, atol=1e-15 * float(ref.abs().max()))
     nodes = blob(24)[None].clone()
     b = Boundary.polyline(nodes, True)
     bem = BEM(nu=0.3, learnable=False)
@@ -502,4 +506,5 @@ def test_inference_mode_and_in_place_node_updates():
     nodes[..., 0].mul_(1.3)  # a stretch (A is invariant to uniform scaling only)
     ref2 = jacobian_parts(Boundary.polyline(nodes.clone(), True), pts).jacobian(0.3)
     assert float((ref2 - A0).abs().max()) > 1e-3
-    torch.testing.assert_close(bem.jacobian(b, pts), ref2, rtol=1e-12, atol=0)
+    torch.testing.assert_close(bem.jacobian(b, pts), ref2, rtol=1e-12,
+                               atol=1e-15 * float(ref2.abs().max()))  # (as above)

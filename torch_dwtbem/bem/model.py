@@ -144,13 +144,13 @@ def _scene_slice(bnd: Boundary, lo: int, hi: int) -> Boundary:
     return sub
 
 
-def _premix_factors(nu: Tensor) -> tuple[Tensor, Tensor]:
-    """(3 - 4 nu, 1 - 2 nu) as (B | 1, 1, 1) for plane-strain nu () or (B,) (the values of
-    :meth:`JacobianParts._jacobian_inplace`)."""
+def _premix_factors(nu: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(3 - 4 nu, 1/(1-nu), 1 - 2 nu) as (B | 1, 1, 1) for plane-strain nu () or (B,) (the
+    values of :meth:`JacobianParts._jacobian_inplace`)."""
     nu_r = nu.reshape(-1, 1, 1)
     base, mult = _nu_consts(nu_r)
     c = torch.addcmul(base, nu_r[..., None], mult, value=-1)
-    return c[..., 2], c[..., 1]
+    return c[..., 2], torch.reciprocal(c[..., 0]), c[..., 1]
 
 
 # reusable (G, pivots, info) buffers of JacobianParts._jacobian_inplace, by (B, E*d, dtype,
@@ -412,22 +412,17 @@ class JacobianParts:
         view.add_((self.fill * scale[:, None]).reshape(view.shape))
 
     def _jacobian_premixed(self, nu: Tensor) -> Tensor:
-        """:meth:`_jacobian_inplace` of ``premixed`` parts (for the nu they were mixed with):
-        G is a copy of the premixed rows (the values ``addcmul(Gb, Ga, s)`` gives)."""
-        nu_r = effective_nu(nu, self.plane).reshape(-1, 1, 1)
-        base, mult = _nu_consts(nu_r)
-        c = torch.addcmul(base, nu_r[..., None], mult, value=-1)
-        f = torch.reciprocal(c[..., 0])
-        k = c[..., 1]
+        """:meth:`_jacobian_inplace` of ``premixed`` parts (for the nu they were mixed with,
+        which is not needed again): G is a copy of the premixed rows ``Ga`` (the values
+        ``addcmul(Gb, Ga, s)`` gives), H = ``Ha`` and H_p = ``Hpa`` are whole, so
+        ``S H - H_p`` is one ``baddbmm``."""
         key, (G, piv, info) = self._scratch()
         fill = self.has_fill if self.has_fill is not None else bool(self.fill.any())
         try:
             G.copy_(self.Ga)
             if fill:
                 self._fill_diagonal(G)
-            Hp = f * torch.addcmul(self.Hpb, self.Hpa, k)
-            if not self.hpc_zero:
-                Hp = self.Hpc + Hp
+            Hp = self.Hpa if self.hpc_zero else self.Hpc + self.Hpa
             Gt = G.mT
             torch.linalg.lu_factor_ex(Gt, out=(Gt, piv, info))
             if bool(info.any()):  # singular: linalg.solve's error, on the same G
@@ -436,7 +431,7 @@ class JacobianParts:
                     self._fill_diagonal(G)
                 torch.linalg.solve(G.mT, self.Gpa.mT)
             S = torch.linalg.lu_solve(Gt, piv, self.Gpa.mT).mT
-            A = self._to_nodes(self._sh(S, nu_r, f, k) - Hp)
+            A = self._to_nodes(torch.baddbmm(Hp, S, self.Ha, beta=-1))  # S H - H_p
         finally:
             self._unscratch(key, (G, piv, info))
         return self._translation_fix(A)
@@ -716,21 +711,25 @@ def _jacobian_parts(
                 and (premix_nu.numel() == 1 or tuple(premix_nu.shape) == (B,))):
             bounds = _capacity_bounds(boundary, all_active) if cap_check else None
             if bounds is None or bounds[1]:
-                premix = _premix_factors(effective_nu(premix_nu.to(dtype), plane))[0]
+                premix = _premix_factors(effective_nu(premix_nu.to(dtype), plane))
         col, inner = segment_parts(points, boundary, gradient=gradient, layout=layout,
                                    workspace=workspace, all_active=all_active,
                                    premix=premix)
     else:
         col, inner = integrate_all(points, boundary, gradient=gradient, curve_radius=radius)
-    if premix is not None:  # s Ua + Ub in the Ua slots; the Ub slots alias them
-        col["Ua"] = col["Ub"] = col.pop("U")
-        inner["Ua"] = inner["Ub"] = inner.pop("U")
+    if premix is not None:  # s Ua + Ub and f (k Ta + Tb) in the a slots; the b slots alias them
+        for dct in (col, inner):
+            dct["Ua"] = dct["Ub"] = dct.pop("U")
+            dct["Ta"] = dct["Tb"] = dct.pop("T")
     eye_d = _cached_eye(d, dtype, dev)
     Ed, Md = E * d, M * d
     # (B, E*d) element mask per component; all active: broadcast views of cached constants
     md = _const(1.0, dtype, dev).expand(B, Ed) if all_active else m.repeat_interleave(d, dim=1)
     Ga, Gb, Ta, Tb = col["Ua"], col["Ub"], col["Ta"], col["Tb"]
-    if not all_active:  # inactive rows too (their columns are zero already)
+    if not all_active and premix is not None:  # inactive rows too (columns are zero already)
+        Ga = Gb = Ga * md[:, :, None]
+        Ta = Tb = Ta * md[:, :, None]
+    elif not all_active:
         Ga, Gb, Ta, Tb = (x * md[:, :, None] for x in (Ga, Gb, Ta, Tb))
     c_diag = None
     if boundary.is_space_curve:
@@ -762,6 +761,8 @@ def _jacobian_parts(
                 old = T5[:, ar, :, ar, :].transpose(0, 1)  # (B, E, d, d)
                 new = old - T5.sum(3)
                 T5[:, ar, :, ar, :] = torch.where(r4, new, old).transpose(0, 1)
+    if premix is not None:  # H = C + f (k Ta + Tb): C on the (written anew) diagonal
+        _diagonal_entries(Ta, d, layout).add_(c_diag.reshape(B, E, d))
     Gpa, Gpb, Hpa, Hpb = inner["Ua"], inner["Ub"], inner["Ta"], inner["Tb"]
     grads = {}
     if gradient:
@@ -823,6 +824,15 @@ def _jacobian_parts(
         hpc_zero=d == 2 and not boundary.is_space_curve, premixed=premix is not None,
         **grads,
     )
+
+
+def _diagonal_entries(M: Tensor, d: int, layout: str) -> Tensor:
+    """The entries M[(e, i), (e, i)] of a (B, E*d, E*d) element-space matrix (rows
+    point-major, columns in ``layout``) as a view: (B, E*d) ("point") or (B, E, d)."""
+    if layout == "point":
+        return torch.diagonal(M, dim1=-2, dim2=-1)
+    B, Ed, _ = M.shape
+    return M.view(B, Ed // d, d, d, Ed // d).diagonal(0, 1, 4).diagonal(0, 1, 2)
 
 
 def _layout_cols(M: Tensor, d: int, layout: str) -> Tensor:

@@ -244,38 +244,51 @@ def _write_mixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: list[T
     _pair_kernel(points, seq, sa, sb, cf, self_pairs, put)
 
 
+def _premix_coefficients(cf: Tensor, f: Tensor, k: Tensor) -> Tensor:
+    """``cf`` (18, B, 1, E) with the traction coefficients (13..17) scaled for one nu:
+    ``f k`` (the T_a off-diagonal) and ``f`` (the T_b entries), f = 1/(1-nu), k = 1 - 2 nu
+    ((B | 1, 1, 1)), as :func:`_write_premixed` reads them."""
+    fk = f * k
+    return torch.cat([cf[:13], cf[13:] * torch.stack([fk, f, f, f, f])])
+
+
 def _write_premixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: list[Tensor],
                     s: Tensor, blocks=None) -> None:
-    """:func:`_pair_kernel` with U premixed for one nu into three (b, P, 2, 2, E) views:
+    """:func:`_pair_kernel` premixed for one nu into two (b, P, 2, 2, E) views:
     ``outs[0] = s U_a + U_b`` (s = 3 - 4 nu, (b | 1, 1, 1)), entry by entry with the
-    operations of ``addcmul(U_b, U_a, s)`` (the same values), then T_a and T_b as
-    :func:`_write_mixed` (12 writes per pair instead of 14). ``blocks``: the
-    :func:`_blocks` views when the caller has them."""
+    operations of ``addcmul(U_b, U_a, s)`` (the same values), and ``outs[1] = f (k T_a +
+    T_b)`` (f = 1/(1-nu), k = 1 - 2 nu; the traction part of H and H_p, without C) from
+    coefficients scaled by :func:`_premix_coefficients`: with T_a = tad I + tao (t n^T - n t^T)
+    and T_b = tad I + x (...) + c01 (...), the diagonal is ``f (k + 1) tad + f x = 2 tad + f x``
+    and the off-diagonal ``f c01 +- f k tao`` (equal to the separate parts up to rounding).
+    8 writes per pair instead of 14. ``blocks``: the :func:`_blocks` views when the caller
+    has them."""
     if blocks is None:
         blocks = _blocks(outs)
+    g, hm = blocks
     vals: dict[str, Tensor] = {}
 
     def put(name, fn, *args, **kw):
-        if name in ("ua", "b00", "b11"):
+        if name in ("ua", "b00", "b11", "tao"):  # kept for the mixed entries
             o = vals[name] = fn(*args, **kw)
             return o
         if name == "b01":  # U_a has no off-diagonal: b01 + 0 s = b01
-            g = blocks[0]
             o = fn(*args, **kw, out=g[1])
             g[2].copy_(o)
             ua = vals.pop("ua")
             torch.addcmul(vals.pop("b00"), ua, s, out=g[0])
             torch.addcmul(vals.pop("b11"), ua, s, out=g[3])
             return o
-        k, i, j = _ENTRIES[name]
-        blk = blocks[k - 1]
-        o = fn(*args, **kw, out=blk[2 * i + j])
-        if name == "tad":
-            blk[3].copy_(o)
-        elif name == "tao":
-            torch.neg(o, out=blk[2])
-        elif name == "c01":
-            blk[2].copy_(o)
+        if name == "tad":  # (sth, -K2): f (k + 1) = 2, T_a's and T_b's diagonal in one
+            return fn(args[0], 2 * args[1])
+        if name == "c00":  # 2 tad + f x
+            return fn(*args, **kw, out=hm[0])
+        if name == "c11":  # 2 tad - f x
+            return fn(*args, **kw, out=hm[3])
+        o = fn(*args, **kw)  # c01: f c01, then +- f k tao
+        tao = vals.pop("tao")
+        torch.add(o, tao, out=hm[1])
+        torch.sub(o, tao, out=hm[2])
         return o
 
     _pair_kernel(points, seq, sa, sb, cf, self_pairs, put)
@@ -283,14 +296,16 @@ def _write_premixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: lis
 
 def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self_pairs: bool,
                layout: Layout, workspace: dict | None = None,
-               premix: Tensor | None = None, geometry=None) -> list[Tensor]:
+               premix: tuple[Tensor, Tensor, Tensor] | None = None,
+               geometry=None) -> list[Tensor]:
     """Four (B, P*2, E*2) matrices (U_a, U_b, T_a, T_b) in ``layout``: in chunks of scenes
     written in place ("mixed", the elementwise passes stay in cache), or assembled from values
     (when autograd needs the graph, or for the "point" layout). ``workspace`` (a dict owned by
     the caller) supplies reusable output buffers: the results then alias them and are only
-    valid until the next call with the same workspace. ``premix`` (s = 3 - 4 nu, (B | 1, 1,
-    1); "mixed", no autograd): three matrices ``s U_a + U_b``, T_a, T_b instead (see
-    :func:`_write_premixed`). ``geometry``: see :func:`_coefficients`."""
+    valid until the next call with the same workspace. ``premix`` ((s, f, k) = (3 - 4 nu,
+    1/(1-nu), 1 - 2 nu), each (B | 1, 1, 1); "mixed", no autograd): two matrices
+    ``s U_a + U_b`` and ``f (k T_a + T_b)`` instead (see :func:`_write_premixed`).
+    ``geometry``: see :func:`_coefficients`."""
     B, P, d = points.shape
     E = X.shape[1]
     seq, sa, sb = _chain(elements, X)
@@ -301,14 +316,15 @@ def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self
             raise ValueError("premix: the mixed layout without autograd only")
         return _assemble(_values(points, seq, sa, sb, cf, self_pairs), layout)
     per = max(1, _CACHE_PAIRS // max(1, P * E))
-    # premixed buffers have no zero blocks to keep: their own key
-    key = (P, E, points.dtype, points.device, premix is not None)
+    # premixed buffers have no zero blocks to keep: their own key (the number of matrices)
+    nmat = 4 if premix is None else 2
+    key = (P, E, points.dtype, points.device, nmat)
     hit = None if workspace is None else workspace.get(key)
     if hit is not None and hit[0][0].shape[0] < B:
         hit = None
     fresh = hit is None
     if fresh:  # buffers, their entry views and their matrix views
-        outs = [points.new_empty(B, P, 2, 2, E) for _ in range(4 if premix is None else 3)]
+        outs = [points.new_empty(B, P, 2, 2, E) for _ in range(nmat)]
         hit = (outs, _blocks(outs), [o.view(B, P * 2, 2 * E) for o in outs])
         if workspace is not None:  # one geometry size kept (fresh large buffers page-fault)
             workspace.clear()
@@ -318,15 +334,17 @@ def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self
         outs = [o[:B] for o in outs]
         blocks = [[v[:B] for v in blk] for blk in blocks]
         mats = [m[:B] for m in mats]
-    if premix is not None and per >= B:
-        _write_premixed(points, seq, sa, sb, cf, self_pairs, outs, premix, blocks)
-    elif premix is not None:
-        per_scene = premix.shape[0] > 1
-        for c in range(0, B, per):
-            sl = slice(c, c + per)
-            _write_premixed(points[sl], seq[sl], sa, sb, cf[:, sl], self_pairs,
-                            [o[sl] for o in outs], premix[sl] if per_scene else premix)
     if premix is not None:
+        s, f, k = premix
+        cf = _premix_coefficients(cf, f, k)  # (per scene: sliced with the chunks below)
+        if per >= B:
+            _write_premixed(points, seq, sa, sb, cf, self_pairs, outs, s, blocks)
+        else:
+            per_scene = s.shape[0] > 1
+            for c in range(0, B, per):
+                sl = slice(c, c + per)
+                _write_premixed(points[sl], seq[sl], sa, sb, cf[:, sl], self_pairs,
+                                [o[sl] for o in outs], s[sl] if per_scene else s)
         return list(mats)
     if per >= B:
         _write_mixed(points, seq, sa, sb, cf, self_pairs, outs, fresh, blocks)
@@ -378,15 +396,15 @@ def segment_integrals_gradient(points: Tensor, X: Tensor, orient: Tensor, *,
 def segment_parts(
     points: Tensor, bnd: Boundary, *, gradient: bool = False, min_distance: float = 1e-3,
     layout: Layout = "mixed", workspace: dict | None = None, all_active: bool | None = None,
-    premix: Tensor | None = None,
+    premix: tuple[Tensor, Tensor, Tensor] | None = None,
 ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
     """Collocation (the centroids) and interior (``points`` (B, M, 2)) integrals of a 2D
     polyline in one closed-form pass: (collocation dict, interior dict) of (B, R*2, E*2)
     matrices "Ua", "Ub", "Ta", "Tb" (and "dUa", ... (B, M*4, E*2) with ``gradient``) in
     ``layout``; columns of inactive elements are zero. ``workspace``: see :func:`_integrals`;
     ``all_active``: the element mask is known to be all True (None: look). ``premix``
-    (s = 3 - 4 nu, see :func:`_integrals`): the dicts hold "U" = s Ua + Ub, "Ta", "Tb"
-    instead (mixed layout, no gradient rows)."""
+    ((s, f, k), see :func:`_integrals`): the dicts hold "U" = s Ua + Ub and "T" =
+    f (k Ta + Tb) instead (mixed layout, no gradient rows)."""
     B, M, d = points.shape
     E = bnd.num_elements
     X, orient = bnd.element_nodes(), bnd.orientation
@@ -394,7 +412,7 @@ def segment_parts(
     allp = torch.cat([X.mean(2), points], 1)  # the centroids first
     geometry = bnd._segment_geometry()[:2]  # (kept from the validation)
     vals = _integrals(allp, bnd.elements, X, orient, True, layout, workspace, premix, geometry)
-    names = _NAMES if premix is None else ["U", "Ta", "Tb"]
+    names = _NAMES if premix is None else ["U", "T"]
     col = {k: v[:, :E * d] for k, v in zip(names, vals, strict=True)}
     inner = {k: v[:, E * d:] for k, v in zip(names, vals, strict=True)}
     if gradient:
