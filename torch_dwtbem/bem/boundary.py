@@ -388,7 +388,7 @@ class Boundary:
         pairs = self.adjacency()  # consecutive elements: j starts where i ends
         # cos(t_i, t_j) < -0.999 without the division (lengths are nonzero unless raised)
         if self.closed and len(counts) == 1:  # pairs (e, e + 1 mod E): rolls, no gathers
-            fold = torch.linalg.vecdot(tang, tang.roll(-1, 1)) < -0.999 * (
+            fold = _dot(tang, tang.roll(-1, 1)) < -0.999 * (
                 length * length.roll(-1, 1))
             if not all_active:
                 fold = fold & mask & mask.roll(-1, 1)
@@ -506,6 +506,15 @@ def _element_mask(mask, B: int, E: int, device) -> Tensor:
     return check_mask(mask, (B, E), "element_mask").to(device)
 
 
+def _dot(u: Tensor, v: Tensor) -> Tensor:
+    """``vecdot(u, v)`` over the last dim; for d = 2 as ``u0 v0 + u1 v1`` (the same values
+    as its reduction, about 8x faster than it for (256, 32, 2))."""
+    if u.shape[-1] != 2:
+        return torch.linalg.vecdot(u, v)
+    (ux, uy), (vx, vy) = u.unbind(-1), v.unbind(-1)
+    return ux * vx + uy * vy
+
+
 def _star_shaped_scenes(x: Tensor, chained: bool = False) -> Tensor:
     """(B,) bool: the scene's closed loop (segments x (B, E, 2, 2), all active) is
     star-shaped about its vertex mean c: every segment turns strictly the same way about c and
@@ -517,7 +526,7 @@ def _star_shaped_scenes(x: Tensor, chained: bool = False) -> Tensor:
     b = a.roll(-1, 1) if chained else x[:, :, 1] - c  # (segment e ends where e + 1 starts)
     (ax, ay), (bx, by) = a.unbind(-1), b.unbind(-1)
     cr = ax * by - ay * bx
-    dot = torch.linalg.vecdot(a, b)
+    dot = _dot(a, b)
     lo, hi = torch.aminmax(cr, dim=-1)  # all of one strict sign (NaN: False)
     turn = torch.atan2(cr, dot).sum(-1).abs()  # (B,) total turn, 2 pi once around
     return ((lo > 0) | (hi < 0)) & ((turn - 2 * math.pi).abs() < 1e-6)

@@ -67,8 +67,10 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import ShapeError, check_finite, check_shape
+from . import segments2d
 from .assembly import integrate_all
 from .boundary import Boundary
+from .distance import check_segment_clearance
 from .kernels import effective_nu
 from .segments2d import segment_parts
 
@@ -120,8 +122,6 @@ def _pipeline_chunk(boundary: Boundary, points) -> int | None:
             or not isinstance(points, Tensor) or points.dim() != 3
             or points.shape[0] != B or points.shape[2] != 2 or not boundary.all_active()):
         return None
-    from . import segments2d
-
     E = boundary.num_elements
     per = max(1, segments2d._CACHE_PAIRS // max(1, (E + points.shape[1]) * E))
     chunk = per * max(1, _PIPELINE_SCENES // per)
@@ -660,13 +660,16 @@ def _jacobian_parts(
     occlusion: Occlusion,
     workspace: dict | None = None,
     premix_nu: Tensor | None = None,
+    clearance_checked: bool = False,
 ) -> JacobianParts:
     """:func:`jacobian_parts`; ``workspace`` (a dict the caller keeps) lends reusable buffers
     to the 2D closed forms, so the parts are valid only until its next use (for parts that
     are used once, then dropped: fresh multi-MB buffers cost page faults on every call).
     ``premix_nu`` (a valid nu, () or (B,)): 2D polylines without gradient rows and
     regularisation, whose capacity is screened out, get ``premixed`` parts for this nu only
-    (see :class:`JacobianParts`); others are built as usual."""
+    (see :class:`JacobianParts`); others are built as usual. ``clearance_checked``: the
+    caller has screened these points' clearance of a 2D polyline (as :func:`segment_parts`
+    does) already."""
     if not isinstance(boundary, Boundary):
         raise ShapeError(f"boundary: expected a Boundary, got {type(boundary).__name__}")
     B, N, d = boundary.nodes.shape
@@ -714,7 +717,7 @@ def _jacobian_parts(
                 premix = _premix_factors(effective_nu(premix_nu.to(dtype), plane))
         col, inner = segment_parts(points, boundary, gradient=gradient, layout=layout,
                                    workspace=workspace, all_active=all_active,
-                                   premix=premix)
+                                   premix=premix, clearance=not clearance_checked)
     else:
         col, inner = integrate_all(points, boundary, gradient=gradient, curve_radius=radius)
     if premix is not None:  # s Ua + Ub and f (k Ta + Tb) in the a slots; the b slots alias them
@@ -1061,10 +1064,14 @@ class BEM(nn.Module):
             per_scene = premix_nu.dim() == 1 and premix_nu.shape[0] > 1
             B = boundary.batch_size
             try:
+                # the points' clearance once for the batch (as each chunk would screen it)
+                check_segment_clearance(points.to(boundary.nodes.dtype), boundary,
+                                        segments2d._MIN_DISTANCE, boundary.element_nodes())
                 return torch.cat([
                     self._jacobian_nograd(_scene_slice(boundary, lo, lo + chunk),
                                           points[lo:lo + chunk], ws,
-                                          premix_nu[lo:lo + chunk] if per_scene else premix_nu)
+                                          premix_nu[lo:lo + chunk] if per_scene else premix_nu,
+                                          clearance_checked=True)
                     for lo in range(0, B, chunk)
                 ])
             except (ValueError, RuntimeError):  # the whole batch again: its errors name scenes
@@ -1072,12 +1079,13 @@ class BEM(nn.Module):
         finally:
             self.__dict__["_workspace"] = ws
 
-    def _jacobian_nograd(self, boundary, points, ws: dict, premix_nu) -> Tensor:
+    def _jacobian_nograd(self, boundary, points, ws: dict, premix_nu,
+                         clearance_checked: bool = False) -> Tensor:
         parts = _jacobian_parts(
             boundary, points, plane=self.plane, regularization=self.regularization,
             regularizer=self.regularizer, gradient=False, curve_radius=self.curve_radius,
             check_conditioning=self.check_conditioning, occlusion=self.occlusion,
-            workspace=ws, premix_nu=premix_nu,
+            workspace=ws, premix_nu=premix_nu, clearance_checked=clearance_checked,
         )
         # premix_nu: this module's nu in the parts' dtype (and this chunk's scenes)
         return parts.jacobian(self._nu_for(parts.Ga) if premix_nu is None else premix_nu)

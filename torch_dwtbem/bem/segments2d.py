@@ -49,6 +49,7 @@ __all__ = [
 Layout = Literal["point", "mixed"]
 
 _CACHE_PAIRS = 1 << 14  # (point, element) pairs per chunk of the closed forms (L2-sized)
+_MIN_DISTANCE = 1e-3  # default clearance of the points (element sizes)
 _K2 = 1.0 / (4 * math.pi)  # traction prefactor, 2D
 _C8 = 1.0 / (8 * math.pi)  # displacement prefactor, 2D
 _NAMES = ["Ua", "Ub", "Ta", "Tb"]
@@ -394,9 +395,10 @@ def segment_integrals_gradient(points: Tensor, X: Tensor, orient: Tensor, *,
 
 
 def segment_parts(
-    points: Tensor, bnd: Boundary, *, gradient: bool = False, min_distance: float = 1e-3,
-    layout: Layout = "mixed", workspace: dict | None = None, all_active: bool | None = None,
-    premix: tuple[Tensor, Tensor, Tensor] | None = None,
+    points: Tensor, bnd: Boundary, *, gradient: bool = False,
+    min_distance: float = _MIN_DISTANCE, layout: Layout = "mixed",
+    workspace: dict | None = None, all_active: bool | None = None,
+    premix: tuple[Tensor, Tensor, Tensor] | None = None, clearance: bool = True,
 ) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
     """Collocation (the centroids) and interior (``points`` (B, M, 2)) integrals of a 2D
     polyline in one closed-form pass: (collocation dict, interior dict) of (B, R*2, E*2)
@@ -404,12 +406,17 @@ def segment_parts(
     ``layout``; columns of inactive elements are zero. ``workspace``: see :func:`_integrals`;
     ``all_active``: the element mask is known to be all True (None: look). ``premix``
     ((s, f, k), see :func:`_integrals`): the dicts hold "U" = s Ua + Ub and "T" =
-    f (k Ta + Tb) instead (mixed layout, no gradient rows)."""
+    f (k Ta + Tb) instead (mixed layout, no gradient rows). ``clearance=False``: the caller
+    has run :func:`~torch_dwtbem.bem.distance.check_segment_clearance` on these points (with
+    ``min_distance``) already."""
     B, M, d = points.shape
     E = bnd.num_elements
     X, orient = bnd.element_nodes(), bnd.orientation
-    check_segment_clearance(points, bnd, min_distance, X)
-    allp = torch.cat([X.mean(2), points], 1)  # the centroids first
+    if clearance:
+        check_segment_clearance(points, bnd, min_distance, X)
+    # the centroids first ((a + b) / 2: the values of X.mean(2), ~6x faster than its
+    # reduction over a size-2 dimension)
+    allp = torch.cat([torch.add(X[:, :, 0], X[:, :, 1]).mul_(0.5), points], 1)
     geometry = bnd._segment_geometry()[:2]  # (kept from the validation)
     vals = _integrals(allp, bnd.elements, X, orient, True, layout, workspace, premix, geometry)
     names = _NAMES if premix is None else ["U", "T"]
