@@ -141,6 +141,11 @@ def _scene_slice(bnd: Boundary, lo: int, hi: int) -> Boundary:
         geo = bnd.__dict__.get("_segment_geometry_cache")
         if geo is not None and geo[0] is kept[1]:
             sub.__dict__["_segment_geometry_cache"] = (X, tuple(v[lo:hi] for v in geo[1]))
+        cf = bnd.__dict__.get("_segment_coefficients")  # the closed forms' coefficients
+        if (cf is not None and cf[0] is kept[1] and cf[1] is bnd.orientation
+                and cf[2] == bnd.orientation._version):
+            o = sub.orientation
+            sub.__dict__["_segment_coefficients"] = (X, o, o._version, cf[3][:, lo:hi])
     return sub
 
 
@@ -1064,9 +1069,12 @@ class BEM(nn.Module):
             per_scene = premix_nu.dim() == 1 and premix_nu.shape[0] > 1
             B = boundary.batch_size
             try:
-                # the points' clearance once for the batch (as each chunk would screen it)
+                # the points' clearance once for the batch (as each chunk would screen it),
+                # the closed forms' coefficients too (kept: the chunks take slices)
+                X = boundary.element_nodes()
                 check_segment_clearance(points.to(boundary.nodes.dtype), boundary,
-                                        segments2d._MIN_DISTANCE, boundary.element_nodes())
+                                        segments2d._MIN_DISTANCE, X)
+                segments2d._kept_coefficients(boundary, X, boundary.orientation)
                 return torch.cat([
                     self._jacobian_nograd(_scene_slice(boundary, lo, lo + chunk),
                                           points[lo:lo + chunk], ws,

@@ -118,6 +118,21 @@ def _coefficients(X: Tensor, orient: Tensor, geometry=None) -> Tensor:
     return base.mul_(scale)[:, :, None, :]  # (the stack is a fresh temporary)
 
 
+def _kept_coefficients(bnd: Boundary, X: Tensor, orient: Tensor) -> Tensor:
+    """:func:`_coefficients` of a 2D polyline, kept with its element geometry (keyed on the
+    kept ``X`` = :meth:`Boundary.element_nodes` and the orientation's identity and version,
+    so a batch's coefficients serve its scene slices: see ``model._scene_slice``)."""
+    hit = bnd.__dict__.get("_segment_coefficients")
+    if (hit is not None and hit[0] is X and hit[1] is orient
+            and hit[2] == orient._version):
+        return hit[3]
+    cf = _coefficients(X, orient, bnd._segment_geometry()[:2])  # (kept from the validation)
+    kept = bnd.__dict__.get("_element_nodes")
+    if kept is not None and kept[1] is X and not orient.is_inference():
+        bnd.__dict__["_segment_coefficients"] = (X, orient, orient._version, cf)
+    return cf
+
+
 def _pair_kernel(points: Tensor, seq: Tensor, sa: slice, sb: slice, cf: Tensor,
                  self_pairs: bool, put) -> None:
     """The nine entries for points (b, P, 2) and the segments ``(seq[:, sa], seq[:, sb])``
@@ -298,7 +313,7 @@ def _write_premixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: lis
 def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self_pairs: bool,
                layout: Layout, workspace: dict | None = None,
                premix: tuple[Tensor, Tensor, Tensor] | None = None,
-               geometry=None) -> list[Tensor]:
+               geometry=None, coefficients: Tensor | None = None) -> list[Tensor]:
     """Four (B, P*2, E*2) matrices (U_a, U_b, T_a, T_b) in ``layout``: in chunks of scenes
     written in place ("mixed", the elementwise passes stay in cache), or assembled from values
     (when autograd needs the graph, or for the "point" layout). ``workspace`` (a dict owned by
@@ -306,11 +321,12 @@ def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self
     valid until the next call with the same workspace. ``premix`` ((s, f, k) = (3 - 4 nu,
     1/(1-nu), 1 - 2 nu), each (B | 1, 1, 1); "mixed", no autograd): two matrices
     ``s U_a + U_b`` and ``f (k T_a + T_b)`` instead (see :func:`_write_premixed`).
-    ``geometry``: see :func:`_coefficients`."""
+    ``geometry``: see :func:`_coefficients`; ``coefficients``: its result, when the caller
+    has it."""
     B, P, d = points.shape
     E = X.shape[1]
     seq, sa, sb = _chain(elements, X)
-    cf = _coefficients(X, orient, geometry)
+    cf = _coefficients(X, orient, geometry) if coefficients is None else coefficients
     grad = torch.is_grad_enabled() and (points.requires_grad or X.requires_grad)
     if layout == "point" or grad:
         if premix is not None:
@@ -417,8 +433,9 @@ def segment_parts(
     # the centroids first ((a + b) / 2: the values of X.mean(2), ~6x faster than its
     # reduction over a size-2 dimension)
     allp = torch.cat([torch.add(X[:, :, 0], X[:, :, 1]).mul_(0.5), points], 1)
-    geometry = bnd._segment_geometry()[:2]  # (kept from the validation)
-    vals = _integrals(allp, bnd.elements, X, orient, True, layout, workspace, premix, geometry)
+    cf = _kept_coefficients(bnd, X, orient)
+    vals = _integrals(allp, bnd.elements, X, orient, True, layout, workspace, premix,
+                      coefficients=cf)
     names = _NAMES if premix is None else ["U", "T"]
     col = {k: v[:, :E * d] for k, v in zip(names, vals, strict=True)}
     inner = {k: v[:, E * d:] for k, v in zip(names, vals, strict=True)}
