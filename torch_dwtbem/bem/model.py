@@ -185,6 +185,9 @@ class JacobianParts:
     nu (the per-call check is skipped); ``has_fill``: ``fill`` has a nonzero entry (None:
     look); ``nodal_cols`` (B or 1, E*d, N*d): element columns of this layout to point-major
     nodal columns, i.e. ``nodal`` as one matrix (optional: a matmul instead of reshapes).
+    ``premixed`` (internal to :meth:`BEM.jacobian`, valid for its nu only): ``Ga``/``Gpa``
+    hold G and G_p without 1/(1-nu), ``Ha``/``Hpa`` hold the whole H (C included) and H_p;
+    the b fields alias them.
     """
 
     dim: int
