@@ -470,6 +470,31 @@ def test_batched_solve_chunks_match_per_scene(monkeypatch):
             torch.testing.assert_close(A[s:s + 1], ref, rtol=1e-12, atol=1e-14)
 
 
+def test_pipelined_batch_matches_scene_by_scene():
+    """BEM.jacobian of a large batch (closed forms + solve per chunk of scenes, coefficients
+    and clearance taken once for the batch) equals scene-by-scene calls and the precompute
+    path, with per-scene nu."""
+    from torch_dwtbem.bem import model
+
+    B = 150
+    g = torch.Generator().manual_seed(11)
+    nodes = blob(32)[None] * (1 + 0.3 * torch.rand(B, 1, 1, generator=g, dtype=F64))
+    nodes = nodes + 0.5 * torch.randn(B, 32, 2, generator=g, dtype=F64)
+    pts = PTS[None] + 0.5 * torch.randn(B, 3, 2, generator=g, dtype=F64)
+    nu = 0.05 + 0.4 * torch.rand(B, generator=g, dtype=F64)
+    b = Boundary.polyline(nodes, True)
+    assert model._pipeline_chunk(b, pts) is not None  # the pipelined path
+    A = BEM(nu=nu, learnable=False).jacobian(b, pts)
+    ref = jacobian_parts(b, pts).jacobian(nu)
+    # atol: round-off of a different summation order (H mixed before the product, in BEM)
+    torch.testing.assert_close(A, ref, rtol=1e-12, atol=1e-15 * float(ref.abs().max()))
+    for s in (0, 57, 58, 149):
+        one = BEM(nu=nu[s:s + 1], learnable=False).jacobian(
+            Boundary.polyline(nodes[s:s + 1], True), pts[s:s + 1])
+        torch.testing.assert_close(A[s:s + 1], one, rtol=1e-12,
+                                   atol=1e-15 * float(one.abs().max()))
+
+
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
 def test_nonfinite_jacobian_raises(bad):
     """A non-finite entry anywhere in A (here through one bad pre-integrated entry, in a batch

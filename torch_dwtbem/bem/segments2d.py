@@ -48,7 +48,7 @@ __all__ = [
 
 Layout = Literal["point", "mixed"]
 
-_CACHE_PAIRS = 1 << 14  # (point, element) pairs per chunk of the closed forms (L2-sized)
+_CACHE_PAIRS = 1 << 15  # (point, element) pairs per chunk of the closed forms (L2-sized)
 _MIN_DISTANCE = 1e-3  # default clearance of the points (element sizes)
 _K2 = 1.0 / (4 * math.pi)  # traction prefactor, 2D
 _C8 = 1.0 / (8 * math.pi)  # displacement prefactor, 2D
