@@ -123,7 +123,7 @@ def _pipeline_chunk(boundary: Boundary, points) -> int | None:
             or points.shape[0] != B or points.shape[2] != 2 or not boundary.all_active()):
         return None
     E = boundary.num_elements
-    per = max(1, segments2d._CACHE_PAIRS // max(1, (E + points.shape[1]) * E))
+    per = max(1, segments2d._PREMIX_PAIRS // max(1, (E + points.shape[1]) * E))
     chunk = per * max(1, _PIPELINE_SCENES // per)
     return chunk if chunk < B else None
 

@@ -48,7 +48,11 @@ __all__ = [
 
 Layout = Literal["point", "mixed"]
 
-_CACHE_PAIRS = 1 << 15  # (point, element) pairs per chunk of the closed forms (L2-sized)
+_CACHE_PAIRS = 1 << 14  # (point, element) pairs per chunk of the closed forms (L2-sized)
+# premixed (two matrices, BEM.jacobian only): larger chunks are faster. Not for the parts:
+# the vectorised and scalar tails of log/atan2 can differ in the last bit, and which
+# elements fall in a tail depends on the chunk size
+_PREMIX_PAIRS = 1 << 15
 _MIN_DISTANCE = 1e-3  # default clearance of the points (element sizes)
 _K2 = 1.0 / (4 * math.pi)  # traction prefactor, 2D
 _C8 = 1.0 / (8 * math.pi)  # displacement prefactor, 2D
@@ -332,7 +336,7 @@ def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self
         if premix is not None:
             raise ValueError("premix: the mixed layout without autograd only")
         return _assemble(_values(points, seq, sa, sb, cf, self_pairs), layout)
-    per = max(1, _CACHE_PAIRS // max(1, P * E))
+    per = max(1, (_CACHE_PAIRS if premix is None else _PREMIX_PAIRS) // max(1, P * E))
     # premixed buffers have no zero blocks to keep: their own key (the number of matrices)
     nmat = 4 if premix is None else 2
     key = (P, E, points.dtype, points.device, nmat)
