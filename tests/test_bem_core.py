@@ -470,6 +470,16 @@ def test_batched_solve_chunks_match_per_scene(monkeypatch):
             torch.testing.assert_close(A[s:s + 1], ref, rtol=1e-12, atol=1e-14)
 
 
+def test_gradient_rows_with_expanded_points():
+    """Displacement-gradient rows accept broadcast (expanded) points: the same as a copy."""
+    b = Boundary.polyline(blob(24)[None].expand(3, 24, 2).contiguous(), True)
+    pts = PTS[None].expand(3, 3, 2)
+    u = torch.randn(3, 24, 2, generator=torch.Generator().manual_seed(4), dtype=F64)
+    bem = BEM(nu=0.3, learnable=False)
+    ref = bem.displacement_gradient(b, u, pts.contiguous())
+    torch.testing.assert_close(bem.displacement_gradient(b, u, pts), ref, rtol=0, atol=0)
+
+
 def test_pipelined_batch_matches_scene_by_scene():
     """BEM.jacobian of a large batch (closed forms + solve per chunk of scenes, coefficients
     and clearance taken once for the batch) equals scene-by-scene calls and the precompute

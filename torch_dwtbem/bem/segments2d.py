@@ -404,7 +404,8 @@ def segment_integrals_gradient(points: Tensor, X: Tensor, orient: Tensor, *,
         with fwad.dual_level():
             with warnings.catch_warnings():  # torch's one-time jit-scripted jvp decompositions
                 warnings.simplefilter("ignore", DeprecationWarning)
-                dual = fwad.make_dual(points, tangent)
+                # (contiguous: make_dual refuses a broadcast view, e.g. expanded points)
+                dual = fwad.make_dual(points.contiguous(), tangent)
             vals = _values(dual, seq, sa, sb, cf, False)
             tans = {key: fwad.unpack_dual(v).tangent for key, v in vals.items()}
         outs.append(_assemble(tans, layout))
