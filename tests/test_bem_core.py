@@ -344,9 +344,9 @@ def test_degenerate_scale_detected():
 
 def test_module_api():
     bem = BEM(nu=0.35)
-    assert abs(float(bem.nu) - 0.35) < 1e-12
+    assert abs(float(bem.nu.detach()) - 0.35) < 1e-12
     bem.nu = 0.2
-    assert abs(float(bem.nu) - 0.2) < 1e-12
+    assert abs(float(bem.nu.detach()) - 0.2) < 1e-12
     fixed = BEM(nu=0.3, learnable=False)
     assert len(list(fixed.parameters())) == 0 and "nu_value" in dict(fixed.named_buffers())
     assert "nu=" in repr(bem)
