@@ -81,9 +81,13 @@ def plot_benchmark(path, logs: dict, *, scale: float, unit: str, threshold: floa
         t = np.cumsum(log.seconds.numpy() / scenes)  # after iteration k
         axes[1].loglog(t, med[1:len(t) + 1], label=name)
         cond = log.condition.numpy()
-        if np.isfinite(cond).any():
-            axes[4].semilogy(np.arange(1, len(cond) + 1), np.nanmedian(
-                np.where(np.isfinite(cond), cond, np.nan), 1), label=name)
+        finite = np.isfinite(cond)
+        if finite.any():
+            # iterations where no scene reports a condition number (all stopped) plot as gaps
+            rows = finite.any(1)
+            med_c = np.full(len(cond), np.nan)
+            med_c[rows] = np.nanmedian(np.where(finite, cond, np.nan)[rows], 1)
+            axes[4].semilogy(np.arange(1, len(cond) + 1), med_c, label=name)
     for ax in axes[:2]:
         ax.axhline(threshold, color="k", ls="--", lw=0.8)
         ax.set_ylabel(f"median error [{unit}]")
