@@ -84,12 +84,14 @@ def write_markdown() -> None:
              "contours at their best cyclic shift, curves sample by sample; 3D rows in mm, "
              "RMS over the surface nodes). Times are per scene on this 2-core CPU machine with "
              "one torch thread: the batch's controller time divided by the number of scenes. "
-             "The speed work of the second session (BEM assembly, servo step, nu estimator) "
-             "left every closed-loop number bit-identical for 2D feedback and changed A by "
-             "at most ~1e-5 relative in 3D. The surface rows, methods_contour and the new "
-             "methods_contour_rot30plus (before the estimator's share of it) were run after "
-             "it; the other contour and curve rows keep the larger time columns measured "
-             "before it.", ""]
+             "Every row was re-run in the third session: methods_contour with the final "
+             "code, the others with the code after its nu-estimator changes (commit 4328199, "
+             "which moved estimates at round-off level only) and before its BEM and servo "
+             "speed work, which leaves the closed loop unchanged to round-off (A within "
+             "1.3e-15, servo outputs within 3e-14). Their time columns are that code's: on "
+             "the same 20 contour scenes it took 0.00139 s per iteration and scene (row "
+             "contour) against 0.00133 s for the final code (methods_contour), a difference "
+             "within this machine's load noise at 20 scenes.", ""]
     for section, title in SECTIONS.items():
         lines += [f"## {title}", ""]
         for name, (sec, args) in RUNS.items():
