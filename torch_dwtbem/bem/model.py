@@ -150,8 +150,9 @@ def _scene_slice(bnd: Boundary, lo: int, hi: int) -> Boundary:
 
 
 def _premix_factors(nu: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """(3 - 4 nu, 1/(1-nu), 1 - 2 nu) as (B | 1, 1, 1) for plane-strain nu () or (B,) (the
-    values of :meth:`JacobianParts._jacobian_inplace`)."""
+    """(3 - 4 nu, 1/(1-nu), 1 - 2 nu) as (B | 1, 1, 1) for plane-strain nu () or (B,), from
+    one operation (nu * 2^k is exact: the same values as the separate expressions of
+    :meth:`JacobianParts._operators`)."""
     nu_r = nu.reshape(-1, 1, 1)
     base, mult = _nu_consts(nu_r)
     c = torch.addcmul(base, nu_r[..., None], mult, value=-1)
@@ -366,12 +367,7 @@ class JacobianParts:
         the triangular solves are those of ``torch.linalg.solve(G.mT, rows.mT)``, which
         factors ``G.mT`` as given). None when G is singular (the caller's path raises)."""
         nu_r = effective_nu(nu, self.plane).reshape(-1, 1, 1)
-        # 1 - nu, 1 - 2 nu, 3 - 4 nu in one operation (nu * 2^k is exact: the same values as
-        # the separate expressions of _operators)
-        base, mult = _nu_consts(nu_r)
-        c = torch.addcmul(base, nu_r[..., None], mult, value=-1)  # (B | 1, 1, 1, 3)
-        f = torch.reciprocal(c[..., 0])
-        k, s = c[..., 1], c[..., 2]
+        s, f, k = _premix_factors(nu_r)
         B = self.batch_size
         key, bufs = self._scratch()
         G, piv, info = bufs
@@ -411,13 +407,15 @@ class JacobianParts:
             _SCRATCH.clear()
         _SCRATCH[key] = bufs
 
-    def _fill_diagonal(self, G: Tensor) -> None:
-        """The diagonal fill of :meth:`_operators` (hidden elements' rows), in place."""
+    def _fill_diagonal(self, G: Tensor, fill: Tensor | None = None) -> None:
+        """The diagonal fill of :meth:`_operators` (hidden elements' rows), in place; ``fill``
+        (G's batch, E*d): this parts' ``fill`` repeated for a larger batch of G (None: it)."""
+        fill = self.fill if fill is None else fill
         diag = self._diagonal(G)
-        keep = 1 - self.fill
+        keep = 1 - fill
         scale = (diag.abs() * keep).sum(-1) / keep.sum(-1).clamp_min(1)
-        view = self._diagonal_view(G)
-        view.add_((self.fill * scale[:, None]).reshape(view.shape))
+        view = _diagonal_entries(G, self.dim, self.layout)
+        view.add_((fill * scale.detach()[:, None]).reshape(view.shape))
 
     def _jacobian_premixed(self, nu: Tensor) -> Tensor:
         """:meth:`_jacobian_inplace` of ``premixed`` parts (for the nu they were mixed with,
@@ -443,14 +441,6 @@ class JacobianParts:
         finally:
             self._unscratch(key, (G, piv, info))
         return self._translation_fix(A)
-
-    def _diagonal_view(self, G: Tensor) -> Tensor:
-        """The entries of :meth:`_diagonal` as a view of G: (B, E*d) ("point") or (B, E, d)."""
-        if self.layout == "point":
-            return torch.diagonal(G, dim1=-2, dim2=-1)
-        B, Ed, _ = G.shape
-        d = self.dim
-        return G.view(B, Ed // d, d, d, Ed // d).diagonal(0, 1, 4).diagonal(0, 1, 2)
 
     def _batch_slice(self, lo: int, hi: int) -> JacobianParts:
         """Scenes lo:hi (tensors with a leading batch dimension are sliced, shared ones kept)."""

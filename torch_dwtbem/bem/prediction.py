@@ -113,10 +113,7 @@ def predict_motion(parts: JacobianParts, nu, du: Tensor) -> Tensor:
     G = torch.addcmul(parts.Gb, parts.Ga, s[..., None]).reshape(K * B, Ed, Ed)
     has_fill = parts.has_fill if parts.has_fill is not None else bool(parts.fill.any())
     if has_fill:  # hidden elements' rows: the same diagonal fill as JacobianParts._operators
-        fill = parts.fill.expand(K, B, Ed).reshape(K * B, Ed)
-        diag = parts._diagonal(G)
-        scale = (diag.abs() * (1 - fill)).sum(-1) / (1 - fill).sum(-1).clamp_min(1)
-        G += parts._cols(torch.diag_embed(fill * scale.detach()[:, None]))
+        parts._fill_diagonal(G, parts.fill.expand(K, B, Ed).reshape(K * B, Ed))
     rhs = rhs.reshape(K * B, Ed, 1)
     if parts.alpha is None:
         # factorise G^T, a column-major view of the row-major G (LAPACK takes it without a

@@ -317,7 +317,7 @@ def _write_premixed(points: Tensor, seq, sa, sb, cf, self_pairs: bool, outs: lis
 def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self_pairs: bool,
                layout: Layout, workspace: dict | None = None,
                premix: tuple[Tensor, Tensor, Tensor] | None = None,
-               geometry=None, coefficients: Tensor | None = None) -> list[Tensor]:
+               coefficients: Tensor | None = None) -> list[Tensor]:
     """Four (B, P*2, E*2) matrices (U_a, U_b, T_a, T_b) in ``layout``: in chunks of scenes
     written in place ("mixed", the elementwise passes stay in cache), or assembled from values
     (when autograd needs the graph, or for the "point" layout). ``workspace`` (a dict owned by
@@ -325,12 +325,11 @@ def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self
     valid until the next call with the same workspace. ``premix`` ((s, f, k) = (3 - 4 nu,
     1/(1-nu), 1 - 2 nu), each (B | 1, 1, 1); "mixed", no autograd): two matrices
     ``s U_a + U_b`` and ``f (k T_a + T_b)`` instead (see :func:`_write_premixed`).
-    ``geometry``: see :func:`_coefficients`; ``coefficients``: its result, when the caller
-    has it."""
+    ``coefficients``: :func:`_coefficients` of ``X``, when the caller has them."""
     B, P, d = points.shape
     E = X.shape[1]
     seq, sa, sb = _chain(elements, X)
-    cf = _coefficients(X, orient, geometry) if coefficients is None else coefficients
+    cf = _coefficients(X, orient) if coefficients is None else coefficients
     grad = torch.is_grad_enabled() and (points.requires_grad or X.requires_grad)
     if layout == "point" or grad:
         if premix is not None:
