@@ -442,3 +442,65 @@ def test_estimator_in_the_loop_moves_nu():
     assert float(history[-1]["nu"].mean()) == pytest.approx(nu_now, abs=1e-9)
     servo.reset()
     assert servo.estimator.history == []
+
+
+# ----------------------------------------------------------------------------- online gains
+def test_seen_motion_interpolates_hidden_nodes():
+    """The estimator's node motion across nodes hidden at either step is the linear
+    interpolation of the seen neighbours' (closed: wrapping round); a scene with no node
+    seen at both steps gives zero motion."""
+    from torch_dwtbem.servo import _seen_motion
+
+    n = 8
+    du = torch.randn(2, n, 2, dtype=D)
+    seen = torch.ones(2, n, dtype=torch.bool)
+    seen[0, 3:5] = False
+    before = torch.ones(2, n, dtype=torch.bool)
+    before[0, 5] = False
+    before[1] = False  # scene 1: nothing seen at the step before
+    out = _seen_motion(du, seen, before, closed=True)
+    keep = [0, 1, 2, 6, 7]
+    torch.testing.assert_close(out[0, keep], du[0, keep], rtol=0, atol=0)
+    for k, t in ((3, 0.25), (4, 0.5), (5, 0.75)):  # between nodes 2 and 6
+        torch.testing.assert_close(out[0, k], du[0, 2] + t * (du[0, 6] - du[0, 2]))
+    assert bool((out[1] == 0).all())
+    # wrapping round on a closed contour: a hidden run over the seam
+    seen2 = torch.ones(1, n, dtype=torch.bool)
+    seen2[0, [7, 0]] = False
+    out2 = _seen_motion(du[:1], seen2, None, closed=True)
+    torch.testing.assert_close(out2[0, 7], du[0, 6] + (du[0, 1] - du[0, 6]) / 3)
+    assert _seen_motion(du, None, torch.ones(2, n, dtype=torch.bool), closed=True) is du
+
+
+
+def test_keep_inside_reaches_the_margin_on_concave_outlines():
+    """Gripper points near or outside a concave 3-lobe outline end inside it and at least
+    the margin (half a mean segment length) from every segment. One pass moves a point
+    outside towards the centroid, which is not the normal: it can stay closer than the
+    margin (or land by another element); the repeated test must fix every point."""
+    from torch_dwtbem.servo import _keep_inside
+
+    g = torch.Generator().manual_seed(0)
+    B, N, M = 500, 32, 6
+    th = torch.arange(N, dtype=D) * (2 * math.pi / N)
+    lobes = 0.4 * torch.rand(B, 1, generator=g, dtype=D)
+    phase = 6 * torch.rand(B, 1, generator=g, dtype=D)
+    r = 100 * (1 + lobes * torch.cos(3 * th + phase) + 0.03 * torch.randn(B, N, generator=g, dtype=D))
+    nodes = torch.stack([r * th.cos(), r * th.sin()], -1)
+    points = 70 * torch.randn(B, M, 2, generator=g, dtype=D)
+
+    def violations(p):
+        a, seg = nodes, torch.roll(nodes, -1, 1) - nodes
+        length = seg.norm(dim=-1)
+        rel = p[:, :, None] - a[:, None]
+        t = ((rel * seg[:, None]).sum(-1) / (length**2)[:, None]).clamp(0, 1)
+        dist = (rel - t[..., None] * seg[:, None]).norm(dim=-1).min(-1).values
+        rb = torch.roll(rel, -1, 2)
+        winding = torch.atan2(rel[..., 0] * rb[..., 1] - rel[..., 1] * rb[..., 0],
+                              (rel * rb).sum(-1)).sum(-1)
+        return int(((dist < 0.999 * 0.5 * length.mean(1)[:, None])
+                    | (winding.abs() < math.pi)).sum())
+
+    assert violations(points) > 1000  # the test points do need moving
+    assert violations(_keep_inside(points, nodes, closed=True, passes=1)) > 100
+    assert violations(_keep_inside(points, nodes, closed=True)) == 0

@@ -90,6 +90,10 @@ def _servo_defaults(modality: str, occlusion: float, max_iterations: int) -> dic
         # silhouettes under-predict the needed motion ~2x (method.md section 9); the tracked
         # surface grid sits on the held material and converged fastest at 2 as well
         gain=2.0 if image or surface else 1.0,
+        # image feedback: each gripper also turns by the alignment's angle between current and
+        # target (rotated targets rotate the held patches too; without it the turn must come
+        # from translations alone, and rotated rows stalled at 3-5 px)
+        rotation_gain=1.0 if image else 0.0,
         max_step=60.0 if image else 0.01,
         tolerance=0.3 if image else 2e-4,
         max_iterations=max_iterations,

@@ -136,6 +136,20 @@ def correspond(current: ShapeSignal, target: ShapeSignal, *,
     )
 
 
+def _seen_motion(du: Tensor, seen: Tensor | None, seen_before: Tensor | None, *,
+                 closed: bool) -> Tensor:
+    """Node motion (B, n, d) between two steps, interpolated over the nodes hidden at either
+    (bool (B, n) masks, None: all seen). Hidden nodes lie on the occluder's edge, not on the
+    tissue: their raw motion is not the material's. Rows with no node seen at both steps
+    give zero motion (the estimator then skips them as too little motion)."""
+    both = seen if seen_before is None else seen_before if seen is None else seen & seen_before
+    any_seen = both.any(1)
+    if bool(both.all()):
+        return du
+    filled = fill_missing_1d(du, both | ~any_seen[:, None], closed=closed)
+    return filled * any_seen[:, None, None].to(du.dtype)
+
+
 def _fill(values: Tensor, mask: Tensor, kind: str) -> Tensor:
     """Interpolate values (B, C, ...) over unobserved samples (mask False)."""
     if kind == "surface":
@@ -426,10 +440,14 @@ class ShapeServo(nn.Module):
                 grad = parts.gradient_operator(nu_q) @ du_nodes.reshape(len(idx), -1, 1)
                 rot = local_rotation(grad.reshape(len(idx), G, d, d))
                 omega_bem[idx] = rot.reshape(len(idx), G, -1)
+            # which nodes were seen (2D/3D curves and contours): the estimator interpolates
+            # the observed motion across the hidden ones, as the command does with du
+            seen = None if observed or current.kind == "surface" else \
+                shape_q.node_mask(q, self.node_threshold)
             step_data[q] = (idx, parts, du_nodes.new_tensor(0) if offset is None else offset,
-                            boundary.nodes.detach())
+                            boundary.nodes.detach(), seen)
 
-        self._estimate(step_data, points)
+        self._estimate(step_data, points, closed=current.kind == "contour")
 
         # ---------------------------------------------------------- command
         linear = (self._gain(B, predicted) * self._damping(error))[:, None, None] * predicted
@@ -526,7 +544,7 @@ class ShapeServo(nn.Module):
         used = self._has_motion if self._has_motion is not None else torch.zeros_like(gain, dtype=bool)
         return torch.where(used, s.clamp(*self.gain_bounds), gain)
 
-    def _estimate(self, step_data: dict, points: Tensor) -> None:
+    def _estimate(self, step_data: dict, points: Tensor, *, closed: bool) -> None:
         """Feed the observed boundary motion and gripper motion of the last step to nu's
         estimator (scenes whose level did not change)."""
         if self.estimator is None:
@@ -534,13 +552,16 @@ class ShapeServo(nn.Module):
         prev, self._previous = self._previous, {"data": step_data, "points": points.detach()}
         if prev is None:
             return
-        for q, (idx, _parts, _offset, nodes) in step_data.items():
+        for q, (idx, _parts, _offset, nodes, seen) in step_data.items():
             if q not in prev["data"]:
                 continue
-            pidx, pparts, _poffset, pnodes = prev["data"][q]
+            pidx, pparts, _poffset, pnodes, pseen = prev["data"][q]
             if pidx.shape != idx.shape or not bool((pidx == idx).all()):
                 continue
-            du = (nodes - pnodes).reshape(len(idx), -1)
+            du = nodes - pnodes
+            if seen is not None or pseen is not None:
+                du = _seen_motion(du, seen, pseen, closed=closed)
+            du = du.reshape(len(idx), -1)
             dp = (points[idx] - prev["points"][idx]).reshape(len(idx), -1)
             if len(idx) == points.shape[0]:
                 self.estimator.update(pparts, du, dp)
@@ -626,15 +647,28 @@ def _unit_masks(mask: Tensor, levels: int, dtype: torch.dtype) -> list[Tensor]:
     return masks
 
 
-def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float = 0.5) -> Tensor:
+def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float = 0.5,
+                 passes: int = 4) -> Tensor:
     """Gripper points (B, M, d) kept at least ``margin`` mean segment lengths from a polyline
     of nodes (B, N, d) and, for closed 2D contours, inside it.
 
     A gripper holds the top surface while the contour is the silhouette's widest belt, so its
     projection can come close to (or, after large motions, cross) the outline; the BEM's
     interior identity needs interior points. Offending points move to the nearest boundary
-    point plus ``margin`` segment lengths inwards (2D) or away from the curve (3D).
+    point plus ``margin`` segment lengths inwards (2D) or away from the curve (3D). A moved
+    point can land near another element (a concave bend, a corner): the test runs again on
+    it, up to ``passes`` times.
     """
+    for _ in range(passes):
+        moved = _keep_inside_once(points, nodes, closed=closed, margin=margin)
+        if moved is points:
+            return points
+        points = moved
+    return points
+
+
+def _keep_inside_once(points: Tensor, nodes: Tensor, *, closed: bool, margin: float) -> Tensor:
+    """One pass of :func:`_keep_inside` (returns ``points`` itself when none moves)."""
     a = nodes
     b = torch.roll(nodes, -1, 1) if closed else nodes[:, 1:]
     a = a if closed else nodes[:, :-1]
