@@ -84,14 +84,14 @@ def write_markdown() -> None:
              "contours at their best cyclic shift, curves sample by sample; 3D rows in mm, "
              "RMS over the surface nodes). Times are per scene on this 2-core CPU machine with "
              "one torch thread: the batch's controller time divided by the number of scenes. "
-             "Every row was re-run in the third session: methods_contour with the final "
-             "code, the others with the code after its nu-estimator changes (commit 4328199, "
-             "which moved estimates at round-off level only) and before its BEM and servo "
-             "speed work, which leaves the closed loop unchanged to round-off (A within "
-             "1.3e-15, servo outputs within 3e-14). Their time columns are that code's: on "
-             "the same 20 contour scenes it took 0.00139 s per iteration and scene (row "
-             "contour) against 0.00133 s for the final code (methods_contour), a difference "
-             "within this machine's load noise at 20 scenes.", ""]
+             "The image-feedback rows and curve3d were re-run in the fourth session with "
+             "commit 0ed1925 (image feedback now also commands the alignment's rotation; "
+             "the estimator interpolates the observed motion across hidden nodes), two "
+             "runs at a time; the surface rows are the third session's (their code path "
+             "did not change: no rotation command in 3D, the hidden-node change is for "
+             "curves and contours). Time columns are each run's own and vary with this "
+             "machine's load by up to ~1.5x between runs; compare methods "
+             "within one table (one run).", ""]
     for section, title in SECTIONS.items():
         lines += [f"## {title}", ""]
         for name, (sec, args) in RUNS.items():
