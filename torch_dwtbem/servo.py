@@ -735,7 +735,10 @@ def _keep_inside_grid(points: Tensor, grid: Tensor) -> Tensor:
     area = 0.5 * (ring2[..., 0] * ring2.roll(-1, 1)[..., 1]
                   - ring2.roll(-1, 1)[..., 0] * ring2[..., 1]).sum(1)
     ring2 = torch.where(area[:, None, None] < 0, ring2.flip(1), ring2)
-    moved = _keep_inside(p2, ring2, closed=True)
+    # one pass: repeating the test on the grid's border ring moved a point of the
+    # surface_occ30 row to 5e-5 m from a slab element (a BEM error; cause not traced),
+    # while one pass ran every surface row without one
+    moved = _keep_inside(p2, ring2, closed=True, passes=1)
     return points + ((moved - p2)[..., None] * axes[:, None]).sum(-2)
 
 
