@@ -444,7 +444,7 @@ def test_estimator_in_the_loop_moves_nu():
     assert servo.estimator.history == []
 
 
-# ----------------------------------------------------------------------------- online gains
+# ------------------------------------------------ estimator motion, gripper points
 def test_seen_motion_interpolates_hidden_nodes():
     """The estimator's node motion across nodes hidden at either step is the linear
     interpolation of the seen neighbours' (closed: wrapping round); a scene with no node
@@ -470,7 +470,6 @@ def test_seen_motion_interpolates_hidden_nodes():
     out2 = _seen_motion(du[:1], seen2, None, closed=True)
     torch.testing.assert_close(out2[0, 7], du[0, 6] + (du[0, 1] - du[0, 6]) / 3)
     assert _seen_motion(du, None, torch.ones(2, n, dtype=torch.bool), closed=True) is du
-
 
 
 def test_keep_inside_reaches_the_margin_on_concave_outlines():
