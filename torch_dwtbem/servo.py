@@ -143,9 +143,9 @@ def _seen_motion(du: Tensor, seen: Tensor | None, seen_before: Tensor | None, *,
     tissue: their raw motion is not the material's. Rows with no node seen at both steps
     give zero motion (the estimator then skips them as too little motion)."""
     both = seen if seen_before is None else seen_before if seen is None else seen & seen_before
-    any_seen = both.any(1)
     if bool(both.all()):
         return du
+    any_seen = both.any(1)
     filled = fill_missing_1d(du, both | ~any_seen[:, None], closed=closed)
     return filled * any_seen[:, None, None].to(du.dtype)
 
@@ -735,9 +735,11 @@ def _keep_inside_grid(points: Tensor, grid: Tensor) -> Tensor:
     area = 0.5 * (ring2[..., 0] * ring2.roll(-1, 1)[..., 1]
                   - ring2.roll(-1, 1)[..., 0] * ring2[..., 1]).sum(1)
     ring2 = torch.where(area[:, None, None] < 0, ring2.flip(1), ring2)
-    # one pass: repeating the test on the grid's border ring moved a point of the
-    # surface_occ30 row to 5e-5 m from a slab element (a BEM error; cause not traced),
-    # while one pass ran every surface row without one
+    # one pass: this test runs in the grid's own plane, while the slab's side walls run
+    # along the viewing axis; on a tilted grid a point at half depth can lie at a wall
+    # the in-plane test does not see. Traced in the surface_occ30 row: the repeated test
+    # met the in-plane margin and left a point 5e-5 m from a side-wall element. One pass
+    # ran every surface row; testing across the viewing axis would be the real fix.
     moved = _keep_inside(p2, ring2, closed=True, passes=1)
     return points + ((moved - p2)[..., None] * axes[:, None]).sum(-2)
 
