@@ -503,3 +503,45 @@ def test_keep_inside_reaches_the_margin_on_concave_outlines():
     assert violations(points) > 1000  # the test points do need moving
     assert violations(_keep_inside(points, nodes, closed=True, passes=1)) > 100
     assert violations(_keep_inside(points, nodes, closed=True)) == 0
+
+
+def test_fixed_law_fast_path_equals_the_parts_path():
+    """Without an estimator the servo takes the BEM's one-nu path (premixed closed forms);
+    gripper points that require grad force the pre-integrated parts (a graph is needed):
+    the commands and condition numbers agree to round-off."""
+    cur = cat(contour(), contour(bump=0.02), contour(angle=0.05))
+    tgt = cat(contour(shift=(5.0, -3.0)), contour(bump=0.05), contour(scale=1.02))
+    kw = dict(levels=3, gain=2.0, estimator=None, adapt_gain=False)
+    paths = []
+
+    def spy(servo):
+        pre = servo.bem.precompute
+        servo.bem.precompute = lambda *a, **k: paths.append("parts") or pre(*a, **k)
+        return servo
+
+    fast, info = spy(ShapeServo(**kw))(cur, tgt, grippers(3))
+    assert paths == []
+    slow, info_slow = spy(ShapeServo(**kw))(cur, tgt, grippers(3).requires_grad_(True))
+    assert paths == ["parts"]
+    torch.testing.assert_close(fast.linear, slow.linear, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(info.jacobian_condition, info_slow.jacobian_condition,
+                               rtol=1e-10, atol=0)
+    assert fast.linear.abs().max() > 1  # a real move, not a hold
+
+
+def test_condition_matches_torch_cond():
+    """The gripper-rows condition number from eigvalsh(A A^T) equals torch.linalg.cond,
+    including rank-deficient and nearly singular rows (those take cond itself)."""
+    from torch_dwtbem.servo import _condition
+
+    g = torch.Generator().manual_seed(3)
+    A = torch.randn(6, 6, 64, generator=g, dtype=D)
+    A[2, 5] = A[2, 4] * (1 + 1e-12)  # cond ~ 1e13: beyond the eigenvalue route
+    A[3, 5] = 0  # singular: inf
+    A[4] *= torch.logspace(0, 3, 6, dtype=D)[:, None]  # cond ~ 1e3: the eigenvalue route
+    for dtype in (torch.float64, torch.float32):
+        got, want = _condition(A.to(dtype)), torch.linalg.cond(A.to(dtype))
+        assert torch.isinf(got[3]) and torch.isinf(want[3])
+        fin = torch.isfinite(want)
+        torch.testing.assert_close(got[fin], want[fin], rtol=1e-5 if dtype == torch.float32
+                                   else 1e-9, atol=0)

@@ -136,6 +136,22 @@ def correspond(current: ShapeSignal, target: ShapeSignal, *,
     )
 
 
+def _condition(A: Tensor) -> Tensor:
+    """sigma_max / sigma_min of A (B, R, C) with R <= C (the few gripper rows), from the
+    eigenvalues of A A^T (B, R, R): 4x cheaper than ``torch.linalg.cond``'s SVD of A for a
+    batch of 256 and equal to it to round-off while cond^2 is well inside the dtype's range;
+    the scenes beyond (cond above ~1 / sqrt(eps)) get ``torch.linalg.cond`` itself."""
+    if A.shape[-2] > A.shape[-1]:
+        return torch.linalg.cond(A)
+    lam = torch.linalg.eigvalsh(A @ A.mT)
+    lo, hi = lam[..., 0], lam[..., -1]
+    ok = lo > hi * (16 * torch.finfo(A.dtype).eps)
+    cond = (hi / torch.where(ok, lo, hi)).sqrt()
+    if not bool(ok.all()):
+        cond = torch.where(ok, cond, torch.linalg.cond(A))
+    return cond
+
+
 def _seen_motion(du: Tensor, seen: Tensor | None, seen_before: Tensor | None, *,
                  closed: bool) -> Tensor:
     """Node motion (B, n, d) between two steps, interpolated over the nodes hidden at either
@@ -425,15 +441,24 @@ class ShapeServo(nn.Module):
                 p = _keep_inside_grid(p, shape_q.nodes(q)) + 0.5 * offset[:, None]
             elif current.kind != "surface":
                 p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour")
-            parts = self.bem.precompute(boundary, p, gradient=bem_rotation)
             nu_q = nu if single else nu[idx]
-            A = parts.jacobian(nu_q)
+            if (self.estimator is None and not bem_rotation
+                    and not (torch.is_grad_enabled()
+                             and (boundary.nodes.requires_grad or p.requires_grad))):
+                # nothing needs the nu-free parts after this step (no estimator, no gradient
+                # rows) and A needs no graph (nu_q is detached, see _nu): the module's one-nu
+                # path (premixed closed forms in 2D)
+                with torch.no_grad():
+                    parts, A = None, self.bem.jacobian(boundary, p)
+            else:
+                parts = self.bem.precompute(boundary, p, gradient=bem_rotation)
+                A = parts.jacobian(nu_q)
             pred = (A @ du_nodes.reshape(len(idx), -1, 1)).reshape(len(idx), G, d)
             if single:
-                predicted, condition = pred, torch.linalg.cond(A.detach())
+                predicted, condition = pred, _condition(A.detach())
             else:
                 predicted[idx] = pred
-                condition[idx] = torch.linalg.cond(A.detach())
+                condition[idx] = _condition(A.detach())
             if bem_rotation:
                 # the local rotation of the predicted field at the grippers, with this group's
                 # own nu (one per scene when the estimator runs)
@@ -657,18 +682,29 @@ def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float =
     interior identity needs interior points. Offending points move to the nearest boundary
     point plus ``margin`` segment lengths inwards (2D) or away from the curve (3D). A moved
     point can land near another element (a concave bend, a corner): the test runs again on
-    it, up to ``passes`` times.
+    it, up to ``passes`` times. Only the moved points are tested again (each on its own
+    scene's polyline: the others cannot have changed), so the repeats cost little.
     """
-    for _ in range(passes):
-        moved = _keep_inside_once(points, nodes, closed=closed, margin=margin)
-        if moved is points:
-            return points
-        points = moved
-    return points
+    moved, bad = _keep_inside_once(points, nodes, closed=closed, margin=margin)
+    if bad is None or passes <= 1:
+        return moved
+    B, M, d = points.shape
+    scene, which = torch.nonzero(bad, as_tuple=True)
+    sub, sub_nodes = moved[scene, which][:, None], nodes[scene]  # (n, 1, d), (n, N, d)
+    for _ in range(passes - 1):
+        sub_moved, sub_bad = _keep_inside_once(sub, sub_nodes, closed=closed, margin=margin)
+        if sub_bad is None:
+            break
+        sub = sub_moved
+    moved = moved.clone()
+    moved[scene, which] = sub[:, 0]
+    return moved
 
 
-def _keep_inside_once(points: Tensor, nodes: Tensor, *, closed: bool, margin: float) -> Tensor:
-    """One pass of :func:`_keep_inside` (returns ``points`` itself when none moves)."""
+def _keep_inside_once(points: Tensor, nodes: Tensor, *, closed: bool, margin: float
+                      ) -> tuple[Tensor, Tensor | None]:
+    """One pass of :func:`_keep_inside`: the points and which of them moved ((B, M) bool;
+    ``points`` itself and None when none moves)."""
     a = nodes
     b = torch.roll(nodes, -1, 1) if closed else nodes[:, 1:]
     a = a if closed else nodes[:, :-1]
@@ -691,7 +727,7 @@ def _keep_inside_once(points: Tensor, nodes: Tensor, *, closed: bool, margin: fl
         inside = ang.sum(-1).abs() > torch.pi
         bad = bad | ~inside
         if not bool(bad.any()):  # the usual case: every point is well inside
-            return points
+            return points, None
         nearest = _nearest(foot, k)
         centroid = nodes.mean(1, keepdim=True)
         # inward = towards the interior: from the boundary point towards the polygon's centroid
@@ -699,7 +735,7 @@ def _keep_inside_once(points: Tensor, nodes: Tensor, *, closed: bool, margin: fl
         away = torch.where(inside[..., None], points - nearest, centroid - nearest)
     else:
         if not bool(bad.any()):
-            return points
+            return points, None
         nearest = _nearest(foot, k)
         away = points - nearest
     norm = torch.linalg.vector_norm(away, dim=-1, keepdim=True)
@@ -707,7 +743,7 @@ def _keep_inside_once(points: Tensor, nodes: Tensor, *, closed: bool, margin: fl
     fallback[..., -1] = 1.0
     direction = torch.where(norm > 1e-12, away / norm.clamp_min(1e-300), fallback)
     safe = nearest + h[:, None, None] * direction
-    return torch.where(bad[..., None], safe, points)
+    return torch.where(bad[..., None], safe, points), bad
 
 
 def _nearest(foot: Tensor, k: Tensor) -> Tensor:
