@@ -209,6 +209,26 @@ def test_bem_rotation_per_scene_nu_and_mixed_levels():
     assert float(cmd.angular[0].mean()) > 0 > float(cmd.angular[1].mean())
 
 
+def test_per_scene_nu_and_mixed_levels_without_estimator():
+    """The fixed law (no estimator: the one-nu BEM path where it fits) with one nu per scene
+    and scenes at different levels: each scene's command is the one it gets alone."""
+    cur = cat(contour(), contour(bump=0.02), contour())
+    tgt = cat(contour(shift=(4.0, 2.0)), contour(bump=0.05), contour(scale=1.02))
+    nus = torch.tensor([0.1, 0.3, 0.45], dtype=D)
+    servo = ShapeServo(levels=3, nu=nus, adapt_gain=False, estimator=None)
+    servo(cur, tgt, grippers(3))
+    servo._level = torch.tensor([3, 2, 3])
+    cmd, info = servo(cur, tgt, grippers(3))
+    assert info.level.tolist() == [3, 2, 3]
+    for b in range(3):
+        alone = ShapeServo(levels=3, level=int(info.level[b]), coarse_to_fine=False,
+                           nu=float(nus[b]), adapt_gain=False, estimator=None)
+        one = lambda s, b=b: ShapeSignal(s.values[b:b + 1], s.mask[b:b + 1],  # noqa: E731
+                                         s.completeness[b:b + 1], s.kind)
+        cmd_b, _ = alone(one(cur), one(tgt), grippers(1))
+        torch.testing.assert_close(cmd.linear[b:b + 1], cmd_b.linear, rtol=1e-9, atol=1e-12)
+
+
 def test_scale_drives_the_approach():
     cmd, info = ShapeServo(levels=3, scale_gain=2.0)(contour(), contour(scale=1.05), grippers())
     assert float(info.alignment.scale[0]) == pytest.approx(1.05, rel=1e-3)

@@ -443,6 +443,7 @@ class ShapeServo(nn.Module):
                 p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour")
             nu_q = nu if single else nu[idx]
             if (self.estimator is None and not bem_rotation
+                    and (single or self.bem.nu.numel() == 1)  # (the module's nu fits)
                     and not (torch.is_grad_enabled()
                              and (boundary.nodes.requires_grad or p.requires_grad))):
                 # nothing needs the nu-free parts after this step (no estimator, no gradient
