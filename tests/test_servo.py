@@ -565,3 +565,41 @@ def test_condition_matches_torch_cond():
         fin = torch.isfinite(want)
         torch.testing.assert_close(got[fin], want[fin], rtol=1e-5 if dtype == torch.float32
                                    else 1e-9, atol=0)
+
+
+def figure_eight(n: int = 512) -> ShapeSignal:
+    """A self-crossing outline (unequal lobes, so a non-zero area): a signal, but no body."""
+    t = torch.arange(n, dtype=D) * (2 * math.pi / n)
+    x = 150 * torch.sin(t) * (1 + 0.3 * torch.sin(t))
+    y = 100 * torch.sin(t) * torch.cos(t)
+    return ShapeSignal.contour(torch.stack([x + CENTRE[0], y + CENTRE[1]], -1)[None], n // 2)
+
+
+@pytest.mark.parametrize("estimator", [None, True])
+def test_a_scene_the_model_cannot_take_holds_alone(estimator):
+    """One self-crossing observation in a batch: that scene holds with the BEM's message as
+    its reason (naming it by its index in the batch); the other scenes move exactly as they
+    would alone, in this step and the next (the estimator skips the failed step)."""
+    cur = cat(contour(), figure_eight(), contour(bump=0.02))
+    tgt = cat(contour(shift=(5.0, -3.0)), contour(), contour(bump=0.05))
+    kw = dict(levels=3, gain=2.0, estimator=estimator, adapt_gain=estimator is not None)
+    servo = ShapeServo(**kw)
+    for _ in range(2):
+        cmd, info = servo(cur, tgt, grippers(3))
+        assert info.status[1] == "invalid"
+        assert info.reason[1].startswith("model: ") and "scene 1" in info.reason[1]
+        assert torch.all(cmd.linear[1] == 0) and torch.all(cmd.angular[1] == 0)
+        assert torch.isfinite(cmd.linear).all()
+    alone = [ShapeServo(**kw) for _ in range(2)]
+    for _ in range(2):
+        outs = [s(ShapeSignal(cur.values[b:b + 1], cur.mask[b:b + 1], cur.completeness[b:b + 1],
+                              "contour"),
+                  ShapeSignal(tgt.values[b:b + 1], tgt.mask[b:b + 1], tgt.completeness[b:b + 1],
+                              "contour"), grippers(1))
+                for s, b in zip(alone, (0, 2), strict=True)]
+    for (c1, _), b in zip(outs, (0, 2), strict=True):
+        torch.testing.assert_close(cmd.linear[b:b + 1], c1.linear, rtol=1e-9, atol=1e-12)
+    with pytest.raises(ShapeError, match="crossing"):  # the BEM itself still raises
+        from torch_dwtbem.bem import Boundary
+
+        Boundary.polyline(figure_eight().values.mT.contiguous(), True)

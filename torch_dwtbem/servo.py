@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from typing import Literal
 
 import torch
@@ -346,6 +347,10 @@ class ShapeServo(nn.Module):
         Returns:
             (:class:`ServoCommand`, :class:`ServoInfo`).
 
+        A scene whose observation the BEM cannot take (a self-crossing outline, a gripper
+        point it cannot keep inside) holds with status "invalid" and the model's message as
+        its reason; the other scenes of the batch go on as if alone.
+
         Raises:
             ShapeError: mismatched modalities or sizes, non-finite gripper points.
         """
@@ -407,20 +412,16 @@ class ShapeServo(nn.Module):
         nu = self._nu(B, points)
         levels_now = [int(self._level[0])] if B == 1 else torch.unique(self._level).tolist()
         single = len(levels_now) == 1  # every scene at one level: no gathers or scatters
-        if not single:
-            predicted = torch.zeros(B, G, d, dtype=dtype, device=dev)
-            condition = torch.full((B,), float("nan"), dtype=dtype, device=dev)
         bem_rotation = self.rotation_source == "bem" and self.rotation_gain > 0
-        if self.rotation_source == "bem":
-            omega_bem = torch.zeros(B, G, 1 if d == 2 else 3, dtype=dtype, device=dev)
-        step_data = {}
-        for q in levels_now:
-            if single:
-                idx = torch.arange(B, device=dev)
-            else:
-                idx = torch.nonzero(self._level == q).flatten()
-            shape_q = cur_shape if len(idx) == B else WaveletShape.from_signal(
-                _select(dataclasses.replace(cur, mask=both), idx), self.levels)
+        cur_b = dataclasses.replace(cur, mask=both)
+
+        def model(q: int, idx: Tensor, whole: bool):
+            """The BEM prediction for scenes ``idx`` at level q (``whole``: idx is every
+            scene, in order): (predicted (n, G, d), condition (n,), BEM rotation (n, G, k) or
+            None, the estimator's step data)."""
+            n = len(idx)
+            shape_q = cur_shape if whole else WaveletShape.from_signal(
+                _select(cur_b, idx), self.levels)
             offset = None
             if self.hidden == "interpolate" or current.kind == "surface":
                 # whole boundary: positions from the filled current signal, every element kept
@@ -431,8 +432,8 @@ class ShapeServo(nn.Module):
             else:
                 boundary = Boundary.from_shape(shape_q, q, threshold=self.node_threshold)
             du_nodes = du_shape.nodes(q)
-            du_nodes = (du_nodes if single else du_nodes[idx]).reshape(len(idx), -1, d)
-            p = points if single else points[idx]
+            du_nodes = (du_nodes if whole else du_nodes[idx]).reshape(n, -1, d)
+            p = points if whole else points[idx]
             if offset is not None:
                 # surfaces: a slab under the seen surface whose underside moves with it; the
                 # gripper's material point is evaluated half-way into the slab, and kept
@@ -441,9 +442,9 @@ class ShapeServo(nn.Module):
                 p = _keep_inside_grid(p, shape_q.nodes(q)) + 0.5 * offset[:, None]
             elif current.kind != "surface":
                 p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour")
-            nu_q = nu if single else nu[idx]
+            nu_q = nu if whole else nu[idx]
             if (self.estimator is None and not bem_rotation
-                    and (single or self.bem.nu.numel() == 1)  # (the module's nu fits)
+                    and (whole or self.bem.nu.numel() == 1)  # (the module's nu fits)
                     and not (torch.is_grad_enabled()
                              and (boundary.nodes.requires_grad or p.requires_grad))):
                 # nothing needs the nu-free parts after this step (no estimator, no gradient
@@ -454,24 +455,50 @@ class ShapeServo(nn.Module):
             else:
                 parts = self.bem.precompute(boundary, p, gradient=bem_rotation)
                 A = parts.jacobian(nu_q)
-            pred = (A @ du_nodes.reshape(len(idx), -1, 1)).reshape(len(idx), G, d)
-            if single:
-                predicted, condition = pred, _condition(A.detach())
-            else:
-                predicted[idx] = pred
-                condition[idx] = _condition(A.detach())
+            pred = (A @ du_nodes.reshape(n, -1, 1)).reshape(n, G, d)
+            rot = None
             if bem_rotation:
                 # the local rotation of the predicted field at the grippers, with this group's
                 # own nu (one per scene when the estimator runs)
-                grad = parts.gradient_operator(nu_q) @ du_nodes.reshape(len(idx), -1, 1)
-                rot = local_rotation(grad.reshape(len(idx), G, d, d))
-                omega_bem[idx] = rot.reshape(len(idx), G, -1)
+                grad = parts.gradient_operator(nu_q) @ du_nodes.reshape(n, -1, 1)
+                rot = local_rotation(grad.reshape(n, G, d, d)).reshape(n, G, -1)
             # which nodes were seen (2D/3D curves and contours): the estimator interpolates
             # the observed motion across the hidden ones, as the command does with du
             seen = None if observed or current.kind == "surface" else \
                 shape_q.node_mask(q, self.node_threshold)
-            step_data[q] = (idx, parts, du_nodes.new_tensor(0) if offset is None else offset,
-                            boundary.nodes.detach(), seen)
+            data = (idx, parts, du_nodes.new_tensor(0) if offset is None else offset,
+                    boundary.nodes.detach(), seen)
+            return pred, _condition(A.detach()), rot, data
+
+        groups, step_data, failed = [], {}, {}
+        for q in levels_now:
+            idx = torch.arange(B, device=dev) if single else torch.nonzero(self._level == q).flatten()
+            try:
+                pred, cond, rot, step_data[q] = model(q, idx, single)
+                groups.append((idx, pred, cond, rot))
+            except ValueError:  # (ShapeError included) a scene the model cannot take:
+                # each scene of the group alone, so that only the offending ones hold (with
+                # the model's message as their reason); the estimator skips this level once
+                for i in idx.tolist():
+                    one = torch.tensor([i], device=dev)
+                    try:
+                        pred, cond, rot, _ = model(q, one, B == 1)
+                        groups.append((one, pred, cond, rot))
+                    except ValueError as exc:  # (its "scene 0" is scene i of the batch)
+                        failed[i] = re.sub(r"\bscene 0\b", f"scene {i}", str(exc))
+        if single and not failed:
+            _, predicted, condition, rot = groups[0]
+            omega_bem = rot
+        else:
+            predicted = torch.zeros(B, G, d, dtype=dtype, device=dev)
+            condition = torch.full((B,), float("nan"), dtype=dtype, device=dev)
+            omega_bem = torch.zeros(B, G, 1 if d == 2 else 3, dtype=dtype, device=dev)
+            for idx, pred, cond, rot in groups:
+                predicted[idx], condition[idx] = pred, cond
+                if rot is not None:
+                    omega_bem[idx] = rot
+        if omega_bem is None:  # (rotation_source "bem" with a zero gain: no rotation rows)
+            omega_bem = torch.zeros(B, G, 1 if d == 2 else 3, dtype=dtype, device=dev)
 
         self._estimate(step_data, points, closed=current.kind == "contour")
 
@@ -496,6 +523,10 @@ class ShapeServo(nn.Module):
 
         level_used = self._level.clone()
         status, reason = self._supervise(error, completeness)
+        if failed:  # the model could not be built for these scenes: they hold, and say why
+            status = tuple("invalid" if b in failed else st for b, st in enumerate(status))
+            reason = tuple(f"model: {failed[b]}; holding" if b in failed else r
+                           for b, r in enumerate(reason))
         held = [s not in ("running", "refining") for s in status]
         if any(held):  # (with no held scene the factor is all ones: nothing to do)
             keep = (~torch.tensor(held, device=dev)).to(dtype)
