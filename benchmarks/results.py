@@ -76,6 +76,21 @@ def run(name: str, args: list[str], scenes: int, max_iters: int) -> int:
     return subprocess.call(cmd, cwd=ROOT)
 
 
+def _nu_spread(rec: dict) -> str:
+    """One line on the per-scene nu estimates of DWT-BEM: the table's mean hides where they
+    end (the search interval is [0, 0.5))."""
+    nus = sorted(e["nu_estimate"] for e in rec["episodes"] if e["method"] == "dwt-bem")
+    if not nus:
+        return ""
+    at_bound = sum(1 for v in nus if v < 0.01 or v > 0.49)
+    mid = nus[len(nus) // 2] if len(nus) % 2 else 0.5 * (nus[len(nus) // 2 - 1] + nus[len(nus) // 2])
+    line = (f"Per-scene nu estimates: median {mid:.3f}, range [{nus[0]:.3f}, {nus[-1]:.3f}]; "
+            f"{at_bound} of {len(nus)} scenes end at a bound of the search interval "
+            "(< 0.01 or > 0.49)")
+    return line + (": the table's mean averages bounds, it is not a converged estimate."
+                   if at_bound else ".")
+
+
 def write_markdown() -> None:
     lines = ["# Results", "",
              "Regenerate with `python benchmarks/results.py` (one `dwtbem bench` run per table; "
@@ -112,6 +127,8 @@ def write_markdown() -> None:
             lines.append("")
             lines.append(f"Plant: {cfg['material']}, nu = {cfg['nu']}; success threshold "
                          f"{cfg['success_threshold']} {cfg['error_unit']}.")
+            if section == "nu":
+                lines += ["", _nu_spread(rec)]
             lines.append(f"![{name}](results/{name}.png)")
             lines.append("")
     (ROOT / "docs" / "results.md").write_text("\n".join(lines) + "\n")
