@@ -603,3 +603,39 @@ def test_a_scene_the_model_cannot_take_holds_alone(estimator):
         from torch_dwtbem.bem import Boundary
 
         Boundary.polyline(figure_eight().values.mT.contiguous(), True)
+
+
+def test_keep_inside_grid_clears_the_side_walls_of_a_tilted_slab():
+    """The slab under a surface grid is extruded along the viewing axis, so its side walls
+    run along that axis, not along the grid's normal. Points kept inside (and evaluated at
+    half depth, as the servo does) end at least the margin from every side wall of a grid
+    tilted 40 degrees to the view, where the grid's own plane is the wrong one to test in."""
+    from torch_dwtbem.bem import Boundary
+    from torch_dwtbem.bem.distance import point_element_distance
+    from torch_dwtbem.servo import _keep_inside_grid
+
+    g = torch.Generator().manual_seed(1)
+    n, B, M = 8, 50, 6
+    s = torch.linspace(0, 0.1, n, dtype=D)
+    yy, xx = torch.meshgrid(s, s, indexing="ij")
+    flat = torch.stack([xx, yy, 0.004 * torch.sin(40 * xx)], -1)
+    c, sn = math.cos(math.radians(40)), math.sin(math.radians(40))
+    R = torch.tensor([[1.0, 0, 0], [0, c, -sn], [0, sn, c]], dtype=D)
+    grid = (flat @ R.T)[None].expand(B, -1, -1, -1).contiguous()
+    offset = torch.tensor([0.0, 0.0, 0.03], dtype=D).expand(B, 3)  # the viewing axis
+    # points on the grid near and beyond its border
+    uv = 0.1 * (1.3 * torch.rand(B, M, 2, generator=g, dtype=D) - 0.15)
+    points = torch.cat([uv, torch.zeros(B, M, 1, dtype=D)], -1) @ R.T
+    kept = _keep_inside_grid(points, grid, offset)
+    torch.testing.assert_close(((kept - points) * offset[:, None]).sum(-1), torch.zeros(B, M, dtype=D),
+                               atol=1e-12, rtol=0)  # no motion along the viewing axis
+    slab = Boundary.slab(grid, offset)
+    walls = slice(2 * (n - 1) ** 2, None)
+    dist = point_element_distance(kept + 0.5 * offset[:, None], slab)[..., walls].amin(-1)
+    # the margin: half the mean border segment as seen along the axis (x and y here)
+    ring = torch.cat([grid[0, 0, :], grid[0, 1:, -1], grid[0, -1, :-1].flip(0),
+                      grid[0, 1:-1, 0].flip(0)])[:, :2]
+    margin = 0.5 * (ring.roll(-1, 0) - ring).norm(dim=-1).mean()
+    assert float(dist.min()) >= 0.99 * float(margin)
+    moved = (kept - points).norm(dim=-1) > 0
+    assert 0.2 < float(moved.to(D).mean()) < 0.9  # the test points do need moving, not all

@@ -439,7 +439,7 @@ class ShapeServo(nn.Module):
                 # gripper's material point is evaluated half-way into the slab, and kept
                 # inside the slab's side walls
                 du_nodes = torch.cat([du_nodes, du_nodes], 1)
-                p = _keep_inside_grid(p, shape_q.nodes(q)) + 0.5 * offset[:, None]
+                p = _keep_inside_grid(p, shape_q.nodes(q), offset) + 0.5 * offset[:, None]
             elif current.kind != "surface":
                 p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour")
             nu_q = nu if whole else nu[idx]
@@ -783,18 +783,26 @@ def _nearest(foot: Tensor, k: Tensor) -> Tensor:
     return torch.gather(foot, 2, k[..., None, None].expand(-1, -1, 1, foot.shape[-1]))[:, :, 0]
 
 
-def _keep_inside_grid(points: Tensor, grid: Tensor) -> Tensor:
-    """Points (B, M, 3) kept inside the outline of a surface grid (B, h, w, 3) as seen along
-    its mean normal (the slab's side walls), depth along the normal unchanged."""
+def _keep_inside_grid(points: Tensor, grid: Tensor, along: Tensor) -> Tensor:
+    """Points (B, M, 3) kept inside the side walls of the slab under a surface grid
+    (B, h, w, 3) extruded by ``along`` (B, 3): the walls run parallel to ``along``, so the
+    test is the 2D one on the grid's border ring projected across it (exact for the walls at
+    every depth); the component along ``along`` is unchanged."""
     B, h, w, _ = grid.shape
     flat = grid.reshape(B, h * w, 3)
     centre = flat.mean(1, keepdim=True)
-    # in-plane axes from the grid's row and column directions
+    v = along / along.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    # in-plane axes across v: the grid's first row direction without its part along v (its
+    # first column's when the row runs along v: a grid seen edge-on)
+    tiny = 1e-9
     e1 = grid[:, 0, -1] - grid[:, 0, 0]
-    e2 = grid[:, -1, 0] - grid[:, 0, 0]
+    alt = grid[:, -1, 0] - grid[:, 0, 0]
+    e1 = e1 - (e1 * v).sum(-1, keepdim=True) * v
+    alt = alt - (alt * v).sum(-1, keepdim=True) * v
+    e1 = torch.where(e1.norm(dim=-1, keepdim=True) > tiny * alt.norm(dim=-1, keepdim=True),
+                     e1, alt)
     e1 = e1 / e1.norm(dim=-1, keepdim=True).clamp_min(1e-300)
-    e2 = e2 - (e2 * e1).sum(-1, keepdim=True) * e1
-    e2 = e2 / e2.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    e2 = torch.linalg.cross(v, e1)
     axes = torch.stack([e1, e2], 1)  # (B, 2, 3)
     ring = torch.cat([grid[:, 0, :], grid[:, 1:, -1], grid[:, -1, :-1].flip(1),
                       grid[:, 1:-1, 0].flip(1)], 1)  # the border loop, in order
@@ -803,12 +811,7 @@ def _keep_inside_grid(points: Tensor, grid: Tensor) -> Tensor:
     area = 0.5 * (ring2[..., 0] * ring2.roll(-1, 1)[..., 1]
                   - ring2.roll(-1, 1)[..., 0] * ring2[..., 1]).sum(1)
     ring2 = torch.where(area[:, None, None] < 0, ring2.flip(1), ring2)
-    # one pass: this test runs in the grid's own plane, while the slab's side walls run
-    # along the viewing axis; on a tilted grid a point at half depth can lie at a wall
-    # the in-plane test does not see. Traced in the surface_occ30 row: the repeated test
-    # met the in-plane margin and left a point 5e-5 m from a side-wall element. One pass
-    # ran every surface row; testing across the viewing axis would be the real fix.
-    moved = _keep_inside(p2, ring2, closed=True, passes=1)
+    moved = _keep_inside(p2, ring2, closed=True)
     return points + ((moved - p2)[..., None] * axes[:, None]).sum(-2)
 
 
