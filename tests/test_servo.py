@@ -413,6 +413,11 @@ def test_bad_options():
         ShapeServo(rotation_source="kabsch")
     with pytest.raises(ShapeError, match="hidden"):
         ShapeServo(hidden="zero")
+    with pytest.raises(ShapeError, match="slab_thickness"):
+        ShapeServo(slab_thickness=0.0)
+    for axis in ((0.0, 0.0, 0.0), (0.0, 1.0), (0.0, float("nan"), 1.0)):
+        with pytest.raises(ShapeError, match="view_axis"):
+            ShapeServo(view_axis=axis)
 
 
 def test_batch_size_change_without_reset():
@@ -559,6 +564,10 @@ def test_condition_matches_torch_cond():
     A[2, 5] = A[2, 4] * (1 + 1e-12)  # cond ~ 1e13: beyond the eigenvalue route
     A[3, 5] = 0  # singular: inf
     A[4] *= torch.logspace(0, 3, 6, dtype=D)[:, None]  # cond ~ 1e3: the eigenvalue route
+    nan = A.clone()
+    nan[1, 0, 0] = float("nan")  # torch.linalg.cond raises for the whole batch here
+    got = _condition(nan)
+    assert torch.isnan(got[1]) and torch.isfinite(got[0]) and torch.isinf(got[3])
     for dtype in (torch.float64, torch.float32):
         got, want = _condition(A.to(dtype)), torch.linalg.cond(A.to(dtype))
         assert torch.isinf(got[3]) and torch.isinf(want[3])

@@ -141,7 +141,13 @@ def _condition(A: Tensor) -> Tensor:
     """sigma_max / sigma_min of A (B, R, C) with R <= C (the few gripper rows), from the
     eigenvalues of A A^T (B, R, R): 4x cheaper than ``torch.linalg.cond``'s SVD of A for a
     batch of 256 and equal to it to round-off while cond^2 is well inside the dtype's range;
-    the scenes beyond (cond above ~1 / sqrt(eps)) get ``torch.linalg.cond`` itself."""
+    the scenes beyond (cond above ~1 / sqrt(eps)) get ``torch.linalg.cond`` itself. A scene
+    with a non-finite entry gets NaN (LAPACK would raise for the whole batch)."""
+    finite = torch.isfinite(A).flatten(1).all(1)
+    if not bool(finite.all()):
+        eye = torch.eye(A.shape[-2], A.shape[-1], dtype=A.dtype, device=A.device)
+        cond = _condition(torch.where(finite[:, None, None], A, eye))
+        return torch.where(finite, cond, torch.full_like(cond, float("nan")))
     if A.shape[-2] > A.shape[-1]:
         return torch.linalg.cond(A)
     lam = torch.linalg.eigvalsh(A @ A.mT)
@@ -273,6 +279,11 @@ class ShapeServo(nn.Module):
             raise ShapeError(f"gain: expected > 0, got {gain!r}")
         if max_step is not None and not max_step > 0:
             raise ShapeError(f"max_step: expected None or > 0, got {max_step!r}")
+        if slab_thickness is not None and not float(slab_thickness) > 0:
+            raise ShapeError(f"slab_thickness: expected None or > 0, got {slab_thickness!r}")
+        axis = [float(v) for v in view_axis]
+        if len(axis) != 3 or not all(math.isfinite(v) for v in axis) or not any(axis):
+            raise ShapeError(f"view_axis: expected 3 finite values, not all zero, got {view_axis!r}")
         self.levels, self.start_level, self.min_level = levels, level, min_level
         self.coarse_to_fine = coarse_to_fine
         self.gain, self.max_step = float(gain), max_step
@@ -478,7 +489,8 @@ class ShapeServo(nn.Module):
                 groups.append((idx, pred, cond, rot))
             except ValueError:  # (ShapeError included) a scene the model cannot take:
                 # each scene of the group alone, so that only the offending ones hold (with
-                # the model's message as their reason); the estimator skips this level once
+                # the model's message as their reason); the estimator gets no step of this
+                # level from this call (this update and the next would need its data)
                 for i in idx.tolist():
                     one = torch.tensor([i], device=dev)
                     try:
