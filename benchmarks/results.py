@@ -82,13 +82,18 @@ def _nu_spread(rec: dict) -> str:
     nus = sorted(e["nu_estimate"] for e in rec["episodes"] if e["method"] == "dwt-bem")
     if not nus:
         return ""
-    at_bound = sum(1 for v in nus if v < 0.01 or v > 0.49)
-    mid = nus[len(nus) // 2] if len(nus) % 2 else 0.5 * (nus[len(nus) // 2 - 1] + nus[len(nus) // 2])
+    low = sum(1 for v in nus if v < 0.01)
+    high = sum(1 for v in nus if v > 0.49)
+    n = len(nus)
+    mid = nus[n // 2] if n % 2 else 0.5 * (nus[n // 2 - 1] + nus[n // 2])
     line = (f"Per-scene nu estimates: median {mid:.3f}, range [{nus[0]:.3f}, {nus[-1]:.3f}]; "
-            f"{at_bound} of {len(nus)} scenes end at a bound of the search interval "
-            "(< 0.01 or > 0.49)")
-    return line + (": the table's mean averages bounds, it is not a converged estimate."
-                   if at_bound else ".")
+            f"{low} of {n} scenes end below 0.01 and {high} above 0.49 (the search interval "
+            "is [0, 0.5))")
+    if low and high:
+        return line + ": the table's mean averages the two bounds, not a converged estimate."
+    if low or high:
+        return line + f": the estimate runs to the {'lower' if low else 'upper'} bound."
+    return line + "."
 
 
 def write_markdown() -> None:
