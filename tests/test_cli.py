@@ -53,3 +53,34 @@ def test_fourier_baseline_refuses_surfaces(tmp_path, capsys):
                  "--scenes", "1", "--json", str(tmp_path / "x.json"), "--no-progress"])
     assert code == 2
     assert "fft" in capsys.readouterr().err
+
+
+def test_estimate_nu_flags_and_the_modality_default(one_thread):
+    """``--estimate-nu`` / ``--no-estimate-nu`` set it; without either the modality's default
+    applies (online nu and gain for contours and surfaces, the fixed law for curves), and
+    the record says which ran."""
+    from torch_dwtbem.bench import ESTIMATE_NU, make_controller, run_benchmark
+    from torch_dwtbem.cli import _build_parser
+    from torch_dwtbem.sim import Scene, TetMesh, default_mesh_path
+    from torch_dwtbem.sim.feedback import Feedback
+
+    def parse(*extra):
+        return _build_parser().parse_args(["bench", "--json", "x.json", *extra])
+
+    assert parse().estimate_nu is None
+    assert parse("--estimate-nu").estimate_nu is True
+    assert parse("--no-estimate-nu").estimate_nu is False
+    with pytest.raises(SystemExit):
+        parse("--estimate-nu", "--no-estimate-nu")
+    assert ESTIMATE_NU == {"contour": True, "surface": True, "curve2d": False, "curve3d": False}
+    tet = TetMesh.load(default_mesh_path("kidney"))
+    scene = Scene(tet, "linear", batch_size=1)
+    for modality, explicit, want in (("curve2d", None, False), ("curve2d", True, True),
+                                     ("contour", None, True), ("contour", False, False)):
+        fb = Feedback(tet, modality, 1)
+        servo = make_controller("dwt-bem", modality=modality, scene=scene, feedback=fb,
+                                target_nodes=scene.nodes, estimate_nu=explicit)
+        assert (servo.estimator is not None) is want and servo.adapt_gain is want
+    run = run_benchmark(mesh="kidney", modality="curve2d", scenes=1, max_iterations=2,
+                        material="linear", progress=False)
+    assert run.record["config"]["estimate_nu"] is False

@@ -80,6 +80,17 @@ class _OnlineFEMWithNodes(torch.nn.Module):
         return self.servo(current, self.target_features, gripper_points, nodes=nodes)
 
 
+# DWT-BEM estimates nu and its gain online by default for contours and surfaces; feature
+# curves run the fixed law. Measured on the 20 liver scenes (docs/results.md): with the
+# estimator the curves' nu runs to the bounds of [0, 0.5) and the fitted gain stays near
+# its first steps' ~1.2-1.5, and curve2d reached 65 % against 85 % with the fixed law
+ESTIMATE_NU = {"contour": True, "surface": True, "curve2d": False, "curve3d": False}
+
+
+def _estimate_nu_for(modality: str, estimate_nu: bool | None) -> bool:
+    return ESTIMATE_NU.get(modality, True) if estimate_nu is None else bool(estimate_nu)
+
+
 def _servo_defaults(modality: str, occlusion: float, max_iterations: int) -> dict:
     image = modality in ("contour", "curve2d")
     surface = modality == "surface"
@@ -88,8 +99,9 @@ def _servo_defaults(modality: str, occlusion: float, max_iterations: int) -> dic
         level=1 if surface else 3,
         min_level=1,
         # silhouettes under-predict the needed motion ~2x (method.md section 9); the tracked
-        # surface grid sits on the held material and converged fastest at 2 as well
-        gain=2.0 if image or surface else 1.0,
+        # surface grid sits on the held material and converged fastest at 2 as well; the 3D
+        # curve (fixed law, see ESTIMATE_NU) reached 45 / 55 / 55 / 45 % at gains 1 / 2 / 3 / 4
+        gain=2.0 if image or surface else 3.0,
         # image feedback: each gripper also turns by the alignment's angle between current and
         # target (rotated targets rotate the held patches too; without it the turn must come
         # from translations alone, and rotated rows stalled at 3-5 px)
@@ -103,9 +115,12 @@ def _servo_defaults(modality: str, occlusion: float, max_iterations: int) -> dic
 
 def make_controller(method: str, *, modality: str, scene: Scene, feedback: Feedback,
                     target_nodes: torch.Tensor, occlusion: float = 0.0,
-                    max_iterations: int = 60, nu: float = 0.4, estimate_nu: bool = True):
-    """The controller for ``method`` with the benchmark's settings for ``modality``."""
+                    max_iterations: int = 60, nu: float = 0.4,
+                    estimate_nu: bool | None = None):
+    """The controller for ``method`` with the benchmark's settings for ``modality``
+    (``estimate_nu`` None: the modality's default, :data:`ESTIMATE_NU`)."""
     image = feedback.dim == 2
+    estimate_nu = _estimate_nu_for(modality, estimate_nu)
     if method == "dwt-bem":
         # adaptive gain and online nu (one estimator, one nu per scene), or the fixed law
         return ShapeServo(nu=torch.full((scene.batch_size,), float(nu), dtype=torch.float64),
@@ -167,7 +182,7 @@ def run_benchmark(
     rotation: float = 0.0,
     min_rotation: float = 0.0,
     robot: str = "none",
-    estimate_nu: bool = True,
+    estimate_nu: bool | None = None,
     progress: bool = True,
 ) -> BenchmarkRun:
     """Run ``methods`` on the same ``scenes`` reachable targets; return the contract's record.
@@ -186,11 +201,14 @@ def run_benchmark(
         min_rotation: smallest rotation magnitude [deg] (random sign; 0: uniform in
             [-rotation, rotation]).
         robot: "psm" (three simulated PSMs move the grippers) or "none".
-        estimate_nu: DWT-BEM estimates nu and its gain online (else both stay fixed).
+        estimate_nu: DWT-BEM estimates nu and its gain online (else both stay fixed); None:
+            the modality's default (:data:`ESTIMATE_NU`: on for contours and surfaces, off
+            for feature curves).
         progress: tqdm progress bars on stderr.
     """
     if modality not in MODALITIES:
         raise ShapeError(f"modality: expected one of {MODALITIES}, got {modality!r}")
+    estimate_nu = _estimate_nu_for(modality, estimate_nu)
     for m in methods:
         if m not in METHODS:
             raise ShapeError(f"method: expected one of {METHODS}, got {m!r}")

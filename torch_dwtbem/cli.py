@@ -55,8 +55,12 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="smallest rotation magnitude [deg], random sign (default 0: "
                        "uniform in [-rotation, rotation])")
     bench.add_argument("--robot", choices=("psm", "none"), default="none")
-    bench.add_argument("--no-estimate-nu", action="store_true",
-                       help="keep DWT-BEM's nu fixed at 0.4")
+    est = bench.add_mutually_exclusive_group()
+    est.add_argument("--estimate-nu", dest="estimate_nu", action="store_const", const=True,
+                     default=None, help="DWT-BEM estimates nu and its gain online (the "
+                     "default for contours and surfaces)")
+    est.add_argument("--no-estimate-nu", dest="estimate_nu", action="store_const", const=False,
+                     help="keep DWT-BEM's nu and gain fixed (the default for feature curves)")
     bench.add_argument("--threads", type=int, default=None, help="torch threads")
     bench.add_argument("--no-progress", action="store_true")
     return parser
@@ -74,7 +78,7 @@ def _bench(args) -> int:
         mesh=args.mesh, modality=args.modality, methods=args.methods or ["dwt-bem"],
         scenes=args.scenes, seed=args.seed, occlusion=args.occlusion,
         max_iterations=args.max_iters, device=args.device, material=args.material, nu=args.nu,
-        rotation=args.rotation, min_rotation=args.min_rotation, robot=args.robot, estimate_nu=not args.no_estimate_nu,
+        rotation=args.rotation, min_rotation=args.min_rotation, robot=args.robot, estimate_nu=args.estimate_nu,
         progress=not args.no_progress,
     )
     out = pathlib.Path(args.json)
