@@ -88,6 +88,7 @@ ESTIMATE_NU = {"contour": True, "surface": True, "curve2d": False, "curve3d": Fa
 
 
 def _estimate_nu_for(modality: str, estimate_nu: bool | None) -> bool:
+    """``estimate_nu`` itself, or the modality's default when it is None."""
     return ESTIMATE_NU.get(modality, True) if estimate_nu is None else bool(estimate_nu)
 
 
