@@ -45,6 +45,9 @@ RUNS: dict[str, tuple[str, list[str]]] = {
     # baselines on the same scenes
     "methods_contour": ("methods", ["--modality", "contour", "--method", "dwt-bem", "--method",
                                     "fft", "--method", "dwt-jac", "--method", "online-fem"]),
+    # the same scenes with DWT-BEM's fixed law (no online nu or gain: the one-nu BEM path)
+    "methods_contour_fixed": ("methods", ["--modality", "contour", "--no-estimate-nu",
+                                          "--method", "dwt-bem", "--method", "online-fem"]),
     "methods_contour_rot30": ("methods", ["--modality", "contour", "--rotation", "30",
                                           "--method", "dwt-bem", "--method", "fft",
                                           "--method", "dwt-jac"]),
