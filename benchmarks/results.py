@@ -118,7 +118,8 @@ def write_markdown() -> None:
              "curve rows). The surface rows were re-run in the fifth session with the code "
              "of commit 890db82 (gripper points kept inside the slab's side walls by a test "
              "across its extrusion axis), and the two feature-curve rows with 227d4b1 "
-             "(curves run the fixed law, no online nu or gain; the 3D curve at gain 3). "
+             "(curves run the fixed law, no online nu or gain; the 3D curve at gain 3); "
+             "methods_contour_fixed is new in the fifth session (run with dd73342). "
              "Time columns are each run's own and vary with this "
              "machine's load by up to ~1.5x between runs; compare methods "
              "within one table (one run).", ""]
