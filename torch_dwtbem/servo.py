@@ -498,18 +498,21 @@ class ShapeServo(nn.Module):
                         groups.append((one, pred, cond, rot))
                     except ValueError as exc:  # (its "scene 0" is scene i of the batch)
                         failed[i] = re.sub(r"\bscene 0\b", f"scene {i}", str(exc))
+        # (the BEM rotation is read only with rotation_source "bem"; with a zero gain it has
+        # no rows and stays zero)
+        omega_bem = None
         if single and not failed:
-            _, predicted, condition, rot = groups[0]
-            omega_bem = rot
+            _, predicted, condition, omega_bem = groups[0]
         else:
             predicted = torch.zeros(B, G, d, dtype=dtype, device=dev)
             condition = torch.full((B,), float("nan"), dtype=dtype, device=dev)
-            omega_bem = torch.zeros(B, G, 1 if d == 2 else 3, dtype=dtype, device=dev)
             for idx, pred, cond, rot in groups:
                 predicted[idx], condition[idx] = pred, cond
                 if rot is not None:
+                    if omega_bem is None:
+                        omega_bem = torch.zeros(B, G, rot.shape[-1], dtype=dtype, device=dev)
                     omega_bem[idx] = rot
-        if omega_bem is None:  # (rotation_source "bem" with a zero gain: no rotation rows)
+        if omega_bem is None and self.rotation_source == "bem":
             omega_bem = torch.zeros(B, G, 1 if d == 2 else 3, dtype=dtype, device=dev)
 
         self._estimate(step_data, points, closed=current.kind == "contour")
@@ -732,7 +735,6 @@ def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float =
     moved, bad = _keep_inside_once(points, nodes, closed=closed, margin=margin)
     if bad is None or passes <= 1:
         return moved
-    B, M, d = points.shape
     scene, which = torch.nonzero(bad, as_tuple=True)
     sub, sub_nodes = moved[scene, which][:, None], nodes[scene]  # (n, 1, d), (n, N, d)
     for _ in range(passes - 1):
