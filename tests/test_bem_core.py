@@ -505,6 +505,31 @@ def test_pipelined_batch_matches_scene_by_scene():
                                    atol=1e-15 * float(one.abs().max()))
 
 
+def test_jacobian_nu_override():
+    """``jacobian(..., nu=)`` uses the given nu (scalar or per scene) instead of the module's,
+    on the one-nu path, with autograd through it, and refuses a wrong shape."""
+    nodes = torch.stack([blob(32), ring(32, 35.0), blob(32) * 1.3])
+    pts = torch.stack([PTS, PTS * 0.5, PTS * 1.1])
+    b = Boundary.polyline(nodes, True)
+    bem = BEM(nu=0.4, learnable=False)
+    ref = jacobian_parts(b, pts)
+    nu = torch.tensor([0.1, 0.25, 0.45], dtype=F64)
+    scale = float(ref.jacobian(nu).abs().max())
+    torch.testing.assert_close(bem.jacobian(b, pts, nu=nu), ref.jacobian(nu), rtol=1e-12,
+                               atol=1e-14 * scale)
+    torch.testing.assert_close(bem.jacobian(b, pts, nu=0.2),
+                               ref.jacobian(torch.tensor(0.2, dtype=F64)), rtol=1e-12,
+                               atol=1e-14 * scale)
+    assert float(bem.nu) == pytest.approx(0.4)  # the module's own nu is untouched
+    x = torch.tensor(0.3, dtype=F64, requires_grad=True)
+    (g,) = torch.autograd.grad(bem.jacobian(b, pts, nu=x).sum(), x)
+    assert math.isfinite(float(g)) and float(g) != 0
+    with pytest.raises(ShapeError, match="nu"):
+        bem.jacobian(b, pts, nu=torch.full((2,), 0.3, dtype=F64))
+    with pytest.raises(ValueError, match="nu"):
+        bem.jacobian(b, pts, nu=0.7)
+
+
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
 def test_nonfinite_jacobian_raises(bad):
     """A non-finite entry anywhere in A (here through one bad pre-integrated entry, in a batch

@@ -229,6 +229,24 @@ def test_per_scene_nu_and_mixed_levels_without_estimator():
         torch.testing.assert_close(cmd.linear[b:b + 1], cmd_b.linear, rtol=1e-9, atol=1e-12)
 
 
+def test_fixed_law_groups_take_the_one_nu_path(monkeypatch):
+    """Without an estimator, a group of scenes at their own level (per-scene nu) gets A from
+    ``BEM.jacobian`` with its scenes' nu, not from the nu-free parts."""
+    cur = cat(contour(), contour(bump=0.02), contour())
+    tgt = cat(contour(shift=(4.0, 2.0)), contour(bump=0.05), contour(scale=1.02))
+    servo = ShapeServo(levels=3, nu=torch.tensor([0.1, 0.3, 0.45], dtype=D), adapt_gain=False,
+                       estimator=None)
+    servo(cur, tgt, grippers(3))
+    servo._level = torch.tensor([3, 2, 3])
+
+    def refuse(*a, **k):
+        raise AssertionError("precompute called on the fixed-law path")
+
+    monkeypatch.setattr(servo.bem, "precompute", refuse)
+    _, info = servo(cur, tgt, grippers(3))
+    assert info.level.tolist() == [3, 2, 3]
+
+
 def test_scale_drives_the_approach():
     cmd, info = ShapeServo(levels=3, scale_gain=2.0)(contour(), contour(scale=1.05), grippers())
     assert float(info.alignment.scale[0]) == pytest.approx(1.05, rel=1e-3)

@@ -455,14 +455,15 @@ class ShapeServo(nn.Module):
                 p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour")
             nu_q = nu if whole else nu[idx]
             if (self.estimator is None and not bem_rotation
-                    and (whole or self.bem.nu.numel() == 1)  # (the module's nu fits)
                     and not (torch.is_grad_enabled()
                              and (boundary.nodes.requires_grad or p.requires_grad))):
                 # nothing needs the nu-free parts after this step (no estimator, no gradient
                 # rows) and A needs no graph (nu_q is detached, see _nu): the module's one-nu
-                # path (premixed closed forms in 2D)
+                # path (premixed closed forms in 2D), with this group's own nu where the
+                # module's does not fit it (per-scene nu, a subset of the scenes)
+                fits = whole or self.bem.nu.numel() == 1
                 with torch.no_grad():
-                    parts, A = None, self.bem.jacobian(boundary, p)
+                    parts, A = None, self.bem.jacobian(boundary, p, nu=None if fits else nu_q)
             else:
                 parts = self.bem.precompute(boundary, p, gradient=bem_rotation)
                 A = parts.jacobian(nu_q)

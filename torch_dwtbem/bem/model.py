@@ -1022,31 +1022,43 @@ class BEM(nn.Module):
     def _nu_for(self, like: Tensor) -> Tensor:
         return self.nu.to(like.dtype)
 
-    def jacobian(self, boundary: Boundary, points: Tensor) -> Tensor:
+    def jacobian(self, boundary: Boundary, points: Tensor, *, nu: Tensor | float | None = None
+                 ) -> Tensor:
         """A: (B, M*d, N*d), nodal displacement -> interior displacement, point-major
         (``A.view(B, M, d, N, d)``).
 
         Args:
             boundary: Boundary with nodes (B, N, d).
             points: (B, M, d) interior points.
+            nu: Poisson's ratio to use instead of the module's, () or (B,) (for example
+                the module's per-scene nu at a subset of its scenes); None: the module's.
 
         When no gradient is needed (``learnable=False`` or under ``torch.no_grad()``), the
         module keeps the 2D closed-form buffers between calls (about 4 x B x (E + M) x 4E
         floats) instead of allocating them anew: the parts never leave this call.
         """
-        nu = self.nu
+        if nu is None:
+            nu = self.nu
+        elif not isinstance(nu, Tensor):  # a Python number: in the geometry's dtype, exactly
+            nu = torch.tensor(float(nu), dtype=boundary.nodes.dtype, device=boundary.nodes.device)
+        if nu.dim() > 1 or (nu.dim() == 1 and nu.shape[0] not in (1, boundary.batch_size)):
+            raise ShapeError(f"nu: expected () or ({boundary.batch_size},), got {tuple(nu.shape)}")
+
+        def nu_for(like: Tensor) -> Tensor:
+            return nu.to(device=like.device, dtype=like.dtype)
+
         grads = torch.is_grad_enabled() and (
             nu.requires_grad or boundary.nodes.requires_grad
             or (isinstance(points, Tensor) and points.requires_grad))
         if grads:  # A keeps a graph through the parts: they must stay intact
             parts = self.precompute(boundary, points)
-            return parts.jacobian(self._nu_for(parts.Ga))
+            return parts.jacobian(nu_for(parts.Ga))
         # the parts live only for this call: their 2D buffers are reused across calls (a
         # workspace borrowed from the module; a concurrent call gets none and allocates)
         ws = self.__dict__.pop("_workspace", None) or {}
         premix_nu = None
         if isinstance(boundary, Boundary) and self.regularization is None:
-            premix_nu = self._nu_for(boundary.nodes)
+            premix_nu = nu_for(boundary.nodes)
             try:  # an invalid nu is left to the usual path (and its errors)
                 _validate_nu(premix_nu, premix_nu)
             except ValueError:
@@ -1054,7 +1066,7 @@ class BEM(nn.Module):
         try:
             chunk = _pipeline_chunk(boundary, points) if premix_nu is not None else None
             if chunk is None:
-                return self._jacobian_nograd(boundary, points, ws, premix_nu)
+                return self._jacobian_nograd(boundary, points, ws, premix_nu, nu)
             # large batches: closed forms and solve per chunk of scenes in one workspace, so
             # the closed forms write and the solve reads cache-resident buffers (scenes are
             # independent, and the chunks are whole multiples of the closed forms' own
@@ -1076,11 +1088,11 @@ class BEM(nn.Module):
                     for lo in range(0, B, chunk)
                 ])
             except (ValueError, RuntimeError):  # the whole batch again: its errors name scenes
-                return self._jacobian_nograd(boundary, points, ws, premix_nu)
+                return self._jacobian_nograd(boundary, points, ws, premix_nu, nu)
         finally:
             self.__dict__["_workspace"] = ws
 
-    def _jacobian_nograd(self, boundary, points, ws: dict, premix_nu,
+    def _jacobian_nograd(self, boundary, points, ws: dict, premix_nu, nu: Tensor | None = None,
                          clearance_checked: bool = False) -> Tensor:
         parts = _jacobian_parts(
             boundary, points, plane=self.plane, regularization=self.regularization,
@@ -1088,8 +1100,10 @@ class BEM(nn.Module):
             check_conditioning=self.check_conditioning, occlusion=self.occlusion,
             workspace=ws, premix_nu=premix_nu, clearance_checked=clearance_checked,
         )
-        # premix_nu: this module's nu in the parts' dtype (and this chunk's scenes)
-        return parts.jacobian(self._nu_for(parts.Ga) if premix_nu is None else premix_nu)
+        # premix_nu: the call's nu in the parts' dtype (and this chunk's scenes)
+        if premix_nu is not None:
+            return parts.jacobian(premix_nu)
+        return parts.jacobian((self.nu if nu is None else nu).to(parts.Ga.dtype))
 
     def forward(self, boundary: Boundary, displacement: Tensor, points: Tensor) -> Tensor:
         """Interior displacement (B, M, d) from nodal displacements ``displacement`` (B, N, d)."""
