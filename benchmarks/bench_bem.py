@@ -26,7 +26,7 @@ import time
 import numpy as np
 import torch
 
-from torch_dwtbem.bem import BEM, Boundary
+from torch_dwtbem.bem import BEM, Boundary, gauss_pairs
 
 
 def median_time(fn, repeats: int, warmup: int = 2) -> float:
@@ -265,6 +265,17 @@ def main() -> None:
     print(f"  BEM.jacobian (incl. Boundary)     {t_full * 1e3:8.2f} ms   x{t_np3 / t_full:7.1f} vs NumPy")
     print(f"  parts.jacobian(nu) only           {t_nu * 1e3:8.2f} ms   x{t_np3 / t_nu:7.1f}")
     print(f"  NumPy reference (one run)         {t_np3 * 1e3:8.1f} ms")
+    # a floor for eager PyTorch: the far-field part alone (the 17 kernel sums of every pair
+    # with the cheapest, 2 x 2 rule, written into the four matrices; no near pairs, no
+    # self terms) plus the LU of the 675 x 675 G, both as the library computes them
+    X3 = bs.element_nodes()
+    cent = X3.mean(2)
+    t_far = median_time(lambda: gauss_pairs._dense_blocks("quad", cent, X3, bs.orientation, 2, True),
+                        max(3, R // 3))
+    G3 = ps.Gb + (3 - 4 * nu) * ps.Ga
+    t_lu = median_time(lambda: torch.linalg.lu_factor(G3), max(3, R // 3))
+    print(f"  floor: far-field 2 x 2 sums {t_far * 1e3:.2f} ms + LU {t_lu * 1e3:.2f} ms = "
+          f"{(t_far + t_lu) * 1e3:.2f} ms (eager PyTorch cannot go below this here)")
 
     # 3D slab: the closed body the servo builds every step for surface feedback (the grid, a
     # copy moved by the offset and side walls: 510 quads); no NumPy reference (minutes)
