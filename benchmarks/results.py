@@ -120,6 +120,10 @@ def write_markdown() -> None:
              "across its extrusion axis), and the two feature-curve rows with 227d4b1 "
              "(curves run the fixed law, no online nu or gain; the 3D curve at gain 3); "
              "methods_contour_fixed is new in the fifth session (run with dd73342). "
+             "In the sixth session the fixed-law rows (curve2d, curve3d, "
+             "methods_contour_fixed) were re-run with b3166d1 (level groups of a "
+             "per-scene-nu batch take the one-nu BEM path): their final errors are equal "
+             "to 4 decimals, only the times changed. "
              "Time columns are each run's own and vary with this "
              "machine's load by up to ~1.5x between runs; compare methods "
              "within one table (one run).", ""]
