@@ -100,3 +100,25 @@ def test_prediction_bad_input():
         predict_motion(parts, torch.tensor([0.6]), du)
     with pytest.raises(ShapeError, match="parts"):
         predict_motion("parts", torch.tensor([0.3]), du)
+
+
+def test_parts_select_equals_precompute_of_the_subset():
+    """``JacobianParts.select``: the parts of a subset of the scenes give the Jacobian and
+    the predicted motion of those scenes."""
+    from torch_dwtbem.bem import BEM
+
+    g = torch.Generator().manual_seed(2)
+    t = torch.arange(32, dtype=torch.float64) * (2 * math.pi / 32)
+    ring = torch.stack([40 * t.cos(), 30 * t.sin()], -1)
+    nodes = ring[None] * (1 + 0.2 * torch.rand(4, 1, 1, generator=g, dtype=torch.float64))
+    pts = torch.tensor([[5.0, 3.0], [-10.0, 7.0], [0.0, -12.0]], dtype=torch.float64)
+    pts = pts[None].expand(4, 3, 2).contiguous()
+    parts = BEM(0.4).precompute(Boundary.polyline(nodes, True), pts)
+    keep = torch.tensor([3, 1])
+    sub = parts.select(keep)
+    nu = torch.tensor([0.1, 0.45], dtype=torch.float64)
+    full = torch.full((4,), 0.3, dtype=torch.float64).index_put((keep,), nu)
+    torch.testing.assert_close(sub.jacobian(nu), parts.jacobian(full)[keep])
+    du = torch.randn(2, 64, generator=g, dtype=torch.float64)
+    want = (parts.jacobian(torch.full((4,), 0.2, dtype=torch.float64))[keep] @ du[..., None])[..., 0]
+    torch.testing.assert_close(predict_motion(sub, torch.tensor([0.2]), du)[0], want)

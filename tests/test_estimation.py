@@ -271,3 +271,43 @@ def test_steps_of_different_gripper_counts_are_refused():
     parts, dus, dps = make_steps(TRUE, k=2, gen=gen)
     with pytest.raises(ShapeError, match="same size"):
         estimate_nu(parts, dus, [dps[0], dps[1][:, :4]])
+
+
+@pytest.mark.parametrize("surrogate", [12, None])
+def test_group_updates_equal_scenes_alone(surrogate):
+    """``update(..., scenes=, batch_size=)``: steps of groups of scenes (boundaries of their
+    own size) feed only those scenes' windows; each scene ends where it ends alone. Bad
+    group indices are refused."""
+    gen = torch.Generator().manual_seed(3)
+    true = torch.tensor([0.25, 0.32, 0.44], dtype=torch.float64)
+    a0 = torch.randn(3, 6, 8, generator=gen, dtype=torch.float64)
+    a1 = torch.randn(3, 6, 8, generator=gen, dtype=torch.float64)
+
+    def fn_of(rows):
+        return lambda nu: a0[rows] + (nu / (1 - nu)).reshape(-1, 1, 1) * a1[rows]
+
+    groups = [[0, 1, 2], [0, 2], [1], [0, 2], [1], [0, 1, 2]]
+    steps = []
+    for g in groups:
+        du = torch.randn(len(g), 8, generator=gen, dtype=torch.float64)
+        steps.append((g, du, (fn_of(g)(true[g]) @ du[..., None])[..., 0]))
+    est = PoissonEstimator(window=4, surrogate=surrogate)
+    for g, du, dp in steps:
+        if len(g) == 3:
+            est.update(fn_of(g), du, dp)
+        else:
+            est.update(fn_of(g), du, dp, scenes=torch.tensor(g), batch_size=3)
+    for b in range(3):
+        alone = PoissonEstimator(window=4, surrogate=surrogate)
+        for g, du, dp in steps:
+            if b in g:
+                i = g.index(b)
+                alone.update(fn_of([b]), du[i:i + 1], dp[i:i + 1])
+        torch.testing.assert_close(est.nu[b:b + 1], alone.nu, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(est.nu, true, atol=1e-3, rtol=0)
+    du, dp = steps[1][1], steps[1][2]
+    for bad in ([0, 0], [0, 3], [1]):
+        with pytest.raises(ShapeError, match="scenes"):
+            est.update(fn_of([0, 2]), du, dp, scenes=torch.tensor(bad), batch_size=3)
+    with pytest.raises(ShapeError, match="batch_size"):
+        est.update(fn_of([0, 2]), du, dp, scenes=torch.tensor([0, 2]))

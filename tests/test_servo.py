@@ -247,6 +247,48 @@ def test_fixed_law_groups_take_the_one_nu_path(monkeypatch):
     assert info.level.tolist() == [3, 2, 3]
 
 
+def test_estimator_batch_equals_scenes_alone_across_level_groups():
+    """With the estimator, scenes at different levels (coarse-to-fine groups) keep feeding
+    their own windows: nu, gain and command of each scene equal those of the scene run
+    alone, also through the step where one scene changes level."""
+    B, steps = 3, 6
+    nus = torch.tensor([0.2, 0.35, 0.45], dtype=D)
+
+    def frame(k):
+        # non-rigid, non-linear motions (a translation or a uniform scaling is reproduced by
+        # A(nu) for every nu: nu would be arbitrary)
+        cur = cat(contour(bump=0.008 * k, shift=(0.8 * k, 0.3 * k)),
+                  contour(bump=0.01 * k, shift=(0.0, 0.5 * k)),
+                  contour(bump=-0.006 * k, scale=1 + 0.004 * k))
+        pts = grippers(B) + torch.tensor([[0.7, 0.2], [0.3, -0.4], [-0.2, 0.5]], dtype=D) * k
+        return cur, pts
+
+    tgt = cat(contour(shift=(8.0, 3.0)), contour(bump=0.06), contour(scale=1.05))
+    levels = {2: [3, 2, 3]}  # step -> forced levels (scene 1 refines at step 2)
+
+    def run(scenes):
+        servo = ShapeServo(levels=3, nu=nus[scenes].clone(), max_step=60.0)
+        one = lambda s: ShapeSignal(s.values[scenes], s.mask[scenes],  # noqa: E731
+                                    s.completeness[scenes], s.kind)
+        out = []
+        for k in range(steps):
+            if k in levels:
+                servo._level = torch.tensor([levels[k][b] for b in scenes])
+            cur, pts = frame(k)
+            cmd, info = servo(one(cur), one(tgt), pts[scenes])
+            out.append((cmd.linear, info.nu, servo._gain(len(scenes), cmd.linear)))
+        return out, servo
+
+    batch, servo = run([0, 1, 2])
+    assert any(bool(h["used"][1]) and not bool(h["used"][0]) for h in servo.estimator.history)
+    for b in range(B):
+        alone, _ = run([b])
+        for (lin, nu, gain), (lin_b, nu_b, gain_b) in zip(batch, alone, strict=True):
+            torch.testing.assert_close(nu[b:b + 1], nu_b, rtol=1e-9, atol=1e-12)
+            torch.testing.assert_close(gain[b:b + 1], gain_b, rtol=1e-9, atol=1e-12)
+            torch.testing.assert_close(lin[b:b + 1], lin_b, rtol=1e-8, atol=1e-9)
+
+
 def test_scale_drives_the_approach():
     cmd, info = ShapeServo(levels=3, scale_gain=2.0)(contour(), contour(scale=1.05), grippers())
     assert float(info.alignment.scale[0]) == pytest.approx(1.05, rel=1e-3)

@@ -112,6 +112,16 @@ class ChebyshevPrediction:
         c = self.weights(nu)
         return (c[..., None] * self.values).sum(0) / c.sum(0)[..., None]
 
+    def scattered(self, scenes: Tensor, batch_size: int) -> ChebyshevPrediction:
+        """This surrogate of scenes ``scenes`` (n,) as one of ``batch_size`` scenes: the
+        other scenes predict zero motion (their steps carry no weight)."""
+        out = object.__new__(ChebyshevPrediction)
+        out.lo, out.hi, out.x, out.w = self.lo, self.hi, self.x, self.w
+        J, _, m = self.values.shape
+        out.values = self.values.new_zeros(J, batch_size, m)
+        out.values[:, scenes] = self.values
+        return out
+
 
 def _flat(x, name: str, batch: int | None) -> Tensor:
     if not isinstance(x, Tensor):
@@ -528,6 +538,22 @@ class PoissonEstimator:
         self._prior = prior
         self.reset()
 
+    def _group_source(self, parts, du: Tensor, group: Tensor, batch_size: int):
+        """The Jacobian source of a step of scenes ``group`` (du (n, k)) as one of the whole
+        batch: the group's predictions, zero for the other scenes (whose steps carry no
+        weight)."""
+        if self.surrogate is not None:
+            return ChebyshevPrediction(parts, du.detach(), self.bounds, self.surrogate) \
+                .scattered(group, batch_size)
+
+        def source(nu: Tensor) -> Tensor:  # (B,) -> (B, m, k)
+            a = _jacobian(parts, nu[group])
+            out = a.new_zeros((batch_size,) + tuple(a.shape[1:]))
+            out[group] = a
+            return out
+
+        return source
+
     def reset(self) -> None:
         """Forget the window, the history and the estimate (the BEM's nu is left as is)."""
         self._entries: list[list] = []  # [source, du (B, n), dp (B, m), weight (B,)]
@@ -547,20 +573,39 @@ class PoissonEstimator:
         """(B,) latest gain estimate when ``estimate_scale``, else None."""
         return self._scale if self.estimate_scale else None
 
-    def update(self, parts, du: Tensor, dp: Tensor) -> Tensor:
+    def update(self, parts, du: Tensor, dp: Tensor, *, scenes: Tensor | None = None,
+               batch_size: int | None = None) -> Tensor:
         """Add one step and re-estimate.
 
         Args:
             parts: Jacobian source for this step (``JacobianParts`` with ``.jacobian(nu)``, or
-                a callable nu (B,) -> A (B, M*d, N*d)).
-            du: (B, N*d) or (B, N, d) observed boundary displacement of the step.
+                a callable nu (B,) -> A (B, M*d, N*d)); with ``scenes``, of those n scenes.
+            du: (B, N*d) or (B, N, d) observed boundary displacement of the step ((n, ...)
+                with ``scenes``).
             dp: (B, M*d) or (B, M, d) measured gripper displacement of the step.
+            scenes: (n,) indices of the scenes this step is for, out of ``batch_size``
+                (a group of scenes whose boundaries have their own size, e.g. one level of
+                the servo's coarse-to-fine); None: every scene. The other scenes' windows and
+                estimates are left as they are.
+            batch_size: B, with ``scenes``.
 
         Returns:
             (B,) the current estimate (also written into the BEM).
         """
         du = _flat(du, "du", None)
         dp = _flat(dp, "dp", du.shape[0]).to(du)
+        group = None
+        if scenes is not None:
+            if not isinstance(batch_size, int) or batch_size < 1:
+                raise ShapeError(f"batch_size: expected an int >= 1 with scenes, got {batch_size!r}")
+            group = torch.as_tensor(scenes, dtype=torch.long, device=du.device).reshape(-1)
+            if group.numel() != du.shape[0] or bool(((group < 0) | (group >= batch_size)).any()) \
+                    or torch.unique(group).numel() != group.numel():
+                raise ShapeError(f"scenes: expected {du.shape[0]} distinct indices in "
+                                 f"[0, {batch_size}), got {group.tolist()}")
+            du_group = du
+            du = du.new_zeros(batch_size, du.shape[1]).index_copy_(0, group, du)
+            dp = dp.new_zeros(batch_size, dp.shape[1]).index_copy_(0, group, dp)
         b = du.shape[0]
         if self._entries and self._entries[0][1].shape[0] != b:
             raise ShapeError(
@@ -575,7 +620,15 @@ class PoissonEstimator:
         ) & (ndu > 0) & (ndp > 0)
         used = ok.clone()
         if bool(ok.any()):
-            if self.surrogate is not None:
+            if group is not None:
+                # the surrogate's solves for this step's accepted scenes only
+                acc = ok[group]
+                rows, du_rows = group, du_group
+                if isinstance(parts, JacobianParts) and not bool(acc.all()):
+                    keep = torch.nonzero(acc).flatten()
+                    parts, du_rows, rows = parts.select(keep), du_group[keep], group[keep]
+                parts = self._group_source(parts, du_rows, rows, b)
+            elif self.surrogate is not None:
                 parts = ChebyshevPrediction(parts, du.detach(), self.bounds, self.surrogate)
             self._entries.append([parts, du.detach(), dp.detach(), ok.to(du.dtype)])
             # keep each scene's newest `window` accepted steps; drop entries nobody uses
@@ -597,6 +650,11 @@ class PoissonEstimator:
             )
             nu = torch.where(have, res.nu, prev)
             scale = torch.where(have, res.scale, torch.ones_like(res.scale))
+            if group is not None:  # the other scenes keep their estimates
+                mine = torch.zeros_like(have).index_fill_(0, group, True)
+                nu = torch.where(mine, nu, prev)
+                if self._scale is not None:
+                    scale = torch.where(mine, scale, self._scale.to(scale))
             self._nu, self._scale = nu, scale
             objective, steps = res.objective, res.steps
         else:

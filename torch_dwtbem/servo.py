@@ -625,23 +625,45 @@ class ShapeServo(nn.Module):
         prev, self._previous = self._previous, {"data": step_data, "points": points.detach()}
         if prev is None:
             return
+        B = points.shape[0]
         for q, (idx, _parts, _offset, nodes, seen) in step_data.items():
             if q not in prev["data"]:
                 continue
             pidx, pparts, _poffset, pnodes, pseen = prev["data"][q]
+            stay = None
             if pidx.shape != idx.shape or not bool((pidx == idx).all()):
-                continue
+                # the previous step's group at this level has changed: the scenes still in it
+                # give their motion, those that moved to another level zero motion (skipped,
+                # as a scene alone skips the step where its level changes)
+                pos = torch.full((B,), -1, dtype=torch.long, device=idx.device)
+                pos[idx] = torch.arange(len(idx), device=idx.device)
+                here = pos[pidx]
+                stay = here >= 0
+                if not bool(stay.any()):
+                    continue
+                nodes_now = pnodes.clone()
+                nodes_now[stay] = nodes[here[stay]]
+                if seen is not None:
+                    seen_now = pseen.clone() if pseen is not None else torch.ones(
+                        len(pidx), seen.shape[1], dtype=torch.bool, device=seen.device)
+                    seen_now[stay] = seen[here[stay]]
+                    seen = seen_now
+                nodes = nodes_now
             du = nodes - pnodes
             if seen is not None or pseen is not None:
                 du = _seen_motion(du, seen, pseen, closed=closed)
-            du = du.reshape(len(idx), -1)
-            dp = (points[idx] - prev["points"][idx]).reshape(len(idx), -1)
-            if len(idx) == points.shape[0]:
+            du = du.reshape(len(pidx), -1)
+            dp = (points[pidx] - prev["points"][pidx]).reshape(len(pidx), -1)
+            if stay is not None:
+                dp = dp * stay[:, None].to(dp.dtype)
+            if len(pidx) == B and stay is None:
                 self.estimator.update(pparts, du, dp)
-                used = self.estimator.history[-1]["used"] if self.estimator.history else None
-                if used is not None:
-                    used = used.to(torch.bool)
-                    self._has_motion = used if self._has_motion is None else self._has_motion | used
+            else:  # one level group: its scenes' windows only (a scene alone gets the same)
+                self.estimator.update(pparts, du, dp, scenes=pidx, batch_size=B)
+            used = self.estimator.history[-1]["used"] if self.estimator.history else None
+            if used is not None:
+                used = used.to(torch.bool)
+                self._has_motion = used if self._has_motion is None else self._has_motion | used
 
     def _supervise(self, error: Tensor, completeness: Tensor) -> tuple[tuple, tuple]:
         """Per-scene status and reason; updates the level for coarse-to-fine refinement."""

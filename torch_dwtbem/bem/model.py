@@ -235,6 +235,18 @@ class JacobianParts:
         }
         return dataclasses.replace(self, **changes)
 
+    def select(self, scenes: Tensor) -> JacobianParts:
+        """The parts of scenes ``scenes`` (n,) int64 of this batch (fields shared by the
+        batch, of leading size 1, stay shared)."""
+        B = self.batch_size
+        scenes = torch.as_tensor(scenes, dtype=torch.long, device=self.Ga.device).reshape(-1)
+        changes = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if B > 1 and isinstance(v, Tensor) and v.dim() > 0 and v.shape[0] == B:
+                changes[f.name] = v.index_select(0, scenes)
+        return dataclasses.replace(self, **changes)
+
     def _operators(self, nu: Tensor):
         """nu (plane strain), 1/(1-nu), G, H, G_p, H_p; G and G_p are returned **without**
         their common factor 1/(1-nu) (it cancels in G_p G^-1), and H = None: use :meth:`_sh`."""
