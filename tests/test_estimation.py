@@ -311,3 +311,32 @@ def test_group_updates_equal_scenes_alone(surrogate):
             est.update(fn_of([0, 2]), du, dp, scenes=torch.tensor(bad), batch_size=3)
     with pytest.raises(ShapeError, match="batch_size"):
         est.update(fn_of([0, 2]), du, dp, scenes=torch.tensor([0, 2]))
+
+
+def test_update_groups_equals_one_update_per_group():
+    """``update_groups``: the groups' steps of one control step at once give the estimates of
+    one ``update`` per group (one re-estimate instead of one per group)."""
+    gen = torch.Generator().manual_seed(4)
+    true = torch.tensor([0.21, 0.3, 0.41, 0.36], dtype=torch.float64)
+    a0 = torch.randn(4, 6, 8, generator=gen, dtype=torch.float64)
+    a1 = torch.randn(4, 6, 8, generator=gen, dtype=torch.float64)
+
+    def fn_of(rows):
+        return lambda nu: a0[rows] + (nu / (1 - nu)).reshape(-1, 1, 1) * a1[rows]
+
+    one, many = PoissonEstimator(window=3), PoissonEstimator(window=3)
+    for k in range(5):
+        groups = [[0, 1, 2, 3]] if k == 0 else [[0, 3], [2], [1]]
+        steps = []
+        for g in groups:
+            du = torch.randn(len(g), 8, generator=gen, dtype=torch.float64)
+            dp = (fn_of(g)(true[g]) @ du[..., None])[..., 0]
+            steps.append((fn_of(g), du, dp, torch.tensor(g)))
+            one.update(fn_of(g), du, dp, scenes=torch.tensor(g), batch_size=4)
+        many.update_groups(steps, 4)
+        torch.testing.assert_close(many.nu, one.nu, rtol=1e-12, atol=1e-14)
+        assert bool((many.history[-1]["used"] == torch.stack(
+            [h["used"] for h in one.history[-len(groups):]]).any(0)).all())
+    torch.testing.assert_close(many.nu, true, atol=1e-3, rtol=0)
+    with pytest.raises(ShapeError, match="steps"):
+        many.update_groups([], 4)

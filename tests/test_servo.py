@@ -280,7 +280,9 @@ def test_estimator_batch_equals_scenes_alone_across_level_groups():
         return out, servo
 
     batch, servo = run([0, 1, 2])
-    assert any(bool(h["used"][1]) and not bool(h["used"][0]) for h in servo.estimator.history)
+    # every control step after the split still feeds both groups (one history entry each)
+    assert len(servo.estimator.history) == steps - 1
+    assert all(bool(h["used"][1]) and bool(h["used"][0]) for h in servo.estimator.history[2:])
     for b in range(B):
         alone, _ = run([b])
         for (lin, nu, gain), (lin_b, nu_b, gain_b) in zip(batch, alone, strict=True):

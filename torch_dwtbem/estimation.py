@@ -592,6 +592,31 @@ class PoissonEstimator:
         Returns:
             (B,) the current estimate (also written into the BEM).
         """
+        return self._reestimate(*self._add_step(parts, du, dp, scenes, batch_size))
+
+    def update_groups(self, steps, batch_size: int) -> Tensor:
+        """Steps of several groups of scenes (disjoint) at once: the same as :meth:`update`
+        with ``scenes`` for each group, with one re-estimate at the end.
+
+        Args:
+            steps: (parts, du, dp, scenes) per group, as :meth:`update` takes them.
+            batch_size: B.
+
+        Returns:
+            (B,) the current estimate.
+        """
+        if not steps:
+            raise ShapeError("steps: expected at least one (parts, du, dp, scenes)")
+        used = mine = like = None
+        for parts, du, dp, scenes in steps:
+            u, m, like = self._add_step(parts, du, dp, scenes, batch_size)
+            used = u if used is None else used | u
+            mine = m if mine is None else mine | m
+        return self._reestimate(used, mine, like)
+
+    def _add_step(self, parts, du, dp, scenes, batch_size):
+        """Validate a step and add it to the window: (accepted (B,), the step's scenes as a
+        (B,) mask or None for all, a (B, n) tensor of the batch's dtype and device)."""
         du = _flat(du, "du", None)
         dp = _flat(dp, "dp", du.shape[0]).to(du)
         group = None
@@ -618,29 +643,42 @@ class PoissonEstimator:
         ok = (ndu >= self.min_motion) & (ndp >= self.min_motion) & (
             ndp >= self.min_relative_motion * largest
         ) & (ndu > 0) & (ndp > 0)
-        used = ok.clone()
         if bool(ok.any()):
+            source = parts
             if group is not None:
                 # the surrogate's solves for this step's accepted scenes only
                 acc = ok[group]
                 rows, du_rows = group, du_group
                 if isinstance(parts, JacobianParts) and not bool(acc.all()):
                     keep = torch.nonzero(acc).flatten()
-                    parts, du_rows, rows = parts.select(keep), du_group[keep], group[keep]
-                parts = self._group_source(parts, du_rows, rows, b)
+                    source, du_rows, rows = parts.select(keep), du_group[keep], group[keep]
+                source = self._group_source(source, du_rows, rows, b)
+            elif self.surrogate is not None and isinstance(parts, JacobianParts) \
+                    and not bool(ok.all()):  # the solves for the accepted scenes only
+                keep = torch.nonzero(ok).flatten()
+                source = ChebyshevPrediction(parts.select(keep), du[keep].detach(), self.bounds,
+                                             self.surrogate).scattered(keep, b)
             elif self.surrogate is not None:
-                parts = ChebyshevPrediction(parts, du.detach(), self.bounds, self.surrogate)
-            self._entries.append([parts, du.detach(), dp.detach(), ok.to(du.dtype)])
+                source = ChebyshevPrediction(parts, du.detach(), self.bounds, self.surrogate)
+            self._entries.append([source, du.detach(), dp.detach(), ok.to(du.dtype)])
             # keep each scene's newest `window` accepted steps; drop entries nobody uses
             count = torch.zeros(b, dtype=torch.int64, device=du.device)
             for e in reversed(self._entries):
                 count = count + (e[3] > 0).to(torch.int64)
                 e[3] = e[3] * (count <= self.window).to(du.dtype)
             self._entries = [e for e in self._entries if bool((e[3] > 0).any())]
-        prev = self.nu.to(du).expand(b).clone()
+        mine = None
+        if group is not None:
+            mine = torch.zeros(b, dtype=torch.bool, device=du.device).index_fill_(0, group, True)
+        return ok, mine, du
+
+    def _reestimate(self, used: Tensor, mine: Tensor | None, like: Tensor) -> Tensor:
+        """Re-estimate from the window (scenes ``mine`` only, None: all) and record it."""
+        b = like.shape[0]
+        prev = self.nu.to(like).expand(b).clone()
         if self._entries:
             have = sum((e[3] > 0).to(torch.int64) for e in self._entries) > 0
-            prior = self._initial.to(du).expand(b) if self._prior is None else self._prior
+            prior = self._initial.to(like).expand(b) if self._prior is None else self._prior
             res = estimate_nu(
                 [e[0] for e in self._entries], [e[1] for e in self._entries],
                 [e[2] for e in self._entries], weights=[e[3] for e in self._entries],
@@ -650,8 +688,7 @@ class PoissonEstimator:
             )
             nu = torch.where(have, res.nu, prev)
             scale = torch.where(have, res.scale, torch.ones_like(res.scale))
-            if group is not None:  # the other scenes keep their estimates
-                mine = torch.zeros_like(have).index_fill_(0, group, True)
+            if mine is not None:  # the other scenes keep their estimates
                 nu = torch.where(mine, nu, prev)
                 if self._scale is not None:
                     scale = torch.where(mine, scale, self._scale.to(scale))
@@ -659,9 +696,10 @@ class PoissonEstimator:
             objective, steps = res.objective, res.steps
         else:
             nu, objective = prev, torch.zeros_like(prev)
-            steps = torch.zeros(b, dtype=torch.int64, device=du.device)
+            steps = torch.zeros(b, dtype=torch.int64, device=like.device)
         if self.bem is not None and self._nu is not None:
             _write_nu(self.bem, self._nu)
-        self.history.append(dict(nu=nu.clone(), used=used, steps=steps, objective=objective,
+        self.history.append(dict(nu=nu.clone(), used=used.clone(), steps=steps,
+                                 objective=objective,
                                  scale=None if self._scale is None else self._scale.clone()))
         return nu

@@ -626,6 +626,7 @@ class ShapeServo(nn.Module):
         if prev is None:
             return
         B = points.shape[0]
+        steps = []
         for q, (idx, _parts, _offset, nodes, seen) in step_data.items():
             if q not in prev["data"]:
                 continue
@@ -656,14 +657,16 @@ class ShapeServo(nn.Module):
             dp = (points[pidx] - prev["points"][pidx]).reshape(len(pidx), -1)
             if stay is not None:
                 dp = dp * stay[:, None].to(dp.dtype)
-            if len(pidx) == B and stay is None:
-                self.estimator.update(pparts, du, dp)
-            else:  # one level group: its scenes' windows only (a scene alone gets the same)
-                self.estimator.update(pparts, du, dp, scenes=pidx, batch_size=B)
-            used = self.estimator.history[-1]["used"] if self.estimator.history else None
-            if used is not None:
-                used = used.to(torch.bool)
-                self._has_motion = used if self._has_motion is None else self._has_motion | used
+            steps.append((pparts, du, dp, None if len(pidx) == B and stay is None else pidx))
+        if not steps:
+            return
+        if len(steps) == 1 and steps[0][3] is None:
+            self.estimator.update(*steps[0][:3])
+        else:  # level groups: each its scenes' windows (a scene alone gets the same), one
+            # re-estimate for the step
+            self.estimator.update_groups(steps, B)
+        used = self.estimator.history[-1]["used"].to(torch.bool)
+        self._has_motion = used if self._has_motion is None else self._has_motion | used
 
     def _supervise(self, error: Tensor, completeness: Tensor) -> tuple[tuple, tuple]:
         """Per-scene status and reason; updates the level for coarse-to-fine refinement."""
