@@ -123,7 +123,12 @@ def write_markdown() -> None:
              "In the sixth session the fixed-law rows (curve2d, curve3d, "
              "methods_contour_fixed) were re-run with b3166d1 (level groups of a "
              "per-scene-nu batch take the one-nu BEM path): their final errors are equal "
-             "to 4 decimals, only the times changed. "
+             "to 4 decimals, only the times changed. The contour rows with the estimator "
+             "(contour, contour_occ40, contour_psm, the four contour nu rows and "
+             "methods_contour, _rot30, _rot30plus, _occ40) were re-run with 11c8170: the "
+             "estimator now takes the steps of every coarse-to-fine level group (before, "
+             "batched scenes stopped estimating once their levels differed), so they "
+             "estimate every step and their time per iteration is 1.3-1.8x higher. "
              "Time columns are each run's own and vary with this "
              "machine's load by up to ~1.5x between runs; compare methods "
              "within one table (one run).", ""]

@@ -610,6 +610,8 @@ class PoissonEstimator:
         used = mine = like = None
         for parts, du, dp, scenes in steps:
             u, m, like = self._add_step(parts, du, dp, scenes, batch_size)
+            if m is None:  # a step of every scene
+                m = torch.ones_like(u)
             used = u if used is None else used | u
             mine = m if mine is None else mine | m
         return self._reestimate(used, mine, like)
