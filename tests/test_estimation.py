@@ -338,5 +338,11 @@ def test_update_groups_equals_one_update_per_group():
         assert bool((many.history[-1]["used"] == torch.stack(
             [h["used"] for h in one.history[-len(groups):]]).any(0)).all())
     torch.testing.assert_close(many.nu, true, atol=1e-3, rtol=0)
+    # a whole-batch step (scenes None) is taken as by update
+    du = torch.randn(4, 8, generator=gen, dtype=torch.float64)
+    dp = (fn_of([0, 1, 2, 3])(true) @ du[..., None])[..., 0]
+    one.update(fn_of([0, 1, 2, 3]), du, dp)
+    many.update_groups([(fn_of([0, 1, 2, 3]), du, dp, None)], 4)
+    torch.testing.assert_close(many.nu, one.nu, rtol=1e-12, atol=1e-14)
     with pytest.raises(ShapeError, match="steps"):
         many.update_groups([], 4)
