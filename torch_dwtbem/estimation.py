@@ -538,18 +538,21 @@ class PoissonEstimator:
         self._prior = prior
         self.reset()
 
-    def _group_source(self, parts, du: Tensor, group: Tensor, batch_size: int):
-        """The Jacobian source of a step of scenes ``group`` (du (n, k)) as one of the whole
-        batch: the group's predictions, zero for the other scenes (whose steps carry no
+    def _step_source(self, parts, du: Tensor, rows: Tensor | None, batch_size: int):
+        """The Jacobian source of a step whose rows (du (n, k)) are the batch scenes ``rows``
+        (None: every scene, in order): the surrogate (or ``parts`` itself for exact
+        evaluation), predicting zero for the scenes not in ``rows`` (their steps carry no
         weight)."""
         if self.surrogate is not None:
-            return ChebyshevPrediction(parts, du.detach(), self.bounds, self.surrogate) \
-                .scattered(group, batch_size)
+            pred = ChebyshevPrediction(parts, du.detach(), self.bounds, self.surrogate)
+            return pred if rows is None else pred.scattered(rows, batch_size)
+        if rows is None:
+            return parts
 
         def source(nu: Tensor) -> Tensor:  # (B,) -> (B, m, k)
-            a = _jacobian(parts, nu[group])
+            a = _jacobian(parts, nu[rows])
             out = a.new_zeros((batch_size,) + tuple(a.shape[1:]))
-            out[group] = a
+            out[rows] = a
             return out
 
         return source
@@ -646,22 +649,15 @@ class PoissonEstimator:
             ndp >= self.min_relative_motion * largest
         ) & (ndu > 0) & (ndp > 0)
         if bool(ok.any()):
-            source = parts
-            if group is not None:
-                # the surrogate's solves for this step's accepted scenes only
-                acc = ok[group]
-                rows, du_rows = group, du_group
-                if isinstance(parts, JacobianParts) and not bool(acc.all()):
-                    keep = torch.nonzero(acc).flatten()
-                    source, du_rows, rows = parts.select(keep), du_group[keep], group[keep]
-                source = self._group_source(source, du_rows, rows, b)
-            elif self.surrogate is not None and isinstance(parts, JacobianParts) \
-                    and not bool(ok.all()):  # the solves for the accepted scenes only
-                keep = torch.nonzero(ok).flatten()
-                source = ChebyshevPrediction(parts.select(keep), du[keep].detach(), self.bounds,
-                                             self.surrogate).scattered(keep, b)
-            elif self.surrogate is not None:
-                source = ChebyshevPrediction(parts, du.detach(), self.bounds, self.surrogate)
+            # the step's Jacobian source, for its accepted scenes only (the surrogate's solves
+            # are the cost): rows = the batch scenes of the source's rows, None: all in order
+            rows, du_rows = group, (du if group is None else du_group)
+            acc = ok if group is None else ok[group]
+            if isinstance(parts, JacobianParts) and not bool(acc.all()):
+                keep = torch.nonzero(acc).flatten()
+                parts, du_rows = parts.select(keep), du_rows[keep]
+                rows = keep if group is None else group[keep]
+            source = self._step_source(parts, du_rows, rows, b)
             self._entries.append([source, du.detach(), dp.detach(), ok.to(du.dtype)])
             # keep each scene's newest `window` accepted steps; drop entries nobody uses
             count = torch.zeros(b, dtype=torch.int64, device=du.device)
