@@ -25,6 +25,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from .._caching import normal_tensors
 from .._checks import ShapeError, check_finite, check_mask, check_shape
 
 __all__ = ["Boundary"]
@@ -318,7 +319,7 @@ class Boundary:
         hit = _AVG_CACHE.get(key)
         if hit is not None and hit[0] is self.elements:
             return hit[1]
-        P = self._averaging_matrix()
+        P = normal_tensors(self._averaging_matrix)()
         if len(_AVG_CACHE) > 64:
             _AVG_CACHE.clear()
         _AVG_CACHE[key] = (self.elements, P)
@@ -439,6 +440,7 @@ class Boundary:
 
 
 @functools.lru_cache(maxsize=64)
+@normal_tensors
 def _polyline_topology(counts: tuple, closed: bool, device: str) -> tuple[Tensor, Tensor]:
     """(elements (E, 2), element_loop (E,)) of consecutive-node segments, loop by loop."""
     elems, loop_id, start = [], [], 0
@@ -453,6 +455,7 @@ def _polyline_topology(counts: tuple, closed: bool, device: str) -> tuple[Tensor
 
 
 @functools.lru_cache(maxsize=32)
+@normal_tensors
 def _slab_faces(h: int, w: int, device: str) -> Tensor:
     """Quads of :meth:`Boundary.slab`: top (0..hw-1), bottom (hw..2hw-1, reversed) and side
     walls on the top's border edges (each taken against its own face's direction)."""
@@ -481,11 +484,12 @@ def _segment_adjacency(el: Tensor) -> Tensor:
     hit = _ADJ_CACHE.get(key)
     if hit is not None and hit[0] is el:
         return hit[1]
-    E = el.shape[0]
-    a = torch.arange(E, device=el.device)
-    share = el[:, None, 1] == el[None, :, 0]  # element i ends where j starts
-    i, j = torch.nonzero(share, as_tuple=True)
-    out = torch.stack([a[i], a[j]], -1)
+    with torch.inference_mode(False):  # cached: a normal tensor (see _caching)
+        E = el.shape[0]
+        a = torch.arange(E, device=el.device)
+        share = el[:, None, 1] == el[None, :, 0]  # element i ends where j starts
+        i, j = torch.nonzero(share, as_tuple=True)
+        out = torch.stack([a[i], a[j]], -1)
     if len(_ADJ_CACHE) > 64:
         _ADJ_CACHE.clear()
     _ADJ_CACHE[key] = (el, out)
@@ -493,6 +497,7 @@ def _segment_adjacency(el: Tensor) -> Tensor:
 
 
 @functools.lru_cache(maxsize=64)
+@normal_tensors
 def _non_adjacent(el_key: tuple, device: str) -> Tensor:
     """(E, E) bool: segments sharing no node (cached per topology)."""
     el = torch.tensor(el_key, dtype=torch.int64).reshape(-1, 2)

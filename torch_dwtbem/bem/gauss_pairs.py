@@ -37,6 +37,7 @@ import math
 import torch
 from torch import Tensor
 
+from .._caching import normal_tensors
 from .boundary import Boundary
 from .distance import pair_distance
 from .kernels import (
@@ -160,6 +161,7 @@ def _graph(*ts: Tensor) -> bool:
 
 
 @functools.lru_cache(maxsize=16)
+@normal_tensors
 def _block_maps(dtype, device):
     """Per matrix (U_a, U_b, T_a, T_b): the component row of each of the 9 entries (i, j) of a
     3 x 3 block and its factor (the kernels' constants and signs)."""

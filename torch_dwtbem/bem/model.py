@@ -105,8 +105,9 @@ def _nu_consts(like: Tensor) -> tuple[Tensor, Tensor]:
     key = (like.dtype, str(like.device))
     hit = _NU_CONST.get(key)
     if hit is None:
-        hit = tuple(torch.tensor(v, dtype=like.dtype, device=like.device)
-                    for v in ([1.0, 1.0, 3.0], [1.0, 2.0, 4.0]))
+        with torch.inference_mode(False):  # cached: a normal tensor (see _caching)
+            hit = tuple(torch.tensor(v, dtype=like.dtype, device=like.device)
+                        for v in ([1.0, 1.0, 3.0], [1.0, 2.0, 4.0]))
         _NU_CONST[key] = hit
     return hit
 
@@ -408,9 +409,10 @@ class JacobianParts:
         key = (B, Ed, self.Ga.dtype, self.Ga.device)
         bufs = _SCRATCH.pop(key, None)
         if bufs is None:
-            bufs = (self.Ga.new_empty(B, Ed, Ed),
-                    torch.empty(B, Ed, dtype=torch.int32, device=self.Ga.device),
-                    torch.empty(B, dtype=torch.int32, device=self.Ga.device))
+            with torch.inference_mode(False):  # kept for later calls (see _caching)
+                bufs = (self.Ga.new_empty(B, Ed, Ed),
+                        torch.empty(B, Ed, dtype=torch.int32, device=self.Ga.device),
+                        torch.empty(B, dtype=torch.int32, device=self.Ga.device))
         return key, bufs
 
     @staticmethod
@@ -866,7 +868,8 @@ def _const(value: float, dtype, device) -> Tensor:
     key = (value, dtype, str(device))
     hit = _CONST_CACHE.get(key)
     if hit is None:
-        hit = _CONST_CACHE[key] = torch.tensor(value, dtype=dtype, device=device)
+        with torch.inference_mode(False):  # cached: a normal tensor (see _caching)
+            hit = _CONST_CACHE[key] = torch.tensor(value, dtype=dtype, device=device)
     return hit
 
 
@@ -875,7 +878,8 @@ def _cached_eye(d: int, dtype, device) -> Tensor:
     key = ("eye", d, dtype, str(device))
     hit = _CONST_CACHE.get(key)
     if hit is None:
-        hit = _CONST_CACHE[key] = torch.eye(d, dtype=dtype, device=device)
+        with torch.inference_mode(False):
+            hit = _CONST_CACHE[key] = torch.eye(d, dtype=dtype, device=device)
     return hit
 
 
@@ -889,10 +893,11 @@ def _nodal_cols(nodal: Tensor, d: int, layout: str, shared: Tensor | None) -> Te
     if hit is not None and hit[0] is shared:
         return hit[1]
     Bn, E, N = nodal.shape
-    K = nodal.new_zeros(Bn, d, E, N, d)
-    for j in range(d):
-        K[:, j, :, :, j] = nodal
-    K = K.reshape(Bn, d * E, N * d)
+    with torch.inference_mode(False):  # (cached when shared: a normal tensor, see _caching)
+        K = nodal.new_zeros(Bn, d, E, N, d)
+        for j in range(d):
+            K[:, j, :, :, j] = nodal
+        K = K.reshape(Bn, d * E, N * d)
     if shared is not None:
         if len(_NODAL_CACHE) > 64:
             _NODAL_CACHE.clear()
@@ -905,8 +910,9 @@ def _half_identity(E: int, d: int, layout: str, dtype, device) -> Tensor:
     key = (E, d, layout, dtype, str(device))
     hit = _HALF_CACHE.get(key)
     if hit is None:
-        eye = 0.5 * torch.eye(E * d, dtype=dtype, device=device)[None]
-        hit = _layout_cols(eye, d, layout).contiguous()
+        with torch.inference_mode(False):  # cached: a normal tensor (see _caching)
+            eye = 0.5 * torch.eye(E * d, dtype=dtype, device=device)[None]
+            hit = _layout_cols(eye, d, layout).contiguous()
         if len(_HALF_CACHE) > 64:
             _HALF_CACHE.clear()
         _HALF_CACHE[key] = hit

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .._caching import normal_tensors
+
 __all__ = ["cached_rule", "gauss_legendre", "rule", "shape_functions"]
 
 
@@ -109,6 +111,7 @@ def shape_functions(kind: str, xi: Tensor) -> tuple[Tensor, Tensor]:
 
 
 @functools.lru_cache(maxsize=256)
+@normal_tensors
 def _cached(kind: str, n: int, level: int, dtype: torch.dtype, device: str):
     xi, w = rule(kind, n, level, dtype=dtype, device=device)
     N, dN = shape_functions(kind, xi)

@@ -115,9 +115,10 @@ def _coefficients(X: Tensor, orient: Tensor, geometry=None) -> Tensor:
     scale = _COEF_SCALE.get(key)
     if scale is None:
         c8, k2 = _C8, _K2
-        scale = torch.tensor([1, 1, 1, -1, 1, c8, c8, c8, c8, c8, c8, -2 * c8, 0.5 * c8,
-                              -0.5 * k2, -k2, 2 * k2, 2 * k2, k2], dtype=X.dtype,
-                             device=X.device)[:, None, None]
+        with torch.inference_mode(False):  # cached: a normal tensor (see _caching)
+            scale = torch.tensor([1, 1, 1, -1, 1, c8, c8, c8, c8, c8, c8, -2 * c8, 0.5 * c8,
+                                  -0.5 * k2, -k2, 2 * k2, 2 * k2, k2], dtype=X.dtype,
+                                 device=X.device)[:, None, None]
         _COEF_SCALE[key] = scale
     return base.mul_(scale)[:, :, None, :]  # (the stack is a fresh temporary)
 
@@ -344,8 +345,10 @@ def _integrals(points: Tensor, elements: Tensor, X: Tensor, orient: Tensor, self
         hit = None
     fresh = hit is None
     if fresh:  # buffers, their entry views and their matrix views
-        outs = [points.new_empty(B, P, 2, 2, E) for _ in range(nmat)]
-        hit = (outs, _blocks(outs), [o.view(B, P * 2, 2 * E) for o in outs])
+        # (kept in the workspace for later calls: normal tensors, see _caching)
+        with torch.inference_mode(False):
+            outs = [points.new_empty(B, P, 2, 2, E) for _ in range(nmat)]
+            hit = (outs, _blocks(outs), [o.view(B, P * 2, 2 * E) for o in outs])
         if workspace is not None:  # one geometry size kept (fresh large buffers page-fault)
             workspace.clear()
             workspace[key] = hit

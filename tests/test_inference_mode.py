@@ -1,0 +1,87 @@
+"""A first call under ``torch.inference_mode()`` must not break later calls.
+
+The library caches constants, topology tensors and buffers at module level; a cache first
+filled inside inference mode used to hold inference tensors, after which every call outside
+it failed ("Inplace update to inference tensor outside InferenceMode", "Inference tensors
+cannot be saved for backward"). Run in a fresh interpreter: the caches must start empty.
+"""
+
+import subprocess
+import sys
+import textwrap
+
+SCRIPT = textwrap.dedent("""
+    import math, torch
+    from torch_dwtbem import BEM, ShapeServo, ShapeSignal
+    from torch_dwtbem.bem import Boundary
+
+    D = torch.float64
+    th = torch.arange(32, dtype=D) * (2 * math.pi / 32)
+    ring = torch.stack([40 * th.cos(), 25 * th.sin()], -1)[None]
+    p = torch.tensor([[[0.0, 0.0], [10.0, 5.0]]], dtype=D)
+
+    def cube(n=3):  # a closed quad surface around the origin, outward faces
+        g = torch.linspace(-1, 1, n + 1, dtype=D).tolist()
+        nodes, faces, index = [], [], {}
+        def node(x):
+            key = tuple(round(v, 9) for v in x)
+            if key not in index:
+                index[key] = len(nodes)
+                nodes.append(list(key))
+            return index[key]
+        for axis in range(3):
+            other = [a for a in range(3) if a != axis]
+            for sign in (-1.0, 1.0):
+                for i in range(n):
+                    for j in range(n):
+                        quad = []
+                        for a, b in ((i, j), (i + 1, j), (i + 1, j + 1), (i, j + 1)):
+                            x = [0.0, 0.0, 0.0]
+                            x[axis], x[other[0]], x[other[1]] = sign, g[a], g[b]
+                            quad.append(node(x))
+                        faces.append(quad if sign > 0 else quad[::-1])
+        return torch.tensor(nodes, dtype=D)[None], torch.tensor(faces)
+
+    def contour(shift=0.0):
+        t = torch.arange(512, dtype=D) * (2 * math.pi / 512)
+        pts = torch.stack([150 * t.cos() + 400 + shift,
+                           100 * (1 + 0.04 * torch.cos(3 * t)) * t.sin() + 300], -1)[None]
+        return ShapeSignal.contour(pts, 128)
+
+    grippers = torch.tensor([[[400.0, 300.0], [460.0, 320.0], [340.0, 270.0]]], dtype=D)
+
+    def run_all():
+        out = []
+        closed = Boundary.polyline(ring, True)
+        out.append(BEM(nu=0.3, learnable=False).jacobian(closed, p))
+        out.append(BEM(nu=0.3).jacobian(closed, p))
+        out.append(BEM(nu=0.3).precompute(closed, p).jacobian(0.3))
+        out.append(BEM(nu=0.3).jacobian(Boundary.polyline(ring[:, :20], False), p))
+        nodes, faces = cube()
+        out.append(BEM(nu=0.3).jacobian(Boundary.mesh(nodes, faces), torch.zeros(1, 1, 3, dtype=D)))
+        servo = ShapeServo(levels=3, gain=2.0)  # online gain and nu: the estimator's path
+        for k in range(3):
+            command, _ = servo(contour(2.0 * k), contour(10.0), grippers)
+        out.append(command.linear)
+        fixed = ShapeServo(levels=3, gain=2.0, adapt_gain=False, estimator=None)
+        out.append(fixed(contour(), contour(10.0), grippers)[0].linear)
+        return out
+
+    with torch.inference_mode():
+        first = run_all()
+    later = run_all()  # raised before the fix
+    for a, b in zip(first, later, strict=True):
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-12), float((a - b).abs().max())
+    bem = BEM(nu=0.3)  # autograd through cached tensors first built in inference mode
+    bem.jacobian(Boundary.polyline(ring, True), p).sum().backward()
+    grads = [q.grad for q in bem.parameters()]
+    assert grads and all(g is not None and torch.isfinite(g).all() for g in grads)
+    print("ok")
+""")
+
+
+def test_first_call_in_inference_mode_leaves_later_calls_working():
+    res = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip().endswith("ok")
