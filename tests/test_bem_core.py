@@ -568,3 +568,41 @@ def test_inference_mode_and_in_place_node_updates():
     assert float((ref2 - A0).abs().max()) > 1e-3
     torch.testing.assert_close(bem.jacobian(b, pts), ref2, rtol=1e-12,
                                atol=1e-15 * float(ref2.abs().max()))  # (as above)
+
+
+def test_points_outside_the_body_are_refused():
+    """A closed boundary's interior representation gives zero displacement outside the body:
+    such points raise instead of silently moving by nothing (2D, a hole, 3D)."""
+    b = Boundary.polyline(ring(32, 40.0)[None], True)
+    inside = torch.tensor([[[0.0, 0.0], [10.0, 5.0]]], dtype=F64)
+    u = torch.tensor([1.0, 2.0], dtype=F64).expand(1, 32, 2)
+    torch.testing.assert_close(BEM(nu=0.3)(b, u, inside), u[:, :2])  # inside: as before
+    outside = torch.tensor([[[0.0, 0.0], [100.0, 0.0]]], dtype=F64)
+    for bem in (BEM(nu=0.3), BEM(nu=0.3, learnable=False)):  # the premixed path as well
+        with pytest.raises(ShapeError, match="point 1 of scene 0 outside"):
+            bem.jacobian(b, outside)
+    # two scenes: the message names the one outside
+    b2 = Boundary.polyline(ring(32, 40.0)[None].expand(2, -1, -1), True)
+    with pytest.raises(ShapeError, match="point 0 of scene 1"):
+        BEM(nu=0.3).jacobian(b2, torch.stack([inside[0], outside[0, [1, 0]]]))
+    # an annulus: the hole is outside the body
+    outer, inner = ring(64, 40.0), ring(32, 15.0).flip(0)
+    annulus = Boundary.polyline(torch.cat([outer, inner])[None], True, loops=[64, 32])
+    BEM(nu=0.3).jacobian(annulus, torch.tensor([[[25.0, 0.0]]], dtype=F64))
+    with pytest.raises(ShapeError, match="outside"):
+        BEM(nu=0.3).jacobian(annulus, torch.tensor([[[0.0, 0.0]]], dtype=F64))
+    # 3D: a closed sphere mesh
+    from test_bem_3d import icosphere
+    v, f = icosphere(1)
+    sphere = Boundary.mesh(v[None], f)
+    BEM(nu=0.3).jacobian(sphere, torch.zeros(1, 1, 3, dtype=F64))
+    with pytest.raises(ShapeError, match="outside"):
+        BEM(nu=0.3).jacobian(sphere, torch.tensor([[[0.0, 0.0, 2.0]]], dtype=F64))
+    # an open curve has no inside: no such test
+    BEM(nu=0.3).jacobian(Boundary.polyline(ring(32, 40.0)[None, :16], False), outside)
+
+
+def test_no_interior_points_is_a_clear_error():
+    b = Boundary.polyline(ring(32, 40.0)[None], True)
+    with pytest.raises(ShapeError, match="M >= 1"):
+        BEM(nu=0.3).jacobian(b, torch.zeros(1, 0, 2, dtype=F64))

@@ -39,7 +39,9 @@ SCRIPT = textwrap.dedent("""
                             x = [0.0, 0.0, 0.0]
                             x[axis], x[other[0]], x[other[1]] = sign, g[a], g[b]
                             quad.append(node(x))
-                        faces.append(quad if sign > 0 else quad[::-1])
+                        # (e_o0 x e_o1 = -e_1 for axis 1: flip it to face outward)
+                        outward = sign * (-1.0 if axis == 1 else 1.0) > 0
+                        faces.append(quad if outward else quad[::-1])
         return torch.tensor(nodes, dtype=D)[None], torch.tensor(faces)
 
     def contour(shift=0.0):

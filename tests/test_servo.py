@@ -497,6 +497,63 @@ def test_batch_size_change_without_reset():
     torch.testing.assert_close(cmd.linear, ref.linear)
 
 
+def test_sampling_or_gripper_change_is_a_new_episode():
+    """A different number of samples, grippers or modality with the same batch size starts
+    a new episode (the estimator's window and the histories do not fit the new data), as a
+    batch-size change does; it used to fail inside the estimator, half-updated."""
+    tgt128, tgt256 = contour(128, bump=0.04), contour(256, bump=0.04)
+    cases = [
+        (contour(128), tgt128, grippers(), contour(256, shift=(1.0, 0.0)), tgt256, grippers()),
+        (contour(128), tgt128, grippers(), contour(128, shift=(1.0, 0.0)), tgt128,
+         grippers()[:, :2] + 0.5),
+    ]
+    for cur0, tgt0, g0, cur1, tgt1, g1 in cases:
+        servo = ShapeServo(levels=3, gain=2.0)
+        servo(cur0, tgt0, g0)
+        cmd, info = servo(cur1, tgt1, g1)
+        ref, ref_info = ShapeServo(levels=3, gain=2.0)(cur1, tgt1, g1)
+        assert info.iteration == 1
+        torch.testing.assert_close(cmd.linear, ref.linear)
+        torch.testing.assert_close(info.nu, ref_info.nu)
+
+
+def test_scene_too_occluded_to_align_holds_alone():
+    """One scene shows 5 points of its outline (too few to align): it holds as occluded,
+    with NaN errors (not measured), and the other scene goes on as if alone."""
+    mask = torch.zeros(1, 512, dtype=torch.bool)
+    mask[0, :5] = True
+    glimpse = ShapeSignal.contour(ellipse(), 128, mask)
+    tgt = contour(128, bump=0.04)
+    for kw in ({}, dict(adapt_gain=False, estimator=None)):
+        servo = ShapeServo(levels=3, gain=2.0, **kw)
+        alone = ShapeServo(levels=3, gain=2.0, **kw)
+        for k in range(3):  # seen, then blind, then seen again: the estimator skips the gaps
+            moved = contour(128, shift=(0.5 * k, 0.0))
+            second = glimpse if k == 1 else moved
+            cmd, info = servo(cat(moved, second), tgt, grippers(2))
+            ref, _ = alone(moved, tgt, grippers())
+            torch.testing.assert_close(cmd.linear[:1], ref.linear)
+            if k == 1:
+                assert info.status[1] == "occluded" and "completeness" in info.reason[1]
+                assert float(info.completeness[1]) < 0.05
+                assert math.isnan(float(info.error[1]))
+                assert bool((cmd.linear[1] == 0).all()) and bool(torch.isfinite(cmd.linear).all())
+        if servo.estimator is not None:  # both steps of scene 1 touch the blind frame
+            assert len(servo.estimator.history) == 2
+            assert not any(bool(h["used"][1]) for h in servo.estimator.history)
+
+
+def test_per_scene_nu_needs_its_batch():
+    servo = ShapeServo(levels=3, nu=torch.full((3,), 0.4, dtype=D))
+    with pytest.raises(ShapeError, match="one nu per scene for 3 scenes"):
+        servo(contour(), contour(shift=(1.0, 0.0)), grippers())
+
+
+def test_no_gripper_is_a_clear_error():
+    with pytest.raises(ShapeError, match="G >= 1"):
+        ShapeServo(levels=3)(contour(), contour(shift=(1.0, 0.0)), torch.zeros(1, 0, 2, dtype=D))
+
+
 # ----------------------------------------------------------------------------- estimator
 def test_estimator_in_the_loop_moves_nu():
     """ShapeServo(estimator=True) on a closed contour loop (kidney, linear plant nu = 0.3):

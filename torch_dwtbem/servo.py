@@ -173,6 +173,20 @@ def _seen_motion(du: Tensor, seen: Tensor | None, seen_before: Tensor | None, *,
     return filled * any_seen[:, None, None].to(du.dtype)
 
 
+def _substitute(current: ShapeSignal, target: ShapeSignal, scenes: Tensor) -> ShapeSignal:
+    """``current`` with the scenes ``scenes`` (bool (B,)) replaced by the target's samples
+    and mask (a stand-in for scenes that cannot be aligned; the caller holds them)."""
+    rows = scenes.reshape(-1, *[1] * (current.values.dim() - 1))
+    mrows = scenes.reshape(-1, *[1] * (current.mask.dim() - 1))
+    return dataclasses.replace(
+        current,
+        values=torch.where(rows, target.values.to(current.values), current.values),
+        mask=torch.where(mrows, target.mask.to(current.mask.device), current.mask),
+        completeness=torch.where(scenes, torch.ones_like(current.completeness),
+                                 current.completeness),
+    )
+
+
 def _fill(values: Tensor, mask: Tensor, kind: str) -> Tensor:
     """Interpolate values (B, C, ...) over unobserved samples (mask False)."""
     if kind == "surface":
@@ -319,12 +333,17 @@ class ShapeServo(nn.Module):
         self._previous: dict | None = None
         self._has_motion: Tensor | None = None
         self._step_factor: Tensor | None = None
+        self._signature: tuple | None = None
         if getattr(self, "estimator", None) is not None:
             self.estimator.reset()
 
     # ------------------------------------------------------------------ helpers
     def _nu(self, B: int, like: Tensor) -> Tensor:
-        return self.bem.nu.detach().to(like).expand(B).clone()
+        nu = self.bem.nu.detach()
+        if nu.dim() == 1 and nu.shape[0] not in (1, B):
+            raise ShapeError(f"nu: the servo holds one nu per scene for {nu.shape[0]} scenes, "
+                             f"got a batch of {B} (make the servo with nu of shape ({B},))")
+        return nu.to(like).expand(B).clone()
 
     def _check(self, current, target, gripper_points: Tensor) -> int:
         for name, sig in (("current", current), ("target", target)):
@@ -339,6 +358,8 @@ class ShapeServo(nn.Module):
             raise ShapeError(f"target: expected batch size 1 or {B}, got {target.batch_size}")
         d = 3 if current.kind == "surface" else current.values.shape[1]
         check_shape(gripper_points, [B, "G", d], "gripper_points")
+        if gripper_points.shape[1] == 0:
+            raise ShapeError(f"gripper_points: expected (B, G, {d}) with G >= 1, got G = 0")
         # a NaN or inf anywhere reaches the sum: the element-wise test runs only then
         if not math.isfinite(float(gripper_points.detach().sum())) \
                 and not bool(torch.isfinite(gripper_points).all()):
@@ -376,17 +397,36 @@ class ShapeServo(nn.Module):
             )
         target = target.to(dtype=dtype, device=dev) if target.values.dtype != dtype else target
         points = gripper_points.to(dtype)
-        if self._level is not None and self._level.shape[0] != B:
-            self.reset()  # a new batch is a new episode
+        # a new batch, sampling, modality or gripper count is a new episode (the windows and
+        # histories of the old one do not fit it)
+        signature = (B, current.kind, tuple(current.values.shape[1:]), G, dtype, dev)
+        if self._signature is not None and self._signature != signature:
+            self.reset()
+        self._signature = signature
         if self._level is None:
             self._level = torch.full((B,), self.start_level, dtype=torch.long, device=dev)
             self._since_refine = torch.zeros(B, dtype=torch.long, device=dev)
 
         # the alignment also returns the correspondence (what :func:`correspond` computes
         # from its shift: the same shifted values and mask, computed once)
-        alignment, moved, moved_mask = _align(
-            current, target, levels=self.levels, allow_scale=self.allow_scale,
-            max_angle=self.max_angle)
+        blind = None
+        try:
+            alignment, moved, moved_mask = _align(
+                current, target, levels=self.levels, allow_scale=self.allow_scale,
+                max_angle=self.max_angle)
+        except ShapeError:
+            # some scene shows too little to be aligned: those below min_completeness hold
+            # as "occluded" (as a scene that can still be aligned does) while the others go
+            # on; they are computed on the target's samples in place of their own, and
+            # their motion is kept from the estimator (see _estimate)
+            blind = current.completeness.to(dtype) < self.min_completeness
+            if not bool(blind.any()):
+                raise
+            seen_fraction = current.completeness.to(dtype)
+            current = _substitute(current, target, blind)
+            alignment, moved, moved_mask = _align(
+                current, target, levels=self.levels, allow_scale=self.allow_scale,
+                max_angle=self.max_angle)
         if current.kind == "contour":
             cur = dataclasses.replace(current, values=moved, mask=moved_mask,
                                       samples_per_segment=None)
@@ -400,6 +440,9 @@ class ShapeServo(nn.Module):
         sq = _channel_sum(du**2).flatten(1)
         w = both.flatten(1).to(dtype)
         error = torch.sqrt((w * sq).sum(1) / w.sum(1).clamp_min(1))
+        if blind is not None:  # not measured: NaN (the supervisor holds them first)
+            completeness = torch.where(blind, seen_fraction, completeness)
+            error = torch.where(blind, torch.full_like(error, float("nan")), error)
         observed = bool(both.all())
         du_filled = du if observed else _fill(du, both, current.kind)
         cur_b = dataclasses.replace(cur, mask=both)
@@ -419,6 +462,9 @@ class ShapeServo(nn.Module):
             tgt_shape = WaveletShape._from_checked(tgt_b, self.levels, masks)
             du_shape = WaveletShape._from_checked(du_b, self.levels, masks)
         wavelet_error = cur_shape.distance(tgt_shape)
+        if blind is not None:
+            wavelet_error = torch.where(blind, torch.full_like(wavelet_error, float("nan")),
+                                        wavelet_error)
 
         nu = self._nu(B, points)
         levels_now = [int(self._level[0])] if B == 1 else torch.unique(self._level).tolist()
@@ -516,7 +562,7 @@ class ShapeServo(nn.Module):
         if omega_bem is None and self.rotation_source == "bem":
             omega_bem = torch.zeros(B, G, 1 if d == 2 else 3, dtype=dtype, device=dev)
 
-        self._estimate(step_data, points, closed=current.kind == "contour")
+        self._estimate(step_data, points, closed=current.kind == "contour", blind=blind)
 
         # ---------------------------------------------------------- command
         linear = (self._gain(B, predicted) * self._damping(error))[:, None, None] * predicted
@@ -539,6 +585,8 @@ class ShapeServo(nn.Module):
 
         level_used = self._level.clone()
         status, reason = self._supervise(error, completeness)
+        if failed and blind is not None:  # (a stand-in's model failing says nothing)
+            failed = {b: m for b, m in failed.items() if not bool(blind[b])}
         if failed:  # the model could not be built for these scenes: they hold, and say why
             status = tuple("invalid" if b in failed else st for b, st in enumerate(status))
             reason = tuple(f"model: {failed[b]}; holding" if b in failed else r
@@ -617,15 +665,20 @@ class ShapeServo(nn.Module):
         used = self._has_motion if self._has_motion is not None else torch.zeros_like(gain, dtype=bool)
         return torch.where(used, s.clamp(*self.gain_bounds), gain)
 
-    def _estimate(self, step_data: dict, points: Tensor, *, closed: bool) -> None:
+    def _estimate(self, step_data: dict, points: Tensor, *, closed: bool,
+                  blind: Tensor | None = None) -> None:
         """Feed the observed boundary motion and gripper motion of the last step to nu's
-        estimator (scenes whose level did not change)."""
+        estimator (scenes whose level did not change; not the scenes ``blind`` (B,) now or
+        at the last step, whose boundary was the target's stand-in)."""
         if self.estimator is None:
             return
-        prev, self._previous = self._previous, {"data": step_data, "points": points.detach()}
+        prev, self._previous = self._previous, {"data": step_data, "points": points.detach(),
+                                                "blind": blind}
         if prev is None:
             return
         B = points.shape[0]
+        unseen = blind if prev["blind"] is None else prev["blind"] if blind is None \
+            else blind | prev["blind"]
         steps = []
         for q, (idx, _parts, _offset, nodes, seen) in step_data.items():
             if q not in prev["data"]:
@@ -657,6 +710,8 @@ class ShapeServo(nn.Module):
             dp = (points[pidx] - prev["points"][pidx]).reshape(len(pidx), -1)
             if stay is not None:
                 dp = dp * stay[:, None].to(dp.dtype)
+            if unseen is not None:  # zero motion: the estimator skips the step
+                dp = dp * (~unseen[pidx])[:, None].to(dp.dtype)
             steps.append((pparts, du, dp, None if len(pidx) == B and stay is None else pidx))
         if not steps:
             return

@@ -686,6 +686,8 @@ def _jacobian_parts(
         raise ShapeError(f"boundary: expected a Boundary, got {type(boundary).__name__}")
     B, N, d = boundary.nodes.shape
     check_shape(points, [B, "M", d], "points")
+    if points.shape[1] == 0:
+        raise ShapeError(f"points: expected (B, M, {d}) with M >= 1 interior points, got M = 0")
     check_finite(points, "points")
     if regularizer not in ("difference", "identity"):
         raise ValueError(f"regularizer: expected 'difference' or 'identity', got {regularizer!r}")
@@ -779,6 +781,10 @@ def _jacobian_parts(
     if premix is not None:  # H = C + f (k Ta + Tb): C on the (written anew) diagonal
         _diagonal_entries(Ta, d, layout).add_(c_diag.reshape(B, E, d))
     Gpa, Gpb, Hpa, Hpb = inner["Ua"], inner["Ub"], inner["Ta"], inner["Tb"]
+    if not boundary.is_space_curve and all_active:
+        closed = boundary.scene_closed()
+        if bool(closed.any()):  # before the 3D interior identity is imposed below
+            _check_interior(Hpa, closed, d, layout, -1.0 if premix is not None else -0.5)
     grads = {}
     if gradient:
         grads = dict(Gda=inner["dUa"], Gdb=inner["dUb"], Hda=inner["dTa"], Hdb=inner["dTb"])
@@ -871,6 +877,36 @@ def _const(value: float, dtype, device) -> Tensor:
         with torch.inference_mode(False):  # cached: a normal tensor (see _caching)
             hit = _CONST_CACHE[key] = torch.tensor(value, dtype=dtype, device=device)
     return hit
+
+
+def _check_interior(Hpa: Tensor, closed: Tensor, d: int, layout: str, inside: float) -> None:
+    """Raise when an interior point of a closed scene lies outside the body.
+
+    The traction kernel integrated over a closed boundary (the double layer of a unit
+    translation) is ``inside * I`` at a point of the body and 0 outside it (a point in a
+    hole is outside), so its trace tells the two apart; the 2D closed forms give it to
+    round-off, 3D quadrature closely (points too near the boundary are refused earlier).
+    Outside points would otherwise get a zero displacement, silently.
+
+    Args:
+        Hpa: (B, M*d, E*d) interior rows of ``T_a`` (``inside`` = -1/2), or of the premixed
+            ``f (k T_a + T_b)`` (``inside`` = -1), columns in ``layout``.
+        closed: (B,) bool, the scenes whose boundary encloses the body.
+    """
+    B, Md, Ed = Hpa.shape
+    M = Md // d
+    if layout == "point":  # columns [e, j]
+        sums = Hpa.reshape(B, M, d, Ed // d, d).sum(3)
+    else:  # columns [j, e]
+        sums = Hpa.reshape(B, M, d, d, Ed // d).sum(-1)
+    fraction = torch.diagonal(sums, dim1=-2, dim2=-1).sum(-1) / (d * inside)  # (B, M)
+    outside = closed[:, None] & (fraction < 0.5)
+    if bool(outside.any()):
+        b, k = (int(i) for i in torch.nonzero(outside)[0])
+        raise ShapeError(
+            f"points: expected points inside the body, got point {k} of scene {b} outside "
+            f"its closed boundary (or in a hole; or the boundary faces inward); the model "
+            "holds for interior points only")
 
 
 def _cached_eye(d: int, dtype, device) -> Tensor:
