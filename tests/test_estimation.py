@@ -346,3 +346,141 @@ def test_update_groups_equals_one_update_per_group():
     torch.testing.assert_close(many.nu, one.nu, rtol=1e-12, atol=1e-14)
     with pytest.raises(ShapeError, match="steps"):
         many.update_groups([], 4)
+
+
+def _rigid_scene(BEM, Boundary, b):
+    """A closed ellipse (32 nodes) and 3 interior points; du = dp = one rigid translation,
+    which A(nu) reproduces for every nu."""
+    th = torch.arange(32, dtype=torch.float64) * (2 * math.pi / 32)
+    ring = torch.stack([40 * th.cos(), 25 * th.sin()], -1)[None]
+    pts = torch.tensor([[[0.0, 0.0], [10.0, 5.0], [-5.0, 8.0]]], dtype=torch.float64)
+    bem = BEM(torch.full((b,), 0.4, dtype=torch.float64))
+    parts = bem.precompute(Boundary.polyline(ring.expand(b, -1, -1), True),
+                           pts.expand(b, -1, -1))
+    t = torch.tensor([1.0, -0.5], dtype=torch.float64)
+    return bem, parts, t.expand(b, 32, 2), t.expand(b, 3, 2)
+
+
+def test_flat_objective_keeps_the_previous_estimate():
+    """A window without information on nu (a rigid translation): the objective is flat up
+    to round-off, so the golden search's minimiser was round-off too (0.03, 0.19, 0.12 for
+    one scene, 0.03, 0.06, 0.12 for three); now nu stays where it was, for any batch."""
+    BEM, Boundary = _bem_or_skip()
+    got = []
+    for b in (1, 3):
+        bem, parts, du, dp = _rigid_scene(BEM, Boundary, b)
+        est = PoissonEstimator(bem)
+        for _ in range(3):
+            est.update(parts, du, dp)
+            torch.testing.assert_close(est.nu, torch.full((b,), 0.4, dtype=torch.float64),
+                                       rtol=0, atol=1e-12)
+            assert est.history[-1]["used"].all()
+            assert not est.history[-1]["informative"].any()
+        torch.testing.assert_close(bem.nu.detach(), torch.full((b,), 0.4, dtype=torch.float64),
+                                   rtol=0, atol=1e-12)
+        got.append(est.nu)
+    assert torch.equal(got[1], got[0].expand(3))
+
+
+def test_flat_scene_keeps_initial_and_fits_the_scale_there():
+    """In a batch, a scene whose A(nu) du does not depend on nu keeps ``initial`` and gets
+    the least-squares gain there; the other scene is estimated as without the flat test."""
+    gen = torch.Generator().manual_seed(9)
+    true = torch.tensor([0.3, 0.2], dtype=torch.float64)
+    parts, dus, dps = make_steps(true, k=4, gen=gen, gain=2.0)
+    for p in parts:
+        p.a1[1] = 0.0  # scene 1: A(nu) = A0 for every nu
+    dps = [2.0 * (p.jacobian(true) @ u[..., None])[..., 0] for p, u in zip(parts, dus,
+                                                                             strict=True)]
+    initial = torch.tensor([0.35, 0.27], dtype=torch.float64)
+    for method in ("golden", "gauss_newton"):
+        res = estimate_nu(parts, dus, dps, estimate_scale=True, initial=initial, method=method)
+        off = estimate_nu(parts, dus, dps, estimate_scale=True, initial=initial, method=method,
+                          flat_tolerance=0.0)
+        assert res.informative.tolist() == [True, False]
+        assert off.informative.tolist() == [True, True]
+        assert res.nu[1].item() == 0.27
+        assert abs(res.nu[0].item() - 0.3) < 1e-4 and res.nu[0] == off.nu[0]
+        torch.testing.assert_close(res.scale, torch.full((2,), 2.0, dtype=torch.float64),
+                                   rtol=0, atol=1e-6)
+    with pytest.raises(ShapeError, match="flat_tolerance"):
+        estimate_nu(parts, dus, dps, flat_tolerance=-1.0)
+
+
+def test_informative_problem_is_unaffected_by_the_flat_test():
+    """The docstring example of estimate_nu: informative everywhere, and bit for bit the
+    estimate with the flat test disabled."""
+    a0 = torch.randn(2, 6, 8, generator=torch.Generator().manual_seed(10), dtype=torch.float64)
+    a1 = torch.randn(2, 6, 8, generator=torch.Generator().manual_seed(11), dtype=torch.float64)
+
+    def fn(nu):
+        return a0 + (nu / (1 - nu))[:, None, None] * a1
+
+    gen = torch.Generator().manual_seed(12)
+    du = [torch.randn(2, 8, generator=gen, dtype=torch.float64) for _ in range(3)]
+    true = torch.tensor([0.3, 0.45], dtype=torch.float64)
+    dp = [(fn(true) @ u[..., None])[..., 0] for u in du]
+    res = estimate_nu(fn, du, dp)
+    off = estimate_nu(fn, du, dp, flat_tolerance=0.0)
+    assert res.informative.all()
+    assert float((res.nu - true).abs().max()) < 1e-4
+    for x, y in zip(res[:4], off[:4], strict=True):
+        assert torch.equal(x, y)
+
+
+@pytest.mark.parametrize("surrogate", [12, None])
+def test_dp_of_the_wrong_width_is_named(surrogate):
+    """dp narrower than the Jacobian's rows: a ShapeError naming dp and the width (not an
+    einsum error), and the window is left as it was."""
+    BEM, Boundary = _bem_or_skip()
+    _, parts, du, dp = _rigid_scene(BEM, Boundary, 1)
+    du = du + 0.1 * torch.randn(du.shape, generator=torch.Generator().manual_seed(0),
+                                dtype=torch.float64)
+    est = PoissonEstimator(BEM(0.3), surrogate=surrogate)
+    with pytest.raises(ShapeError, match=r"dp: expected \(1, 6\).*got \(1, 4\)"):
+        est.update(parts, du, dp.reshape(1, -1)[:, :4])
+    assert est._entries == []
+    est.update(parts, du, (parts.jacobian(0.3) @ du.reshape(1, -1, 1))[..., 0])
+    assert est.history[-1]["used"].all()
+
+
+def test_dp_width_of_a_callable_source_is_named():
+    gen = torch.Generator().manual_seed(13)
+    parts, dus, dps = make_steps(TRUE, k=2, gen=gen)
+    est = PoissonEstimator()  # a surrogate of a callable: its width is the surrogate's
+    with pytest.raises(ShapeError, match=r"dp: expected \(3, 6\)"):
+        est.update(parts[0], dus[0], dps[0][:, :4])
+    exact = PoissonEstimator(surrogate=None)  # exact: the width of the window's steps
+    exact.update(parts[0], dus[0], dps[0])
+    with pytest.raises(ShapeError, match=r"dp: expected \(3, 6\)"):
+        exact.update(parts[1], dus[1], dps[1][:, :4])
+    preds = [ChebyshevPrediction(p, u, (0.0, 0.4999), 8) for p, u in zip(parts, dus,
+                                                                         strict=True)]
+    with pytest.raises(ShapeError, match=r"dp_list\[0\]: expected \(3, 6\)"):
+        estimate_nu(preds, dus, [q[:, :4] for q in dps])
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    (dict(bounds=(0.0, 0.6)), "bounds"),
+    (dict(bounds=(0.3, 0.2)), "bounds"),
+    (dict(bounds=(-0.1, 0.3)), "bounds"),
+    (dict(bounds=0.3), "bounds"),
+    (dict(prior=0.9), "prior"),
+    (dict(prior=-0.1), "prior"),
+    (dict(prior=torch.tensor([0.3, 0.5])), "prior"),
+    (dict(prior="0.3"), "prior"),
+    (dict(iterations=0), "iterations"),
+    (dict(iterations=2.5), "iterations"),
+    (dict(surrogate=1), "surrogate"),
+    (dict(surrogate=8.0), "surrogate"),
+    (dict(flat_tolerance=-1e-9), "flat_tolerance"),
+])
+def test_estimator_options_are_checked_at_construction(kwargs, name):
+    with pytest.raises(ShapeError, match=name):
+        PoissonEstimator(**kwargs)
+
+
+def test_estimator_accepts_valid_priors():
+    est = PoissonEstimator(prior=torch.tensor([0.0, 0.3, 0.4999]), bounds=(0.1, 0.45))
+    assert est.bounds == (0.1, 0.45)
+    PoissonEstimator(prior=0.25, iterations=1, surrogate=2)

@@ -43,12 +43,16 @@ class NuEstimate(NamedTuple):
         scale: (B,) gain s in ``dp ~ s A(nu) du`` (1 unless estimated).
         objective: (B,) the minimised objective (normalised data term + prior).
         steps: (B,) number of window steps that carried weight.
+        informative: (B,) bool, False where the objective is flat on the bounds (varies by
+            less than ``flat_tolerance``, e.g. a rigid motion, which A(nu) reproduces for
+            every nu): such a scene keeps ``initial`` as its nu.
     """
 
     nu: Tensor
     scale: Tensor
     objective: Tensor
     steps: Tensor
+    informative: Tensor
 
 
 def _jacobian(fn, nu: Tensor) -> Tensor:
@@ -223,14 +227,22 @@ class _Problem:
         return out
 
 
-def _golden(problem: _Problem, lo: Tensor, hi: Tensor, iterations: int, grid: int) -> Tensor:
-    """Vectorised bounded 1-D search: a coarse grid, then golden section around its best."""
+def _coarse_grid(problem: _Problem, lo: Tensor, hi: Tensor, grid: int) -> tuple[Tensor, Tensor]:
+    """(G, B) nu on an even grid of the bounds and (G, B) the objective there."""
     ts = torch.linspace(0.0, 1.0, grid, dtype=lo.dtype, device=lo.device)
     nus = lo[None] + (hi - lo)[None] * ts[:, None]  # (G, B)
     if problem.gamma is not None:  # the whole grid in one evaluation
         vals = problem.objective(nus)
     else:
         vals = torch.stack([problem.objective(nu) for nu in nus])
+    return nus, vals
+
+
+def _golden(problem: _Problem, lo: Tensor, hi: Tensor, iterations: int, grid: int,
+            coarse: tuple[Tensor, Tensor] | None = None) -> Tensor:
+    """Vectorised bounded 1-D search: a coarse grid (``coarse``, from :func:`_coarse_grid`,
+    when already evaluated), then golden section around its best."""
+    nus, vals = _coarse_grid(problem, lo, hi, grid) if coarse is None else coarse
     best = vals.argmin(0)
     a = nus.gather(0, (best - 1).clamp_min(0)[None])[0]
     b = nus.gather(0, (best + 1).clamp_max(grid - 1)[None])[0]
@@ -307,6 +319,7 @@ def estimate_nu(
     iterations: int = 24,
     initial: float | Tensor = 0.4,
     surrogate: int | None = None,
+    flat_tolerance: float = 1e-9,
 ) -> NuEstimate:
     """Least-squares Poisson's ratio per scene from K observed motion pairs.
 
@@ -330,6 +343,12 @@ def estimate_nu(
         surrogate: None = evaluate A(nu) exactly at every objective evaluation; an int = the
             degree of a :class:`ChebyshevPrediction` per step (``surrogate + 1`` solves per
             step in all). Steps given as ChebyshevPrediction objects are used as they are.
+        flat_tolerance: a scene whose objective (dimensionless: normalised data term + prior)
+            varies over the bounds by less than this on the coarse 9-point grid is
+            uninformative (e.g. a rigid motion, which A(nu) reproduces for every nu; a scene
+            without weighted steps): its minimiser would be round-off, so it keeps
+            ``initial`` (clamped to the bounds) and the least-squares s there. 0 disables it.
+            ``"gauss_newton"`` evaluates the grid for this test only.
 
     Returns:
         :class:`NuEstimate`.
@@ -385,24 +404,35 @@ def estimate_nu(
     pri = init if prior is None else torch.as_tensor(prior).to(like).expand(b).clone()
     if beta < 0:
         raise ShapeError(f"beta: expected >= 0, got {beta}")
+    if not isinstance(flat_tolerance, (int, float)) or not flat_tolerance >= 0:
+        raise ShapeError(f"flat_tolerance: expected a float >= 0, got {flat_tolerance!r}")
+    if method not in ("golden", "gauss_newton"):
+        raise ShapeError(f"method: expected 'golden' or 'gauss_newton', got {method!r}")
     if surrogate is not None:
         fns = [fn if isinstance(fn, ChebyshevPrediction) else
                ChebyshevPrediction(fn, du, (lo_f, hi_f), surrogate)
                for fn, du in zip(fns, dus, strict=True)]
+    m = dps[0].shape[1]
+    for i, fn in enumerate(fns):  # a surrogate's width is known: say so before the einsum
+        if isinstance(fn, ChebyshevPrediction) and fn.values.shape[-1] != m:
+            raise ShapeError(f"dp_list[{i}]: expected ({b}, {fn.values.shape[-1]}) (the rows "
+                             f"of its Jacobian source), got ({b}, {m})")
     problem = _Problem(fns, dus, dps, ws, pri, float(beta), estimate_scale)
     with torch.no_grad():
+        coarse = _coarse_grid(problem, lo, hi, grid=9)
+        vals = coarse[1]
+        # a flat objective's minimiser is round-off (it differs with the batch size): keep
+        # initial there; informative data vary by O(1) over the bounds and are untouched
+        informative = (vals.amax(0) - vals.amin(0)) >= flat_tolerance
         if method == "golden":
-            nu = _golden(problem, lo, hi, iterations, grid=9)
-        elif method == "gauss_newton":
-            nu = None
-        else:
-            raise ShapeError(f"method: expected 'golden' or 'gauss_newton', got {method!r}")
-    if nu is None:
+            nu = _golden(problem, lo, hi, iterations, grid=9, coarse=coarse)
+    if method == "gauss_newton":
         nu = _gauss_newton(problem, init, lo, hi, iterations)
+    nu = torch.where(informative, nu, torch.minimum(torch.maximum(init, lo), hi))
     with torch.no_grad():
         r, s = problem.residuals(nu)
     steps = sum((w > 0).to(torch.int64) for w in ws)
-    return NuEstimate(nu.detach(), s.detach(), (r**2).sum(-1).detach(), steps)
+    return NuEstimate(nu.detach(), s.detach(), (r**2).sum(-1).detach(), steps, informative)
 
 
 # ----------------------------------------------------------------------------------------
@@ -477,7 +507,8 @@ class PoissonEstimator:
     ``||dp||`` below ``min_relative_motion`` times the largest ``||dp||`` in its window). Each
     scene keeps its last ``window`` accepted steps. The estimate (per scene, (B,)) is written
     into ``bem``'s learnable nu: a scalar parameter gets the mean over scenes, a (B,) one
-    each scene's. Scenes without accepted steps keep their previous value.
+    each scene's. Scenes without accepted steps keep their previous value, and so do scenes
+    whose window carries no information on nu (a flat objective, see ``flat_tolerance``).
 
     Args:
         bem: module holding nu (the BEM, or any module containing it), or None.
@@ -494,6 +525,8 @@ class PoissonEstimator:
         surrogate: degree of the per-step Chebyshev surrogate of A(nu) du (built once per
             accepted step: ``surrogate + 1`` solves), or None for exact evaluation at every
             objective evaluation (~35 solves per window step per update).
+        flat_tolerance: see :func:`estimate_nu`; a scene whose window's objective is flat
+            keeps its previous estimate (``history[i]["informative"]`` is False there).
 
     Example:
         >>> a0, a1 = torch.randn(1, 4, 6, dtype=torch.float64), torch.randn(1, 4, 6)
@@ -521,6 +554,7 @@ class PoissonEstimator:
         estimate_scale: bool = False,
         initial: float = 0.4,
         surrogate: int | None = 12,
+        flat_tolerance: float = 1e-9,
     ) -> None:
         if not isinstance(window, int) or window < 1:
             raise ShapeError(f"window: expected an int >= 1, got {window!r}")
@@ -528,12 +562,37 @@ class PoissonEstimator:
             raise ShapeError(f"method: expected 'golden' or 'gauss_newton', got {method!r}")
         if min_motion < 0 or min_relative_motion < 0 or beta < 0:
             raise ShapeError("min_motion, min_relative_motion, beta: expected >= 0")
+        # checked here, not at the first update (where the message would be about the
+        # surrogate's internals and the window would already hold the step)
+        try:
+            lo_f, hi_f = float(bounds[0]), float(bounds[1])
+            ok = len(bounds) == 2 and 0.0 <= lo_f < hi_f < 0.5
+        except (TypeError, ValueError, IndexError):
+            ok = False
+        if not ok:
+            raise ShapeError(f"bounds: expected (low, high) with 0 <= low < high < 0.5, "
+                             f"got {bounds!r}")
+        if prior is not None:
+            if not isinstance(prior, (int, float, Tensor)) or isinstance(prior, bool):
+                raise ShapeError(f"prior: expected a float, a tensor or None, got "
+                                 f"{type(prior).__name__}")
+            p = torch.as_tensor(prior, dtype=torch.float64)
+            if p.dim() > 1 or not bool(((p >= 0) & (p < 0.5)).all()):
+                raise ShapeError(f"prior: expected a float or (B,) tensor in [0, 0.5), got "
+                                 f"{p.tolist()}")
+        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+            raise ShapeError(f"iterations: expected an int >= 1, got {iterations!r}")
+        if surrogate is not None and (isinstance(surrogate, bool)
+                                      or not isinstance(surrogate, int) or surrogate < 2):
+            raise ShapeError(f"surrogate: expected None or an int >= 2, got {surrogate!r}")
+        if not isinstance(flat_tolerance, (int, float)) or not flat_tolerance >= 0:
+            raise ShapeError(f"flat_tolerance: expected a float >= 0, got {flat_tolerance!r}")
         self.bem = bem
         self.window, self.min_motion, self.min_relative_motion = window, min_motion, \
             min_relative_motion
         self.beta, self.bounds, self.method = float(beta), bounds, method
         self.iterations, self.estimate_scale = iterations, estimate_scale
-        self.surrogate = surrogate
+        self.surrogate, self.flat_tolerance = surrogate, float(flat_tolerance)
         self._initial = _current_nu(bem) if bem is not None else torch.tensor(float(initial))
         self._prior = prior
         self.reset()
@@ -624,6 +683,14 @@ class PoissonEstimator:
         (B,) mask or None for all, a (B, n) tensor of the batch's dtype and device)."""
         du = _flat(du, "du", None)
         dp = _flat(dp, "dp", du.shape[0]).to(du)
+        given = tuple(dp.shape)
+        # the rows of A: from the BEM's parts, else from the window's earlier steps (a
+        # callable's or a surrogate's width is checked below, before the step is kept)
+        width = parts.Hpa.shape[-2] if isinstance(parts, JacobianParts) else (
+            self._entries[0][2].shape[1] if self._entries else None)
+        if width is not None and dp.shape[1] != width:
+            raise ShapeError(f"dp: expected ({given[0]}, {width}) (the rows of the step's "
+                             f"Jacobian), got {given}")
         group = None
         if scenes is not None:
             if not isinstance(batch_size, int) or batch_size < 1:
@@ -658,6 +725,9 @@ class PoissonEstimator:
                 parts, du_rows = parts.select(keep), du_rows[keep]
                 rows = keep if group is None else group[keep]
             source = self._step_source(parts, du_rows, rows, b)
+            if isinstance(source, ChebyshevPrediction) and source.values.shape[-1] != dp.shape[1]:
+                raise ShapeError(f"dp: expected ({given[0]}, {source.values.shape[-1]}) "
+                                 f"(the rows of the step's Jacobian), got {given}")
             self._entries.append([source, du.detach(), dp.detach(), ok.to(du.dtype)])
             # keep each scene's newest `window` accepted steps; drop entries nobody uses
             count = torch.zeros(b, dtype=torch.int64, device=du.device)
@@ -682,7 +752,7 @@ class PoissonEstimator:
                 [e[2] for e in self._entries], weights=[e[3] for e in self._entries],
                 bounds=self.bounds, prior=prior, beta=self.beta,
                 estimate_scale=self.estimate_scale, method=self.method,
-                iterations=self.iterations, initial=prev,
+                iterations=self.iterations, initial=prev, flat_tolerance=self.flat_tolerance,
             )
             nu = torch.where(have, res.nu, prev)
             scale = torch.where(have, res.scale, torch.ones_like(res.scale))
@@ -691,13 +761,14 @@ class PoissonEstimator:
                 if self._scale is not None:
                     scale = torch.where(mine, scale, self._scale.to(scale))
             self._nu, self._scale = nu, scale
-            objective, steps = res.objective, res.steps
+            objective, steps, informative = res.objective, res.steps, res.informative & have
         else:
             nu, objective = prev, torch.zeros_like(prev)
             steps = torch.zeros(b, dtype=torch.int64, device=like.device)
+            informative = torch.zeros(b, dtype=torch.bool, device=like.device)
         if self.bem is not None and self._nu is not None:
             _write_nu(self.bem, self._nu)
         self.history.append(dict(nu=nu.clone(), used=used.clone(), steps=steps,
-                                 objective=objective,
+                                 objective=objective, informative=informative,
                                  scale=None if self._scale is None else self._scale.clone()))
         return nu
