@@ -81,8 +81,9 @@ def run(name: str, args: list[str], scenes: int, max_iters: int) -> int:
 
 def _nu_spread(rec: dict) -> str:
     """One line on the per-scene nu estimates of DWT-BEM: the table's mean hides where they
-    end (the search interval is [0, 0.5))."""
-    nus = sorted(e["nu_estimate"] for e in rec["episodes"] if e["method"] == "dwt-bem")
+    end (the search interval is [0, 0.5)). Scenes without an estimate are null in the JSON."""
+    nus = sorted(e["nu_estimate"] for e in rec["episodes"]
+                 if e["method"] == "dwt-bem" and e["nu_estimate"] is not None)
     if not nus:
         return ""
     low = sum(1 for v in nus if v < 0.01)

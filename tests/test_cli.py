@@ -84,3 +84,70 @@ def test_estimate_nu_flags_and_the_modality_default(one_thread):
     run = run_benchmark(mesh="kidney", modality="curve2d", scenes=1, max_iterations=2,
                         material="linear", progress=False)
     assert run.record["config"]["estimate_nu"] is False
+
+
+def _strict(token):
+    raise ValueError(f"not JSON: {token}")
+
+
+def test_bench_json_is_strict_with_null_for_missing_values(tmp_path, one_thread):
+    """The Fourier baseline has no nu estimate: null in the file, never a bare NaN token."""
+    out = tmp_path / "run.json"
+    assert main(["bench", "--mesh", "kidney", "--scenes", "2", "--max-iters", "2",
+                 "--material", "linear", "--method", "dwt-bem", "--method", "fft",
+                 "--json", str(out), "--no-progress"]) == 0
+    rec = json.loads(out.read_text(), parse_constant=_strict)
+    assert rec["summary"]["fft"]["nu_estimate_mean"] is None
+    assert all(e["nu_estimate"] is None for e in rec["episodes"] if e["method"] == "fft")
+    assert isinstance(rec["summary"]["dwt-bem"]["nu_estimate_mean"], float)
+
+
+@pytest.mark.parametrize("extra, word", [(["--mesh", "heart"], "heart"),
+                                         (["--mesh", "{tmp}/nope.npz"], "nope.npz"),
+                                         (["--nu", "0.5"], "nu")])
+def test_bench_bad_argument_is_one_line_not_a_traceback(tmp_path, capsys, extra, word):
+    """A missing model or an out-of-range value: exit 2, one line on stderr, nothing run."""
+    out = tmp_path / "x.json"
+    code = main(["bench", "--mesh", "kidney", "--scenes", "1", "--json", str(out),
+                 "--no-progress", *(a.format(tmp=tmp_path) for a in extra)])
+    err = capsys.readouterr().err
+    assert code == 2 and not out.exists()
+    assert err.startswith("dwtbem bench: error: ") and word in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("command", ["bench", "demo"])
+@pytest.mark.parametrize("flag", ["--scenes", "--max-iters"])
+def test_counts_below_one_are_refused_by_the_parser(tmp_path, capsys, command, flag):
+    args = ["bench", "--json", str(tmp_path / "x.json")] if command == "bench" else [
+        "demo", "--out", str(tmp_path)]
+    with pytest.raises(SystemExit) as exc:
+        main([*args, flag, "0", "--no-progress"])
+    assert exc.value.code == 2 and f"{flag}: expected an int >= 1, got 0" in capsys.readouterr().err
+
+
+def test_episode_seconds_is_the_summary_median(one_thread):
+    """With an even number of iterations both are the mean of the two middle times (the
+    lower middle one, torch's median, differed)."""
+    import numpy as np
+
+    from torch_dwtbem.bench import run_benchmark
+
+    run = run_benchmark(mesh="kidney", modality="contour", scenes=2, max_iterations=2,
+                        material="linear", progress=False)
+    seconds = run.logs["dwt-bem"].seconds.numpy()
+    assert len(seconds) == 2 and seconds[0] != seconds[1]
+    median = run.record["summary"]["dwt-bem"]["seconds_per_iteration_median"]
+    assert median == pytest.approx(0.5 * (seconds[0] + seconds[1]) / 2, rel=1e-12)
+    assert all(e["seconds_per_iteration"] == median for e in run.record["episodes"])
+    cond = run.logs["dwt-bem"].condition.numpy()
+    assert run.record["summary"]["dwt-bem"]["condition_median"] == pytest.approx(
+        float(np.nanmedian(cond)), rel=1e-12)
+
+
+def test_json_helper_writes_non_finite_floats_as_null():
+    from torch_dwtbem import _json
+
+    text = _json.dumps({"a": [1.0, float("nan"), (float("-inf"), 2)], "b": {"c": float("inf")},
+                        "d": "nan", "e": 3})
+    assert json.loads(text, parse_constant=_strict) == {"a": [1.0, None, [None, 2]],
+                                                       "b": {"c": None}, "d": "nan", "e": 3}

@@ -249,7 +249,6 @@ def run_benchmark(
         final = scale * log.error[-1]
         initial = scale * log.error[0]
         surf = 1e3 * log.surface_error[-1]
-        per_scene_s = log.seconds / scenes  # the batch's controller time shared by its scenes
         nu_last = log.nu[-1] if len(log.nu) else torch.full((scenes,), float("nan"))
         success = final <= threshold
         summary[method] = {
@@ -259,13 +258,15 @@ def run_benchmark(
             "nu_estimate_mean": _nan_mean(nu_last),
             "condition_median": _nan_median(log.condition),
         }
+        # one batch's controller time shared by its scenes: every episode has the summary's
+        # median (np.median, mean of the two middle values), not a second median of its own
+        seconds = summary[method]["seconds_per_iteration_median"]
         for b in range(scenes):
             episodes.append({
                 "method": method, "scene": b, "success": bool(success[b]),
                 "initial_error": float(initial[b]), "final_error": float(final[b]),
                 "surface_error_mm": float(surf[b]), "iterations": int(log.iterations[b]),
-                "seconds_per_iteration": float(per_scene_s.median()) if len(per_scene_s)
-                else float("nan"),
+                "seconds_per_iteration": seconds,
                 "nu_estimate": float(nu_last[b]), "status": log.status[b],
                 "target_rotation_deg": float(torch.rad2deg(rot[b, 0, 2])),
                 "reason": log.reason[b],
@@ -280,8 +281,10 @@ def _nan_mean(x: torch.Tensor) -> float:
 
 
 def _nan_median(x: torch.Tensor) -> float:
+    # quantile, not Tensor.median (the lower middle value): the np.median convention that
+    # summarize and the figure use
     x = x[torch.isfinite(x)] if x.numel() else x
-    return float(x.median()) if x.numel() else float("nan")
+    return float(torch.quantile(x.double(), 0.5)) if x.numel() else float("nan")
 
 
 def _progress(enabled: bool, total: int, desc: str):
@@ -302,10 +305,11 @@ def markdown_table(record: dict) -> str:
         rows.append(
             f"| {m} | {100 * s['success_rate']:.0f} % | {s['final_error_mean']:.3g} ± "
             f"{s['final_error_std']:.2g} | {s['surface_error_mm_mean']:.3g} | "
-            f"{s['iterations_mean']:.1f} | {s['seconds_per_iteration_median']:.3g} | "
+            f"{s['iterations_mean']:.1f} | {_fmt(s['seconds_per_iteration_median'])} | "
             f"{_fmt(s['nu_estimate_mean'])} | {_fmt(s['condition_median'])} |")
     return "\n".join(rows)
 
 
-def _fmt(x: float) -> str:
-    return "-" if not math.isfinite(x) else f"{x:.3g}"
+def _fmt(x: float | None) -> str:
+    # None: a record read back from its JSON file, where non-finite values are null
+    return "-" if x is None or not math.isfinite(x) else f"{x:.3g}"

@@ -3,10 +3,26 @@
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 import time
+
+# Mistakes in the arguments surface as these (bad values: ValueError, incl. ShapeError; a
+# missing model or unwritable output: the file OSErrors): one line and exit status 2.
+# Other types are bugs and keep their traceback.
+_USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, IsADirectoryError,
+                NotADirectoryError, PermissionError)
+
+
+def _positive_int(text: str) -> int:
+    """argparse type: an int >= 1 (0 iterations or threads runs nothing useful)."""
+    try:
+        value = int(text)
+    except ValueError:  # else argparse names the function: "invalid _positive_int value"
+        value = None
+    if value is None or value < 1:
+        raise argparse.ArgumentTypeError(f"expected an int >= 1, got {text}")
+    return value
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -26,8 +42,8 @@ def _build_parser() -> argparse.ArgumentParser:
                     "demo.png, demo.json and demo.md to --out.",
     )
     demo.add_argument("--out", default="dwtbem_demo", help="output folder (default: %(default)s)")
-    demo.add_argument("--scenes", type=int, default=4, help="scenes, one batch (default: 4)")
-    demo.add_argument("--max-iters", type=int, default=30, help="iterations (default: 30)")
+    demo.add_argument("--scenes", type=_positive_int, default=4, help="scenes, one batch (default: 4)")
+    demo.add_argument("--max-iters", type=_positive_int, default=30, help="iterations (default: 30)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -38,11 +54,11 @@ def _build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--modality", choices=MODALITIES, default="contour")
     bench.add_argument("--method", action="append", choices=METHODS, dest="methods",
                        help="repeatable (default: dwt-bem)")
-    bench.add_argument("--scenes", type=int, default=20)
+    bench.add_argument("--scenes", type=_positive_int, default=20)
     bench.add_argument("--seed", type=int, default=0)
     bench.add_argument("--occlusion", type=float, default=0.0,
                        help="fraction of the outline / surface points hidden (default: 0)")
-    bench.add_argument("--max-iters", type=int, default=60)
+    bench.add_argument("--max-iters", type=_positive_int, default=60)
     bench.add_argument("--json", required=True, help="output JSON path (a .md table and a "
                        ".png figure are written beside it)")
     bench.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
@@ -61,7 +77,7 @@ def _build_parser() -> argparse.ArgumentParser:
                      "default for contours and surfaces)")
     est.add_argument("--no-estimate-nu", dest="estimate_nu", action="store_const", const=False,
                      help="keep DWT-BEM's nu and gain fixed (the default for feature curves)")
-    bench.add_argument("--threads", type=int, default=None, help="torch threads")
+    bench.add_argument("--threads", type=_positive_int, default=None, help="torch threads")
     bench.add_argument("--no-progress", action="store_true")
     return parser
 
@@ -69,6 +85,7 @@ def _build_parser() -> argparse.ArgumentParser:
 def _bench(args) -> int:
     import torch
 
+    from . import _json
     from .bench import markdown_table, run_benchmark
     from .plots import plot_benchmark
 
@@ -83,7 +100,7 @@ def _bench(args) -> int:
     )
     out = pathlib.Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(run.record, indent=1))
+    out.write_text(_json.dumps(run.record, indent=1))
     table = markdown_table(run.record)
     out.with_suffix(".md").write_text(table + "\n")
     cfg = run.record["config"]
@@ -99,6 +116,7 @@ def _demo(args) -> int:
     import numpy as np
     import torch
 
+    from . import _json
     from .bench import markdown_table, run_benchmark
     from .plots import plot_demo
     from .sim.camera import render_silhouette
@@ -113,7 +131,7 @@ def _demo(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     record = run.record
     record["config"]["wall_seconds"] = elapsed
-    (out / "demo.json").write_text(json.dumps(record, indent=1))
+    (out / "demo.json").write_text(_json.dumps(record, indent=1))
     table = markdown_table(record)
     (out / "demo.md").write_text(table + "\n")
 
@@ -142,8 +160,6 @@ def _demo(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``dwtbem`` console script; returns the exit status."""
-    from ._checks import ShapeError
-
     parser = _build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
@@ -153,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "demo":
             return _demo(args)
         return _bench(args)
-    except ShapeError as exc:  # bad input: say what was wrong, no traceback
+    except _USER_ERRORS as exc:  # bad input: say what was wrong, no traceback
         print(f"dwtbem {args.command}: error: {exc}", file=sys.stderr)
         return 2
 
