@@ -236,6 +236,73 @@ def test_contour_occlusion_fraction(kidney, moved):
     assert bool(fb.observe(nodes, truth=True).mask.all())
 
 
+@pytest.fixture(scope="module")
+def liver():
+    from torch_dwtbem.sim import TetMesh, default_mesh_path
+
+    return TetMesh.load(default_mesh_path("liver"))
+
+
+@pytest.mark.parametrize("mesh_name", ["kidney", "liver"])
+@pytest.mark.parametrize("modality", ["curve2d", "curve3d"])
+def test_curve_occlusion_fraction(request, mesh_name, modality):
+    """The band hides the requested fraction of the curve's length (ShapeSignal's measure: a
+    segment counts only with both ends seen) within about one segment, and only one
+    contiguous run of nodes."""
+    mesh = request.getfixturevalue(mesh_name)
+    nodes = torch.as_tensor(mesh.nodes, dtype=torch.float64)[None].repeat(3, 1, 1)
+    for fraction in (0.1, 0.3, 0.5):
+        for seed in range(3):
+            fb = Feedback(mesh, modality, 3, occlusion=fraction, seed=seed)
+            fb.place_occluders(nodes)
+            hidden = 1 - fb.observe(nodes).completeness.numpy()
+            for b in range(3):
+                o = fb.truth.curve(nodes[b].numpy(), fb.faces, fb.curve)
+                ref = o.pixels if modality == "curve2d" else o.points
+                seg = np.linalg.norm(np.diff(ref, axis=0), axis=1)
+                share = seg.max() / seg.sum()
+                assert abs(hidden[b] - fraction) <= share + 0.01, (fraction, seed, hidden)
+                seen = fb.sensors[b].curve(nodes[b].numpy(), fb.faces, fb.curve).visible
+                runs = np.flatnonzero(np.diff(np.concatenate([[1], seen, [1]]).astype(int)))
+                assert len(runs) == 2, seen  # one hidden run: nothing else under the band
+
+
+def test_batch_size_mismatch_raises(kidney, moved):
+    nodes, pos = moved  # B = 2
+    three = torch.cat([nodes, nodes[:1]])
+    fb = Feedback(kidney, "contour", 2, occlusion=0.2)
+    with pytest.raises(ShapeError, match=r"nodes: expected \(2, 302, 3\), got \(3, 302, 3\)"):
+        fb.observe(three)
+    with pytest.raises(ShapeError, match=r"nodes: expected \(2, 302, 3\), got \(1, 302, 3\)"):
+        fb.observe(nodes[:1])  # (would silently use the first sensor)
+    with pytest.raises(ShapeError, match="nodes: expected"):
+        fb.place_occluders(nodes[:1])
+    with pytest.raises(ShapeError, match="nodes: expected"):
+        fb.place_occluders(three)
+    with pytest.raises(ShapeError, match="nodes: expected"):
+        fb.observe(nodes[:, :-1])
+    with pytest.raises(ShapeError, match="batch_size"):
+        Feedback(kidney, "contour", 0)
+    # truth observations (targets) take any batch
+    fb.place_occluders(nodes)
+    for batch in (nodes[:1], three):
+        sig = fb.observe(batch, truth=True)
+        assert sig.values.shape[0] == len(batch) and bool(sig.mask.all())
+    # commands must match the grippers (B, G)
+    B, G = pos.shape[:2]
+    fb3 = Feedback(kidney, "curve3d", 2)
+    with pytest.raises(ShapeError, match="command.linear"):
+        fb3.to_world(torch.zeros(B, G + 1, 3, dtype=torch.float64), pos)
+    with pytest.raises(ShapeError, match="command.linear"):
+        fb3.to_world(torch.zeros(B + 1, G, 3, dtype=torch.float64), pos)
+    bad_angular = ServoCommand(torch.zeros(B, G, 3), torch.zeros(B, G + 1, 3), torch.zeros(B, G))
+    with pytest.raises(ShapeError, match="command.angular"):
+        fb3.to_world(bad_angular, pos)
+    bad_approach = ServoCommand(torch.zeros(B, G, 2), torch.zeros(B, G), torch.zeros(B, G + 1))
+    with pytest.raises(ShapeError, match="command.approach"):
+        fb.to_world(bad_approach, pos)
+
+
 def test_feedback_bad_options(kidney):
     with pytest.raises(ShapeError, match="modality"):
         Feedback(kidney, "depth", 1)

@@ -210,3 +210,29 @@ def test_kiss_icp_bad_input(organ_patch):
         register_point_clouds(organ_patch, organ_patch, voxel_size=0.0)
     with pytest.raises(ShapeError, match="prealign"):
         register_point_clouds(organ_patch, organ_patch, prealign="icp")
+
+
+def test_negative_integer_masks_are_inside():
+    """Non-zero is inside for integer masks: a 255 label stored as int8 reads -1."""
+    ref = np.zeros((20, 30), np.uint8)
+    ref[5:15, 5:20] = 1
+    for dtype in (np.int8, np.int16, np.int64):
+        m = ref.astype(dtype) * -1
+        np.testing.assert_array_equal(contour_from_mask(m), contour_from_mask(ref))
+    line = np.zeros((10, 20), np.int8)
+    line[3, 2:15] = -1
+    np.testing.assert_array_equal(curve_from_pixels(line), curve_from_pixels(line != 0))
+    # floats keep the > 0.5 threshold: a -1 float mask is empty
+    with pytest.raises(ShapeError, match="empty mask"):
+        contour_from_mask(-ref.astype(np.float64))
+
+
+def test_depth_to_points_negative_stride_views():
+    """Flipped / transposed numpy views back-project as their copies do."""
+    depth = np.random.default_rng(0).uniform(1.0, 2.0, (4, 5))
+    for view in (depth[::-1], depth[:, ::-2], depth.T[::-1]):
+        pts, mask = depth_to_points(view, 100.0, 100.0, 2.0, 1.5)
+        ref, ref_mask = depth_to_points(view.copy(), 100.0, 100.0, 2.0, 1.5)
+        np.testing.assert_array_equal(pts, ref)
+        np.testing.assert_array_equal(mask, ref_mask)
+        np.testing.assert_allclose(pts[..., 2], view)

@@ -15,6 +15,7 @@ from torch_dwtbem.sim.camera import (
     observe_contour,
     observe_curve,
     observe_features,
+    observe_points,
     observe_surface,
     occluder_hiding_outline,
     occluder_hiding_points,
@@ -119,6 +120,44 @@ def test_project_unproject_round_trip(dtype):
     np.testing.assert_allclose(back.detach().numpy(), pts, atol=1e-5 if dtype == torch.float32
                                else 1e-12)
     assert t.grad is not None and torch.isfinite(t.grad).all()
+
+
+def test_integer_tensors_are_taken_as_float64():
+    cam = PinholeCamera.look_at((0.1, -0.2, 0.5), (0.0, 0.0, 0.0), f=1000)
+    ints = torch.tensor([[0, 0, 0], [0, 0, -1], [1, 0, -2]])  # all in front of the camera
+    floats = ints.to(torch.float64)
+    px, z = cam.project(ints)
+    ref_px, ref_z = cam.project(floats.numpy())
+    assert px.dtype == torch.float64 and z.dtype == torch.float64
+    np.testing.assert_allclose(px.numpy(), ref_px, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(z.numpy(), ref_z, rtol=0, atol=1e-12)
+    for f in (cam.to_camera, cam.to_world, cam.vector_to_world, cam.vector_to_camera):
+        torch.testing.assert_close(f(ints), f(floats))
+    shift = cam.pixel_displacement_to_camera(torch.tensor([[10, 0]]), 0.5)
+    torch.testing.assert_close(shift, torch.tensor([[10 * 0.5 / 1000, 0.0, 0.0]],
+                                                   dtype=torch.float64))
+
+
+def test_unproject_depth_map_tensor_in_tensor_out(dtype):
+    cam = PinholeCamera.look_at((0, 0, 0.5), (0, 0, 0), f=100, width=4, height=3)
+    depth = np.random.default_rng(0).uniform(0.4, 0.6, (3, 4))
+    depth[1, 2] = np.nan
+    ref = cam.unproject(depth)
+    d = torch.tensor(depth, dtype=dtype, requires_grad=True)
+    out = cam.unproject(d)
+    assert isinstance(out, torch.Tensor) and out.dtype == dtype and out.shape == (3, 4, 3)
+    tol = 1e-6 if dtype == torch.float32 else 1e-14
+    np.testing.assert_allclose(out.detach().numpy(), ref, rtol=0, atol=tol, equal_nan=True)
+    # differentiable: z of each camera-frame point is its depth
+    cam_pts = cam.unproject(d, frame="camera")
+    cam_pts[..., 2].nan_to_num().sum().backward()
+    expect = np.where(np.isnan(depth), 0.0, 1.0)
+    np.testing.assert_allclose(d.grad.numpy(), expect)
+    # numpy pixels with negative strides next to tensor depths
+    pix = np.stack(np.meshgrid(np.arange(4.0), np.arange(3.0)), -1)[::-1]
+    flipped = cam.unproject(pix, torch.tensor(depth[::-1].copy()))
+    np.testing.assert_allclose(flipped.numpy(), ref[::-1], equal_nan=True)
+    assert isinstance(cam.unproject(torch.ones(3, 4, dtype=torch.int64)), torch.Tensor)
 
 
 def test_pixel_size_velocities_and_default_camera():
@@ -376,6 +415,22 @@ def test_noise_is_reproducible_and_has_the_requested_size(sphere):
     # dropouts: a fraction of the visible features lost
     drop = observe_features(cam, nodes, faces, ids, dropout=0.5, generator=2)
     assert 0.3 < drop.visible.mean() < 0.7
+
+
+def test_observe_points_dropout(sphere):
+    """Explicit positions lose features as node ids do (same draws, same generator)."""
+    cam, nodes, faces, R, dist = sphere
+    ids = np.flatnonzero(nodes[:, 2] > 0.5 * R)
+    for p in (0.0, 0.5):
+        by_ids = observe_features(cam, nodes, faces, ids, dropout=p, generator=2)
+        by_pos = observe_points(cam, nodes, faces, nodes[ids], dropout=p, generator=2)
+        np.testing.assert_array_equal(by_pos.visible, by_ids.visible)
+    assert 0.3 < by_pos.visible.mean() < 0.7
+    s = CameraSensor(cam, dropout=0.25)
+    assert s.dropout == 0.25
+    for bad in (-0.1, 1.0, 7.0, float("nan")):
+        with pytest.raises(ShapeError, match="dropout"):
+            CameraSensor(cam, dropout=bad)
 
 
 def test_features_hidden_on_the_far_side(sphere):

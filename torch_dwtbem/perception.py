@@ -53,7 +53,9 @@ def _binary_uint8(mask, name: str = "mask") -> np.ndarray:
         raise ShapeError(f"{name}: expected a bool or numeric array, got dtype {m.dtype}")
     if np.issubdtype(m.dtype, np.floating) and not np.isfinite(m).all():
         raise ShapeError(f"{name}: expected finite values, got NaN or inf")
-    return (m > (0.5 if np.issubdtype(m.dtype, np.floating) else 0)).astype(np.uint8) * 255
+    # integers: non-zero is inside (a 255 label stored as int8 reads -1); floats: > 0.5
+    inside = m > 0.5 if np.issubdtype(m.dtype, np.floating) else m != 0
+    return inside.astype(np.uint8) * 255
 
 
 def _shoelace(p: np.ndarray) -> float:
@@ -234,7 +236,8 @@ def depth_to_points(depth, fx: float, fy: float, cx: float, cy: float, *, stride
         ShapeError: rank < 2, non-positive or non-finite intrinsics, bad stride.
     """
     is_tensor = isinstance(depth, torch.Tensor)
-    d = depth if is_tensor else torch.as_tensor(np.asarray(depth))
+    # torch refuses negative-stride views (e.g. depth[::-1]): copy those
+    d = depth if is_tensor else torch.as_tensor(np.ascontiguousarray(depth))
     if d.dim() < 2:
         raise ShapeError(f"depth: expected (..., H, W), got {tuple(d.shape)}")
     if not d.is_floating_point():

@@ -113,6 +113,21 @@ def _to_index(x, name: str, n: int | None = None, dims: Sequence[str | int] = ("
     return arr
 
 
+def _tensor(x, dtype, device) -> torch.Tensor:
+    """Array-like or tensor -> tensor of ``dtype`` on ``device`` (numpy views with negative
+    strides, e.g. ``a[::-1]``, are copied: torch refuses them)."""
+    if isinstance(x, np.ndarray):
+        x = np.ascontiguousarray(x)
+    return torch.as_tensor(x, dtype=dtype, device=device)
+
+
+def _floating(x):
+    """Integer or bool tensors -> float64 (matmul with the float pose needs one dtype)."""
+    if isinstance(x, torch.Tensor) and not x.is_floating_point():
+        return x.to(torch.float64)
+    return x
+
+
 def _mesh(nodes, faces) -> tuple[np.ndarray, np.ndarray]:
     v = _to_numpy(nodes, "nodes", ["V", 3])
     f = _to_index(faces, "faces", len(v), ["F", 3])
@@ -330,21 +345,25 @@ class PinholeCamera:
 
     def to_camera(self, points):
         """World points (..., 3) -> camera frame (..., 3) (numpy or torch, same type out)."""
+        points = _floating(points)
         R, t = self._Rt(points)
         return points @ R.T + t
 
     def to_world(self, points):
         """Camera-frame points (..., 3) -> world (..., 3)."""
+        points = _floating(points)
         R, t = self._Rt(points)
         return (points - t) @ R
 
     def vector_to_world(self, v):
         """Camera-frame vectors (velocities) (..., 3) -> world (..., 3): rotation only."""
+        v = _floating(v)
         R, _ = self._Rt(v)
         return v @ R
 
     def vector_to_camera(self, v):
         """World vectors (..., 3) -> camera frame (..., 3): rotation only."""
+        v = _floating(v)
         R, _ = self._Rt(v)
         return v @ R.T
 
@@ -360,7 +379,7 @@ class PinholeCamera:
 
         Args:
             points: (..., 3) world (or camera-frame, ``frame="camera"``) points [m], numpy or
-                torch (differentiable).
+                torch (differentiable; integer tensors are taken as float64).
         Returns:
             pixels (..., 2) (x right, y down; integer values at pixel centres) and
             depth (..., ) the camera-frame z [m]; points with depth <= 0 are behind the
@@ -370,6 +389,7 @@ class PinholeCamera:
             points = _to_numpy(points, "points", ["*", 3])
         elif points.shape[-1:] != (3,):
             raise ShapeError(f"points: expected (*, 3), got {tuple(points.shape)}")
+        points = _floating(points)
         pc = self.to_camera(points) if frame == "world" else points
         z = pc[..., 2]
         u = self.fx * pc[..., 0] / z + self.cx
@@ -385,22 +405,24 @@ class PinholeCamera:
                 ``depth=None``, a depth map (H, W) (NaN = empty) -> organised point cloud.
             frame: frame of the returned points.
         Returns:
-            points (..., 3) [m] (for a depth map: (H, W, 3), NaN where the depth is NaN).
+            points (..., 3) [m] (for a depth map: (H, W, 3), NaN where the depth is NaN); a
+            tensor (differentiable) if ``pixels`` or ``depth`` is one, else numpy.
         """
         if depth is None:
-            dmap = pixels.detach().cpu().numpy() if isinstance(pixels, torch.Tensor) else pixels
-            dmap = np.asarray(dmap, dtype=np.float64)
-            if dmap.ndim != 2:
-                raise ShapeError(f"depth: expected (H, W), got {dmap.shape}")
-            rows, cols = np.mgrid[0 : dmap.shape[0], 0 : dmap.shape[1]]
+            if isinstance(pixels, torch.Tensor):  # stays a tensor: differentiable in depth
+                depth = _floating(pixels)
+            else:
+                depth = np.asarray(pixels, dtype=np.float64)
+            if depth.ndim != 2:
+                raise ShapeError(f"depth: expected (H, W), got {tuple(depth.shape)}")
+            rows, cols = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
             pixels = np.stack([cols, rows], -1).astype(np.float64)
-            depth = dmap
         torch_in = isinstance(pixels, torch.Tensor) or isinstance(depth, torch.Tensor)
         if torch_in:
             ref = pixels if isinstance(pixels, torch.Tensor) else depth
             dtype = ref.dtype if ref.is_floating_point() else torch.float64
-            pixels = torch.as_tensor(pixels, dtype=dtype, device=ref.device)
-            depth = torch.as_tensor(depth, dtype=dtype, device=ref.device)
+            pixels = _tensor(pixels, dtype, ref.device)
+            depth = _tensor(depth, dtype, ref.device)
             if pixels.shape[-1:] != (2,) or pixels.shape[:-1] != depth.shape:
                 raise ShapeError(
                     f"pixels, depth: expected (*, 2) and (*), got {tuple(pixels.shape)} "
@@ -435,7 +457,8 @@ class PinholeCamera:
         """Image-plane displacement (..., 2) [px] at depth (...) [m] -> camera-frame metric
         displacement (..., 3) parallel to the image plane (z = 0): dx = du z / fx."""
         if isinstance(displacement, torch.Tensor):
-            depth = torch.as_tensor(depth, dtype=displacement.dtype, device=displacement.device)
+            displacement = _floating(displacement)
+            depth = _tensor(depth, displacement.dtype, displacement.device)
             zero = torch.zeros_like(displacement[..., 0])
             return torch.stack(
                 [displacement[..., 0] * depth / self.fx, displacement[..., 1] * depth / self.fy,
@@ -1090,7 +1113,7 @@ def _observe_nodes(
     visible = seen & free
     rng = _rng(generator)
     if dropout > 0:
-        visible &= rng.random(len(ids)) >= dropout
+        visible &= rng.random(len(positions)) >= dropout  # ids is None for observe_points
     noisy = pix + rng.normal(0.0, pixel_noise, pix.shape) if pixel_noise > 0 else pix
     d, _ = render.surface_depth(noisy)
     # where the surface lookup fails (hidden points, rim) fall back to the node's own depth
@@ -1275,6 +1298,8 @@ class CameraSensor:
         self.pixel_noise = _check_nonneg(pixel_noise, "pixel_noise")
         self.depth_noise = _check_nonneg(depth_noise, "depth_noise")
         self.dropout = float(dropout)
+        if not 0 <= self.dropout < 1:  # (1 would lose every feature in every frame)
+            raise ShapeError(f"dropout: expected a probability in [0, 1), got {dropout!r}")
         self.cull = cull
         self.rng = _rng(seed)
 

@@ -122,9 +122,10 @@ class Feedback:
         camera: PinholeCamera (default: :func:`default_camera_for` the rest shape).
         n_samples: samples of contour/curve signals (a power of two).
         surface_shape: (h, w) tracked grid for surfaces (powers of two).
-        occlusion: fraction of the outline (contour/curves: a band over a contiguous arc) or
-            of the surface grid points (a disc) hidden by an instrument, per scene, placed on
-            the first observed state (``place_occluders``).
+        occlusion: fraction of the outline (contour: its points under a band over a
+            contiguous arc; curves: their length, within about one segment, under a band over
+            a contiguous run of nodes) or of the surface grid points (a disc) hidden by an
+            instrument, per scene, placed on the first observed state (``place_occluders``).
         pixel_noise, depth_noise: sigma in px and m.
         seed: noise and occluder placement.
         contour_smooth: Gaussian sigma (outline points) smoothing the silhouette's pixel chain
@@ -139,6 +140,10 @@ class Feedback:
     ) -> None:
         if modality not in MODALITIES:
             raise ShapeError(f"modality: expected one of {MODALITIES}, got {modality!r}")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer) \
+                or batch_size < 1:
+            raise ShapeError(f"batch_size: expected an int >= 1, got {batch_size!r}")
+        batch_size = int(batch_size)
         if not 0 <= occlusion < 1:
             raise ShapeError(f"occlusion: expected a fraction in [0, 1), got {occlusion!r}")
         self.mesh, self.modality, self.batch_size = mesh, modality, batch_size
@@ -171,7 +176,9 @@ class Feedback:
 
     # ------------------------------------------------------------------ occluders
     def place_occluders(self, nodes: Tensor) -> None:
-        """Put one instrument per scene over ``occlusion`` of what is seen at ``nodes``."""
+        """Put one instrument per scene over ``occlusion`` of what is seen at ``nodes``
+        (batch_size, V, 3)."""
+        self._check_nodes(nodes, self.batch_size)
         if self.occlusion <= 0:
             return
         v = nodes.detach().cpu().numpy()
@@ -180,8 +187,11 @@ class Feedback:
                 pts = self.truth.contour(v[b], self.faces, smooth=self.contour_smooth).points
                 occ = occluder_hiding_outline(pts, self.occlusion, start=float(self.rng.random()))
             elif self.modality in ("curve2d", "curve3d"):
-                pts = self.truth.curve(v[b], self.faces, self.curve).pixels
-                occ = _band_over_curve(pts, self.occlusion, float(self.rng.random()))
+                o = self.truth.curve(v[b], self.faces, self.curve)
+                # the fraction is of the signal's own length: pixels (2D) or metres (3D)
+                measure = o.pixels if self.modality == "curve2d" else o.points
+                occ = _band_over_curve(o.pixels, self.occlusion, float(self.rng.random()),
+                                       measure)
             else:
                 pix, _ = self.camera.project(self._grid_world(v[b]))
                 occ = occluder_hiding_points(pix.reshape(-1, 2), self.occlusion,
@@ -193,9 +203,16 @@ class Feedback:
         corners = v[self.faces[self.grid_triangles]]  # (h, w, 3, 3)
         return (self.grid_weights[..., None] * corners).sum(-2)
 
+    def _check_nodes(self, nodes: Tensor, batch: int | None) -> None:
+        """nodes: (batch, V, 3) with the mesh's V (any batch when ``batch`` is None)."""
+        B = "B" if batch is None else batch
+        check_shape(nodes, [B, len(self.mesh.nodes), 3], "nodes")
+
     def observe(self, nodes: Tensor, *, truth: bool = False) -> ShapeSignal:
         """The ShapeSignal seen at plant states ``nodes`` (B, V, 3) (``truth``: complete and
-        noise-free, as a target is given)."""
+        noise-free, as a target is given, for any B; otherwise B = batch_size, one sensor per
+        scene)."""
+        self._check_nodes(nodes, None if truth else self.batch_size)
         v = nodes.detach().cpu().numpy()
         B = v.shape[0]
         sensors = [self.truth] * B if truth else self.sensors
@@ -239,15 +256,21 @@ class Feedback:
         displacements in the feedback's frame (baselines; online FEM gives (B, G, 3) metres).
         """
         linear = getattr(command, "linear", command)
-        B, G = positions.shape[:2]
+        B, G = check_shape(positions, ["B", "G", 3], "positions").values()
         dtype = positions.dtype
         angular = getattr(command, "angular", None)
         approach = getattr(command, "approach", None)
+        check_shape(linear, [B, G, "2|3"], "command.linear")
         if linear.shape[-1] == 3:
             delta = linear.to(dtype)
-            rot = torch.zeros_like(delta) if angular is None else angular.to(dtype).reshape(B, G, 3)
-            return delta, rot
-        check_shape(linear, [B, G, 2], "command.linear")
+            if angular is None:
+                return delta, torch.zeros_like(delta)
+            check_shape(angular, [B, G, 3], "command.angular")
+            return delta, angular.to(dtype)
+        if angular is not None:
+            check_shape(angular, [B, G], "command.angular")
+        if approach is not None:
+            check_shape(approach, [B, G], "command.approach")
         _, depth = self.camera.project(positions)
         cam = self.camera.pixel_displacement_to_camera(linear.to(dtype), depth)  # (B, G, 3)
         if approach is not None:
@@ -287,15 +310,53 @@ def _observe_grid(sensor: CameraSensor, v, faces, grid, render):
     return o.points, o.visible
 
 
-def _band_over_curve(pixels: np.ndarray, fraction: float, start: float) -> Occluder:
-    """A pixel-frame band hiding a contiguous ``fraction`` of an open curve's points."""
+def _band_over_curve(pixels: np.ndarray, fraction: float, start: float,
+                     measure: np.ndarray | None = None) -> Occluder:
+    """A pixel-frame band over a contiguous run of an open curve's nodes (L, 2) [px] that hides
+    ``fraction`` of the curve's length (measured along ``measure`` (L, d), default the pixels:
+    pass the 3D points for a 3D curve signal).
+
+    ShapeSignal sees a segment only when both its end nodes are visible, so a run of k
+    interior nodes hides k + 1 segments (k at a curve end): the run is chosen by the segments
+    it hides, starting near arc-length position ``start`` (in [0, 1)) of the free range, and
+    its hidden length is within about one segment (half a segment but for tiny fractions:
+    an interior run hides at least two) of the request. The radius stays under
+    half the distance from the run to any node outside it, so only the run is hidden.
+    """
     n = len(pixels)
-    k = max(int(round(fraction * n)), 1)
-    i0 = int(start * (n - k + 1)) if n > k else 0
-    seg = pixels[i0:i0 + k]
+    ref = pixels if measure is None else measure
+    seg = np.linalg.norm(np.diff(ref, axis=0), axis=1)  # (L - 1,)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = cum[-1]
+    want = fraction * total
+    # the hidden segments are [j0, j1): first the node nearest the band's start on the arc
+    s0 = start * (total - want)
+    j0 = int(np.argmin(np.abs(cum[:-1] - s0)))
+    # j1 = n - 1 is always allowed for j0 > 0, and j1 = 1 for j0 = 0 (n >= 4)
+    ends = [j1 for j1 in range(j0 + 1, n)
+            if j1 - j0 <= n - 2  # keep at least one segment seen
+            and (j0 == 0 or j1 == n - 1 or j1 - j0 >= 2)]  # one interior segment: no node
+    j1 = min(ends, key=lambda j: abs(cum[j] - cum[j0] - want))
+    lo = j0 if j0 == 0 else j0 + 1  # an end node goes under the band too
+    hi = j1 + 1 if j1 == n - 1 else j1
+    run = pixels[lo:hi]
+    out = np.concatenate([pixels[:lo], pixels[hi:]])
     step = np.linalg.norm(np.diff(pixels, axis=0), axis=1)
     radius = float(np.median(step)) * 0.75 + 3.0
-    return Occluder(seg, radius, "pixels")
+    # stay clear of the nodes outside the run (rasterisation and pixel rounding take < 1 px)
+    radius = min(radius, 0.5 * float(_distance_to_polyline(out, run).min()))
+    return Occluder(run, max(radius, 1.0), "pixels")
+
+
+def _distance_to_polyline(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Distance (P,) of points (P, 2) to a polyline (K, 2) (K = 1: a point)."""
+    if len(poly) == 1:
+        return np.linalg.norm(points - poly[0], axis=1)
+    a, b = poly[:-1], poly[1:]
+    ab = b - a
+    t = ((points[:, None] - a[None]) * ab[None]).sum(-1) / np.maximum((ab**2).sum(-1), 1e-300)
+    proj = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
+    return np.linalg.norm(points[:, None] - proj, axis=-1).min(1)
 
 
 def _stack_contours(obs: Sequence, n_samples: int, dtype) -> ShapeSignal:
