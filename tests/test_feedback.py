@@ -236,6 +236,28 @@ def test_contour_occlusion_fraction(kidney, moved):
     assert bool(fb.observe(nodes, truth=True).mask.all())
 
 
+@pytest.mark.parametrize("modality", ["contour", "curve2d", "surface"])
+def test_occluders_do_not_depend_on_the_batch_or_the_episode(kidney, moved, modality):
+    """Scene b's instrument depends on (seed, b) only: the same in a batch of 1 or 2, and
+    again at the next place_occluders (the next method of a benchmark run gets the same
+    occluders; a shared random stream gave it, and scenes of a larger batch, new ones)."""
+    nodes, _ = moved
+    pair = Feedback(kidney, modality, 2, occlusion=0.3, seed=5)
+    pair.place_occluders(nodes)
+    first = [s.occluders[0].points.copy() for s in pair.sensors]
+    masks = pair.observe(nodes).mask.clone()
+    pair.place_occluders(nodes)  # a second episode
+    for s, pts in zip(pair.sensors, first, strict=True):
+        np.testing.assert_array_equal(s.occluders[0].points, pts)
+    assert torch.equal(pair.observe(nodes).mask, masks)
+    one = Feedback(kidney, modality, 1, occlusion=0.3, seed=5)  # scene 0 alone
+    one.place_occluders(nodes[:1])
+    np.testing.assert_array_equal(one.sensors[0].occluders[0].points, first[0])
+    other = Feedback(kidney, modality, 2, occlusion=0.3, seed=6)
+    other.place_occluders(nodes)
+    assert not np.array_equal(other.sensors[0].occluders[0].points, first[0])
+
+
 @pytest.fixture(scope="module")
 def liver():
     from torch_dwtbem.sim import TetMesh, default_mesh_path

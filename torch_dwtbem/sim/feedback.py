@@ -153,6 +153,7 @@ class Feedback:
         self.occlusion = float(occlusion)
         self.contour_smooth = float(contour_smooth)
         self.pixel_noise, self.depth_noise = float(pixel_noise), float(depth_noise)
+        self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
         self.sensors = [CameraSensor(self.camera, pixel_noise=pixel_noise, depth_noise=depth_noise,
                                      seed=int(self.rng.integers(2**31))) for _ in range(batch_size)]
@@ -183,19 +184,22 @@ class Feedback:
             return
         v = nodes.detach().cpu().numpy()
         for b, sensor in enumerate(self.sensors):
+            # each scene's own generator, made anew per call from (seed, scene): every
+            # episode (every method of a benchmark run) gets the same instruments, and a
+            # scene gets the same one whatever the batch size (a shared stream gave the
+            # next method, and every scene of a larger batch, different draws)
+            rng = np.random.default_rng([self.seed, b])
             if self.modality == "contour":
                 pts = self.truth.contour(v[b], self.faces, smooth=self.contour_smooth).points
-                occ = occluder_hiding_outline(pts, self.occlusion, start=float(self.rng.random()))
+                occ = occluder_hiding_outline(pts, self.occlusion, start=float(rng.random()))
             elif self.modality in ("curve2d", "curve3d"):
                 o = self.truth.curve(v[b], self.faces, self.curve)
                 # the fraction is of the signal's own length: pixels (2D) or metres (3D)
                 measure = o.pixels if self.modality == "curve2d" else o.points
-                occ = _band_over_curve(o.pixels, self.occlusion, float(self.rng.random()),
-                                       measure)
+                occ = _band_over_curve(o.pixels, self.occlusion, float(rng.random()), measure)
             else:
                 pix, _ = self.camera.project(self._grid_world(v[b]))
-                occ = occluder_hiding_points(pix.reshape(-1, 2), self.occlusion,
-                                             generator=self.rng)
+                occ = occluder_hiding_points(pix.reshape(-1, 2), self.occlusion, generator=rng)
             sensor.occluders = (occ,)
 
     # ------------------------------------------------------------------ observation
