@@ -331,6 +331,89 @@ def test_inverse_kinematics(psm):
     assert (T - pose).abs().max() < 1e-9
 
 
+def test_inverse_kinematics_of_no_poses(psm):
+    """B = 0 gives (0, 6), as forward kinematics and servo_cv do (it raised in max())."""
+    q = psm.inverse_kinematics(torch.zeros(0, 4, 4, dtype=torch.float64),
+                               torch.zeros(0, 6, dtype=torch.float64))
+    assert q.shape == (0, 6)
+
+
+@pytest.mark.parametrize("joint, value", [(2, -0.002), (4, 1.45), (0, 1.7)])
+def test_joint_outside_its_range_moves_back_at_its_speed_limit(psm, joint, value):
+    """Insertion 2 mm below 0 (or a wrist/yaw past its limit): the clamp onto the range
+    used to jump ~10x the speed limit and the common scale slowed the other joints as much."""
+    q = torch.tensor([[0.1, -0.2, 0.12, 0.3, 0.1, -0.1]], dtype=torch.float64)
+    q[0, joint] = value
+    twist = torch.tensor([[0.01, 0.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    dt = 1e-3
+    res = psm.joint_velocity(q, twist, dt)
+    qn = psm.servo_cv(q, twist, dt)
+    vmax = psm.velocity_limits
+    torch.testing.assert_close((qn - q) / dt, res.qdot, rtol=0, atol=1e-9)  # qdot is the step
+    assert bool(((qn - q).abs() <= vmax * dt * (1 + 1e-9)).all())
+    back = 1.0 if value < psm.lower[joint] else -1.0
+    assert float(qn[0, joint]) == pytest.approx(value + back * float(vmax[joint]) * dt,
+                                                abs=1e-12)
+    assert float(res.scale) == 1.0  # the other joints keep their speed
+
+
+def test_servo_cv_from_outside_the_limits_random(psm):
+    gen = torch.Generator().manual_seed(8)
+    q = random_q(300, gen=gen)
+    q[::3, 2] = -0.003
+    q[1::4, 4] = 1.5
+    q[2::5, 0] = -1.7
+    twist = torch.randn(300, 6, generator=gen, dtype=torch.float64) * torch.tensor(
+        [0.05] * 3 + [1.0] * 3, dtype=torch.float64)
+    lo, hi, vmax = psm.lower, psm.upper, psm.velocity_limits
+    for dt in (1e-3, 0.02):
+        res = psm.joint_velocity(q, twist, dt)
+        qn = psm.servo_cv(q, twist, dt)
+        torch.testing.assert_close((qn - q) / dt, res.qdot, rtol=0, atol=1e-9)
+        assert bool(((qn - q).abs() <= vmax * dt * (1 + 1e-9)).all())
+        # never further out than it was, never past the other limit
+        dist = lambda x: (lo - x).clamp_min(0) + (x - hi).clamp_min(0)  # noqa: E731
+        assert bool((dist(qn) <= dist(q)).all())
+        assert bool(((qn >= torch.minimum(lo, q)) & (qn <= torch.maximum(hi, q))).all())
+
+
+@pytest.mark.parametrize("option", ["max_linear_speed", "max_angular_speed"])
+@pytest.mark.parametrize("value", [-0.05, 0.0, float("nan"), float("inf")])
+def test_cartesian_speed_limits_are_positive_finite(psm, option, value):
+    """A negative limit reversed the command, NaN made every joint NaN."""
+    q = torch.tensor([[0.1, -0.2, 0.12, 0.3, 0.1, -0.1]], dtype=torch.float64)
+    twist = torch.tensor([[0.01, 0.0, 0.0, 0.0, 0.0, 0.1]], dtype=torch.float64)
+    with pytest.raises(ValueError, match=f"{option}: expected a positive finite number"):
+        psm.servo_cv(q, twist, 1e-3, **{option: value})
+    psm.servo_cv(q, twist, 1e-3, **{option: None})  # None: no limit
+
+
+def _rodrigues(axis: torch.Tensor, theta: float) -> torch.Tensor:
+    a = axis / axis.norm(dim=-1, keepdim=True)
+    z = torch.zeros_like(a[:, 0])
+    K = torch.stack([torch.stack([z, -a[:, 2], a[:, 1]], -1),
+                     torch.stack([a[:, 2], z, -a[:, 0]], -1),
+                     torch.stack([-a[:, 1], a[:, 0], z], -1)], -2)
+    eye = torch.eye(3, dtype=a.dtype)
+    return eye + math.sin(theta) * K + (1.0 - math.cos(theta)) * (K @ K), a
+
+
+@pytest.mark.parametrize("theta", [math.pi - 1e-3, math.pi - 1e-5, math.pi - 1e-7, math.pi,
+                                   math.pi / 2 - 1e-9, math.pi / 2 + 1e-9, 2.5, 0.3])
+def test_rotation_log_near_pi(theta):
+    """The near-pi branch took the axis from (R + I) / 2: 1e-3 rad off at pi - 1e-3."""
+    gen = torch.Generator().manual_seed(2)
+    axes = torch.cat([torch.tensor([[1.0, 2.0, 3.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0],
+                                    [0.0, -1.0, 0.0], [1.0, -1.0, 1.0]], dtype=torch.float64),
+                      torch.randn(50, 3, generator=gen, dtype=torch.float64)])
+    R, a = _rodrigues(axes, theta)
+    w = rotation_log(R)
+    err = (w - theta * a).norm(dim=1)
+    if theta == math.pi:  # either sign of the axis is the same rotation
+        err = torch.minimum(err, (w + theta * a).norm(dim=1))
+    assert float(err.max()) < 1e-9
+
+
 # ---- bad input ----------------------------------------------------------------------------
 
 
@@ -539,3 +622,31 @@ def test_dvrk_adapter_with_fake_arm(psm):
     assert arms.measured_jp()[0].shape == (2, 6)
     with pytest.raises(TypeError, match="expected an object with"):
         DVRKArmAdapter(object(), psm)
+
+
+def test_arm_commands_need_one_row_per_arm(psm):
+    """(3, 6) for one arm silently made its state (3, 6); the adapter dropped rows."""
+    arm = SimulatedPSM(psm)
+    with pytest.raises(ShapeError, match=r"q: expected \(6,\) or \(1, 6\), got \(3, 6\)"):
+        arm.servo_jp(torch.zeros(3, 6, dtype=torch.float64))
+    assert arm.measured_jp()[0].shape == (6,) and arm.measured_js()[1].shape == (6,)
+    q0 = random_q(2, margin=0.3, insertion=(0.08, 0.2))
+    arms = SimulatedPSM(psm, q0)
+    for command in (arms.servo_jp, arms.move_jp, arms.servo_jr):
+        with pytest.raises(ShapeError, match=r"expected \(6,\) or \(2, 6\), got \(5, 6\)"):
+            command(torch.zeros(5, 6, dtype=torch.float64))
+    with pytest.raises(ShapeError, match=r"got \(2, 1, 6\)"):
+        arms.servo_jp(q0[:, None])
+    torch.testing.assert_close(arms.measured_jp()[0], q0, rtol=0, atol=0)  # unchanged
+    arms.move_jp(q0[1])  # one row still goes to every arm
+    torch.testing.assert_close(arms.measured_jp()[0], q0[1].expand(2, 6), rtol=0, atol=0)
+    q0n = psm_nominal_joints(0.1).numpy()
+    fakes = [FakeDVRKArm(q0n), FakeDVRKArm(q0n + 0.01)]
+    adapter = DVRKArmAdapter(fakes, psm)
+    for command in (adapter.servo_jp, adapter.move_jp, adapter.servo_jr):
+        with pytest.raises(ShapeError, match=r"expected \(6,\) or \(2, 6\), got \(3, 6\)"):
+            command(torch.zeros(3, 6, dtype=torch.float64))
+    assert not any(f.sent for f in fakes)
+    np.testing.assert_array_equal(fakes[1].q, q0n + 0.01)
+    adapter.servo_jp(torch.as_tensor(q0n))
+    assert [len(f.sent) for f in fakes] == [1, 1]

@@ -8,6 +8,7 @@ URDF's joint limits, and the stiffness-free property (mu x 10 changes nothing).
 from __future__ import annotations
 
 import math
+import re
 import types
 
 import pytest
@@ -236,6 +237,77 @@ def test_closed_loop_with_psms(kidney):
     # the plant's grippers are where the arms' tool tips are
     tips = rig.tip_poses()[..., :3, 3]
     torch.testing.assert_close(scene.gripper_positions, tips.to(D), rtol=0, atol=1e-9)
+
+
+def _grasp_points(B=2, G=3):
+    gen = torch.Generator().manual_seed(6)
+    return 0.1 * torch.rand(B, G, 3, generator=gen, dtype=D)
+
+
+def test_psm_rig_bad_input():
+    gp = _grasp_points()
+    rig = PSMRig(gp)
+    with pytest.raises(ShapeError, match=r"grasp_points: expected \(B, G, 3\), got \(3, 3\)"):
+        PSMRig(gp[0])
+    with pytest.raises(ShapeError, match="at least one scene"):
+        PSMRig(torch.zeros(0, 3, 3, dtype=D))
+    with pytest.raises(ShapeError, match="grasp_points: expected finite"):
+        PSMRig(torch.full((1, 2, 3), float("nan"), dtype=D))
+    with pytest.raises(ValueError, match="dt"):
+        PSMRig(gp, dt=0.0)
+    with pytest.raises(ValueError, match="max_linear_speed"):
+        PSMRig(gp, max_linear_speed=-0.05)
+    with pytest.raises(ValueError, match="max_angular_speed"):
+        PSMRig(gp, max_angular_speed=float("nan"))
+    # an array works as the tensor does
+    torch.testing.assert_close(PSMRig(gp.numpy()).base, rig.base, rtol=0, atol=0)
+    for shape in ((2, 3, 2), (2, 4, 3), (1, 3, 3)):
+        with pytest.raises(ShapeError, match=r"delta: expected \(2, 3, 3\), got "
+                           + re.escape(str(shape))):
+            rig.move(torch.zeros(shape, dtype=D), torch.zeros(shape, dtype=D))
+    with pytest.raises(ShapeError, match=r"rotation: expected \(2, 3, 3\)"):
+        rig.move(torch.zeros(2, 3, 3, dtype=D), torch.zeros(2, 3, dtype=D))
+    with pytest.raises(ShapeError, match="delta: expected finite"):
+        rig.move(torch.full((2, 3, 3), float("nan"), dtype=D))
+    torch.testing.assert_close(rig.q, rig.q0, rtol=0, atol=0)  # nothing moved
+    # None is no rotation, as for the plant
+    delta = torch.full((2, 3, 3), 1e-3, dtype=D)
+    other = PSMRig(gp)
+    got = rig.move(delta, None)
+    want = other.move(delta, torch.zeros_like(delta))
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w, rtol=0, atol=0)
+
+
+def test_psm_rig_makes_no_tensor_on_the_default_device():
+    """Every tensor follows the grasp points' device: the approach's ``down`` and the joints
+    were made on the default device (CPU), which broke CUDA grasp points."""
+    gp = _grasp_points()
+    delta = torch.full((2, 3, 3), 1e-3, dtype=D)
+    ref = PSMRig(gp)
+    ref_move = ref.move(delta)
+    psm = ref.psm
+    with torch.device("meta"):  # a tensor made without device= would land here
+        rig = PSMRig(gp, psm=psm)
+        moved, turned = rig.move(delta)
+        tips = rig.tip_poses()
+    for t in (rig.base, rig.q, rig.q0, moved, turned, tips):
+        assert t.device.type == "cpu"
+    torch.testing.assert_close(moved, ref_move[0], rtol=0, atol=0)
+    torch.testing.assert_close(turned, ref_move[1], rtol=0, atol=0)
+
+
+def test_psm_rig_on_the_grasp_points_device(device):
+    gp = _grasp_points()
+    delta = torch.full((2, 3, 3), 1e-3, dtype=D)
+    ref = PSMRig(gp)
+    ref_move = ref.move(delta)
+    rig = PSMRig(gp.to(device), psm=ref.psm)
+    moved, turned = rig.move(delta.to(device))
+    for t in (rig.base, rig.q, rig.q0, moved, turned, rig.tip_poses()):
+        assert t.device.type == device.type
+    torch.testing.assert_close(moved.cpu(), ref_move[0], rtol=0, atol=1e-12)
+    torch.testing.assert_close(turned.cpu(), ref_move[1], rtol=0, atol=1e-12)
 
 
 def test_unreachable_target_ends_bounded(kidney):

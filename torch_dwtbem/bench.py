@@ -234,12 +234,15 @@ def run_benchmark(
                   success_threshold=threshold, error_unit=unit, estimate_nu=estimate_nu,
                   torch_threads=torch.get_num_threads())
     summary, episodes, logs = {}, [], {}
+    # one rig for all methods, placed on the rest grasp points (reach_targets left the scene
+    # at rest); run_episodes resets its joints. A rig built from a previous method's final
+    # gripper positions would start every later method's tool tips off the grippers
+    rig = PSMRig(scene.gripper_positions) if robot == "psm" else None
     for method in methods:
         controller = make_controller(method, modality=modality, scene=scene, feedback=feedback,
                                      target_nodes=targets.nodes, occlusion=occlusion,
                                      max_iterations=max_iterations, nu=nu_model,
                                      estimate_nu=estimate_nu)
-        rig = PSMRig(scene.gripper_positions) if robot == "psm" else None
         bar = _progress(progress, max_iterations, f"{method} {modality}")
         log = run_episodes(controller, scene, feedback, targets, max_iterations=max_iterations,
                            rig=rig, progress=bar)

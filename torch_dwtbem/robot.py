@@ -188,35 +188,51 @@ def rotation_log(R: torch.Tensor) -> torch.Tensor:
         R: (..., 3, 3) rotation matrices.
 
     Returns:
-        (..., 3) rotation vectors, angle in [0, pi]. Accurate for angles up to ~pi - 1e-6
-        (near pi the axis comes from the symmetric part).
+        (..., 3) rotation vectors, angle in [0, pi] (at pi either sign of the axis is valid).
+        Accurate to rounding for every angle: past pi / 2 the axis comes from the symmetric
+        part, whose a a^T term is not small there.
     """
     w = 0.5 * torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
-                           R[..., 1, 0] - R[..., 0, 1]], -1)
+                           R[..., 1, 0] - R[..., 0, 1]], -1)  # sin(theta) a
     s = w.norm(dim=-1)
     c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
-    theta = torch.atan2(s, c)
+    theta = torch.atan2(s, c)  # accurate everywhere: both arguments are, absolutely
     small = s < 1e-12
     factor = torch.where(small, torch.ones_like(s), theta / torch.where(small, torch.ones_like(s),
                                                                          s))
     out = w * factor[..., None]
-    # near pi the antisymmetric part vanishes: take the axis from (R + I) / 2 = a a^T
-    near_pi = (c < -0.999) & (s < 1e-3)
-    if bool(near_pi.any()):
-        B = 0.5 * (R + torch.eye(3, dtype=R.dtype, device=R.device))
-        diag = torch.diagonal(B, dim1=-2, dim2=-1)
-        k = diag.argmax(-1, keepdim=True)
-        col = torch.gather(B, -1, k[..., None].expand(*B.shape[:-1], 1)).squeeze(-1)
+    # w / |w| loses its digits as sin(theta) -> 0 near pi (error ~ eps / sin(theta)); the
+    # symmetric part (R + R^T) / 2 = cos(theta) I + (1 - cos(theta)) a a^T gives a a^T exactly
+    wide = c < 0
+    if bool(wide.any()):
+        eye = torch.eye(3, dtype=R.dtype, device=R.device)
+        one_c = torch.where(wide, 1.0 - c, torch.ones_like(c))  # >= 1 where used
+        aat = (0.5 * (R + R.transpose(-1, -2)) - c[..., None, None] * eye) / one_c[..., None, None]
+        k = torch.diagonal(aat, dim1=-2, dim2=-1).argmax(-1, keepdim=True)  # |a_k|^2 >= 1/3
+        col = torch.gather(aat, -1, k[..., None].expand(*aat.shape[:-1], 1)).squeeze(-1)
         axis = col / col.norm(dim=-1, keepdim=True).clamp_min(1e-300)
-        # sign so that the antisymmetric part agrees (it is tiny but not zero)
+        # the sign of a: the antisymmetric part's (sin(theta) >= 0); at pi both are right
         sign = torch.where((axis * w).sum(-1) < 0, -1.0, 1.0).to(R.dtype)
-        out = torch.where(near_pi[..., None], axis * (theta * sign)[..., None], out)
+        out = torch.where(wide[..., None], axis * (theta * sign)[..., None], out)
     return out
 
 
 # --------------------------------------------------------------------------------------------
 # kinematics
 # --------------------------------------------------------------------------------------------
+
+
+def _positive_option(name: str, value, *, none: bool = False) -> float | None:
+    """``value`` as a float, raising ValueError unless finite and > 0 (None passes if ``none``)."""
+    if value is None and none:
+        return None
+    try:
+        val = float(value)
+    except (TypeError, ValueError, RuntimeError):
+        val = math.nan
+    if not (math.isfinite(val) and val > 0):
+        raise ValueError(f"{name}: expected a positive finite number, got {value!r}")
+    return val
 
 
 class JointVelocity(NamedTuple):
@@ -518,9 +534,10 @@ class RobotKinematics(nn.Module):
         damping^2 (1 - (sigma_min / singular_threshold)^2) when the smallest singular value
         falls below the threshold, else 0 (exact inverse). Joints that would cross a limit
         within ``dt`` are given the velocity that lands them on it (zero if already there and
-        pushed outward) and the others re-solve for the remaining twist; repeated until no
-        joint crosses. The twist is first clipped to the Cartesian speed limits, then all joint
-        velocities are scaled by one factor to meet the joint speed limits (direction kept).
+        pushed outward; a joint outside its range moves back at most at its speed limit) and
+        the others re-solve for the remaining twist; repeated until no joint crosses. The twist
+        is first clipped to the Cartesian speed limits, then all joint velocities are scaled by
+        one factor to meet the joint speed limits (direction kept).
 
         Args:
             q: (B, n) joint positions.
@@ -531,8 +548,8 @@ class RobotKinematics(nn.Module):
             length_scale: characteristic length [m] for the scaling.
             max_joint_velocity: float or (n,) tensor; None uses the URDF velocity limits;
                 ``math.inf`` disables.
-            max_linear_speed: [m/s] limit on |v| (None: none).
-            max_angular_speed: [rad/s] limit on |w| (None: none).
+            max_linear_speed: [m/s] limit on |v|, finite > 0 (None: none).
+            max_angular_speed: [rad/s] limit on |w|, finite > 0 (None: none).
 
         Returns:
             :class:`JointVelocity`.
@@ -551,10 +568,20 @@ class RobotKinematics(nn.Module):
             raise ValueError(f"dt: expected a positive finite period, got {dt}")
         for name, val in (("damping", damping), ("singular_threshold", singular_threshold),
                           ("length_scale", length_scale)):
-            if not (math.isfinite(val) and val > 0):
-                raise ValueError(f"{name}: expected a positive finite number, got {val}")
+            _positive_option(name, val)
+        # a negative limit would reverse the command and NaN would make every joint NaN
+        max_linear_speed = _positive_option("max_linear_speed", max_linear_speed, none=True)
+        max_angular_speed = _positive_option("max_angular_speed", max_angular_speed, none=True)
         c = self.constants(q.dtype, q.device)
         B, n = q.shape
+        if max_joint_velocity is None:
+            vmax = c["velocity"]
+        else:
+            vmax = torch.as_tensor(max_joint_velocity, dtype=q.dtype, device=q.device)
+            vmax = vmax.expand(n) if vmax.dim() == 0 else vmax
+            check_shape(vmax, [n], "max_joint_velocity")
+            if bool((vmax <= 0).any()) or bool(torch.isnan(vmax).any()):
+                raise ValueError("max_joint_velocity: expected positive values")
         v, w = twist[:, :3], twist[:, 3:]
         if max_linear_speed is not None:
             nv = v.norm(dim=1, keepdim=True)
@@ -599,17 +626,14 @@ class RobotKinematics(nn.Module):
             if not bool(hit.any()):
                 break
             target = torch.where(over, hi.expand_as(q), lo.expand_as(q))
-            qd_locked = torch.where(hit, (target - q) / dt, qd_locked)
-            # a joint outside its range (bad initial q) is brought back, never pushed further
+            back = (target - q) / dt
+            # a joint outside its range (bad initial q) is brought back, never pushed further,
+            # and at most at its speed limit: reaching the range in one step could take 10x
+            # that, and the common scale below would then slow every other joint as much
+            outside = (q < lo) | (q > hi)
+            back = torch.where(outside, torch.maximum(torch.minimum(back, vmax), -vmax), back)
+            qd_locked = torch.where(hit, back, qd_locked)
             locked = locked | hit
-        if max_joint_velocity is None:
-            vmax = c["velocity"]
-        else:
-            vmax = torch.as_tensor(max_joint_velocity, dtype=q.dtype, device=q.device)
-            vmax = vmax.expand(n) if vmax.dim() == 0 else vmax
-            check_shape(vmax, [n], "max_joint_velocity")
-            if bool((vmax <= 0).any()) or bool(torch.isnan(vmax).any()):
-                raise ValueError("max_joint_velocity: expected positive values")
         ratio = (qd.abs() / vmax).amax(dim=1)
         scale = torch.where(ratio > 1.0, 1.0 / ratio.clamp_min(1.0), torch.ones_like(ratio))
         qd = qd * scale[:, None]
@@ -619,9 +643,9 @@ class RobotKinematics(nn.Module):
                  ) -> torch.Tensor:
         """Next joint positions for an end-effector twist held over ``dt``.
 
-        ``q_next = clamp(q + qdot dt, lower, upper)`` with ``qdot`` from
-        :meth:`joint_velocity` (same keyword options: damping, singular_threshold,
-        length_scale, max_joint_velocity, max_linear_speed, max_angular_speed).
+        ``q_next = q + qdot dt`` with ``qdot`` from :meth:`joint_velocity` (same keyword
+        options: damping, singular_threshold, length_scale, max_joint_velocity,
+        max_linear_speed, max_angular_speed), clamped to the limits against rounding.
 
         Args:
             q: (B, n) joint positions.
@@ -629,12 +653,16 @@ class RobotKinematics(nn.Module):
             dt: period [s].
 
         Returns:
-            (B, n) joint positions, always within the limits.
+            (B, n) joint positions within the limits; a joint that starts outside them moves
+            back towards them at most at its speed limit (so ``(q_next - q) / dt = qdot``).
         """
         res = self.joint_velocity(q, twist, dt, **options)
         q = self._check_q(q)
         c = self.constants(q.dtype, q.device)
-        return torch.minimum(torch.maximum(q + res.qdot * float(dt), c["lower"]), c["upper"])
+        # bounds widened to q itself: clamping a joint outside its range onto the range would
+        # be a jump far beyond its speed limit
+        lo, hi = torch.minimum(c["lower"], q), torch.maximum(c["upper"], q)
+        return torch.minimum(torch.maximum(q + res.qdot * float(dt), lo), hi)
 
     def inverse_kinematics(self, pose: torch.Tensor, q0: torch.Tensor, *, iterations: int = 100,
                            tolerance: float = 1e-12, **options: Any) -> torch.Tensor:
@@ -662,7 +690,7 @@ class RobotKinematics(nn.Module):
             dp = pose[:, :3, 3] - T[:, :3, 3]
             dr = rotation_log(pose[:, :3, :3] @ T[:, :3, :3].transpose(1, 2))
             err = torch.cat([dp, dr], 1)
-            if float(err.abs().max()) < tolerance:
+            if err.numel() == 0 or float(err.abs().max()) < tolerance:  # B = 0: nothing to do
                 break
             q = self.servo_cv(q, err, 1.0, **options)
         return q
@@ -915,8 +943,7 @@ class SimulatedPSM:
 
     def _in_q(self, q, name: str) -> torch.Tensor:
         q = as_float_tensor(q, name).to(dtype=self._q.dtype, device=self._q.device)
-        q = q if q.dim() == 2 else q.reshape(1, -1)
-        return self.psm._check_q(q.expand(self.batch_size, -1) if q.shape[0] == 1 else q, name)
+        return self.psm._check_q(_arm_rows(q, self.batch_size, self.psm.n_joints, name), name)
 
     def _body_jacobian(self):
         J, T = self.psm.jacobian(self._q, return_pose=True)
@@ -990,6 +1017,18 @@ class SimulatedPSM:
         pose = as_float_tensor(pose, "pose").to(dtype=self._q.dtype, device=self._q.device)
         pose = pose if pose.dim() == 3 else pose[None].expand(self.batch_size, 4, 4)
         return self.move_jp(self.psm.inverse_kinematics(pose, self._q))
+
+
+def _arm_rows(q: torch.Tensor, batch_size: int, n: int, name: str) -> torch.Tensor:
+    """(n,) or (1, n) broadcast to, or (batch_size, n) kept: one row per arm, (batch_size, n).
+
+    Any other row count is refused: it would resize an arm's state or drop commands.
+    """
+    rows = q[None] if q.dim() == 1 else q
+    if rows.dim() != 2 or rows.shape[1] != n or rows.shape[0] not in (1, batch_size):
+        raise ShapeError(f"{name}: expected ({n},) or ({batch_size}, {n}), got "
+                         f"{tuple(q.shape)}")
+    return rows.expand(batch_size, n)
 
 
 def _value(read):
@@ -1115,8 +1154,7 @@ class DVRKArmAdapter:
 
     def _send(self, name: str, q: torch.Tensor):
         q = as_float_tensor(q, "q").to(self.psm.dtype)
-        q = q if q.dim() == 2 else q[None]
-        q = self.psm._check_q(q.expand(self.batch_size, -1) if q.shape[0] == 1 else q, "q")
+        q = self.psm._check_q(_arm_rows(q, self.batch_size, self.psm.n_joints, "q"), "q")
         q = torch.minimum(torch.maximum(q, self.psm.lower.to(q)), self.psm.upper.to(q))
         arr = q.detach().cpu().numpy()
         return [getattr(a, name)(arr[i].copy()) for i, a in enumerate(self._arms)]
@@ -1127,7 +1165,7 @@ class DVRKArmAdapter:
 
     def servo_jr(self, dq) -> None:
         dq = as_float_tensor(dq, "dq").to(self.psm.dtype)
-        self.servo_jp(self._q() + (dq if dq.dim() == 2 else dq[None]))
+        self.servo_jp(self._q() + _arm_rows(dq, self.batch_size, self.psm.n_joints, "dq"))
 
     def servo_cp(self, pose, **options: Any) -> None:
         q = self._q()
