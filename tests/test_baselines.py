@@ -256,6 +256,33 @@ def test_data_driven_servo_broyden_from_wrong_jacobian():
     assert info.updated.any() or (info.error < 1e-9).all()
 
 
+def test_hidden_features_drop_out_of_the_solve():
+    """A weight-0 feature is no "keep still" constraint on the command, and the condition
+    number is that of the weighted Jacobian actually solved with."""
+
+    def masked(sig):
+        return sig.values.flatten(1), sig.mask.to(sig.values.dtype)
+
+    def sig(values, mask):
+        v = torch.tensor([[values]], dtype=torch.float64)
+        return make_signal(v, "curve", torch.tensor([mask]))
+
+    servo = DataDrivenServo(masked, gain=1.0, exploration_steps=0, damping=0.0)
+    # 1 DOF seen by both features, feature 1 hidden: the visible one asks for +1
+    servo.reset(jacobian=torch.tensor([[[1.0], [1.0]]], dtype=torch.float64))
+    cmd, info = servo(sig([0.0, 0.0], [True, False]), sig([1.0, 1.0], [True, True]),
+                      torch.zeros(1, 1, 1, dtype=torch.float64))
+    assert cmd.item() == pytest.approx(1.0, abs=1e-12)  # 0.5 with the hidden row kept
+    # 2 DOF, the third feature (moved by both) hidden: each DOF follows its own feature
+    J = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]], dtype=torch.float64)
+    servo.reset(jacobian=J)
+    cmd, info = servo(sig([0.0, 0.0, 0.0], [True, True, False]),
+                      sig([1.0, 1.0, 1.0], [True] * 3), torch.zeros(1, 2, 1, dtype=torch.float64))
+    torch.testing.assert_close(cmd.flatten(), torch.tensor([1.0, 1.0], dtype=torch.float64))
+    torch.testing.assert_close(info.jacobian_condition, torch.ones(1, dtype=torch.float64))
+    torch.testing.assert_close(info.jacobian, J)  # the estimate itself stays unweighted
+
+
 def test_data_driven_servo_bad_input():
     servo = DataDrivenServo(flat)
     sig = make_signal(torch.zeros(2, 1, 8, dtype=torch.float64), "curve")

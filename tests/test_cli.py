@@ -1,6 +1,7 @@
 """The `dwtbem` command: the bench contract's JSON, the table and figure, clear errors."""
 
 import json
+import math
 
 import pytest
 
@@ -151,3 +152,74 @@ def test_json_helper_writes_non_finite_floats_as_null():
                         "d": "nan", "e": 3})
     assert json.loads(text, parse_constant=_strict) == {"a": [1.0, None, [None, 2]],
                                                        "b": {"c": None}, "d": "nan", "e": 3}
+
+
+def test_condition_median_keeps_inf_and_drops_nan():
+    """inf (a rank-deficient Jacobian) is a value of the median; NaN (no Jacobian) is not;
+    the np.median convention (mean of the two middle values) otherwise."""
+    import numpy as np
+    import torch
+
+    from torch_dwtbem.bench import _nan_median
+
+    inf, nan = float("inf"), float("nan")
+    assert _nan_median(torch.tensor([[3.0, inf], [inf, inf]])) == inf
+    assert _nan_median(torch.tensor([3.0, inf])) == inf  # a finite and an inf in the middle
+    for x in ([1.0, 2.0, nan, 10.0], [1.0, 5.0, 2.0, 4.0], [nan, 7.0]):
+        t = torch.tensor(x)
+        assert _nan_median(t) == pytest.approx(float(np.median(t[~t.isnan()].numpy())))
+    assert math.isnan(_nan_median(torch.tensor([nan, nan])))
+    assert math.isnan(_nan_median(torch.empty(0, 2)))
+
+
+@pytest.mark.parametrize("method", ["dwt-jac", "online-fem"])
+def test_baselines_hold_at_dwt_bems_tolerance(one_thread, kidney, method):
+    """A baseline scene whose observed RMS error is within DWT-BEM's tolerance gets a zero
+    command and "converged" with a reason, and stays held until reset."""
+    import torch
+
+    from torch_dwtbem.bench import _servo_defaults, make_controller
+    from torch_dwtbem.sim import Scene
+    from torch_dwtbem.sim.feedback import Feedback
+    from torch_dwtbem.sim.scenarios import make_targets, reach_targets
+
+    scene = Scene(kidney, "linear", batch_size=2)
+    fb = Feedback(kidney, "contour", 2)
+    targets = reach_targets(scene, *make_targets(scene, seed=0))
+    ctrl = make_controller(method, modality="contour", scene=scene, feedback=fb,
+                           target_nodes=targets.nodes)
+    assert _servo_defaults("contour", 0.0, 60)["tolerance"] == 0.3  # px
+
+    def call(nodes):
+        kw = {"nodes": nodes} if method == "online-fem" else {}
+        return ctrl(fb.observe(nodes, truth=True), fb.observe(targets.nodes, truth=True),
+                    fb.gripper_points(scene.gripper_positions), **kw)
+
+    # scene 0 at its target (observed error 0), scene 1 at rest (~30 px away)
+    at_target = torch.stack([targets.nodes[0], scene.nodes[1]])
+    cmd, info = call(at_target)
+    assert info.status[0] == "converged" and "<= tolerance 0.3 px" in info.reason[0]
+    assert info.status[1] != "converged" and info.reason[1] == ""
+    assert bool((cmd[0] == 0).all()) and bool((cmd[1] != 0).any())
+    assert math.isnan(float(info.jacobian_condition[0]))
+    # held for the rest of the episode even when the scene is away from its target again
+    cmd, info = call(scene.nodes)
+    assert info.status[0] == "converged" and bool((cmd[0] == 0).all())
+    ctrl.reset()
+    cmd, info = call(scene.nodes)
+    assert "converged" not in info.status and bool((cmd[0] != 0).any())
+
+
+def test_baselines_stop_before_the_iteration_limit(one_thread):
+    """With the stop rule a baseline that reaches DWT-BEM's tolerance ends its episode."""
+    from torch_dwtbem.bench import run_benchmark
+
+    run = run_benchmark(mesh="kidney", modality="contour", methods=["dwt-jac", "online-fem"],
+                        scenes=2, max_iterations=20, material="linear", progress=False)
+    for method in ("dwt-jac", "online-fem"):
+        log = run.logs[method]
+        assert log.status == ("converged", "converged"), (method, log.status)
+        assert bool((log.iterations < 20).all()) and len(log.seconds) < 20
+        assert bool((log.error[-1] < 0.5).all())  # px, ground truth
+        eps = [e for e in run.record["episodes"] if e["method"] == method]
+        assert all(e["iterations"] < 20 and "tolerance" in e["reason"] for e in eps)

@@ -39,8 +39,67 @@ SUCCESS_THRESHOLDS = {
 }
 
 
-class _ShiftCorresponded(torch.nn.Module):
-    """Give a feature-Jacobian baseline the contour correspondence DWT-BEM also uses.
+class _HoldAtTolerance(torch.nn.Module):
+    """DWT-BEM's stop rule for a baseline: hold once the scene's observed error is small.
+
+    A scene whose observed RMS error (feedback units, px or m: what the controller itself
+    sees, as ShapeServo's ``info.error``) is <= ``tolerance`` gets a zero command and status
+    "converged" with its reason from then on, until :meth:`reset` (or a new batch size: a
+    new episode); its condition number is NaN, as for ShapeServo's held scenes. The
+    baseline's control law is left alone: it still runs on the whole batch.
+    """
+
+    def __init__(self, tolerance: float, unit: str) -> None:
+        super().__init__()
+        if not tolerance >= 0:
+            raise ShapeError(f"tolerance: expected >= 0, got {tolerance}")
+        self.tolerance, self.unit = float(tolerance), unit
+        self._held: torch.Tensor | None = None
+        self._reason: list[str] = []
+
+    def reset(self) -> None:
+        self._held, self._reason = None, []
+
+    def _hold(self, error: torch.Tensor, command: torch.Tensor, info):
+        """(command, info) with the held scenes' command zeroed; ``error`` (B,), NaN = not
+        measured (never held)."""
+        B = error.shape[0]
+        if self._held is None or self._held.shape[0] != B:
+            self._held = torch.zeros(B, dtype=torch.bool)
+            self._reason = [""] * B
+        errors = error.detach().cpu().tolist()
+        for b, e in enumerate(errors):
+            if not self._held[b] and e <= self.tolerance:  # (False for NaN)
+                self._held[b] = True
+                self._reason[b] = (f"error {e:.4g} {self.unit} <= tolerance "
+                                   f"{self.tolerance:.4g} {self.unit}; holding")
+        held = self._held.to(command.device)
+        command = torch.where(held[:, None, None], torch.zeros_like(command), command)
+        status = tuple("converged" if h else st
+                       for h, st in zip(self._held.tolist(), info.status, strict=True))
+        reason = tuple(r if h else base for h, r, base in
+                       zip(self._held.tolist(), self._reason, info.reason, strict=True))
+        cond = torch.where(held.to(info.jacobian_condition.device),
+                           torch.full_like(info.jacobian_condition, float("nan")),
+                           info.jacobian_condition)
+        return command, dataclasses.replace(info, status=status, reason=reason,
+                                            jacobian_condition=cond)
+
+
+def _signal_rms(current, target) -> torch.Tensor:
+    """(B,) RMS distance over the samples seen in both signals (as ShapeServo's
+    ``info.error``), NaN for a scene with none seen."""
+    both = (current.mask & target.mask.to(current.mask.device)).flatten(1)
+    sq = (target.values.to(current.values) - current.values).pow(2).sum(1).flatten(1)
+    w = both.to(sq.dtype)
+    n = w.sum(1)
+    rms = torch.sqrt((w * sq).sum(1) / n.clamp_min(1))
+    return torch.where(n > 0, rms, torch.full_like(rms, float("nan")))
+
+
+class _ShiftCorresponded(_HoldAtTolerance):
+    """Give a feature-Jacobian baseline the contour correspondence DWT-BEM also uses, and
+    DWT-BEM's stop rule on the corresponded samples.
 
     Fourier and wavelet feature vectors depend on the contour's start sample; the outline
     from the camera starts anywhere. The current contour is therefore cyclically shifted
@@ -48,36 +107,44 @@ class _ShiftCorresponded(torch.nn.Module):
     in the original methods) before the baseline sees it.
     """
 
-    def __init__(self, base: torch.nn.Module) -> None:
-        super().__init__()
+    def __init__(self, base: torch.nn.Module, tolerance: float, unit: str) -> None:
+        super().__init__(tolerance, unit)
         self.base = base
 
     def reset(self) -> None:
+        super().reset()
         self.base.reset()
 
     def forward(self, current, target, gripper_points):
         if current.kind == "contour":
             current = correspond(current, target)
-        return self.base(current, target, gripper_points)
+        command, info = self.base(current, target, gripper_points)
+        return self._hold(_signal_rms(current, target), command, info)
 
 
-class _OnlineFEMWithNodes(torch.nn.Module):
+class _OnlineFEMWithNodes(_HoldAtTolerance):
     """Online FEM with its idealised feedback: the true nodes, features = observed surface
-    nodes (projected to px for image feedback, metres for 3D), target = the target's."""
+    nodes (projected to px for image feedback, metres for 3D), target = the target's; DWT-BEM's
+    stop rule on the RMS distance per node of these features (``dim`` 2 or 3 per node)."""
 
     needs_nodes = True
 
-    def __init__(self, servo, observe, target_nodes: torch.Tensor) -> None:
-        super().__init__()
-        self.servo, self.observe = servo, observe
+    def __init__(self, servo, observe, target_nodes: torch.Tensor, *, dim: int,
+                 tolerance: float, unit: str) -> None:
+        super().__init__(tolerance, unit)
+        self.servo, self.observe, self.dim = servo, observe, int(dim)
         self.target_features = observe(target_nodes)
 
     def reset(self) -> None:
+        super().reset()
         if hasattr(self.servo, "reset"):
             self.servo.reset()
 
     def forward(self, current, target, gripper_points, *, nodes):
-        return self.servo(current, self.target_features, gripper_points, nodes=nodes)
+        command, info = self.servo(current, self.target_features, gripper_points, nodes=nodes)
+        B = info.features.shape[0]
+        du = (info.target_features - info.features).view(B, -1, self.dim)
+        return self._hold(du.pow(2).sum(-1).mean(-1).sqrt(), command, info)
 
 
 # DWT-BEM estimates nu and its gain online by default for contours and surfaces; feature
@@ -122,6 +189,9 @@ def make_controller(method: str, *, modality: str, scene: Scene, feedback: Feedb
     (``estimate_nu`` None: the modality's default, :data:`ESTIMATE_NU`)."""
     image = feedback.dim == 2
     estimate_nu = _estimate_nu_for(modality, estimate_nu)
+    # the baselines stop as DWT-BEM does: the same tolerance on their observed RMS error
+    stop = dict(tolerance=_servo_defaults(modality, occlusion, max_iterations)["tolerance"],
+                unit="px" if image else "m")
     if method == "dwt-bem":
         # adaptive gain and online nu (one estimator, one nu per scene), or the fixed law
         return ShapeServo(nu=torch.full((scene.batch_size,), float(nu), dtype=torch.float64),
@@ -131,14 +201,16 @@ def make_controller(method: str, *, modality: str, scene: Scene, feedback: Feedb
     if method in ("fft", "dwt-jac"):
         from .baselines import DWTJacServo, FourierServo
 
+        # (no feature-space tolerance: the wrapper holds on the signal error, see stop)
         opts = dict(gain=0.5, exploration_size=5.0 if image else 2e-3,
                     max_step=60.0 if image else 0.01,
                     tolerance=None)
         if method == "fft":
             if modality == "surface":
                 raise ShapeError("method 'fft': Fourier contour servoing needs a contour or curve")
-            return _ShiftCorresponded(FourierServo(harmonics=6, **opts))
-        return _ShiftCorresponded(DWTJacServo(levels=3 if modality != "surface" else 2, **opts))
+            return _ShiftCorresponded(FourierServo(harmonics=6, **opts), **stop)
+        return _ShiftCorresponded(DWTJacServo(levels=3 if modality != "surface" else 2, **opts),
+                                  **stop)
     if method == "online-fem":
         from .baselines import OnlineFEMServo
 
@@ -152,7 +224,7 @@ def make_controller(method: str, *, modality: str, scene: Scene, feedback: Feedb
 
         servo = OnlineFEMServo.from_scene(scene, observe, nu=nu, gain=1.0,
                                           max_step=0.01, damping=1e-3)
-        return _OnlineFEMWithNodes(servo, observe, target_nodes)
+        return _OnlineFEMWithNodes(servo, observe, target_nodes, dim=feedback.dim, **stop)
     raise ShapeError(f"method: expected one of {METHODS}, got {method!r}")
 
 
@@ -281,10 +353,19 @@ def _nan_mean(x: torch.Tensor) -> float:
 
 
 def _nan_median(x: torch.Tensor) -> float:
-    # quantile, not Tensor.median (the lower middle value): the np.median convention that
-    # summarize and the figure use
-    x = x[torch.isfinite(x)] if x.numel() else x
-    return float(torch.quantile(x.double(), 0.5)) if x.numel() else float("nan")
+    """Median of the non-NaN entries of ``x`` (any shape), NaN if none.
+
+    inf counts (a rank-deficient Jacobian's condition number is a value, not a gap). The
+    np.median convention that summarize and the figure use: the mean of the two middle
+    values (not Tensor.median's lower one; not torch.quantile, whose interpolation gives NaN
+    as soon as a middle value is inf).
+    """
+    x = x.detach().double().flatten()
+    x = x[~torch.isnan(x)].sort().values
+    n = x.numel()
+    if n == 0:
+        return float("nan")
+    return float(x[n // 2]) if n % 2 else float((x[n // 2 - 1] + x[n // 2]) / 2)
 
 
 def _progress(enabled: bool, total: int, desc: str):

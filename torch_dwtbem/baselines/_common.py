@@ -25,13 +25,17 @@ class BaselineInfo:
         status: per scene, one of ``"exploring"`` (data-driven controllers only: the command
             is an exploration move), ``"servoing"``, ``"converged"`` (error below the
             controller's tolerance: zero command).
-        jacobian_condition: (B,) condition number sigma_max / sigma_min of the Jacobian used
-            this call (``inf`` when rank deficient, ``nan`` while exploring: no Jacobian yet).
-        jacobian: (B, F, G*d) the interaction Jacobian used (feature per gripper DOF,
-            gripper-major DOF order), or None while exploring.
+        jacobian_condition: (B,) condition number sigma_max / sigma_min of the matrix solved
+            with this call (data-driven controllers: the Jacobian with its rows weighted by the
+            feature weights; ``inf`` when rank deficient, ``nan`` while exploring: no Jacobian
+            yet).
+        jacobian: (B, F, G*d) the interaction Jacobian estimate (feature per gripper DOF,
+            gripper-major DOF order, unweighted), or None while exploring.
         features: (B, F) current features; target_features: (B, F) target features.
         step: number of calls since the last ``reset()`` (0 for the first call).
         updated: (B,) bool, True where the Jacobian was updated online this call (Broyden).
+        reason: per scene, why it holds, or empty (None in the constructor: all empty; the
+            benchmark's stop rule fills it for the scenes it holds).
     """
 
     error: torch.Tensor
@@ -42,6 +46,12 @@ class BaselineInfo:
     target_features: torch.Tensor
     step: int
     updated: torch.Tensor
+    reason: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        # the episode runner reads one reason per scene, as from ShapeServo's info
+        if self.reason is None:
+            object.__setattr__(self, "reason", ("",) * len(self.status))
 
 
 def check_signal(signal, name: str) -> dict:

@@ -110,8 +110,9 @@ class DataDrivenServo(nn.Module):
     The next call fits J to the measured responses (least squares) and servos; every later
     call first updates J by Broyden's rule with the *measured* motion
     ``gripper_points - previous gripper_points`` (not the previous command, which limits
-    may have clipped), then commands ``gain * J^+ (f* - f)`` with a damped pseudo-inverse,
-    saturated to ``max_step`` per gripper.
+    may have clipped), then commands ``gain * (W J)^+ W (f* - f)`` with a damped
+    pseudo-inverse (W = diag of the feature weights: hidden features drop out), saturated to
+    ``max_step`` per gripper.
 
     Args:
         feature_fn: ``feature_fn(signal) -> features (B, F)`` or ``(features, weights)`` with
@@ -289,7 +290,9 @@ class DataDrivenServo(nn.Module):
                 weights=w_cur * self._prev_weights, min_motion=self.min_motion,
             )
 
-        step, cond = damped_solve(self.jacobian, error_vec, self.damping)
+        # weight J's rows as the error: a hidden feature's row must drop out of the solve,
+        # else it acts as a "keep this feature still" constraint on the command
+        step, cond = damped_solve(w_err.unsqueeze(-1) * self.jacobian, error_vec, self.damping)
         command = saturate(self.gain * step.view(B, G, d), self.max_step)
         status = ["servoing"] * B
         if self.tolerance is not None:
