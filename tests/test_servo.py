@@ -733,6 +733,29 @@ def test_a_scene_the_model_cannot_take_holds_alone(estimator):
         Boundary.polyline(figure_eight().values.mT.contiguous(), True)
 
 
+def test_keep_inside_leaves_no_point_outside_a_u_shape():
+    """A U-shaped outline whose centroid lies in the gap between its arms: a point beside
+    an arm's inner wall, outside, stepped towards the centroid stays outside at every pass
+    (the BEM then refused it). The fallback steps in along the inward normal instead."""
+    from torch_dwtbem.bem import BEM, Boundary
+    from torch_dwtbem.servo import _inside_polygon, _keep_inside
+
+    def densify(corners, n=8):  # counter-clockwise corners -> n nodes per edge
+        c = torch.tensor(corners, dtype=D)
+        t = torch.arange(n, dtype=D)[:, None] / n
+        return torch.cat([c[i] + t * (c[(i + 1) % len(c)] - c[i]) for i in range(len(c))])
+
+    # arms x in [0, 20] and [80, 100], joined below y = 20; the gap 20 < x < 80, y > 20
+    nodes = densify([(0, 0), (100, 0), (100, 100), (80, 100), (80, 20), (20, 20), (20, 100),
+                     (0, 100)])[None]
+    centroid = nodes.mean(1)
+    assert not bool(_inside_polygon(centroid[:, None], nodes).all())  # (the premise)
+    points = torch.tensor([[[22.0, 60.0], [78.0, 90.0], [50.0, 50.0]]], dtype=D)  # all in the gap
+    kept = _keep_inside(points, nodes, closed=True)
+    assert bool(_inside_polygon(kept, nodes).all()), kept
+    BEM(nu=0.3).jacobian(Boundary.polyline(nodes, True), kept)  # no "outside the body"
+
+
 def test_keep_inside_grid_clears_the_side_walls_of_a_tilted_slab():
     """The slab under a surface grid is extruded along the viewing axis, so its side walls
     run along that axis, not along the grid's normal. Points kept inside (and evaluated at

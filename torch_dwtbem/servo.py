@@ -823,9 +823,62 @@ def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float =
         if sub_bad is None:
             break
         sub = sub_moved
+    if closed and points.shape[-1] == 2:
+        # the step towards the centroid can miss a concave outline's inside (a point
+        # beside a notch): one still outside steps in along the inward normal at its
+        # nearest boundary point instead (the BEM refuses points outside the body)
+        out = ~_inside_polygon(sub, sub_nodes)[:, 0]
+        if bool(out.any()):
+            sub = sub.clone()
+            sub[out] = _step_in_along_normal(sub[out], sub_nodes[out], margin, passes)
     moved = moved.clone()
     moved[scene, which] = sub[:, 0]
     return moved
+
+
+def _inside_polygon(points: Tensor, nodes: Tensor) -> Tensor:
+    """(B, M) bool: points (B, M, 2) inside the closed polygon of nodes (B, N, 2)."""
+    return _winding_inside(points[:, :, None] - nodes[:, None])
+
+
+def _winding_inside(rel: Tensor) -> Tensor:
+    """(B, M) bool from rel = node - point (B, M, N, 2): the winding number, the sum of the
+    angles the segments subtend. (With ra = a - p and rb = b - p = roll(ra), the cross and
+    dot products of (ra, rb) equal those of (rel, roll(rel)) for rel = p - a as well: two
+    sign flips, so either sign convention of rel gives the same test.)"""
+    rb = torch.roll(rel, -1, 2)
+    x, y, xb, yb = rel[..., 0], rel[..., 1], rb[..., 0], rb[..., 1]
+    return torch.atan2(x * yb - y * xb, x * xb + y * yb).sum(-1).abs() > torch.pi
+
+
+def _step_in_along_normal(points: Tensor, nodes: Tensor, margin: float, passes: int) -> Tensor:
+    """Points (n, 1, 2) outside the positively oriented polygons nodes (n, N, 2), each moved
+    to its nearest boundary point plus ``margin`` mean segment lengths along the inward
+    normal there (the mean of the two segments' normals at a vertex), repeated up to
+    ``passes`` times while outside."""
+    a, b = nodes, torch.roll(nodes, -1, 1)
+    seg = b - a
+    length = torch.linalg.vector_norm(seg, dim=-1)  # (n, N)
+    h = margin * length.mean(1)
+    # inward = left of each segment of a counter-clockwise (positive area) polygon
+    normal = torch.stack([-seg[..., 1], seg[..., 0]], -1) / length.clamp_min(1e-300)[..., None]
+    for _ in range(passes):
+        rel = points[:, :, None] - a[:, None]  # (n, 1, N, 2)
+        t = ((rel * seg[:, None]).sum(-1) / (length**2).clamp_min(1e-300)[:, None]).clamp(0, 1)
+        foot = a[:, None] + t[..., None] * seg[:, None]
+        k = torch.linalg.vector_norm(points[:, :, None] - foot, dim=-1).argmin(-1)  # (n, 1)
+        tk = t.gather(2, k[..., None])[..., 0]
+        nk = normal.gather(1, k[..., None].expand(-1, -1, 2))
+        # at a segment's ends the vertex normal: with the previous or the next segment's
+        prev = normal.gather(1, ((k - 1) % normal.shape[1])[..., None].expand(-1, -1, 2))
+        nxt = normal.gather(1, ((k + 1) % normal.shape[1])[..., None].expand(-1, -1, 2))
+        n_in = torch.where((tk <= 0)[..., None], nk + prev,
+                           torch.where((tk >= 1)[..., None], nk + nxt, nk))
+        n_in = n_in / torch.linalg.vector_norm(n_in, dim=-1, keepdim=True).clamp_min(1e-300)
+        points = _nearest(foot, k) + h[:, None, None] * n_in
+        if bool(_inside_polygon(points, nodes).all()):
+            break
+    return points
 
 
 def _keep_inside_once(points: Tensor, nodes: Tensor, *, closed: bool, margin: float
@@ -848,10 +901,7 @@ def _keep_inside_once(points: Tensor, nodes: Tensor, *, closed: bool, margin: fl
         # winding number: the sum of the angles subtended by the segments, from
         # ra = a - p = -rel and rb = b - p = roll(ra) (b = roll(a)): the cross and dot
         # products of (ra, rb) equal those of (rel, roll(rel)) exactly (two sign flips)
-        rb = torch.roll(rel, -1, 2)
-        x, y, xb, yb = rel[..., 0], rel[..., 1], rb[..., 0], rb[..., 1]
-        ang = torch.atan2(x * yb - y * xb, x * xb + y * yb)
-        inside = ang.sum(-1).abs() > torch.pi
+        inside = _winding_inside(rel)
         bad = bad | ~inside
         if not bool(bad.any()):  # the usual case: every point is well inside
             return points, None
