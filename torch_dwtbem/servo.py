@@ -419,10 +419,10 @@ class ShapeServo(nn.Module):
             # as "occluded" (as a scene that can still be aligned does) while the others go
             # on; they are computed on the target's samples in place of their own, and
             # their motion is kept from the estimator (see _estimate)
-            blind = current.completeness.to(dtype) < self.min_completeness
+            seen_fraction = current.completeness.to(dtype)
+            blind = seen_fraction < self.min_completeness
             if not bool(blind.any()):
                 raise
-            seen_fraction = current.completeness.to(dtype)
             current = _substitute(current, target, blind)
             alignment, moved, moved_mask = _align(
                 current, target, levels=self.levels, allow_scale=self.allow_scale,
@@ -823,14 +823,15 @@ def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float =
         if sub_bad is None:
             break
         sub = sub_moved
-    if closed and points.shape[-1] == 2:
-        # the step towards the centroid can miss a concave outline's inside (a point
-        # beside a notch): one still outside steps in along the inward normal at its
-        # nearest boundary point instead (the BEM refuses points outside the body)
-        out = ~_inside_polygon(sub, sub_nodes)[:, 0]
-        if bool(out.any()):
-            sub = sub.clone()
-            sub[out] = _step_in_along_normal(sub[out], sub_nodes[out], margin, passes)
+    else:  # the passes ran out: the last moves were not tested
+        if closed and points.shape[-1] == 2:
+            # the step towards the centroid can miss a concave outline's inside (a point
+            # beside a notch): one still outside steps in along the inward normal at its
+            # nearest boundary point instead (the BEM refuses points outside the body)
+            out = ~_inside_polygon(sub, sub_nodes)[:, 0]
+            if bool(out.any()):
+                sub = sub.clone()
+                sub[out] = _step_in_along_normal(sub[out], sub_nodes[out], margin, passes)
     moved = moved.clone()
     moved[scene, which] = sub[:, 0]
     return moved
@@ -842,10 +843,10 @@ def _inside_polygon(points: Tensor, nodes: Tensor) -> Tensor:
 
 
 def _winding_inside(rel: Tensor) -> Tensor:
-    """(B, M) bool from rel = node - point (B, M, N, 2): the winding number, the sum of the
-    angles the segments subtend. (With ra = a - p and rb = b - p = roll(ra), the cross and
-    dot products of (ra, rb) equal those of (rel, roll(rel)) for rel = p - a as well: two
-    sign flips, so either sign convention of rel gives the same test.)"""
+    """(B, M) bool from rel = point - node (B, M, N, 2) of a closed polygon: the winding
+    number, the sum of the angles the segments subtend (from ra = node - point, rb =
+    roll(ra); the cross and dot products of (ra, rb) equal those of (rel, roll(rel)): two
+    sign flips)."""
     rb = torch.roll(rel, -1, 2)
     x, y, xb, yb = rel[..., 0], rel[..., 1], rb[..., 0], rb[..., 1]
     return torch.atan2(x * yb - y * xb, x * xb + y * yb).sum(-1).abs() > torch.pi
@@ -863,10 +864,7 @@ def _step_in_along_normal(points: Tensor, nodes: Tensor, margin: float, passes: 
     # inward = left of each segment of a counter-clockwise (positive area) polygon
     normal = torch.stack([-seg[..., 1], seg[..., 0]], -1) / length.clamp_min(1e-300)[..., None]
     for _ in range(passes):
-        rel = points[:, :, None] - a[:, None]  # (n, 1, N, 2)
-        t = ((rel * seg[:, None]).sum(-1) / (length**2).clamp_min(1e-300)[:, None]).clamp(0, 1)
-        foot = a[:, None] + t[..., None] * seg[:, None]
-        k = torch.linalg.vector_norm(points[:, :, None] - foot, dim=-1).argmin(-1)  # (n, 1)
+        _, t, foot, _, k = _closest_on_segments(points, a, seg, length)
         tk = t.gather(2, k[..., None])[..., 0]
         nk = normal.gather(1, k[..., None].expand(-1, -1, 2))
         # at a segment's ends the vertex normal: with the previous or the next segment's
@@ -891,16 +889,9 @@ def _keep_inside_once(points: Tensor, nodes: Tensor, *, closed: bool, margin: fl
     seg = b - a  # (B, K, d)
     length = torch.linalg.vector_norm(seg, dim=-1)
     h = margin * length.mean(1)  # (B,)
-    rel = points[:, :, None] - a[:, None]  # (B, M, K, d)
-    t = ((rel * seg[:, None]).sum(-1) / (length**2).clamp_min(1e-300)[:, None]).clamp(0, 1)
-    foot = a[:, None] + t[..., None] * seg[:, None]
-    dist = torch.linalg.vector_norm(points[:, :, None] - foot, dim=-1)  # (B, M, K)
-    dmin, k = dist.min(-1)
+    rel, _, foot, dmin, k = _closest_on_segments(points, a, seg, length)
     bad = dmin < h[:, None]
     if closed and points.shape[-1] == 2:
-        # winding number: the sum of the angles subtended by the segments, from
-        # ra = a - p = -rel and rb = b - p = roll(ra) (b = roll(a)): the cross and dot
-        # products of (ra, rb) equal those of (rel, roll(rel)) exactly (two sign flips)
         inside = _winding_inside(rel)
         bad = bad | ~inside
         if not bool(bad.any()):  # the usual case: every point is well inside
@@ -921,6 +912,17 @@ def _keep_inside_once(points: Tensor, nodes: Tensor, *, closed: bool, margin: fl
     direction = torch.where(norm > 1e-12, away / norm.clamp_min(1e-300), fallback)
     safe = nearest + h[:, None, None] * direction
     return torch.where(bad[..., None], safe, points), bad
+
+
+def _closest_on_segments(points: Tensor, a: Tensor, seg: Tensor, length: Tensor):
+    """Points (B, M, d) against segments a -> a + seg (B, K, d) of lengths (B, K): rel =
+    point - a (B, M, K, d), the clamped parameter t and foot point of each segment
+    ((B, M, K), (B, M, K, d)), and the nearest one's distance and index ((B, M) each)."""
+    rel = points[:, :, None] - a[:, None]
+    t = ((rel * seg[:, None]).sum(-1) / (length**2).clamp_min(1e-300)[:, None]).clamp(0, 1)
+    foot = a[:, None] + t[..., None] * seg[:, None]
+    dmin, k = torch.linalg.vector_norm(points[:, :, None] - foot, dim=-1).min(-1)
+    return rel, t, foot, dmin, k
 
 
 def _nearest(foot: Tensor, k: Tensor) -> Tensor:

@@ -781,10 +781,10 @@ def _jacobian_parts(
     if premix is not None:  # H = C + f (k Ta + Tb): C on the (written anew) diagonal
         _diagonal_entries(Ta, d, layout).add_(c_diag.reshape(B, E, d))
     Gpa, Gpb, Hpa, Hpb = inner["Ua"], inner["Ub"], inner["Ta"], inner["Tb"]
-    if not boundary.is_space_curve and all_active:
-        closed = boundary.scene_closed()
-        if bool(closed.any()):  # before the 3D interior identity is imposed below
-            _check_interior(Hpa, closed, d, layout, -1.0 if premix is not None else -0.5)
+    if boundary.closed and all_active and not boundary.is_space_curve:
+        # (every scene closed and whole: no per-scene mask to read) before the 3D interior
+        # identity is imposed below
+        _check_interior(Hpa, d, layout, -1.0 if premix is not None else -0.5)
     grads = {}
     if gradient:
         grads = dict(Gda=inner["dUa"], Gdb=inner["dUb"], Hda=inner["dTa"], Hdb=inner["dTb"])
@@ -879,8 +879,8 @@ def _const(value: float, dtype, device) -> Tensor:
     return hit
 
 
-def _check_interior(Hpa: Tensor, closed: Tensor, d: int, layout: str, inside: float) -> None:
-    """Raise when an interior point of a closed scene lies outside the body.
+def _check_interior(Hpa: Tensor, d: int, layout: str, inside: float) -> None:
+    """Raise when an interior point of a closed boundary lies outside the body.
 
     The traction kernel integrated over a closed boundary (the double layer of a unit
     translation) is ``inside * I`` at a point of the body and 0 outside it (a point in a
@@ -890,8 +890,8 @@ def _check_interior(Hpa: Tensor, closed: Tensor, d: int, layout: str, inside: fl
 
     Args:
         Hpa: (B, M*d, E*d) interior rows of ``T_a`` (``inside`` = -1/2), or of the premixed
-            ``f (k T_a + T_b)`` (``inside`` = -1), columns in ``layout``.
-        closed: (B,) bool, the scenes whose boundary encloses the body.
+            ``f (k T_a + T_b)`` (``inside`` = -1), columns in ``layout``, of closed
+            boundaries with every element active.
     """
     B, Md, Ed = Hpa.shape
     M = Md // d
@@ -900,7 +900,7 @@ def _check_interior(Hpa: Tensor, closed: Tensor, d: int, layout: str, inside: fl
     else:  # columns [j, e]
         sums = Hpa.reshape(B, M, d, d, Ed // d).sum(-1)
     fraction = torch.diagonal(sums, dim1=-2, dim2=-1).sum(-1) / (d * inside)  # (B, M)
-    outside = closed[:, None] & (fraction < 0.5)
+    outside = fraction < 0.5
     if bool(outside.any()):
         b, k = (int(i) for i in torch.nonzero(outside)[0])
         raise ShapeError(
