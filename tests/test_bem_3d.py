@@ -65,6 +65,59 @@ def test_space_curve_translation():
     torch.testing.assert_close(out, torch.tensor([[[1.0, 2.0, 3.0]]], dtype=F64))
 
 
+def _rigid(curve_or_points, t, w, c):
+    """u = t + w x (x - c) at (n, 3) positions."""
+    return t + torch.cross(w.expand_as(curve_or_points), curve_or_points - c, dim=-1)
+
+
+def test_space_curve_rigid_motion_reaches_the_points():
+    # a rigid motion of the curve moves far points rigidly too (method.md section 8: A
+    # reproduces rigid motions); before, only the translation was carried and a rotated curve
+    # moved these points by the decaying rod field instead
+    s = torch.linspace(0, 1, 17, dtype=F64)
+    curve = torch.stack([s * 0.1, 0.02 * torch.sin(6 * s), 0.01 * s + 0.01 * torch.cos(4 * s)], -1)
+    pts = torch.tensor([[0.05, 0.01, 0.005], [0.02, -0.03, 0.04], [0.3, 0.2, -0.1]], dtype=F64)
+    t = torch.tensor([1e-3, -2e-3, 5e-4], dtype=F64)
+    w = torch.tensor([0.03, -0.02, 0.05], dtype=F64)
+    c = torch.tensor([0.01, 0.02, -0.01], dtype=F64)
+    bem = BEM(nu=0.4)
+    b = Boundary.polyline(curve[None], False)
+    out = bem(b, _rigid(curve, t, w, c)[None], pts[None])[0]
+    ref = _rigid(pts, t, w, c)
+    # (not to round-off: the rotation fit is filtered, exact to (tau / lambda)^2 about each
+    # principal axis, here ~6e-5 at the far point)
+    assert float((out - ref).detach().norm() / ref.norm()) < 2e-4
+    # the BEM's local rotation at the points is the rigid rotation (its gradient is [w]_x)
+    parts = bem.precompute(b, pts[None], gradient=True)
+    grad = (parts.gradient_operator(0.4) @ _rigid(curve, t, w, c).reshape(-1, 1)).reshape(3, 3, 3)
+    wx = torch.tensor([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]], dtype=F64)
+    torch.testing.assert_close(grad, wx.expand(3, 3, 3), atol=2e-4 * float(w.norm()), rtol=0)
+    # a non-rigid motion is not reproduced rigidly (the remainder goes through the rod)
+    stretch = curve * torch.tensor([0.01, 0.0, 0.0], dtype=F64)
+    far = bem(b, stretch[None], pts[None])[0]
+    assert float((far - pts * torch.tensor([0.01, 0.0, 0.0], dtype=F64)).norm()) > 1e-5
+
+
+def test_space_curve_twist_about_a_straight_curve_is_not_fitted():
+    # a nearly straight curve does not show a twist about its own axis: the fit leaves it out
+    # (bounded prediction), instead of dividing centreline noise by a vanishing inertia
+    s = torch.linspace(0, 1, 17, dtype=F64)
+    g = torch.Generator().manual_seed(0)
+    curve = torch.stack([s * 0.1, 1e-7 * torch.randn(17, generator=g, dtype=F64),
+                         1e-7 * torch.randn(17, generator=g, dtype=F64)], -1)
+    pts = torch.tensor([[[0.05, 0.02, 0.0]]], dtype=F64)
+    b = Boundary.polyline(curve[None], False)
+    noise = 1e-6 * torch.randn(17, 3, generator=g, dtype=F64)
+    out = BEM(nu=0.4)(b, noise[None], pts)
+    assert torch.isfinite(out).all() and float(out.detach().norm()) < 1e-5
+    # rotations about the transverse axes are still carried
+    w = torch.tensor([0.0, 0.0, 0.05], dtype=F64)
+    c = curve.mean(0)
+    out = BEM(nu=0.4)(b, _rigid(curve, torch.zeros(3, dtype=F64), w, c)[None], pts)[0]
+    torch.testing.assert_close(out, _rigid(pts[0], torch.zeros(3, dtype=F64), w, c), atol=1e-8,
+                               rtol=1e-5)
+
+
 def _kelvin_field(nu):
     from torch_dwtbem.bem import kelvin_displacement
 

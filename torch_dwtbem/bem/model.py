@@ -45,12 +45,16 @@ identity, and ``lambda = alpha sigma_max(G)^2`` so that mu cancels again.
 thin elastic-compatible rod of radius ``a`` (``curve_radius``, default 0.1 x the mean segment
 length) embedded in an unbounded body (no other boundary is seen). The rod carries a line
 force density f; the displacement is ``u = int U f dl`` (single layer only: a curve has no
-normal, no double layer). Rigid translation is carried exactly: the mean translation of the
-curve moves the interior points rigidly and only the remainder is spread through the Kelvin
-kernel. Physically this is a "slender inclusion in an infinite medium" model: displacements
-decay away from the curve (about like 1/distance), rotations and stretches are not reproduced
-exactly, and the result depends on ln(a) -- good for points within a few segment lengths of
-the curve (the grippers on a feature curve), not for far-field predictions.
+normal, no double layer). Rigid motions are carried (up to a relative (tau/lambda)^2 about each
+principal axis of the curve: 7e-4 about the liver feature curve's long axis, 5e-7 about the
+others): the least-squares (infinitesimal) rigid motion
+of the curve (its mean translation and its rotation about its centroid, through the curve's
+inertia tensor) moves the interior points rigidly and only the remainder is spread through
+the Kelvin kernel (twist about an axis the curve is nearly straight along is not fitted, see
+``_rigid_split``). Physically the remainder is a "slender inclusion in an infinite medium"
+model: it decays away from the curve (about like 1/distance), stretches are not reproduced
+exactly, and it depends on ln(a) -- good for points within a few segment lengths of the
+curve (the grippers on a feature curve), not for far-field predictions.
 
 2D degenerate scale: the ln(1/r) kernel makes G singular near a boundary whose logarithmic
 capacity equals exp(1/(2(3-4nu))) (a circle of that radius). The capacity is computed once per
@@ -212,6 +216,7 @@ class JacobianParts:
     Gdb: Tensor | None = None
     Hda: Tensor | None = None
     Hdb: Tensor | None = None
+    Hdc: Tensor | None = None
     check_conditioning: bool = True
     mean_row: Tensor | None = None
     nodal: Tensor | None = None
@@ -488,6 +493,8 @@ class JacobianParts:
         nu_r, f, G, _, _, _ = self._operators(nu)
         Gd = (3 - 4 * nu_r) * self.Gda + self.Gdb  # the common 1/(1-nu) cancels with G's
         Hd = f * ((1 - 2 * nu_r) * self.Hda + self.Hdb)
+        if self.Hdc is not None:  # space curves: the rigid rotation's (constant) gradient
+            Hd = Hd + self.Hdc
         D = self._to_nodes(self._sh(self._apply(nu, Gd, G), nu_r, f) - Hd)
         if self.mean_row is not None:  # translations have zero gradient
             d = self.dim
@@ -749,12 +756,11 @@ def _jacobian_parts(
     elif not all_active:
         Ga, Gb, Ta, Tb = (x * md[:, :, None] for x in (Ga, Gb, Ta, Tb))
     c_diag = None
+    rigid_grad = None
     if boundary.is_space_curve:
-        # single layer on the translation-free part: H = I - J (J = mean over active elements)
-        J = m[:, :, None] * m[:, None, :] / m.sum(-1).clamp_min(1)[:, None, None]
-        C = torch.kron(torch.diag_embed(m) - J, eye_d[None])
-        Jp = (m / m.sum(-1, keepdim=True).clamp_min(1))[:, None, :].expand(B, M, E)
-        Hpc = -torch.kron(Jp, eye_d[None])
+        # single layer on the part that is not a rigid motion: the least-squares rigid motion
+        # of the active elements reaches the points exactly, the rod spreads the rest
+        C, Hpc, rigid_grad = _rigid_split(boundary.centroids(), points, m)
     elif d == 2:  # no rigid-body rule: C = diag(1/2 on active elements) in the layout
         Hpc = _const(0.0, dtype, dev).expand(B, Md, Ed)  # zero (a broadcast view)
         c_diag = _const(0.5, dtype, dev).expand(B, Ed) if all_active else 0.5 * md
@@ -788,6 +794,8 @@ def _jacobian_parts(
     grads = {}
     if gradient:
         grads = dict(Gda=inner["dUa"], Gdb=inner["dUb"], Hda=inner["dTa"], Hdb=inner["dTb"])
+        if rigid_grad is not None:
+            grads["Hdc"] = rigid_grad
     if not boundary.is_space_curve and d == 3:
         # interior identity c = I held discretely on closed scenes: int T_a = int T_b = -I/2
         # (so int T = -I for every nu) and int dT/dxi = 0, the residual spread by area (in 2D
@@ -867,6 +875,65 @@ def _layout_cols(M: Tensor, d: int, layout: str) -> Tensor:
 _HALF_CACHE: dict = {}
 _NODAL_CACHE: dict = {}
 _CONST_CACHE: dict = {}
+
+
+#: rotations about axes along which a 3D curve's inertia (per unit weight) is below this
+#: fraction of its mean are not fitted (twist about a nearly straight curve: the centreline
+#: barely shows it, and fitting it would amplify noise by the inverse of the curvature)
+_ROTATION_CUTOFF = 1e-3
+
+
+def _rigid_split(xe: Tensor, points: Tensor, m: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Space curves: the least-squares rigid motion ``t + w x (x - c)`` of the active
+    elements, and what is left for the rod's single layer.
+
+    Args:
+        xe: (B, E, 3) element centroids. points: (B, M, 3). m: (B, E) 0/1 active elements.
+
+    Returns:
+        C (B, E*3, E*3) = I - P (P the projection of the element displacements onto their
+        rigid motions), Hpc (B, M*3, E*3) = -(the fitted rigid motion at the points), and
+        its gradient rows (B, M*9, E*3), rows [m, i, k] = -d u_i / d x_k, all point layout;
+        so A = Gp G^-1 C - Hpc reproduces rigid translations and rotations exactly.
+
+    With c the centroid of the active elements, translation and rotation decouple: t is the
+    mean displacement and w = I^-1 sum_e r_e x u_e with I = sum_e (|r_e|^2 1 - r_e r_e^T)
+    the curve's inertia tensor (r_e = x_e - c). I^-1 is filtered as (I^2 + tau^2)^-1 I,
+    tau = :data:`_ROTATION_CUTOFF` x tr(I)/3: exact (to ~(tau/lambda)^2) about axes the curve
+    determines, smoothly zero about an axis it is nearly straight along (a smooth function
+    of the nodes, unlike a pseudo-inverse).
+    """
+    B, E, d = xe.shape
+    M = points.shape[1]
+    dtype, dev = xe.dtype, xe.device
+    eye = torch.eye(d, dtype=dtype, device=dev)
+    w = m / m.sum(-1, keepdim=True).clamp_min(1)  # (B, E)
+    c = (w[..., None] * xe).sum(1, keepdim=True)  # (B, 1, 3)
+    r = (xe - c) * m[..., None]  # inactive elements take no part
+    inertia = ((r * r).sum(-1)[..., None, None] * eye - r[..., :, None] * r[..., None, :]).sum(1)
+    tau = _ROTATION_CUTOFF * inertia.diagonal(dim1=-2, dim2=-1).sum(-1) / 3
+    tau = tau.clamp_min(torch.finfo(dtype).tiny)[:, None, None]
+    filt = torch.linalg.solve(inertia @ inertia + tau * tau * eye, inertia)  # (B, 3, 3)
+
+    def cross_rows(x):  # (B, n, 3) -> (B, n*3, 3): the rows of w -> w x x, i.e. -[x]_x
+        z = torch.zeros_like(x[..., 0])
+        x1, x2, x3 = x.unbind(-1)
+        return torch.stack([z, x3, -x2, -x3, z, x1, x2, -x1, z], -1).reshape(B, -1, d)
+
+    Phi_e = cross_rows(r)  # (B, E*3, 3); zero rows for inactive elements
+    W_rot = filt @ Phi_e.mT  # (B, 3, E*3): element displacements -> w
+    W_tr = torch.kron(w[:, None, :], eye[None])  # (B, 3, E*3): -> t
+    C = torch.diag_embed(m.repeat_interleave(d, 1)) - torch.kron(m[:, :, None], eye[None]) @ W_tr \
+        - Phi_e @ W_rot
+    Hpc = -(torch.kron(torch.ones_like(points[..., :1]), eye[None]) @ W_tr
+            + cross_rows(points - c) @ W_rot)
+    # d(w x x)_i / dx_k = eps_ijk w_j: rows [i, k] of the 9 per point, columns j
+    eps = torch.zeros(d, d, d, dtype=dtype, device=dev)
+    eps[0, 1, 2] = eps[1, 2, 0] = eps[2, 0, 1] = 1.0
+    eps[0, 2, 1] = eps[2, 1, 0] = eps[1, 0, 2] = -1.0
+    grad_rows = eps.permute(0, 2, 1).reshape(d * d, d)  # [(i, k), j]
+    Hdc = -(grad_rows @ W_rot)[:, None].expand(B, M, d * d, E * d).reshape(B, M * d * d, E * d)
+    return C, Hpc, Hdc
 
 
 def _const(value: float, dtype, device) -> Tensor:
