@@ -105,6 +105,38 @@ def test_gain_and_saturation():
     torch.testing.assert_close(cos, torch.ones_like(cos))
 
 
+def test_momentum_adds_the_previous_command():
+    # the same observation twice: the second command is sat(K A du + beta * the first)
+    kw = dict(levels=3, gain=2.0, max_step=4.0, adapt_gain=False, estimator=None)
+    tgt = contour(bump=0.04, shift=(2.0, 1.0))
+    plain, heavy = ShapeServo(**kw), ShapeServo(momentum=0.5, **kw)
+    first, _ = heavy(contour(), tgt, grippers())
+    torch.testing.assert_close(first.linear, plain(contour(), tgt, grippers())[0].linear)
+    again, info = heavy(contour(), tgt, grippers())
+    raw = 2.0 * info.predicted + 0.5 * first.linear
+    norm = raw.norm(dim=-1, keepdim=True)
+    assert bool((norm > 4.0).any()) and bool((norm < 4.0).any())  # both cases exercised
+    torch.testing.assert_close(again.linear, raw * (4.0 / norm).clamp(max=1.0))
+    # a new episode forgets it
+    heavy.reset()
+    torch.testing.assert_close(heavy(contour(), tgt, grippers())[0].linear, first.linear)
+
+
+def test_momentum_restarts_from_a_held_scene():
+    # moving, then held (converged: zero command), then moving again: the third command is
+    # the plain law's (the held step sent nothing, so nothing carries over)
+    kw = dict(levels=3, gain=2.0, tolerance=1e-6, adapt_gain=False, estimator=None)
+    tgt = contour(bump=0.04)
+    plain, heavy = ShapeServo(**kw), ShapeServo(momentum=0.5, **kw)
+    for obs in (contour(), tgt):
+        plain(obs, tgt, grippers())
+        cmd, info = heavy(obs, tgt, grippers())
+    assert info.status[0] == "converged" and float(cmd.linear.abs().max()) == 0.0
+    again = heavy(contour(), tgt, grippers())[0].linear
+    assert float(again.abs().max()) > 0.1  # it moves again
+    torch.testing.assert_close(again, plain(contour(), tgt, grippers())[0].linear)
+
+
 def test_shapes_and_batch_equals_loop():
     tgts = [contour(shift=(5.0, -3.0)), contour(bump=0.05), contour(angle=0.1, scale=1.01)]
     cur = cat(contour(), contour(), contour(bump=0.02))
@@ -471,6 +503,9 @@ def test_bad_options():
         ShapeServo(gain=0.0)
     with pytest.raises(ShapeError, match="max_step"):
         ShapeServo(max_step=-1.0)
+    for beta in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ShapeError, match="momentum"):
+            ShapeServo(momentum=beta)
     with pytest.raises(ShapeError, match="rotation_source"):
         ShapeServo(rotation_source="kabsch")
     with pytest.raises(ShapeError, match="hidden"):

@@ -206,6 +206,12 @@ class ShapeServo(nn.Module):
         gain: K in ``command = K sat(A du)``. Silhouette feedback under-predicts the needed
             gripper motion (~2x, method.md section 9): ~2 for contours, ~1 for 3D.
         max_step: largest command norm per gripper per step (feedback units), or None.
+        momentum: beta of a heavy-ball term: each scene's linear command adds beta times its
+            previous one (then ``max_step`` again). Directions the model keeps asking for
+            build up to ``gain / (1 - beta)``, directions it overshoots and reverses cancel
+            (``gain / (1 + beta)``): for models that under-predict some motions much more
+            than others (3D feature curves, method.md section 6). 0 (default) is the
+            paper's law.
         rotation_gain, rotation_source: gripper rotation from the alignment angle/rotation
             or from the local rotation of the BEM field at the gripper ("bem").
         scale_gain: 2D feedback: ``approach = -scale_gain (sigma - 1)``.
@@ -253,6 +259,7 @@ class ShapeServo(nn.Module):
         coarse_to_fine: bool = True,
         gain: float = 1.0,
         max_step: float | None = None,
+        momentum: float = 0.0,
         rotation_gain: float = 0.0,
         rotation_source: RotationSource = "alignment",
         scale_gain: float = 0.0,
@@ -293,6 +300,8 @@ class ShapeServo(nn.Module):
             raise ShapeError(f"gain: expected > 0, got {gain!r}")
         if max_step is not None and not max_step > 0:
             raise ShapeError(f"max_step: expected None or > 0, got {max_step!r}")
+        if not 0 <= momentum < 1:
+            raise ShapeError(f"momentum: expected 0 <= beta < 1, got {momentum!r}")
         if slab_thickness is not None and not float(slab_thickness) > 0:
             raise ShapeError(f"slab_thickness: expected None or > 0, got {slab_thickness!r}")
         axis = [float(v) for v in view_axis]
@@ -300,7 +309,7 @@ class ShapeServo(nn.Module):
             raise ShapeError(f"view_axis: expected 3 finite values, not all zero, got {view_axis!r}")
         self.levels, self.start_level, self.min_level = levels, level, min_level
         self.coarse_to_fine = coarse_to_fine
-        self.gain, self.max_step = float(gain), max_step
+        self.gain, self.max_step, self.momentum = float(gain), max_step, float(momentum)
         self.rotation_gain, self.rotation_source = float(rotation_gain), rotation_source
         self.scale_gain = float(scale_gain)
         self.hidden, self.node_threshold = hidden, float(node_threshold)
@@ -333,6 +342,7 @@ class ShapeServo(nn.Module):
         self._previous: dict | None = None
         self._has_motion: Tensor | None = None
         self._step_factor: Tensor | None = None
+        self._last_linear: Tensor | None = None  # (B, G, d) the last linear command sent
         self._signature: tuple | None = None
         if getattr(self, "estimator", None) is not None:
             self.estimator.reset()
@@ -565,10 +575,10 @@ class ShapeServo(nn.Module):
         self._estimate(step_data, points, closed=current.kind == "contour", blind=blind)
 
         # ---------------------------------------------------------- command
-        linear = (self._gain(B, predicted) * self._damping(error))[:, None, None] * predicted
-        if self.max_step is not None:
-            norm = torch.linalg.vector_norm(linear, dim=-1, keepdim=True)
-            linear = linear * torch.clamp(self.max_step / norm.clamp_min(1e-300), max=1.0)
+        linear = self._saturate(
+            (self._gain(B, predicted) * self._damping(error))[:, None, None] * predicted)
+        if self.momentum > 0 and self._last_linear is not None:
+            linear = self._saturate(linear + self.momentum * self._last_linear.to(linear))
         if d == 2:
             if self.rotation_source == "bem":
                 angular = self.rotation_gain * omega_bem[..., 0]
@@ -614,6 +624,8 @@ class ShapeServo(nn.Module):
             status = tuple("invalid" if b else s for s, b in zip(status, bad.tolist(), strict=True))
             reason = tuple("non-finite model prediction; holding" if b else r
                            for r, b in zip(reason, bad.tolist(), strict=True))
+        if self.momentum > 0:  # (a held scene sent zero: it restarts without momentum)
+            self._last_linear = linear.detach()
         self.iteration += 1
         info = ServoInfo(
             error=error.detach(), error_unit="px" if d == 2 else "m",
@@ -640,6 +652,13 @@ class ShapeServo(nn.Module):
                                    device=nodes.device)
         offset = thickness[:, None] * axis  # (B, 3): from the seen surface into the tissue
         return Boundary.slab(nodes, offset), offset
+
+    def _saturate(self, linear: Tensor) -> Tensor:
+        """(B, G, d) commands with every gripper's norm cut to ``max_step`` (if set)."""
+        if self.max_step is None:
+            return linear
+        norm = torch.linalg.vector_norm(linear, dim=-1, keepdim=True)
+        return linear * torch.clamp(self.max_step / norm.clamp_min(1e-300), max=1.0)
 
     def _damping(self, error: Tensor) -> Tensor:
         """(B,) step factor in (0, 1]: halved whenever a scene's error rose since the last
@@ -774,7 +793,7 @@ class ShapeServo(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"levels={self.levels}, level={self.start_level}, gain={self.gain}, "
-                f"max_step={self.max_step}, tolerance={self.tolerance}, "
+                f"max_step={self.max_step}, momentum={self.momentum}, tolerance={self.tolerance}, "
                 f"estimator={self.estimator is not None}")
 
 
