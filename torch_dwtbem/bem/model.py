@@ -877,9 +877,10 @@ _NODAL_CACHE: dict = {}
 _CONST_CACHE: dict = {}
 
 
-#: rotations about axes along which a 3D curve's inertia (per unit weight) is below this
-#: fraction of its mean are not fitted (twist about a nearly straight curve: the centreline
-#: barely shows it, and fitting it would amplify noise by the inverse of the curvature)
+#: rotations about a principal axis along which a 3D curve's inertia is well below this
+#: fraction of its mean inertia are (smoothly) not fitted: twist about a nearly straight curve,
+#: which its centreline barely shows (fitting it would amplify the curve's noise by the
+#: inverse of its transverse extent)
 _ROTATION_CUTOFF = 1e-3
 
 
@@ -894,7 +895,8 @@ def _rigid_split(xe: Tensor, points: Tensor, m: Tensor) -> tuple[Tensor, Tensor,
         C (B, E*3, E*3) = I - P (P the projection of the element displacements onto their
         rigid motions), Hpc (B, M*3, E*3) = -(the fitted rigid motion at the points), and
         its gradient rows (B, M*9, E*3), rows [m, i, k] = -d u_i / d x_k, all point layout;
-        so A = Gp G^-1 C - Hpc reproduces rigid translations and rotations exactly.
+        so A = Gp G^-1 C - Hpc reproduces rigid translations exactly and rotations to
+        (tau / lambda)^2 (below).
 
     With c the centroid of the active elements, translation and rotation decouple: t is the
     mean displacement and w = I^-1 sum_e r_e x u_e with I = sum_e (|r_e|^2 1 - r_e r_e^T)
@@ -912,8 +914,8 @@ def _rigid_split(xe: Tensor, points: Tensor, m: Tensor) -> tuple[Tensor, Tensor,
     r = (xe - c) * m[..., None]  # inactive elements take no part
     inertia = ((r * r).sum(-1)[..., None, None] * eye - r[..., :, None] * r[..., None, :]).sum(1)
     tau = _ROTATION_CUTOFF * inertia.diagonal(dim1=-2, dim2=-1).sum(-1) / 3
-    tau = tau.clamp_min(torch.finfo(dtype).tiny)[:, None, None]
-    filt = torch.linalg.solve(inertia @ inertia + tau * tau * eye, inertia)  # (B, 3, 3)
+    tau2 = (tau * tau).clamp_min(torch.finfo(dtype).tiny)[:, None, None]  # (no active element)
+    filt = torch.linalg.solve(inertia @ inertia + tau2 * eye, inertia)  # (B, 3, 3)
 
     def cross_rows(x):  # (B, n, 3) -> (B, n*3, 3): the rows of w -> w x x, i.e. -[x]_x
         z = torch.zeros_like(x[..., 0])
