@@ -331,6 +331,30 @@ def test_unreachable_target_ends_bounded(kidney):
     assert float(drift) < 0.1  # the grippers did not run away (10 cm)
 
 
+def test_unreachable_3d_curve_with_momentum_ends_bounded(kidney):
+    """The benchmark's 3D-curve law (gain 3, momentum 0.5) on a target no three grippers can
+    make (the target tissue rippled by 5 mm): held with a reason, bounded, no run-away (the
+    heavy-ball term builds up repeated directions; the supervisor must still stop it)."""
+    scene = Scene(kidney, "linear", batch_size=2)
+    feedback = Feedback(kidney, "curve3d", 2)
+    reach = reach_targets(scene, *make_targets(scene, seed=0, min_move=0.005, max_move=0.01))
+    x = reach.nodes[..., 0]
+    rippled = reach.nodes + torch.stack([torch.zeros_like(x), torch.zeros_like(x),
+                                         0.005 * torch.sin(x / 0.004)], -1)
+    targets = Targets(reach.delta, reach.rotation, rippled)
+    servo = ShapeServo(levels=3, gain=3.0, momentum=0.5, max_step=0.01, tolerance=2e-4,
+                       stall_window=4, max_iterations=30, adapt_gain=False, estimator=None)
+    log = run_episodes(servo, scene, feedback, targets, max_iterations=30)
+    _check_log(log, 2)
+    assert all(s in ("stalled", "timeout") for s in log.status), log.status
+    assert all(r for r in log.reason)
+    first = log.error[0]
+    assert bool((log.error[-1] > 2e-3).all())  # really unreachable (surface RMS > 2 mm)
+    assert bool((log.error.max(0).values < 1.5 * first).all()), log.error  # bounded
+    drift = torch.stack(log.tips).sub(log.tips[0]).norm(dim=-1).max()
+    assert float(drift) < 0.05, float(drift)  # the grippers did not run away (5 cm)
+
+
 class _HugeMove(torch.nn.Module):
     """A controller commanding a move no tissue can follow for scene 0 (3D, metres)."""
 

@@ -207,7 +207,8 @@ class ShapeServo(nn.Module):
             gripper motion (~2x, method.md section 9): ~2 for contours, ~1 for 3D.
         max_step: largest command norm per gripper per step (feedback units), or None.
         momentum: beta of a heavy-ball term: each scene's linear command adds beta times its
-            previous one (then ``max_step`` again). Directions the model keeps asking for
+            previous one (then ``max_step`` again; a scene whose error rose since the last
+            step drops the term for that step: adaptive restart). Directions the model keeps asking for
             build up to ``gain / (1 - beta)``, directions it overshoots and reverses cancel
             (``gain / (1 + beta)``): for models that under-predict some motions much more
             than others (3D feature curves, method.md section 6). 0 (default) is the
@@ -578,7 +579,10 @@ class ShapeServo(nn.Module):
         linear = self._saturate(
             (self._gain(B, predicted) * self._damping(error))[:, None, None] * predicted)
         if self.momentum > 0 and self._last_linear is not None:
-            linear = self._saturate(linear + self.momentum * self._last_linear.to(linear))
+            # adaptive restart: a scene whose error rose since the last step drops the term
+            # (the direction it kept was wrong; the plain step is already halved)
+            beta = torch.where(self._rose, 0.0, self.momentum).to(linear)[:, None, None]
+            linear = self._saturate(linear + beta * self._last_linear.to(linear))
         if d == 2:
             if self.rotation_source == "bem":
                 angular = self.rotation_gain * omega_bem[..., 0]
@@ -663,11 +667,13 @@ class ShapeServo(nn.Module):
     def _damping(self, error: Tensor) -> Tensor:
         """(B,) step factor in (0, 1]: halved whenever a scene's error rose since the last
         step, regrown by 25 % per step while it falls (a step-size safeguard: the model is
-        an approximation, and a step that made things worse was too long)."""
+        an approximation, and a step that made things worse was too long). Sets
+        ``self._rose`` (B,) for the momentum's restart."""
         if self._step_factor is None or self._step_factor.shape != error.shape:
             self._step_factor = torch.ones_like(error)
+        self._rose = torch.zeros_like(error, dtype=torch.bool)
         if self._history:
-            rose = error > 1.02 * self._history[-1].to(error)
+            rose = self._rose = error > 1.02 * self._history[-1].to(error)
             self._step_factor = torch.where(rose, 0.5 * self._step_factor,
                                             (1.25 * self._step_factor).clamp(max=1.0))
             self._step_factor = self._step_factor.clamp(min=1.0 / 16)
