@@ -137,6 +137,23 @@ def test_momentum_restarts_from_a_held_scene():
     torch.testing.assert_close(again, plain(contour(), tgt, grippers())[0].linear)
 
 
+def test_momentum_restarts_where_the_error_rose():
+    # closer, then further from the target: the step after the rise is the plain law's
+    # (whose own step is halved by the damping), the step after the fall is not
+    kw = dict(levels=3, gain=2.0, adapt_gain=False, estimator=None)
+    tgt = contour(bump=0.04)
+    plain, heavy = ShapeServo(**kw), ShapeServo(momentum=0.5, **kw)
+    cmds = []
+    for bump in (0.0, 0.02, -0.02):
+        p, _ = plain(contour(bump=bump), tgt, grippers())
+        h, info = heavy(contour(bump=bump), tgt, grippers())
+        cmds.append((p.linear, h.linear, float(info.error[0])))
+    (_, _, e0), (p1, h1, e1), (p2, h2, e2) = cmds
+    assert e1 < e0 < e2  # fell, then rose
+    assert float((h1 - p1).norm()) > 0.1 * float(p1.norm())  # the term acts after a fall
+    torch.testing.assert_close(h2, p2)  # and is dropped after a rise
+
+
 def test_shapes_and_batch_equals_loop():
     tgts = [contour(shift=(5.0, -3.0)), contour(bump=0.05), contour(angle=0.1, scale=1.01)]
     cur = cat(contour(), contour(), contour(bump=0.02))
