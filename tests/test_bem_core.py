@@ -123,6 +123,62 @@ def test_rigid_translation():
     assert float(Hx.abs().max()) < 1e-6
 
 
+def _rotated(x, w, c):
+    """(n, 2) infinitesimal rotation w [rad] about c: w (-(y - c_y), x - c_x)."""
+    r = x - c
+    return w * torch.stack([-r[:, 1], r[:, 0]], -1)
+
+
+@pytest.mark.parametrize("case", ["open curve", "occluded drop"])
+def test_open_boundaries_carry_rigid_motions(case):
+    # u_int = R_p c + A (u - R c) with c the boundary's least-squares rigid motion: rigid
+    # rotations reach the interior points like translations (before, only the mean
+    # translation was carried and a rotation reached them through A alone)
+    nodes = blob(48)
+    if case == "open curve":
+        b = Boundary.polyline(nodes[None, :30], False)
+        x = nodes[:30]
+    else:
+        mask = torch.ones(1, 48, dtype=torch.bool)
+        mask[0, 30:] = False
+        b = Boundary.polyline(nodes[None], True, element_mask=mask)
+        x = nodes
+    w, c = 0.02, torch.tensor([3.0, -4.0], dtype=F64)
+    t = torch.tensor([0.7, -1.2], dtype=F64)
+    u = (t + _rotated(x, w, c))[None]
+    kw = dict(occlusion="drop") if case == "occluded drop" else {}
+    bem = BEM(nu=0.35, **kw)
+    ref = (t + _rotated(PTS, w, c))[None]
+    torch.testing.assert_close(bem(b, u, PTS[None]).detach(), ref, rtol=0, atol=1e-10)
+    parts = jacobian_parts(b, PTS[None], gradient=True, **kw)
+    torch.testing.assert_close((parts.jacobian(0.35) @ u.reshape(1, -1, 1)).reshape(1, 3, 2),
+                               ref, rtol=0, atol=1e-10)
+    from torch_dwtbem.bem.prediction import predict_motion
+    torch.testing.assert_close(predict_motion(parts, torch.tensor([0.2, 0.35], dtype=F64),
+                                              u.reshape(1, -1)),
+                               ref.reshape(1, -1).expand(2, 1, -1), rtol=0, atol=1e-10)
+    grad = (parts.gradient_operator(0.35) @ u.reshape(1, -1, 1)).reshape(3, 2, 2)
+    wx = torch.tensor([[0.0, -w], [w, 0.0]], dtype=F64)
+    torch.testing.assert_close(grad, wx.expand(3, 2, 2), rtol=0, atol=1e-10)
+
+
+def test_open_mesh_carries_rigid_rotation():
+    g = torch.linspace(0.0, 0.1, 7, dtype=F64)
+    yy, xx = torch.meshgrid(g, g, indexing="ij")
+    nodes = torch.stack([xx, yy, 0.01 * torch.sin(20 * xx)], -1).reshape(-1, 3)
+    ids = torch.arange(49).reshape(7, 7)
+    faces = torch.stack([ids[:-1, :-1], ids[1:, :-1], ids[1:, 1:], ids[:-1, 1:]], -1).reshape(-1, 4)
+    b = Boundary.mesh(nodes[None], faces)
+    pts = torch.tensor([[[0.03, 0.04, -0.02], [0.07, 0.06, -0.015]]], dtype=F64)
+    w = torch.tensor([0.02, -0.03, 0.01], dtype=F64)
+    c = torch.tensor([0.05, 0.05, 0.0], dtype=F64)
+    u = torch.cross(w.expand(49, 3), nodes - c, dim=-1)
+    out = BEM(nu=0.4)(b, u[None], pts).detach()
+    ref = torch.cross(w.expand(2, 3), pts[0] - c, dim=-1)
+    # (the 3D fit is filtered: exact to (tau / lambda)^2, here well below 1e-6 relative)
+    torch.testing.assert_close(out[0], ref, rtol=0, atol=1e-6 * float(ref.norm()))
+
+
 @pytest.mark.parametrize("nu", [0.0, 0.3, 0.49])
 def test_linear_fields_converge(nu):
     E = torch.tensor([[0.02, 0.01], [-0.015, 0.03]], dtype=F64)

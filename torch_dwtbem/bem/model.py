@@ -25,12 +25,14 @@ Occlusion (partial boundaries), ``occlusion=``:
   become identity and of H zero, so their traction is zero and they contribute nothing; nodes
   that touch only masked elements get zero columns of A. The visible part is then treated as
   the whole boundary (the Somigliana identity no longer holds exactly: the body is "open"
-  along the gap). Rigid translations are carried exactly (below), non-rigid fields are
+  along the gap). Rigid motions are carried exactly (below), non-rigid fields are
   distorted (25 % to 280 % for a uniform scaling with 60 % of a contour visible).
 
 Open boundaries (open curves and meshes, and occluded scenes with "drop") use
-``u_int = u_mean + A (u - u_mean)`` with ``u_mean`` the mean displacement of the active
-elements, so rigid translations reach the interior points exactly. Closed boundaries hold the
+``u_int = R_p c + A (u - R c)`` with ``c`` the least-squares rigid motion of the active
+elements' nodes (translation and infinitesimal rotation, :func:`_rigid_fit`; R its basis at
+the nodes, R_p at the points), so rigid motions reach the interior points exactly (3D
+rotations to a relative (tau/lambda)^2, see below). Closed boundaries hold the
 interior identity c = I discretely: the interior rows of H are corrected (residual spread over
 the elements by area) so that ``int T dG = -I`` and ``int dT/dxi dG = 0`` exactly, i.e. rigid
 translations are reproduced at interior points to round-off. Displacements at points near a
@@ -219,6 +221,9 @@ class JacobianParts:
     Hdc: Tensor | None = None
     check_conditioning: bool = True
     mean_row: Tensor | None = None
+    rigid_nodes: Tensor | None = None
+    rigid_points: Tensor | None = None
+    rigid_grad: Tensor | None = None
     nodal: Tensor | None = None
     layout: str = "point"
     c_diag: Tensor | None = None
@@ -472,17 +477,24 @@ class JacobianParts:
         }
         return dataclasses.replace(self, **changes)
 
+    def _rigid_bases(self, Md: int, Nd: int, like: Tensor) -> tuple[Tensor, Tensor]:
+        """(rigid motions at the nodes (B | 1, N*d, k), at the points (B | 1, M*d, k)):
+        ``rigid_nodes`` / ``rigid_points``, or translations alone (k = d) for parts made with
+        a ``mean_row`` only."""
+        if self.rigid_nodes is not None:
+            return self.rigid_nodes, self.rigid_points
+        eye = torch.eye(self.dim, dtype=like.dtype, device=like.device)
+        return eye.repeat(Nd // self.dim, 1), eye.repeat(Md // self.dim, 1)
+
     def _translation_fix(self, A: Tensor) -> Tensor:
-        # open boundaries (and occluded scenes with occlusion="drop"): u_int = mean + A (u - mean),
-        # mean = the average translation of the boundary elements, so rigid translations are
-        # carried exactly
+        # open boundaries (and occluded scenes with occlusion="drop"): u_int = R_p c + A (u - R c),
+        # c = mean_row u the least-squares rigid motion of the boundary nodes (R its basis at
+        # the nodes, R_p at the points), so rigid motions are carried exactly
         if self.mean_row is None:
             return A
-        d = self.dim
         B, Md, Nd = A.shape
-        rep_n = torch.eye(d, dtype=A.dtype, device=A.device).repeat(Nd // d, 1)  # (N*d, d)
-        rep_m = torch.eye(d, dtype=A.dtype, device=A.device).repeat(Md // d, 1)  # (M*d, d)
-        return A + ((rep_m - A @ rep_n) @ self.mean_row)
+        rigid_n, rigid_m = self._rigid_bases(Md, Nd, A)
+        return A + ((rigid_m - A @ rigid_n) @ self.mean_row)
 
     def gradient_operator(self, nu) -> Tensor:
         """(B, M*d*d, N*d) maps nodal displacements to du_i/dx_k at the points, rows [m, i, k]."""
@@ -496,10 +508,11 @@ class JacobianParts:
         if self.Hdc is not None:  # space curves: the rigid rotation's (constant) gradient
             Hd = Hd + self.Hdc
         D = self._to_nodes(self._sh(self._apply(nu, Gd, G), nu_r, f) - Hd)
-        if self.mean_row is not None:  # translations have zero gradient
-            d = self.dim
-            rep_n = torch.eye(d, dtype=D.dtype, device=D.device).repeat(D.shape[-1] // d, 1)
-            D = D - (D @ rep_n) @ self.mean_row
+        if self.mean_row is not None:  # the rigid part's gradient: zero for translations
+            rigid_n, _ = self._rigid_bases(1, D.shape[-1], D)
+            D = D - (D @ rigid_n) @ self.mean_row
+            if self.rigid_grad is not None:
+                D = D + self.rigid_grad @ self.mean_row
         return D
 
 
@@ -756,11 +769,11 @@ def _jacobian_parts(
     elif not all_active:
         Ga, Gb, Ta, Tb = (x * md[:, :, None] for x in (Ga, Gb, Ta, Tb))
     c_diag = None
-    rigid_grad = None
+    curve_grad = None
     if boundary.is_space_curve:
         # single layer on the part that is not a rigid motion: the least-squares rigid motion
         # of the active elements reaches the points exactly, the rod spreads the rest
-        C, Hpc, rigid_grad = _rigid_split(boundary.centroids(), points, m)
+        C, Hpc, curve_grad = _rigid_split(boundary.centroids(), points, m)
     elif d == 2:  # no rigid-body rule: C = diag(1/2 on active elements) in the layout
         Hpc = _const(0.0, dtype, dev).expand(B, Md, Ed)  # zero (a broadcast view)
         c_diag = _const(0.5, dtype, dev).expand(B, Ed) if all_active else 0.5 * md
@@ -794,8 +807,8 @@ def _jacobian_parts(
     grads = {}
     if gradient:
         grads = dict(Gda=inner["dUa"], Gdb=inner["dUb"], Hda=inner["dTa"], Hdb=inner["dTb"])
-        if rigid_grad is not None:
-            grads["Hdc"] = rigid_grad
+        if curve_grad is not None:
+            grads["Hdc"] = curve_grad
     if not boundary.is_space_curve and d == 3:
         # interior identity c = I held discretely on closed scenes: int T_a = int T_b = -I/2
         # (so int T = -I for every nu) and int dT/dxi = 0, the residual spread by area (in 2D
@@ -833,12 +846,12 @@ def _jacobian_parts(
             RtR = torch.kron(R.transpose(1, 2) @ R, eye_d[None])
         # it acts on the column space: Q RtR Q^T (Q X = (X^T Q^T)^T)
         RtR = _layout_cols(_layout_cols(RtR, d, layout).mT, d, layout).mT.contiguous()
-    mean_row = None
+    mean_row = rigid_nodes = rigid_points = rigid_grad = None
     if (not (boundary.closed and all_active) and not boundary.is_space_curve
             and bool((partial := ~boundary.scene_closed()).any())):
         w = (m * partial[:, None].to(dtype)) / m.sum(-1, keepdim=True).clamp_min(1)  # (B, E)
-        nw = (w[:, None, :] @ nodal.expand(B, -1, -1))[:, 0]  # (B, N): weights of the mean
-        mean_row = torch.kron(nw[:, None, :], eye_d[None])  # (B, d, N*d)
+        nw = (w[:, None, :] @ nodal.expand(B, -1, -1))[:, 0]  # (B, N): weights of the fit
+        rigid_nodes, rigid_points, mean_row, rigid_grad = _rigid_fit(boundary.nodes, nw, points)
     cap, cap_safe = None, False
     if premix is not None and cap_check:  # screened out before the premix (no U_a alone)
         cap, cap_safe = bounds
@@ -848,7 +861,8 @@ def _jacobian_parts(
         dim=d, plane=plane, alpha=None if regularization is None else float(regularization),
         Ga=Ga, Gb=Gb, C=C, Ha=Ta, Hb=Tb, Gpa=Gpa, Gpb=Gpb, Hpc=Hpc, Hpa=Hpa, Hpb=Hpb,
         fill=fill, RtR=RtR, capacity=cap, check_conditioning=check_conditioning,
-        mean_row=mean_row, nodal=nodal, layout=layout, c_diag=c_diag, capacity_safe=cap_safe,
+        mean_row=mean_row, rigid_nodes=rigid_nodes, rigid_points=rigid_points,
+        rigid_grad=rigid_grad if gradient else None, nodal=nodal, layout=layout, c_diag=c_diag, capacity_safe=cap_safe,
         has_fill=not all_active, nodal_cols=_nodal_cols(nodal, d, layout, avg if nodal is P else None),
         hpc_zero=d == 2 and not boundary.is_space_curve, premixed=premix is not None,
         **grads,
@@ -884,9 +898,71 @@ _CONST_CACHE: dict = {}
 _ROTATION_CUTOFF = 1e-3
 
 
+def _rigid_fit(x: Tensor, weights: Tensor, points: Tensor):
+    """The weighted least-squares (infinitesimal) rigid motion ``t + w x (x - c)`` of
+    positions ``x`` (2D: ``t + w (-(y - c_y), x - c_x)``).
+
+    Args:
+        x: (B, n, d) positions, d = 2 or 3. weights: (B, n) >= 0 (a scene whose weights are
+            all zero gets a zero fit). points: (B, M, d).
+
+    Returns:
+        (basis at x (B, n*d, k), basis at the points (B, M*d, k), the fit W (B, k, n*d)
+        mapping displacements at x to the coefficients (t, then w; k = 3 in 2D, 6 in 3D),
+        the basis's gradient at the points (B, M*d*d, k), rows [m, i, j] = d u_i / d x_j),
+        all point-major. With c the weighted centroid, translation and rotation decouple: t
+        is the weighted mean and w = I^-1 sum_e w_e r_e x u_e, I the weighted inertia
+        (2D: the polar moment). In 3D I^-1 is filtered as (I^2 + tau^2)^-1 I, tau =
+        :data:`_ROTATION_CUTOFF` x tr(I)/3: exact to (tau / lambda)^2 about each principal
+        axis, smoothly zero about an axis the positions nearly lie along (a smooth function of
+        x, unlike a pseudo-inverse).
+    """
+    B, n, d = x.shape
+    M = points.shape[1]
+    dtype, dev = x.dtype, x.device
+    tiny = torch.finfo(dtype).tiny
+    eye = torch.eye(d, dtype=dtype, device=dev)
+    w = weights / weights.sum(-1, keepdim=True).clamp_min(tiny)  # (B, n)
+    c = (w[..., None] * x).sum(1, keepdim=True)  # (B, 1, d)
+    r = x - c
+
+    def rotation_rows(y):  # (B, m, d) -> (B, m*d, kr): w -> the rotation field at y
+        z = torch.zeros_like(y[..., 0])
+        if d == 2:
+            return torch.stack([-y[..., 1], y[..., 0]], -1).reshape(B, -1, 1)
+        y1, y2, y3 = y.unbind(-1)
+        return torch.stack([z, y3, -y2, -y3, z, y1, y2, -y1, z], -1).reshape(B, -1, d)
+
+    rot_x = rotation_rows(r)
+    if d == 2:
+        inertia = (w * (r * r).sum(-1)).sum(-1)[:, None, None]  # (B, 1, 1)
+        filt = 1 / inertia.clamp_min(tiny)
+        grad_rows = torch.tensor([[0.0], [-1.0], [1.0], [0.0]], dtype=dtype, device=dev)
+    else:
+        inertia = (w[..., None, None] * ((r * r).sum(-1)[..., None, None] * eye
+                                         - r[..., :, None] * r[..., None, :])).sum(1)
+        tau = _ROTATION_CUTOFF * inertia.diagonal(dim1=-2, dim2=-1).sum(-1) / 3
+        tau2 = (tau * tau).clamp_min(tiny)[:, None, None]  # (a zero fit: no weight)
+        filt = torch.linalg.solve(inertia @ inertia + tau2 * eye, inertia)  # (B, 3, 3)
+        # d(w x y)_i / dy_j = eps_ikj w_k: rows [i, j], columns k
+        eps = torch.zeros(d, d, d, dtype=dtype, device=dev)
+        eps[0, 1, 2] = eps[1, 2, 0] = eps[2, 0, 1] = 1.0
+        eps[0, 2, 1] = eps[2, 1, 0] = eps[1, 0, 2] = -1.0
+        grad_rows = eps.permute(0, 2, 1).reshape(d * d, d)
+    W_rot = filt @ (rot_x * w.repeat_interleave(d, 1)[..., None]).mT  # (B, kr, n*d)
+    W_tr = torch.kron(w[:, None, :], eye[None])  # (B, d, n*d)
+    W = torch.cat([W_tr, W_rot], 1)
+    basis_x = torch.cat([eye.repeat(n, 1).expand(B, -1, -1), rot_x], -1)
+    basis_p = torch.cat([eye.repeat(M, 1).expand(B, -1, -1), rotation_rows(points - c)], -1)
+    kr = grad_rows.shape[1]
+    grad = torch.cat([torch.zeros(d * d, d, dtype=dtype, device=dev), grad_rows], -1)
+    grad = grad.expand(B, M, d * d, d + kr).reshape(B, M * d * d, d + kr)
+    return basis_x, basis_p, W, grad
+
+
 def _rigid_split(xe: Tensor, points: Tensor, m: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Space curves: the least-squares rigid motion ``t + w x (x - c)`` of the active
-    elements, and what is left for the rod's single layer.
+    """Space curves: the least-squares rigid motion of the active elements
+    (:func:`_rigid_fit`), and what is left for the rod's single layer.
 
     Args:
         xe: (B, E, 3) element centroids. points: (B, M, 3). m: (B, E) 0/1 active elements.
@@ -896,46 +972,13 @@ def _rigid_split(xe: Tensor, points: Tensor, m: Tensor) -> tuple[Tensor, Tensor,
         rigid motions), Hpc (B, M*3, E*3) = -(the fitted rigid motion at the points), and
         its gradient rows (B, M*9, E*3), rows [m, i, k] = -d u_i / d x_k, all point layout;
         so A = Gp G^-1 C - Hpc reproduces rigid translations exactly and rotations to
-        (tau / lambda)^2 (below).
-
-    With c the centroid of the active elements, translation and rotation decouple: t is the
-    mean displacement and w = I^-1 sum_e r_e x u_e with I = sum_e (|r_e|^2 1 - r_e r_e^T)
-    the curve's inertia tensor (r_e = x_e - c). I^-1 is filtered as (I^2 + tau^2)^-1 I,
-    tau = :data:`_ROTATION_CUTOFF` x tr(I)/3: exact (to ~(tau/lambda)^2) about axes the curve
-    determines, smoothly zero about an axis it is nearly straight along (a smooth function
-    of the nodes, unlike a pseudo-inverse).
+        (tau / lambda)^2.
     """
-    B, E, d = xe.shape
-    M = points.shape[1]
-    dtype, dev = xe.dtype, xe.device
-    eye = torch.eye(d, dtype=dtype, device=dev)
-    w = m / m.sum(-1, keepdim=True).clamp_min(1)  # (B, E)
-    c = (w[..., None] * xe).sum(1, keepdim=True)  # (B, 1, 3)
-    r = (xe - c) * m[..., None]  # inactive elements take no part
-    inertia = ((r * r).sum(-1)[..., None, None] * eye - r[..., :, None] * r[..., None, :]).sum(1)
-    tau = _ROTATION_CUTOFF * inertia.diagonal(dim1=-2, dim2=-1).sum(-1) / 3
-    tau2 = (tau * tau).clamp_min(torch.finfo(dtype).tiny)[:, None, None]  # (no active element)
-    filt = torch.linalg.solve(inertia @ inertia + tau2 * eye, inertia)  # (B, 3, 3)
-
-    def cross_rows(x):  # (B, n, 3) -> (B, n*3, 3): the rows of w -> w x x, i.e. -[x]_x
-        z = torch.zeros_like(x[..., 0])
-        x1, x2, x3 = x.unbind(-1)
-        return torch.stack([z, x3, -x2, -x3, z, x1, x2, -x1, z], -1).reshape(B, -1, d)
-
-    Phi_e = cross_rows(r)  # (B, E*3, 3); zero rows for inactive elements
-    W_rot = filt @ Phi_e.mT  # (B, 3, E*3): element displacements -> w
-    W_tr = torch.kron(w[:, None, :], eye[None])  # (B, 3, E*3): -> t
-    C = torch.diag_embed(m.repeat_interleave(d, 1)) - torch.kron(m[:, :, None], eye[None]) @ W_tr \
-        - Phi_e @ W_rot
-    Hpc = -(torch.kron(torch.ones_like(points[..., :1]), eye[None]) @ W_tr
-            + cross_rows(points - c) @ W_rot)
-    # d(w x x)_i / dx_k = eps_ijk w_j: rows [i, k] of the 9 per point, columns j
-    eps = torch.zeros(d, d, d, dtype=dtype, device=dev)
-    eps[0, 1, 2] = eps[1, 2, 0] = eps[2, 0, 1] = 1.0
-    eps[0, 2, 1] = eps[2, 1, 0] = eps[1, 0, 2] = -1.0
-    grad_rows = eps.permute(0, 2, 1).reshape(d * d, d)  # [(i, k), j]
-    Hdc = -(grad_rows @ W_rot)[:, None].expand(B, M, d * d, E * d).reshape(B, M * d * d, E * d)
-    return C, Hpc, Hdc
+    d = xe.shape[-1]
+    md = m.repeat_interleave(d, 1)
+    basis_e, basis_p, W, grad = _rigid_fit(xe, m, points)
+    C = torch.diag_embed(md) - (basis_e * md[..., None]) @ W  # inactive rows stay zero
+    return C, -(basis_p @ W), -(grad @ W)
 
 
 def _const(value: float, dtype, device) -> Tensor:

@@ -95,10 +95,11 @@ def predict_motion(parts: JacobianParts, nu, du: Tensor) -> Tensor:
             parts._check(nu[k])
     du = du.to(parts.Ga)
 
-    t = None
-    if parts.mean_row is not None:  # open boundaries: A du = A0 (du - 1 t) + 1 t
-        t = _mv(parts.mean_row, du)  # (B, d)
-        du = du - t.repeat(1, du.shape[1] // d)
+    rigid_p = None
+    if parts.mean_row is not None:  # open boundaries: A du = A0 (du - R c) + R_p c
+        rigid_n, rigid_p = parts._rigid_bases(parts.Gpa.shape[-2], du.shape[1], du)
+        coef = _mv(parts.mean_row, du)  # (B, k): the rigid motion's coefficients
+        du = du - _mv(rigid_n, coef)
     x = _element_vector(parts, du)  # (B, E*d)
 
     # nu-free products, once
@@ -129,8 +130,8 @@ def predict_motion(parts: JacobianParts, nu, du: Tensor) -> Tensor:
     # G_p(nu) y - H_p(nu) x, G_p = G_pb + s G_pa (without 1/(1-nu), see above)
     Gpy = torch.addcmul(_mv(parts.Gpb, y), _mv(parts.Gpa, y), s)
     out = Gpy - (Hpcx + f * torch.addcmul(Hpbx, Hpax, 1 - 2 * nu_r))  # (K, B, M*d)
-    if t is not None:
-        out = out + t.repeat(1, out.shape[-1] // d)
+    if rigid_p is not None:
+        out = out + _mv(rigid_p, coef)
     if not math.isfinite(float(out.detach().sum())):
         raise ValueError("A du: the solve produced NaN/inf; G is singular for this geometry "
                          "and nu")
