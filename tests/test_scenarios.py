@@ -19,11 +19,13 @@ from torch_dwtbem.servo import ShapeServo
 from torch_dwtbem.sim import Scene
 from torch_dwtbem.sim.arms import PSMRig
 from torch_dwtbem.sim.feedback import Feedback, best_shift_rms
+from torch_dwtbem.sim.plant import EquilibriumError
 from torch_dwtbem.sim.scenarios import (
     EpisodeLog,
     Targets,
     make_targets,
     reach_targets,
+    reachable_targets,
     run_episodes,
     summarize,
 )
@@ -308,6 +310,48 @@ def test_psm_rig_on_the_grasp_points_device(device):
         assert t.device.type == device.type
     torch.testing.assert_close(moved.cpu(), ref_move[0], rtol=0, atol=1e-12)
     torch.testing.assert_close(turned.cpu(), ref_move[1], rtol=0, atol=1e-12)
+
+
+class _FragileScene:
+    """A stand-in plant whose scene 1 cannot take a move longer than 2.5 cm (a small organ
+    whose elements invert): it raises like :class:`~torch_dwtbem.sim.Scene`."""
+
+    batch_size, num_grippers = 3, 3
+
+    def __init__(self):
+        self.gripper_positions = torch.zeros(3, 3, 3, dtype=D)
+        self.reset()
+
+    def reset(self):
+        self.moved = torch.zeros(3, 3, 3, dtype=D)
+
+    @property
+    def nodes(self):
+        return self.moved.clone()
+
+    def move_grippers(self, delta, rotation):
+        if float((self.moved[1] + delta[1]).norm(dim=-1).max()) > 0.025:
+            raise EquilibriumError("scene 1: elements inverted", scene=1)
+        self.moved = self.moved + delta
+
+
+def test_reachable_targets_redraws_only_the_scene_the_plant_cannot_reach():
+    scene = _FragileScene()
+    first, _ = make_targets(scene, seed=3)
+    assert float(first[1].norm(dim=-1).max()) > 0.025  # the first draw fails for scene 1
+    with pytest.raises(EquilibriumError, match="inverted"):
+        reach_targets(scene, *make_targets(scene, seed=3))
+    targets = reachable_targets(scene, seed=3)
+    torch.testing.assert_close(targets.delta[[0, 2]], first[[0, 2]], rtol=0, atol=0)
+    assert float(targets.delta[1].norm(dim=-1).max()) <= 0.025  # a new, reachable draw
+    torch.testing.assert_close(targets.nodes, targets.delta)  # (the stand-in's state)
+    # a plant that can reach nothing: its error comes through after the redraws
+    def never(delta, rotation):
+        raise EquilibriumError("no equilibrium", scene=0)
+
+    scene.move_grippers = never
+    with pytest.raises(EquilibriumError, match="no equilibrium"):
+        reachable_targets(scene, seed=3, redraws=2)
 
 
 def test_unreachable_target_ends_bounded(kidney):

@@ -26,7 +26,7 @@ from .sim.arms import PSMRig
 from .sim.feedback import MODALITIES, Feedback
 from .sim.mesh import TetMesh, default_mesh_path
 from .sim.plant import Scene
-from .sim.scenarios import EpisodeLog, make_targets, reach_targets, run_episodes, summarize
+from .sim.scenarios import EpisodeLog, reachable_targets, run_episodes, summarize
 
 __all__ = ["METHODS", "SUCCESS_THRESHOLDS", "make_controller", "run_benchmark", "BenchmarkRun"]
 
@@ -298,9 +298,9 @@ def run_benchmark(
     tet = TetMesh.load(path)
     scene = Scene(tet, material, nu=nu, batch_size=scenes, device=device)
     feedback = Feedback(tet, modality, scenes, occlusion=occlusion, seed=seed)
-    delta, rot = make_targets(scene, seed=seed, rotation_deg=rotation,
-                              min_rotation_deg=min_rotation)
-    targets = reach_targets(scene, delta, rot)
+    # (a draw the plant cannot reach, e.g. a 3 cm move of a small kidney, is drawn again)
+    targets = reachable_targets(scene, seed=seed, rotation_deg=rotation,
+                                min_rotation_deg=min_rotation)
     threshold = SUCCESS_THRESHOLDS[modality][1 if occlusion > 0 else 0]
     scale = 1.0 if feedback.dim == 2 else 1e3  # report 3D errors in mm
     unit = "px" if feedback.dim == 2 else "mm"
@@ -348,7 +348,7 @@ def run_benchmark(
                 "surface_error_mm": float(surf[b]), "iterations": int(log.iterations[b]),
                 "seconds_per_iteration": seconds,
                 "nu_estimate": float(nu_last[b]), "status": log.status[b],
-                "target_rotation_deg": float(torch.rad2deg(rot[b, 0, 2])),
+                "target_rotation_deg": float(torch.rad2deg(targets.rotation[b, 0, 2])),
                 "reason": log.reason[b],
             })
     record = {"config": config, "summary": summary, "episodes": episodes}

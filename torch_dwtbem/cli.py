@@ -165,11 +165,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    from .sim.plant import EquilibriumError  # (after parsing: --help needs no torch)
+
     try:
         if args.command == "demo":
             return _demo(args)
         return _bench(args)
-    except _USER_ERRORS as exc:  # bad input: say what was wrong, no traceback
+    except (*_USER_ERRORS, EquilibriumError) as exc:  # bad input (or a mesh whose plant
+        # cannot take the benchmark's moves even after redraws): say what, no traceback
         print(f"dwtbem {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

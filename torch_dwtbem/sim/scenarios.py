@@ -22,7 +22,8 @@ from .arms import PSMRig
 from .feedback import Feedback, surface_error
 from .plant import EquilibriumError
 
-__all__ = ["Targets", "EpisodeLog", "make_targets", "reach_targets", "run_episodes", "summarize"]
+__all__ = ["Targets", "EpisodeLog", "make_targets", "reach_targets", "reachable_targets",
+           "run_episodes", "summarize"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +84,33 @@ def reach_targets(scene, delta: Tensor, rotation: Tensor, *, steps: int = 4) -> 
     nodes = scene.nodes.clone()
     scene.reset()
     return Targets(delta, rotation, nodes)
+
+
+def reachable_targets(scene, *, seed: int = 0, redraws: int = 10, **draw) -> Targets:
+    """:func:`make_targets` then :func:`reach_targets`, drawing again for a scene whose draw the
+    plant cannot bring to equilibrium (a move too large for a small organ inverts elements):
+    its k-th new draw is that scene's row of ``make_targets(scene, seed=seed + 7919 k)``, the
+    other scenes keep theirs, so every target is reachable and a batch without such a scene
+    gets exactly its first draw.
+
+    Args:
+        scene: the plant. seed: the draw. redraws: most new draws in all (then the plant's
+            :class:`~torch_dwtbem.sim.plant.EquilibriumError` propagates).
+        **draw: :func:`make_targets`'s options (min_move, max_move, rotation_deg, ...).
+    """
+    delta, rotation = make_targets(scene, seed=seed, **draw)
+    k = 0
+    while True:
+        try:
+            return reach_targets(scene, delta, rotation)
+        except EquilibriumError as exc:
+            scene.reset()
+            k += 1
+            if exc.scene is None or k > redraws:
+                raise
+            d2, r2 = make_targets(scene, seed=seed + 7919 * k, **draw)
+            delta, rotation = delta.clone(), rotation.clone()
+            delta[exc.scene], rotation[exc.scene] = d2[exc.scene], r2[exc.scene]
 
 
 @dataclasses.dataclass
