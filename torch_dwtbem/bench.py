@@ -173,7 +173,8 @@ def _servo_defaults(modality: str, occlusion: float, max_iterations: int) -> dic
         # the 3D curve's model under-predicts some gripper motions much more than others: its
         # commands alternate in the fast directions and creep in the slow ones; a heavy-ball
         # term (beta 0.5) builds the creeping ones up. Chosen on seed 1's 20 scenes (beta 0 /
-        # 0.3 / 0.5 / 0.7: 45 / 60 / 70 / 55 %), not on the benchmark's seed 0
+        # 0.3 / 0.5 / 0.7: 45 / 60 / 70 / 55 %, before the servo's adaptive restart; 70 % with
+        # it), not on the benchmark's seed 0
         momentum=0.5 if modality == "curve3d" else 0.0,
         # image feedback: each gripper also turns by the alignment's angle between current and
         # target (rotated targets rotate the held patches too; without it the turn must come
