@@ -177,6 +177,58 @@ def test_estimator_skips_tiny_motion_and_keeps_window():
     assert est.history == [] and est.nu.shape == (1,)
 
 
+def _data_term(parts, dus, dps, nu, scale):
+    """The window's normalised data term written out here (least-squares gain per scene)."""
+    preds = [(p.jacobian(nu) @ u[..., None])[..., 0] for p, u in zip(parts, dus, strict=True)]
+    if scale:
+        s = sum((q * d).sum(-1) for q, d in zip(preds, dps, strict=True)) / sum(
+            (q * q).sum(-1) for q in preds)
+    else:
+        s = torch.ones(dus[0].shape[0], dtype=torch.float64)
+    res = sum(((d - s[:, None] * q) ** 2).sum(-1) for q, d in zip(preds, dps, strict=True))
+    return res / sum((d**2).sum(-1) for d in dps), s
+
+
+@pytest.mark.parametrize("scale", [False, True])
+def test_profile_is_the_data_term_and_bottoms_out_at_the_truth(scale):
+    gen = torch.Generator().manual_seed(11)
+    parts, dus, dps = make_steps(TRUE, k=4, gen=gen, noise=0.02, gain=1.7 if scale else 1.0)
+    est = PoissonEstimator(estimate_scale=scale, surrogate=None)
+    for p, u, q in zip(parts, dus, dps, strict=True):
+        est.update(p, u, q)
+    grid, objective, gain = est.profile(41)
+    assert grid.shape == (41,) and objective.shape == gain.shape == (41, 3)
+    torch.testing.assert_close(grid[[0, -1]], torch.tensor([0.0, 0.4999], dtype=torch.float64))
+    for i in (0, 17, 40):
+        want, s = _data_term(parts, dus, dps, grid[i].expand(3), scale)
+        torch.testing.assert_close(objective[i], want, rtol=1e-10, atol=1e-14)
+        torch.testing.assert_close(gain[i], s, rtol=1e-10, atol=1e-14)
+    # the grid's best point is the grid point nearest the truth (2 % noise), and the
+    # estimate's objective is the profile's minimum up to the grid's spacing
+    best = grid[objective.argmin(0)]
+    assert float((best - TRUE).abs().max()) <= 0.5 * float(grid[1] - grid[0]) + 0.01
+    assert bool((est.history[-1]["objective"] <= objective.min(0).values + 1e-12).all())
+    # explicit values; the surrogate (the estimator's default) agrees with the exact term
+    _, at_truth, _ = est.profile(TRUE[:1])
+    assert at_truth.shape == (1, 3)
+    fast = PoissonEstimator(estimate_scale=scale)
+    for p, u, q in zip(parts, dus, dps, strict=True):
+        fast.update(p, u, q)
+    torch.testing.assert_close(fast.profile(41)[1], objective, rtol=1e-5, atol=1e-9)
+
+
+def test_profile_errors():
+    est = PoissonEstimator()
+    with pytest.raises(ShapeError, match="no accepted step"):
+        est.profile()
+    parts, dus, dps = make_steps(TRUE, k=1, gen=torch.Generator().manual_seed(12))
+    est.update(parts[0], dus[0], dps[0])
+    with pytest.raises(ShapeError, match="bounds"):
+        est.profile(torch.tensor([0.2, 0.6]))
+    with pytest.raises(ShapeError, match="at least 2"):
+        est.profile(1)
+
+
 class RawNu(nn.Module):
     def __init__(self, nu):
         super().__init__()

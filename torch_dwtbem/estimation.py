@@ -635,6 +635,51 @@ class PoissonEstimator:
         """(B,) latest gain estimate when ``estimate_scale``, else None."""
         return self._scale if self.estimate_scale else None
 
+    def profile(self, nu: Tensor | int = 26) -> tuple[Tensor, Tensor, Tensor]:
+        """The window's data term over a grid of nu: how well each nu explains the motions.
+
+        Tells whether the feedback identifies nu at all: an estimate is only as good as the
+        gap between the profile's minimum and its values elsewhere, measured against the
+        minimum itself (the part of ``dp`` no nu explains, i.e. the model's mismatch). The
+        prior is left out; the gain is fitted per nu when ``estimate_scale``.
+
+        Args:
+            nu: (P,) values in ``bounds``, or the number of evenly spaced points on them.
+
+        Returns:
+            nu (P,), objective (P, B) (the normalised data term of :func:`estimate_nu`,
+            ``sum_k ||dp_k - s A_k(nu) du_k||^2 / sum_k ||dp_k||^2`` over the window's
+            accepted steps) and the gain s (P, B) (ones unless ``estimate_scale``).
+
+        Raises:
+            ShapeError: an empty window, or nu outside the bounds.
+        """
+        if not self._entries:
+            raise ShapeError("profile: the window holds no accepted step yet")
+        like = self._entries[0][1]
+        lo, hi = float(self.bounds[0]), float(self.bounds[1])
+        if isinstance(nu, int) and not isinstance(nu, bool):
+            if nu < 2:
+                raise ShapeError(f"nu: expected at least 2 grid points, got {nu}")
+            grid = torch.linspace(lo, hi, nu, dtype=like.dtype, device=like.device)
+        else:
+            grid = torch.as_tensor(nu).to(like).reshape(-1)
+            if grid.numel() == 0 or not bool(((grid >= lo) & (grid <= hi)).all()):
+                raise ShapeError(f"nu: expected values in the bounds [{lo}, {hi}], got "
+                                 f"{grid.tolist()}")
+        b = like.shape[0]
+        problem = _Problem([e[0] for e in self._entries], [e[1] for e in self._entries],
+                           [e[2] for e in self._entries], [e[3] for e in self._entries],
+                           torch.zeros(b, dtype=like.dtype, device=like.device), 0.0,
+                           self.estimate_scale)
+        objective, scale = [], []
+        with torch.no_grad():
+            for value in grid:
+                r, s = problem.residuals(value.expand(b))
+                objective.append((r**2).sum(-1))
+                scale.append(s)
+        return grid, torch.stack(objective), torch.stack(scale)
+
     def update(self, parts, du: Tensor, dp: Tensor, *, scenes: Tensor | None = None,
                batch_size: int | None = None) -> Tensor:
         """Add one step and re-estimate.
