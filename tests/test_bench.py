@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import importlib.util
+import json
+import pathlib
+
 import torch
 
 import torch_dwtbem.bench as bench
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def test_every_method_starts_with_the_tool_tips_on_the_grippers(monkeypatch, one_thread):
@@ -31,3 +37,29 @@ def test_every_method_starts_with_the_tool_tips_on_the_grippers(monkeypatch, one
     alone = bench.run_benchmark(methods=("fft",), **options)
     assert torch.equal(both.logs["fft"].error, alone.logs["fft"].error)
     assert torch.equal(torch.stack(both.logs["fft"].tips), torch.stack(alone.logs["fft"].tips))
+
+
+def test_nu_identifiability_profiles_the_benchmark_estimators_window(one_thread, tmp_path):
+    """benchmarks/nu_identifiability.py reads the estimator the benchmark's run left behind:
+    its profile is the objective the estimator minimised (the estimate's own objective is
+    at most the grid's minimum); it writes the table, the JSON and the figure."""
+    spec = importlib.util.spec_from_file_location(
+        "nu_identifiability", ROOT / "benchmarks" / "nu_identifiability.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--mesh", "kidney", "--scenes", "2", "--iterations", "4", "--points",
+                        "11", "--rows", "contour_linear_30", "--out", str(tmp_path)]) == 0
+    record = json.loads((tmp_path / "nu_identifiability.json").read_text())
+    row = record["rows"]["contour_linear_30"]
+    assert len(row["nu"]) == 11 and len(row["objective"]) == 2
+    assert all(len(o) == 11 for o in row["objective"])
+    assert min(row["steps"]) >= 1
+    for b in range(2):
+        lo = min(row["objective"][b])
+        assert row["residual"][b] == lo and row["spread"][b] == max(row["objective"][b]) - lo
+        assert 0.0 <= row["best_nu"][b] <= 0.4999 and row["excess_at_truth"][b] >= 0.0
+        # (beta = 0: the estimator's objective is the profile's data term at its estimate)
+        assert 0.0 <= row["estimate_objective"][b] <= lo + 1e-12
+    md = (tmp_path / "nu_identifiability.md").read_text()
+    assert "--mesh kidney --scenes 2" in md and "| contour_linear_30 | 0.30 |" in md
+    assert (tmp_path / "nu_identifiability.png").stat().st_size > 1000

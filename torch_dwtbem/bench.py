@@ -236,13 +236,15 @@ def make_controller(method: str, *, modality: str, scene: Scene, feedback: Feedb
 
 @dataclasses.dataclass
 class BenchmarkRun:
-    """The JSON record plus the logs (per method) for plotting."""
+    """The JSON record plus the logs (per method) for plotting, and the controllers as the
+    episodes left them (e.g. DWT-BEM's estimator window, for ``PoissonEstimator.profile``)."""
 
     record: dict
     logs: dict[str, EpisodeLog]
     feedback: Feedback
     targets: object
     scene: Scene
+    controllers: dict = dataclasses.field(default_factory=dict)
 
 
 def run_benchmark(
@@ -311,7 +313,7 @@ def run_benchmark(
                   min_rotation=min_rotation, robot=robot,
                   success_threshold=threshold, error_unit=unit, estimate_nu=estimate_nu,
                   torch_threads=torch.get_num_threads())
-    summary, episodes, logs = {}, [], {}
+    summary, episodes, logs, controllers = {}, [], {}, {}
     # one rig for all methods, placed on the rest grasp points (reach_targets left the scene
     # at rest); run_episodes resets its joints. A rig built from a previous method's final
     # gripper positions would start every later method's tool tips off the grippers
@@ -326,7 +328,7 @@ def run_benchmark(
                            rig=rig, progress=bar)
         if bar is not None:
             bar.close()
-        logs[method] = log
+        logs[method], controllers[method] = log, controller
         final = scale * log.error[-1]
         initial = scale * log.error[0]
         surf = 1e3 * log.surface_error[-1]
@@ -353,7 +355,7 @@ def run_benchmark(
                 "reason": log.reason[b],
             })
     record = {"config": config, "summary": summary, "episodes": episodes}
-    return BenchmarkRun(record, logs, feedback, targets, scene)
+    return BenchmarkRun(record, logs, feedback, targets, scene, controllers)
 
 
 def _nan_mean(x: torch.Tensor) -> float:

@@ -6,7 +6,7 @@ import pathlib
 
 import numpy as np
 
-__all__ = ["plot_demo", "plot_benchmark"]
+__all__ = ["plot_demo", "plot_benchmark", "plot_nu_profiles"]
 
 
 def _pyplot():
@@ -107,6 +107,33 @@ def plot_benchmark(path, logs: dict, *, scale: float, unit: str, threshold: floa
     axes[4].grid(alpha=0.3, which="both")
     if axes[4].lines:
         axes[4].legend()
+    fig.tight_layout()
+    fig.savefig(pathlib.Path(path), dpi=100)
+    plt.close(fig)
+
+
+def plot_nu_profiles(path, rows: dict) -> None:
+    """One panel per row: each scene's window objective against nu (the estimator's
+    ``profile``), as a ratio to its own minimum, so that a flat curve (nu not identified)
+    reads as a line near 1 and a sharp one as a deep valley; the truth as a dashed line.
+
+    Args:
+        rows: name -> dict(nu=(P,), objective=(P, B), truth=float).
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(rows), figsize=(4.2 * len(rows), 3.6), squeeze=False)
+    for ax, (name, row) in zip(axes[0], rows.items(), strict=True):
+        nu = np.asarray(row["nu"])
+        obj = np.asarray(row["objective"])
+        ratio = obj / np.maximum(obj.min(0, keepdims=True), np.finfo(float).tiny)
+        ax.plot(nu, ratio, color="C0", alpha=0.45, lw=1)
+        ax.axvline(row["truth"], color="k", ls="--", lw=0.9, label=f"truth {row['truth']:.2f}")
+        ax.set_yscale("log")
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("nu")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    axes[0, 0].set_ylabel("objective / its minimum")
     fig.tight_layout()
     fig.savefig(pathlib.Path(path), dpi=100)
     plt.close(fig)
