@@ -179,7 +179,24 @@ def write_markdown() -> None:
                 lines += ["", _nu_spread(rec)]
             lines.append(f"![{name}](results/{name}.png)")
             lines.append("")
+        if section == "nu":
+            lines += _identifiability()
     (ROOT / "docs" / "results.md").write_text("\n".join(lines) + "\n")
+
+
+def _identifiability() -> list[str]:
+    """The nu section's last part: benchmarks/nu_identifiability.py's table and figure."""
+    lines = ["### What the estimator's window can tell apart", ""]
+    table = OUT / "nu_identifiability.md"
+    if not table.exists():
+        return lines + ["(not run: `python benchmarks/nu_identifiability.py`)", ""]
+    return lines + [
+        "The estimator's objective over nu on each scene's window (`PoissonEstimator.profile`): "
+        "`residual` is the share of the squared gripper motion that no nu explains, `spread` "
+        "the share that nu changes at all, `excess at truth` how much worse the plant's nu "
+        "fits than the best one. See docs/method.md section 7 for what this says.", "",
+        table.read_text().strip(), "",
+        "![nu_identifiability](results/nu_identifiability.png)", ""]
 
 
 def main() -> int:

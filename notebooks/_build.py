@@ -264,6 +264,8 @@ NB02 = [
     Q = setting("Q", 3, 3)                # reconstruction level of the nodes
     N_NU = setting("N_NU", 21, 9)          # nu values in the sweep
     STEPS = setting("STEPS", 6, 4)        # synthetic motion pairs for estimate_nu
+    LOOP_SCENES = setting("LOOP_SCENES", 6, 2)  # closed-loop scenes for the profile
+    LOOP_ITERS = setting("LOOP_ITERS", 8, 4)    # their iterations (the window is 8 steps)
     """),
     code("""
     %matplotlib inline
@@ -469,6 +471,38 @@ NB02 = [
     plt.axvline(fit.nu.item(), color="r", ls="--", label="estimate")
     plt.xlabel("nu")
     plt.ylabel("normalised misfit")
+    plt.legend()
+    plt.show()
+    """),
+    md("""
+    ## What the closed loop's motions say about nu
+
+    On synthetic motions the misfit has a clear valley at the truth. In the loop the motions
+    come from the plant (here the linear FEM liver with nu = 0.3, contour feedback), and the
+    2D model explains them only in part. `PoissonEstimator.profile` evaluates the estimator's
+    window on a grid of nu: the curves below are each scene's misfit over its own minimum. A
+    curve that stays near 1 means that nu changes the fit by less than the model misses it
+    anyway, and the estimate is decided by the mismatch, not by nu
+    (`benchmarks/nu_identifiability.py` measures this on 20 scenes per feedback and plant).
+    """),
+    code("""
+    from torch_dwtbem.bench import run_benchmark
+
+    run = run_benchmark(modality="contour", material="linear", nu=0.3, scenes=LOOP_SCENES,
+                        max_iterations=LOOP_ITERS, progress=False)
+    estimator = run.controllers["dwt-bem"].estimator
+    grid, misfit, gain = estimator.profile(26)                 # (P,), (P, B), (P, B)
+    low, high = misfit.min(0).values, misfit.max(0).values
+    for b in range(LOOP_SCENES):
+        print(f"scene {b}: no nu explains {100 * low[b]:.1f} % of the squared gripper motion, "
+              f"nu changes {100 * (high[b] - low[b]):.2f} %; best nu "
+              f"{grid[misfit[:, b].argmin()]:.2f}, estimate {estimator.nu[b]:.2f}")
+
+    plt.figure(figsize=(5, 3))
+    plt.plot(grid, misfit / low, alpha=0.6)
+    plt.axvline(0.3, color="k", ls="--", label="plant's nu")
+    plt.xlabel("nu")
+    plt.ylabel("misfit / its minimum")
     plt.legend()
     plt.show()
     """),
