@@ -842,3 +842,60 @@ def test_keep_inside_grid_clears_the_side_walls_of_a_tilted_slab():
     assert float(dist.min()) >= 0.99 * float(margin)
     moved = (kept - points).norm(dim=-1) > 0
     assert 0.2 < float(moved.to(D).mean()) < 0.9  # the test points do need moving, not all
+
+
+# ----------------------------------------------------------------------------- surfaces: slab
+def _surface(shift=(0.0, 0.0, 0.0), n: int = 16) -> ShapeSignal:
+    """(1, n, n) wavy surface grid [m] over 8 x 8 cm, translated by ``shift``."""
+    y, x = torch.meshgrid(torch.linspace(0, 0.08, n, dtype=D), torch.linspace(0, 0.08, n, dtype=D),
+                          indexing="ij")
+    z = 0.005 * torch.sin(20 * x) * torch.cos(15 * y)
+    return ShapeSignal.surface(torch.stack([x, y, z], -1)[None] + torch.tensor(shift, dtype=D))
+
+
+SURFACE_GRIPPERS = ((0.04, 0.04, 0.0), (0.02, 0.05, 0.0), (0.06, 0.03, 0.0))
+
+
+def _slab_servo(**kw) -> ShapeServo:
+    return ShapeServo(levels=2, gain=1.0, coarse_to_fine=False, adapt_gain=False, estimator=None,
+                      **kw)
+
+
+def test_slab_underside_follow_moves_rigidly_fixed_holds_back_the_deep_points():
+    """A translation of the seen surface: a slab whose underside follows moves rigidly (A
+    reproduces rigid motions exactly), one whose underside stays passes less of it to the
+    gripper points, the less the deeper they are."""
+    t = (2e-3, -1e-3, 1e-3)
+    pts = torch.tensor(SURFACE_GRIPPERS, dtype=D)[None]
+    tv = torch.tensor(t, dtype=D)
+    _, info = _slab_servo()(_surface(), _surface(t), pts)
+    torch.testing.assert_close(info.predicted, tv.expand(1, 3, 3), rtol=0, atol=1e-9)
+    share = {}
+    for depth in (0.25, 0.75):
+        _, info = _slab_servo(slab_underside="fixed", gripper_depth=depth)(
+            _surface(), _surface(t), pts)
+        share[depth] = (info.predicted @ tv / (tv @ tv))[0]  # (G,) part of t passed on
+    assert bool(((share[0.25] > 0) & (share[0.25] < 1)).all())
+    assert bool((share[0.75] < share[0.25]).all()), share
+
+
+def test_fixed_underside_reaches_the_estimator_as_zero_motion():
+    servo = ShapeServo(levels=2, gain=1.0, coarse_to_fine=False, slab_underside="fixed")
+    pts = torch.tensor(SURFACE_GRIPPERS, dtype=D)[None]
+    target = _surface((3e-3, 0.0, 1e-3))
+    servo(_surface(), target, pts)
+    servo(_surface((1e-3, 0.0, 5e-4)), target, pts + torch.tensor([1e-3, 0.0, 5e-4], dtype=D))
+    (entry,) = servo.estimator._entries
+    du = entry[1].reshape(1, 2, -1, 3)  # (B, top | underside, nodes, 3)
+    step = torch.tensor([1e-3, 0.0, 5e-4], dtype=D)
+    torch.testing.assert_close(du[:, 0], step.expand_as(du[:, 0]), rtol=0, atol=1e-12)
+    assert float(du[:, 1].abs().max()) == 0.0
+
+
+def test_bad_slab_options():
+    for side in ("free", None):
+        with pytest.raises(ShapeError, match="slab_underside"):
+            ShapeServo(slab_underside=side)
+    for depth in (0.0, 1.0, -0.5, True, "half"):
+        with pytest.raises(ShapeError, match="gripper_depth"):
+            ShapeServo(gripper_depth=depth)

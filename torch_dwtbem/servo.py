@@ -244,6 +244,12 @@ class ShapeServo(nn.Module):
             grid's extent) extruded along ``view_axis`` (the camera's viewing direction in the
             feedback's frame; world -z for the simulator's top camera) whose underside moves
             with the seen surface; gripper points are evaluated half-way into it.
+        slab_underside, gripper_depth: surfaces, the slab's unseen parts: "follow" (default)
+            moves the underside with the seen surface, "fixed" keeps it still (tissue on a
+            support; the side walls then interpolate between the two), in the command and in
+            the motions the estimator sees; gripper points at ``gripper_depth`` (0 < depth
+            < 1, default 0.5) of the thickness below the seen surface. What nu the surface
+            motions then identify is measured in method.md section 7.
 
     Example:
         >>> servo = ShapeServo(levels=3, gain=2.0)
@@ -280,6 +286,8 @@ class ShapeServo(nn.Module):
         allow_scale: bool | None = None,
         slab_thickness: float | None = None,
         view_axis: tuple[float, float, float] = (0.0, 0.0, -1.0),
+        slab_underside: Literal["follow", "fixed"] = "follow",
+        gripper_depth: float = 0.5,
         max_angle: float = math.pi / 2,
         adapt_gain: bool = True,
         gain_bounds: tuple[float, float] = (0.5, 4.0),
@@ -305,6 +313,11 @@ class ShapeServo(nn.Module):
             raise ShapeError(f"momentum: expected 0 <= beta < 1, got {momentum!r}")
         if slab_thickness is not None and not float(slab_thickness) > 0:
             raise ShapeError(f"slab_thickness: expected None or > 0, got {slab_thickness!r}")
+        if slab_underside not in ("follow", "fixed"):
+            raise ShapeError(f"slab_underside: expected 'follow' or 'fixed', got {slab_underside!r}")
+        if isinstance(gripper_depth, bool) or not isinstance(gripper_depth, (int, float)) \
+                or not 0 < gripper_depth < 1:
+            raise ShapeError(f"gripper_depth: expected 0 < depth < 1, got {gripper_depth!r}")
         axis = [float(v) for v in view_axis]
         if len(axis) != 3 or not all(math.isfinite(v) for v in axis) or not any(axis):
             raise ShapeError(f"view_axis: expected 3 finite values, not all zero, got {view_axis!r}")
@@ -318,6 +331,7 @@ class ShapeServo(nn.Module):
         self.max_iterations, self.min_completeness = max_iterations, min_completeness
         self.allow_scale = allow_scale
         self.slab_thickness, self.view_axis = slab_thickness, tuple(view_axis)
+        self.slab_underside, self.gripper_depth = slab_underside, float(gripper_depth)
         self.max_angle = float(max_angle)
         self.bem = bem if bem is not None else BEM(
             nu, learnable=learnable_nu, regularization=regularization, plane=plane
@@ -503,11 +517,12 @@ class ShapeServo(nn.Module):
             du_nodes = (du_nodes if whole else du_nodes[idx]).reshape(n, -1, d)
             p = points if whole else points[idx]
             if offset is not None:
-                # surfaces: a slab under the seen surface whose underside moves with it; the
-                # gripper's material point is evaluated half-way into the slab, and kept
-                # inside the slab's side walls
-                du_nodes = torch.cat([du_nodes, du_nodes], 1)
-                p = _keep_inside_grid(p, shape_q.nodes(q), offset) + 0.5 * offset[:, None]
+                # surfaces: a slab under the seen surface whose underside moves with it (or
+                # stays, slab_underside); the gripper's material point is evaluated
+                # gripper_depth into the slab, and kept inside the slab's side walls
+                under = du_nodes if self.slab_underside == "follow" else torch.zeros_like(du_nodes)
+                du_nodes = torch.cat([du_nodes, under], 1)
+                p = _keep_inside_grid(p, shape_q.nodes(q), offset) + self.gripper_depth * offset[:, None]
             elif current.kind != "surface":
                 p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour")
             nu_q = nu if whole else nu[idx]
@@ -705,7 +720,7 @@ class ShapeServo(nn.Module):
         unseen = blind if prev["blind"] is None else prev["blind"] if blind is None \
             else blind | prev["blind"]
         steps = []
-        for q, (idx, _parts, _offset, nodes, seen) in step_data.items():
+        for q, (idx, _parts, offset, nodes, seen) in step_data.items():
             if q not in prev["data"]:
                 continue
             pidx, pparts, _poffset, pnodes, pseen = prev["data"][q]
@@ -729,6 +744,11 @@ class ShapeServo(nn.Module):
                     seen = seen_now
                 nodes = nodes_now
             du = nodes - pnodes
+            if offset.dim() > 0 and self.slab_underside == "fixed":
+                # a slab's nodes: the seen surface's, then their copies on the underside,
+                # which the model keeps still
+                half = du.shape[1] // 2
+                du = torch.cat([du[:, :half], torch.zeros_like(du[:, half:])], 1)
             if seen is not None or pseen is not None:
                 du = _seen_motion(du, seen, pseen, closed=closed)
             du = du.reshape(len(pidx), -1)
