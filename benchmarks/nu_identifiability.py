@@ -1,8 +1,8 @@
 """Can the closed loop identify Poisson's ratio? The estimator's objective over nu, measured.
 
-For each row (feedback, plant material, true nu) this runs DWT-BEM's closed loop on the liver
-(``run_benchmark``, the benchmark's settings, the first ``--iterations`` iterations, when the
-motions are largest) and evaluates the estimator's window with
+For each row (feedback, plant material, true nu; for surfaces also the slab model) this runs
+DWT-BEM's closed loop on the liver (``run_benchmark``, the benchmark's settings, the first
+``--iterations`` iterations, when the motions are largest) and evaluates the estimator's window with
 ``PoissonEstimator.profile``: the normalised data term
 ``sum_k ||dp_k - s A_k(nu) du_k||^2 / sum_k ||dp_k||^2`` on a grid of nu. Per scene it
 reports
@@ -17,7 +17,7 @@ nu is identified when the spread is large against the residual and the best nu i
 truth; where the spread is a fraction of the residual, any mismatch moves the minimum
 anywhere on [0, 0.5). Writes ``<out>/nu_identifiability.{json,md,png}``.
 
-    python benchmarks/nu_identifiability.py                  # 6 rows, 20 scenes: ~3 min
+    python benchmarks/nu_identifiability.py                  # 10 rows, 20 scenes: ~8 min
     python benchmarks/nu_identifiability.py --scenes 4 --rows contour_linear_30
 """
 
@@ -35,22 +35,33 @@ from torch_dwtbem.plots import plot_nu_profiles
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-# name -> (modality, material, true nu)
+# name -> (modality, material, true nu, DWT-BEM's ShapeServo options beyond the benchmark's)
+FIXED = {"slab_underside": "fixed"}
+FIXED_SHALLOW = {"slab_underside": "fixed", "gripper_depth": 0.25}
 ROWS = {
-    "contour_linear_30": ("contour", "linear", 0.30),
-    "contour_linear_45": ("contour", "linear", 0.45),
-    "surface_linear_30": ("surface", "linear", 0.30),
-    "surface_linear_45": ("surface", "linear", 0.45),
-    "contour_nh_30": ("contour", "neo_hookean", 0.30),
-    "contour_nh_45": ("contour", "neo_hookean", 0.45),
+    "contour_linear_30": ("contour", "linear", 0.30, {}),
+    "contour_linear_45": ("contour", "linear", 0.45, {}),
+    "surface_linear_30": ("surface", "linear", 0.30, {}),
+    "surface_linear_45": ("surface", "linear", 0.45, {}),
+    # the slab's unseen underside kept still instead of following the seen surface, and
+    # with the gripper points a quarter of the thickness deep instead of half-way
+    "surface_fixed_linear_30": ("surface", "linear", 0.30, FIXED),
+    "surface_fixed_linear_45": ("surface", "linear", 0.45, FIXED),
+    "surface_fixed_shallow_linear_30": ("surface", "linear", 0.30, FIXED_SHALLOW),
+    "surface_fixed_shallow_linear_45": ("surface", "linear", 0.45, FIXED_SHALLOW),
+    "contour_nh_30": ("contour", "neo_hookean", 0.30, {}),
+    "contour_nh_45": ("contour", "neo_hookean", 0.45, {}),
 }
 
 
 def profile_row(modality: str, material: str, nu: float, *, scenes: int, seed: int,
-                iterations: int, points: int, mesh: str = "liver") -> dict:
-    """Run the first ``iterations`` of the loop; the estimator window's profile per scene."""
+                iterations: int, points: int, mesh: str = "liver",
+                servo_options: dict | None = None) -> dict:
+    """Run the first ``iterations`` of the loop; the estimator window's profile per scene
+    (``servo_options``: DWT-BEM's ShapeServo keywords beyond the benchmark's)."""
     run = run_benchmark(mesh=mesh, modality=modality, material=material, nu=nu, scenes=scenes,
-                        seed=seed, max_iterations=iterations, progress=False)
+                        seed=seed, max_iterations=iterations, servo_options=servo_options,
+                        progress=False)
     estimator = run.controllers["dwt-bem"].estimator
     grid, objective, _ = estimator.profile(points)
     _, at_truth, _ = estimator.profile(torch.tensor([min(nu, estimator.bounds[1])]))
@@ -58,6 +69,7 @@ def profile_row(modality: str, material: str, nu: float, *, scenes: int, seed: i
     steps = sum((e[3] > 0).to(torch.int64) for e in estimator._entries)
     return {
         "modality": modality, "material": material, "truth": nu, "iterations": iterations,
+        "servo_options": dict(servo_options or {}),
         "nu": grid.tolist(), "objective": objective.T.tolist(),
         "residual": lo.tolist(), "spread": (hi - lo).tolist(),
         "excess_at_truth": (at_truth[0] - lo).tolist(),
@@ -75,15 +87,17 @@ def markdown(rows: dict, config: dict) -> str:
         f"({config.get('mesh', 'liver')}, the benchmark's DWT-BEM settings, the estimator's window after "
         f"{config['iterations']} iterations; medians over the scenes)",
         "",
-        "| row | true nu | residual | spread | spread / residual | excess at truth "
+        "| row | model | true nu | residual | spread | spread / residual | excess at truth "
         "| best nu (median, range) | steps |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
         res, spr = np.asarray(r["residual"]), np.asarray(r["spread"])
         best = np.asarray(r["best_nu"])
+        options = r.get("servo_options") or {}
+        model = ", ".join(f"{k}={v}" for k, v in options.items()) or "benchmark's"
         lines.append(
-            f"| {name} | {r['truth']:.2f} | {np.median(res):.3g} | {np.median(spr):.3g} "
+            f"| {name} | {model} | {r['truth']:.2f} | {np.median(res):.3g} | {np.median(spr):.3g} "
             f"| {np.median(spr / res):.3g} | {np.median(r['excess_at_truth']):.3g} "
             f"| {np.median(best):.3f} [{best.min():.3f}, {best.max():.3f}] "
             f"| {np.median(r['steps']):.0f} |")
@@ -108,11 +122,11 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     rows = {}
     for name in names:
-        modality, material, nu = ROWS[name]
-        print(f"{name}: {modality}, {material} plant, nu = {nu}", flush=True)
+        modality, material, nu, options = ROWS[name]
+        print(f"{name}: {modality}, {material} plant, nu = {nu} {options or ''}", flush=True)
         rows[name] = profile_row(modality, material, nu, scenes=args.scenes, seed=args.seed,
                                  iterations=args.iterations, points=args.points,
-                                 mesh=args.mesh)
+                                 mesh=args.mesh, servo_options=options)
     config = dict(mesh=args.mesh, scenes=args.scenes, seed=args.seed,
                   iterations=args.iterations, points=args.points)
     table = markdown(rows, config)

@@ -6,9 +6,12 @@ import importlib.util
 import json
 import pathlib
 
+import pytest
 import torch
 
 import torch_dwtbem.bench as bench
+from torch_dwtbem._checks import ShapeError
+from torch_dwtbem.bench import run_benchmark
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -61,5 +64,43 @@ def test_nu_identifiability_profiles_the_benchmark_estimators_window(one_thread,
         # (beta = 0: the estimator's objective is the profile's data term at its estimate)
         assert 0.0 <= row["estimate_objective"][b] <= lo + 1e-12
     md = (tmp_path / "nu_identifiability.md").read_text()
-    assert "--mesh kidney --scenes 2" in md and "| contour_linear_30 | 0.30 |" in md
+    assert "--mesh kidney --scenes 2" in md and "| contour_linear_30 | benchmark's | 0.30 |" in md
     assert (tmp_path / "nu_identifiability.png").stat().st_size > 1000
+
+
+def test_servo_options_replace_the_benchmarks_dwt_bem_settings(one_thread):
+    run = run_benchmark(mesh="kidney", modality="contour", scenes=1, max_iterations=1,
+                        servo_options={"max_step": 5.0, "stall_window": 4}, progress=False)
+    servo = run.controllers["dwt-bem"]
+    assert servo.max_step == 5.0 and servo.stall_window == 4
+    assert servo.gain == 2.0  # the benchmark's other settings stay
+    assert run.record["config"]["servo_options"] == {"max_step": 5.0, "stall_window": 4}
+    plain = run_benchmark(mesh="kidney", modality="contour", scenes=1, max_iterations=1,
+                          progress=False)
+    assert "servo_options" not in plain.record["config"]
+    assert plain.controllers["dwt-bem"].max_step == 60.0
+
+
+def test_bad_servo_options():
+    with pytest.raises(ShapeError, match="servo_options: unknown ShapeServo keywords.*gian"):
+        run_benchmark(scenes=1, servo_options={"gian": 2.0}, progress=False)
+    with pytest.raises(ShapeError, match="servo_options: unknown.*'nu'"):
+        run_benchmark(scenes=1, servo_options={"nu": 0.3}, progress=False)
+    with pytest.raises(ShapeError, match="servo_options: expected a mapping"):
+        run_benchmark(scenes=1, servo_options=[("gain", 2.0)], progress=False)
+
+
+def test_slab_model_runs_the_surface_row_per_model(one_thread, tmp_path):
+    spec = importlib.util.spec_from_file_location("slab_model", ROOT / "benchmarks" / "slab_model.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--scenes", "1", "--seeds", "0", "--rows", "surface", "--models",
+                        "fixed_shallow", "--out", str(tmp_path)]) == 0
+    record = json.loads((tmp_path / "slab_model.json").read_text())
+    (result,) = record["results"]
+    assert result["model"] == "fixed_shallow" and len(result["final_errors"]) == 1
+    assert 0.0 <= result["success_rate"] <= 1.0 and result["final_error_mean"] > 0
+    md = (tmp_path / "slab_model.md").read_text()
+    assert "| surface | 0 | fixed_shallow (slab_underside=fixed, gripper_depth=0.25) |" in md
+    with pytest.raises(SystemExit):
+        module.main(["--models", "thick", "--out", str(tmp_path)])

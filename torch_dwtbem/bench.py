@@ -15,8 +15,9 @@ best cyclic shift, curves sample by sample), 3D modalities in mm (RMS over surfa
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 
@@ -187,12 +188,33 @@ def _servo_defaults(modality: str, occlusion: float, max_iterations: int) -> dic
     )
 
 
+# set by the benchmark itself (from nu_model and estimate_nu), not through servo_options
+_SERVO_OWN = ("nu", "estimator", "adapt_gain", "bem")
+
+
+def _checked_servo_options(options: Mapping | None) -> dict:
+    """``options`` as a dict of :class:`~torch_dwtbem.servo.ShapeServo` keywords."""
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise ShapeError(f"servo_options: expected a mapping of ShapeServo keywords, got "
+                         f"{type(options).__name__}")
+    known = set(inspect.signature(ShapeServo.__init__).parameters) - {"self", *_SERVO_OWN}
+    unknown = sorted(str(k) for k in options if k not in known)
+    if unknown:
+        raise ShapeError(f"servo_options: unknown ShapeServo keywords {unknown} (nu_model and "
+                         f"estimate_nu set nu, estimator and adapt_gain); expected some of "
+                         f"{sorted(known)}")
+    return dict(options)
+
+
 def make_controller(method: str, *, modality: str, scene: Scene, feedback: Feedback,
                     target_nodes: torch.Tensor, occlusion: float = 0.0,
                     max_iterations: int = 60, nu: float = 0.4,
-                    estimate_nu: bool | None = None):
+                    estimate_nu: bool | None = None, servo_options: Mapping | None = None):
     """The controller for ``method`` with the benchmark's settings for ``modality``
-    (``estimate_nu`` None: the modality's default, :data:`ESTIMATE_NU`)."""
+    (``estimate_nu`` None: the modality's default, :data:`ESTIMATE_NU`; ``servo_options``:
+    :class:`~torch_dwtbem.servo.ShapeServo` keywords that replace DWT-BEM's settings)."""
     image = feedback.dim == 2
     estimate_nu = _estimate_nu_for(modality, estimate_nu)
     # the baselines stop as DWT-BEM does: the same tolerance on their observed RMS error
@@ -200,10 +222,11 @@ def make_controller(method: str, *, modality: str, scene: Scene, feedback: Feedb
                 unit="px" if image else "m")
     if method == "dwt-bem":
         # adaptive gain and online nu (one estimator, one nu per scene), or the fixed law
+        options = _servo_defaults(modality, occlusion, max_iterations)
+        options.update(_checked_servo_options(servo_options))
         return ShapeServo(nu=torch.full((scene.batch_size,), float(nu), dtype=torch.float64),
                           estimator=True if estimate_nu else None,
-                          adapt_gain=estimate_nu,
-                          **_servo_defaults(modality, occlusion, max_iterations))
+                          adapt_gain=estimate_nu, **options)
     if method in ("fft", "dwt-jac"):
         from .baselines import DWTJacServo, FourierServo
 
@@ -264,6 +287,7 @@ def run_benchmark(
     min_rotation: float = 0.0,
     robot: str = "none",
     estimate_nu: bool | None = None,
+    servo_options: Mapping | None = None,
     progress: bool = True,
 ) -> BenchmarkRun:
     """Run ``methods`` on the same ``scenes`` reachable targets; return the contract's record.
@@ -285,6 +309,9 @@ def run_benchmark(
         estimate_nu: DWT-BEM estimates nu and its gain online (else both stay fixed); None:
             the modality's default (:data:`ESTIMATE_NU`: on for contours and surfaces, off
             for feature curves).
+        servo_options: DWT-BEM's :class:`~torch_dwtbem.servo.ShapeServo` keywords in place
+            of the benchmark's (e.g. ``{"slab_underside": "fixed"}``), recorded in the
+            config; None: the benchmark's settings.
         progress: tqdm progress bars on stderr.
     """
     if modality not in MODALITIES:
@@ -295,6 +322,7 @@ def run_benchmark(
             raise ShapeError(f"method: expected one of {METHODS}, got {m!r}")
     if robot not in ("psm", "none"):
         raise ShapeError(f"robot: expected 'psm' or 'none', got {robot!r}")
+    servo_options = _checked_servo_options(servo_options)
     if device == "cuda" and not torch.cuda.is_available():
         raise ShapeError("device: 'cuda' requested but no CUDA device is available")
     path = mesh if str(mesh).endswith(".npz") else default_mesh_path(mesh)
@@ -313,6 +341,8 @@ def run_benchmark(
                   min_rotation=min_rotation, robot=robot,
                   success_threshold=threshold, error_unit=unit, estimate_nu=estimate_nu,
                   torch_threads=torch.get_num_threads())
+    if servo_options:  # (absent otherwise: the records of the benchmark's own settings)
+        config["servo_options"] = dict(servo_options)
     summary, episodes, logs, controllers = {}, [], {}, {}
     # one rig for all methods, placed on the rest grasp points (reach_targets left the scene
     # at rest); run_episodes resets its joints. A rig built from a previous method's final
@@ -322,7 +352,7 @@ def run_benchmark(
         controller = make_controller(method, modality=modality, scene=scene, feedback=feedback,
                                      target_nodes=targets.nodes, occlusion=occlusion,
                                      max_iterations=max_iterations, nu=nu_model,
-                                     estimate_nu=estimate_nu)
+                                     estimate_nu=estimate_nu, servo_options=servo_options)
         bar = _progress(progress, max_iterations, f"{method} {modality}")
         log = run_episodes(controller, scene, feedback, targets, max_iterations=max_iterations,
                            rig=rig, progress=bar)
