@@ -94,7 +94,7 @@ def test_space_curve_rigid_motion_reaches_the_points():
     torch.testing.assert_close(grad, wx.expand(3, 3, 3), atol=2e-4 * float(w.norm()), rtol=0)
     # a non-rigid motion is not reproduced rigidly (the remainder goes through the rod)
     stretch = curve * torch.tensor([0.01, 0.0, 0.0], dtype=F64)
-    far = bem(b, stretch[None], pts[None])[0]
+    far = bem(b, stretch[None], pts[None])[0].detach()  # (the module's nu is a parameter)
     assert float((far - pts * torch.tensor([0.01, 0.0, 0.0], dtype=F64)).norm()) > 1e-5
 
 
