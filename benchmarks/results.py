@@ -181,22 +181,41 @@ def write_markdown() -> None:
             lines.append("")
         if section == "nu":
             lines += _identifiability()
+    lines += _slab_models()
     (ROOT / "docs" / "results.md").write_text("\n".join(lines) + "\n")
+
+
+def _script_section(heading: str, name: str, command: str, text: str,
+                    figure: bool) -> list[str]:
+    """A section from a benchmark script's own table ``results/<name>.md`` (and figure)."""
+    lines = [heading, ""]
+    table = OUT / f"{name}.md"
+    if not table.exists():
+        return lines + [f"(not run: `{command}`)", ""]
+    lines += [text, "", table.read_text().strip(), ""]
+    return lines + ([f"![{name}](results/{name}.png)", ""] if figure else [])
 
 
 def _identifiability() -> list[str]:
     """The nu section's last part: benchmarks/nu_identifiability.py's table and figure."""
-    lines = ["### What the estimator's window can tell apart", ""]
-    table = OUT / "nu_identifiability.md"
-    if not table.exists():
-        return lines + ["(not run: `python benchmarks/nu_identifiability.py`)", ""]
-    return lines + [
+    return _script_section(
+        "### What the estimator's window can tell apart", "nu_identifiability",
+        "python benchmarks/nu_identifiability.py",
         "The estimator's objective over nu on each scene's window (`PoissonEstimator.profile`): "
         "`residual` is the share of the squared gripper motion that no nu explains, `spread` "
         "the share that nu changes at all, `excess at truth` how much worse the plant's nu "
-        "fits than the best one. See docs/method.md section 7 for what this says.", "",
-        table.read_text().strip(), "",
-        "![nu_identifiability](results/nu_identifiability.png)", ""]
+        "fits than the best one. See docs/method.md section 7 for what this says.", True)
+
+
+def _slab_models() -> list[str]:
+    """The last section: benchmarks/slab_model.py's table (surface rows per slab model)."""
+    return _script_section(
+        "## The slab under a seen surface", "slab_model",
+        "python benchmarks/slab_model.py --jobs 2",
+        "The surface rows above with the servo's slab model varied (`ShapeServo` "
+        "`slab_underside`, `gripper_depth`; the benchmark keeps the default, an underside "
+        "that follows the seen surface and gripper points half-way down), on the same "
+        "scenes and targets per seed. See docs/method.md section 7.", False)
 
 
 def main() -> int:
