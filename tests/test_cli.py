@@ -223,3 +223,27 @@ def test_baselines_stop_before_the_iteration_limit(one_thread):
         assert bool((log.error[-1] < 0.5).all())  # px, ground truth
         eps = [e for e in run.record["episodes"] if e["method"] == method]
         assert all(e["iterations"] < 20 and "tolerance" in e["reason"] for e in eps)
+
+
+def test_servo_options_reach_dwt_bem_and_the_json(tmp_path, one_thread):
+    out = tmp_path / "x.json"
+    assert main(["bench", "--mesh", "kidney", "--scenes", "1", "--max-iters", "1", "--json",
+                 str(out), "--no-progress", "--servo-option", "max_step=5.0",
+                 "--servo-option", "hidden=drop"]) == 0
+    rec = json.loads(out.read_text())
+    assert rec["config"]["servo_options"] == {"max_step": 5.0, "hidden": "drop"}
+
+
+@pytest.mark.parametrize("option, word", [("gian=2", "gian"), ("gain=-1", "gain")])
+def test_bad_servo_option_is_one_line(tmp_path, capsys, option, word):
+    code = main(["bench", "--mesh", "kidney", "--scenes", "1", "--json", str(tmp_path / "x.json"),
+                 "--no-progress", "--servo-option", option])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("dwtbem bench: error: ") and word in err
+    assert err.count("\n") == 1
+
+
+def test_servo_option_needs_key_and_value(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", "--json", str(tmp_path / "x.json"), "--servo-option", "fixed"])
+    assert exc.value.code == 2 and "expected KEY=VALUE" in capsys.readouterr().err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import ast
 import pathlib
 import sys
 import time
@@ -23,6 +24,19 @@ def _positive_int(text: str) -> int:
     if value is None or value < 1:
         raise argparse.ArgumentTypeError(f"expected an int >= 1, got {text}")
     return value
+
+
+def _servo_option(text: str) -> tuple[str, object]:
+    """argparse type: ``KEY=VALUE``, VALUE a Python literal (0.25, 4, True, None) or else a
+    string (fixed)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE (a ShapeServo keyword), got {text}")
+    try:
+        value = ast.literal_eval(raw)
+    except (ValueError, SyntaxError):
+        value = raw
+    return key, value
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -77,6 +91,10 @@ def _build_parser() -> argparse.ArgumentParser:
                      "default for contours and surfaces)")
     est.add_argument("--no-estimate-nu", dest="estimate_nu", action="store_const", const=False,
                      help="keep DWT-BEM's nu and gain fixed (the default for feature curves)")
+    bench.add_argument("--servo-option", type=_servo_option, action="append", default=[],
+                       dest="servo_options", metavar="KEY=VALUE",
+                       help="a ShapeServo keyword for DWT-BEM in place of the benchmark's "
+                       "setting, e.g. slab_underside=fixed (repeatable; recorded in the JSON)")
     bench.add_argument("--threads", type=_positive_int, default=None, help="torch threads")
     bench.add_argument("--no-progress", action="store_true")
     return parser
@@ -95,7 +113,8 @@ def _bench(args) -> int:
         mesh=args.mesh, modality=args.modality, methods=args.methods or ["dwt-bem"],
         scenes=args.scenes, seed=args.seed, occlusion=args.occlusion,
         max_iterations=args.max_iters, device=args.device, material=args.material, nu=args.nu,
-        rotation=args.rotation, min_rotation=args.min_rotation, robot=args.robot, estimate_nu=args.estimate_nu,
+        rotation=args.rotation, min_rotation=args.min_rotation, robot=args.robot,
+        estimate_nu=args.estimate_nu, servo_options=dict(args.servo_options) or None,
         progress=not args.no_progress,
     )
     out = pathlib.Path(args.json)
