@@ -566,7 +566,7 @@ NB03 = [
     """),
     code("""
     def make_servo():
-        return ShapeServo(levels=3, min_level=1, gain=2.0, max_step=60.0, tolerance=0.3,
+        return ShapeServo(levels=3, min_level=2, gain=2.0, max_step=60.0, tolerance=0.3,
                           max_iterations=ITERS + 1, estimator=True)
 
     servo = make_servo()
