@@ -169,7 +169,8 @@ def _servo_defaults(modality: str, occlusion: float, max_iterations: int) -> dic
         # contours refine to Q = 2 (64 nodes), ShapeServo's default: the paper finds little
         # gain beyond Q = 2, and on seed 0's 20 liver contours Q = 1 (128 nodes) gave the same
         # success (95 %) and final error (0.495 / 0.526 px fixed law / online nu, against
-        # 0.522 / 0.537 at Q = 2) for 2.6x (fixed law) the time per iteration: its LU is 8x
+        # 0.522 / 0.537 at Q = 2) for 1.7x / 1.4x the median time per iteration (the two
+        # levels run side by side; a Q = 1 step's LU costs 8x a Q = 2 one)
         min_level=2 if modality == "contour" else 1,
         # silhouettes under-predict the needed motion ~2x (method.md section 9); the tracked
         # surface grid sits on the held material and converged fastest at 2 as well; the 3D
