@@ -701,6 +701,37 @@ def test_keep_inside_reaches_the_margin_on_concave_outlines():
     assert violations(_keep_inside(points, nodes, closed=True)) == 0
 
 
+def test_keep_inside_retests_moved_points_without_their_round_off():
+    """A point inside but too near the outline moves the margin h away from its nearest
+    boundary point; round-off puts most of them a hair closer than h, which must not send
+    them round again: the repeated test allows 1e-9 of h. What it flags then is closer by
+    far more than round-off (near a corner, h from one edge is closer to the next), and the
+    strict test flags those plus the round-off ones."""
+    from torch_dwtbem.servo import _closest_on_segments, _keep_inside_once
+
+    g = torch.Generator().manual_seed(1)
+    B, N, M = 64, 32, 8
+    th = torch.arange(N, dtype=D) * (2 * math.pi / N)
+    r = 100 * (1 + 0.2 * torch.rand(B, 1, generator=g, dtype=D))
+    nodes = torch.stack([r * th.cos(), 0.7 * r * th.sin()], -1)  # ellipses: convex
+    phi = 2 * math.pi * torch.rand(B, M, generator=g, dtype=D)
+    rho = r * (0.965 + 0.03 * torch.rand(B, M, generator=g, dtype=D))  # inside, near it
+    points = torch.stack([rho * phi.cos(), 0.7 * rho * phi.sin()], -1)
+    moved, bad = _keep_inside_once(points, nodes, closed=True, margin=0.5)
+    assert bool(bad.all())  # every test point needs moving (all lie within h of it)
+    seg = torch.roll(nodes, -1, 1) - nodes
+    length = seg.norm(dim=-1)
+    h = 0.5 * length.mean(1)[:, None]
+    gap = (h - _closest_on_segments(moved, nodes, seg, length)[3]) / h  # > 0: closer than h
+    _, lax = _keep_inside_once(moved, nodes, closed=True, margin=0.5, slack=1e-9)
+    _, strict = _keep_inside_once(moved, nodes, closed=True, margin=0.5)
+    round_off = bad & (gap > 0) & (gap < 1e-12)
+    assert int(round_off.sum()) > 0.2 * int(bad.sum())  # what the slack is for
+    assert bool((strict == (lax | round_off)).all())
+    assert not bool((lax & round_off).any())
+    assert bool((gap[lax] > 1e-6).all())
+
+
 def test_fixed_law_fast_path_equals_the_parts_path():
     """Without an estimator the servo takes the BEM's one-nu path (premixed closed forms);
     gripper points that require grad force the pre-integrated parts (a graph is needed):
