@@ -520,8 +520,9 @@ class ShapeServo(nn.Module):
                 # surfaces: a slab under the seen surface whose underside moves with it (or
                 # stays, slab_underside); the gripper's material point is evaluated
                 # gripper_depth into the slab, and kept inside the slab's side walls
-                under = du_nodes if self.slab_underside == "follow" else torch.zeros_like(du_nodes)
-                du_nodes = torch.cat([du_nodes, under], 1)
+                du_nodes = torch.cat([du_nodes, du_nodes], 1)
+                if self.slab_underside == "fixed":
+                    du_nodes = _hold_underside(du_nodes)
                 p = _keep_inside_grid(p, shape_q.nodes(q), offset) + self.gripper_depth * offset[:, None]
             elif current.kind != "surface":
                 p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour")
@@ -745,10 +746,7 @@ class ShapeServo(nn.Module):
                 nodes = nodes_now
             du = nodes - pnodes
             if offset.dim() > 0 and self.slab_underside == "fixed":
-                # a slab's nodes: the seen surface's, then their copies on the underside,
-                # which the model keeps still
-                half = du.shape[1] // 2
-                du = torch.cat([du[:, :half], torch.zeros_like(du[:, half:])], 1)
+                du = _hold_underside(du)  # as the model has it
             if seen is not None or pseen is not None:
                 du = _seen_motion(du, seen, pseen, closed=closed)
             du = du.reshape(len(pidx), -1)
@@ -843,6 +841,14 @@ def _unit_masks(mask: Tensor, levels: int, dtype: torch.dtype) -> list[Tensor]:
             _UNIT_MASKS.clear()
         _UNIT_MASKS[key] = masks
     return masks
+
+
+def _hold_underside(du: Tensor) -> Tensor:
+    """Slab nodal motion (n, 2K, d), the seen surface's K nodes then their underside copies
+    (:meth:`Boundary.slab`'s order), with the underside held still (``slab_underside``
+    "fixed")."""
+    half = du.shape[1] // 2
+    return torch.cat([du[:, :half], torch.zeros_like(du[:, half:])], 1)
 
 
 def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float = 0.5,
