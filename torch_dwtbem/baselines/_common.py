@@ -1,4 +1,4 @@
-"""Shared pieces of the baseline controllers: result type, input checks, damped inverse.
+"""Shared pieces of the baseline controllers: result type, input checks, saturation.
 
 Private to :mod:`torch_dwtbem.baselines`.
 """
@@ -11,7 +11,7 @@ import torch
 
 from .._checks import ShapeError, check_finite, check_shape
 
-__all__ = ["BaselineInfo", "check_signal", "check_pair", "damped_solve", "saturate"]
+__all__ = ["BaselineInfo", "check_signal", "check_pair", "saturate"]
 
 _KINDS = ("contour", "curve", "surface")
 
@@ -91,33 +91,6 @@ def check_pair(current, target) -> dict:
             f"shape), got {tuple(target.values.shape)}"
         )
     return sc
-
-
-def damped_solve(
-    jacobian: torch.Tensor, error: torch.Tensor, damping: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Damped least-squares step ``x = J^T (J J^T + lam I)^-1 e`` through one SVD.
-
-    ``lam = damping * sigma_max(J)^2`` (relative, so the damping is unit-free).
-
-    Args:
-        jacobian: (B, F, D).
-        error: (B, F).
-
-    Returns:
-        x (B, D) and the condition number (B,) sigma_max / sigma_min over the min(F, D)
-        singular values, as ``torch.linalg.cond`` (inf if rank deficient).
-    """
-    u, s, vh = torch.linalg.svd(jacobian, full_matrices=False)  # s (B, K), K = min(F, D)
-    smax = s[:, 0]
-    smin = s[:, -1]
-    inf = torch.full_like(smax, float("inf"))
-    cond = torch.where(smin > 0, smax / smin.clamp_min(torch.finfo(s.dtype).tiny), inf)
-    lam = (damping * smax**2).unsqueeze(-1)
-    denom = s**2 + lam
-    gain = torch.where(denom > 0, s / denom.clamp_min(torch.finfo(s.dtype).tiny), 0.0)
-    proj = torch.einsum("bfk,bf->bk", u, error) * gain
-    return torch.einsum("bkd,bk->bd", vh, proj), cond
 
 
 def saturate(step: torch.Tensor, max_step: float | None) -> torch.Tensor:

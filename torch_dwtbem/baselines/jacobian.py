@@ -23,7 +23,8 @@ import torch
 from torch import nn
 
 from .._checks import ShapeError, check_finite, check_power_of_two_divisible, check_shape
-from ._common import BaselineInfo, check_pair, damped_solve, saturate
+from ..secant import broyden_update, damped_solve
+from ._common import BaselineInfo, check_pair, saturate
 
 __all__ = [
     "broyden_update",
@@ -34,55 +35,6 @@ __all__ = [
 ]
 
 FeatureFn = Callable[..., "torch.Tensor | tuple[torch.Tensor, torch.Tensor]"]
-
-
-def broyden_update(
-    jacobian: torch.Tensor,
-    dp: torch.Tensor,
-    df: torch.Tensor,
-    *,
-    alpha: float = 1.0,
-    weights: torch.Tensor | None = None,
-    min_motion: float = 0.0,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """One Broyden rank-one update of a batch of interaction Jacobians.
-
-    ``J + alpha w * (df - J dp) dp^T / (dp^T dp)``; scenes whose motion ``||dp||`` is at
-    most ``min_motion`` keep their Jacobian (a tiny dp makes the secant meaningless).
-
-    Args:
-        jacobian: (B, F, D) current estimate.
-        dp: (B, D) measured actuator displacement since the last update.
-        df: (B, F) measured feature change over the same interval.
-        alpha: step in (0, 1]; 1 makes the new J reproduce (dp, df) exactly.
-        weights: (B, F) optional per-feature trust in [0, 1] (0 = feature not observed:
-            its row is left unchanged).
-        min_motion: skip threshold on ``||dp||``.
-
-    Returns:
-        the updated Jacobian (B, F, D) and a (B,) bool mask of the scenes updated.
-
-    Example:
-        >>> J = torch.zeros(1, 3, 2)
-        >>> J2, upd = broyden_update(J, torch.tensor([[1.0, 0.0]]), torch.ones(1, 3))
-        >>> J2[0, :, 0].tolist(), bool(upd)
-        ([1.0, 1.0, 1.0], True)
-    """
-    s = check_shape(jacobian, ["B", "F", "D"], "jacobian")
-    check_shape(dp, [s["B"], s["D"]], "dp")
-    check_shape(df, [s["B"], s["F"]], "df")
-    if weights is not None:
-        check_shape(weights, [s["B"], s["F"]], "weights")
-    if not 0.0 < alpha <= 1.0:
-        raise ShapeError(f"alpha: expected a value in (0, 1], got {alpha}")
-    norm2 = (dp * dp).sum(-1)
-    updated = norm2.sqrt() > min_motion
-    residual = df - torch.einsum("bfd,bd->bf", jacobian, dp)
-    if weights is not None:
-        residual = residual * weights
-    scale = torch.where(updated, alpha / norm2.clamp_min(torch.finfo(dp.dtype).tiny), 0.0)
-    delta = residual.unsqueeze(-1) * dp.unsqueeze(-2) * scale[:, None, None]
-    return jacobian + delta, updated
 
 
 def fit_jacobian(dp: torch.Tensor, df: torch.Tensor) -> torch.Tensor:

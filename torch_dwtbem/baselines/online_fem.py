@@ -29,7 +29,8 @@ import torch
 from torch import nn
 
 from .._checks import ShapeError, check_finite, check_shape
-from ._common import BaselineInfo, check_pair, check_signal, damped_solve, saturate
+from ..secant import damped_solve
+from ._common import BaselineInfo, check_pair, check_signal, saturate
 
 __all__ = ["linear_tet_stiffness", "assemble_stiffness", "gripper_responses", "OnlineFEMServo"]
 
