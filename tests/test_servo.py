@@ -930,3 +930,42 @@ def test_bad_slab_options():
     for depth in (0.0, 1.0, -0.5, True, "half"):
         with pytest.raises(ShapeError, match="gripper_depth"):
             ShapeServo(gripper_depth=depth)
+
+
+# ----------------------------------------------------------------------------- model_update
+def test_broyden_first_command_is_the_law():
+    # no measured motion yet: the corrected step is the law's K A du (undamped: exactly)
+    kw = dict(levels=3, gain=2.0, max_step=60.0, adapt_gain=False, estimator=None)
+    tgt = contour(bump=0.04, shift=(2.0, 1.0))
+    plain, _ = ShapeServo(**kw)(contour(), tgt, grippers())
+    corrected, _ = ShapeServo(model_update="broyden", update_damping=0.0, **kw)(
+        contour(), tgt, grippers())
+    torch.testing.assert_close(corrected.linear, plain.linear, rtol=1e-8, atol=1e-8)
+
+
+def test_broyden_learns_from_the_measured_motion():
+    # the outline moved by less than the model expected from the grippers' motion: the
+    # correction's next step differs from the law's, and asks for more motion (the boundary
+    # responds more weakly than the model thinks)
+    kw = dict(levels=3, gain=1.0, max_step=None, adapt_gain=False, estimator=None,
+              coarse_to_fine=False)
+    tgt = contour(shift=(6.0, 0.0))
+    plain, corrected = ShapeServo(**kw), ShapeServo(model_update="broyden", **kw)
+    cmd, _ = corrected(contour(), tgt, grippers())
+    moved = grippers() + cmd.linear  # the grippers did as told ...
+    c2 = contour(shift=(2.0, 0.0))  # ... and the outline moved by a third of it
+    p2, _ = plain(c2, tgt, moved)
+    b2, _ = corrected(c2, tgt, moved)
+    gain = (b2.linear * p2.linear).sum() / (p2.linear * p2.linear).sum()
+    assert float(gain) > 1.5, float(gain)
+
+
+def test_broyden_bad_options_and_surfaces():
+    with pytest.raises(ShapeError, match="model_update"):
+        ShapeServo(model_update="secant")
+    for bad in (-1.0, float("nan"), True):
+        with pytest.raises(ShapeError, match="update_damping"):
+            ShapeServo(model_update="broyden", update_damping=bad)
+    pts = torch.tensor([[[0.02, 0.03, 0.0], [0.05, 0.04, 0.0], [0.04, 0.06, 0.0]]], dtype=D)
+    with pytest.raises(ShapeError, match="contours and curves"):
+        ShapeServo(levels=2, model_update="broyden")(_surface(), _surface((1e-3, 0.0, 0.0)), pts)

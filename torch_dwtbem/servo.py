@@ -47,6 +47,7 @@ from .alignment import (
 from .bem import BEM, Boundary, local_rotation
 from .descriptors import WaveletShape
 from .estimation import PoissonEstimator
+from .secant import SecantCorrection
 from .signals import ShapeSignal, fill_missing_1d, fill_missing_grid
 from .wavelets import propagate_mask1d
 
@@ -250,6 +251,14 @@ class ShapeServo(nn.Module):
             the motions the estimator sees; gripper points at ``gripper_depth`` (0 < depth
             < 1, default 0.5) of the thickness below the seen surface. What nu the surface
             motions then identify is measured in method.md section 7.
+        model_update, update_damping: "broyden" corrects the BEM's boundary response online
+            (:class:`~torch_dwtbem.secant.SecantCorrection`): the command becomes the damped
+            least-squares step of ``J = A^+ / K + D``, with ``D`` updated by Broyden's rule
+            from the measured gripper and node motions (relative damping
+            ``update_damping``). With ``D = 0`` it is the law's ``K A du``; modes the model
+            under-predicts (an interior gripper that barely moves the outline) get the larger
+            step they need. Contours and curves; "none" (default) is the paper's law.
+            Measured in method.md section 6.
 
     Example:
         >>> servo = ShapeServo(levels=3, gain=2.0)
@@ -291,6 +300,8 @@ class ShapeServo(nn.Module):
         max_angle: float = math.pi / 2,
         adapt_gain: bool = True,
         gain_bounds: tuple[float, float] = (0.5, 4.0),
+        model_update: Literal["none", "broyden"] = "none",
+        update_damping: float = 1e-3,
     ) -> None:
         super().__init__()
         if not isinstance(levels, int) or levels < 1:
@@ -301,6 +312,11 @@ class ShapeServo(nn.Module):
                 f"level, min_level: expected 0 <= min_level <= level <= levels = {levels}, "
                 f"got level={level}, min_level={min_level}"
             )
+        if model_update not in ("none", "broyden"):
+            raise ShapeError(f"model_update: expected 'none' or 'broyden', got {model_update!r}")
+        if isinstance(update_damping, bool) or not isinstance(update_damping, (int, float)) \
+                or not update_damping >= 0:
+            raise ShapeError(f"update_damping: expected a number >= 0, got {update_damping!r}")
         if rotation_source not in ("alignment", "bem"):
             raise ShapeError(f"rotation_source: expected 'alignment' or 'bem', got {rotation_source!r}")
         if hidden not in ("interpolate", "drop"):
@@ -346,6 +362,8 @@ class ShapeServo(nn.Module):
             raise ShapeError("adapt_gain: expected an estimator with estimate_scale=True")
         self.estimator = estimator or None
         self.adapt_gain, self.gain_bounds = bool(adapt_gain), tuple(gain_bounds)
+        self.model_update = model_update
+        self._secant = SecantCorrection(update_damping) if model_update == "broyden" else None
         self.reset()
 
     def reset(self) -> None:
@@ -361,6 +379,8 @@ class ShapeServo(nn.Module):
         self._signature: tuple | None = None
         if getattr(self, "estimator", None) is not None:
             self.estimator.reset()
+        if getattr(self, "_secant", None) is not None:
+            self._secant.reset()
 
     # ------------------------------------------------------------------ helpers
     def _nu(self, B: int, like: Tensor) -> Tensor:
@@ -551,11 +571,21 @@ class ShapeServo(nn.Module):
             # the observed motion across the hidden ones, as the command does with du
             seen = None if observed or current.kind == "surface" else \
                 shape_q.node_mask(q, self.node_threshold)
+            if self._secant is not None:
+                # (the grippers' measured points, not the BEM's kept-inside ones)
+                secant_in.append((q, idx, A.detach(), du_nodes, shape_q.nodes(q).reshape(n, -1, d),
+                                  points if whole else points[idx], seen))
             data = (idx, parts, du_nodes.new_tensor(0) if offset is None else offset,
                     boundary.nodes.detach(), seen)
             return pred, _condition(A.detach()), rot, data
 
         groups, step_data, failed = [], {}, {}
+        secant_in: list = []  # model_update: each group's (q, idx, A, du, nodes, points, seen)
+        if self._secant is not None:
+            if current.kind == "surface":
+                raise ShapeError("model_update='broyden': contours and curves only (a surface's "
+                                 "slab has unseen nodes whose motion is not measured)")
+            self._secant.begin(B, dev)
         for q in levels_now:
             idx = torch.arange(B, device=dev) if single else torch.nonzero(self._level == q).flatten()
             try:
@@ -592,8 +622,17 @@ class ShapeServo(nn.Module):
         self._estimate(step_data, points, closed=current.kind == "contour", blind=blind)
 
         # ---------------------------------------------------------- command
-        linear = self._saturate(
-            (self._gain(B, predicted) * self._damping(error))[:, None, None] * predicted)
+        gain = self._gain(B, predicted)
+        if self._secant is None:
+            linear = self._saturate((gain * self._damping(error))[:, None, None] * predicted)
+        else:  # the law's step with the corrected boundary response
+            step = gain[:, None, None] * predicted  # (scenes with no model hold below)
+            for q, idx, A, du_q, nodes_q, p_q, seen_q in secant_in:
+                usable = None if blind is None else ~blind[idx]
+                step[idx] = self._secant.step(q, idx, A, du_q, nodes_q, p_q, gain[idx],
+                                              seen=seen_q, usable=usable)
+            self._secant.end()
+            linear = self._saturate(self._damping(error)[:, None, None] * step)
         if self.momentum > 0 and self._last_linear is not None:
             # adaptive restart: a scene whose error rose since the last step drops the term
             # (the direction it kept was wrong; the plain step is already halved)
