@@ -969,3 +969,22 @@ def test_broyden_bad_options_and_surfaces():
     pts = torch.tensor([[[0.02, 0.03, 0.0], [0.05, 0.04, 0.0], [0.04, 0.06, 0.0]]], dtype=D)
     with pytest.raises(ShapeError, match="contours and curves"):
         ShapeServo(levels=2, model_update="broyden")(_surface(), _surface((1e-3, 0.0, 0.0)), pts)
+
+
+def test_broyden_batch_equals_scenes_alone():
+    kw = dict(levels=3, gain=2.0, max_step=60.0, model_update="broyden")
+    firsts = [contour(), contour(bump=0.01), contour(shift=(1.0, 1.0))]
+    seconds = [contour(shift=(1.0, 0.5)), contour(bump=0.02), contour(shift=(2.0, 0.0))]
+    tgts = [contour(shift=(5.0, -3.0)), contour(bump=0.05), contour(angle=0.05, scale=1.01)]
+    batch = ShapeServo(**kw)
+    cmd1, _ = batch(cat(*firsts), cat(*tgts), grippers(3))
+    cmd2, _ = batch(cat(*seconds), cat(*tgts), grippers(3) + cmd1.linear)
+    for b in range(3):
+        alone = ShapeServo(**kw)
+        c1, _ = alone(firsts[b], tgts[b], grippers(1))
+        c2, _ = alone(seconds[b], tgts[b], grippers(1) + c1.linear)
+        torch.testing.assert_close(cmd2.linear[b:b + 1], c2.linear, rtol=1e-9, atol=1e-9)
+    plain = ShapeServo(**{**kw, "model_update": "none"})
+    plain(cat(*firsts), cat(*tgts), grippers(3))
+    p2, _ = plain(cat(*seconds), cat(*tgts), grippers(3) + cmd1.linear)
+    assert float((p2.linear - cmd2.linear).abs().max()) > 1e-3  # the correction acted
