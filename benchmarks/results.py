@@ -22,6 +22,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "results"
 
 # name -> (section, bench arguments)
+BROYDEN = ["--servo-option", "model_update=broyden"]
 RUNS: dict[str, tuple[str, list[str]]] = {
     # closed loop, DWT-BEM, the servo issue's table (Neo-Hookean liver, nu = 0.4)
     "contour": ("servo", ["--modality", "contour"]),
@@ -60,6 +61,17 @@ RUNS: dict[str, tuple[str, list[str]]] = {
                                           "--method", "dwt-jac"]),
     "methods_surface": ("methods", ["--modality", "surface", "--method", "dwt-bem",
                                     "--method", "dwt-jac", "--method", "online-fem"]),
+    # DWT-BEM with its boundary response corrected online (ShapeServo model_update), alone:
+    # the baselines of the same scenes are in the methods rows (their episodes repeat)
+    "correction_contour": ("correction", ["--modality", "contour", *BROYDEN]),
+    "correction_contour_occ40": ("correction", ["--modality", "contour", "--occlusion", "0.4",
+                                                *BROYDEN]),
+    "correction_contour_rot30": ("correction", ["--modality", "contour", "--rotation", "30",
+                                                *BROYDEN]),
+    "correction_contour_rot30plus": ("correction", ["--modality", "contour", "--rotation", "45",
+                                                    "--min-rotation", "30", *BROYDEN]),
+    "correction_curve2d": ("correction", ["--modality", "curve2d", *BROYDEN]),
+    "correction_curve3d": ("correction", ["--modality", "curve3d", *BROYDEN]),
 }
 
 SECTIONS = {
@@ -67,7 +79,50 @@ SECTIONS = {
     "robot": "Three PSMs in the loop",
     "nu": "Online Poisson's ratio (start 0.4)",
     "methods": "DWT-BEM against the baselines, same scenes",
+    "correction": "DWT-BEM with the online model correction (model_update=broyden)",
 }
+
+
+CORRECTION_TEXT = (
+    "The contour and feature-curve rows again with `ShapeServo(model_update=\"broyden\")` "
+    "(docs/method.md "
+    "section 6): the law's boundary response `A^+ / K` is corrected online by Broyden's rule "
+    "from the measured gripper and node motions, and the command is the damped least-squares "
+    "step of the corrected response (the law's own step until there is a measured motion). "
+    "DWT-BEM alone: the baselines of these scenes are in methods_contour, "
+    "methods_contour_occ40, methods_contour_rot30 and methods_contour_rot30plus above (the "
+    "same seed draws the same targets and occluders, and their episodes repeat run to run); "
+    "the curve rows compare with curve2d and curve3d above (the same settings otherwise: the "
+    "fixed law, and the 3D curve's momentum). Times are those of each run (compare within a "
+    "table).")
+
+# each correction row and the row of the law on the same scenes
+CORRECTION_OF = {"correction_contour": "contour", "correction_contour_occ40": "contour_occ40",
+                 "correction_contour_rot30": "methods_contour_rot30",
+                 "correction_contour_rot30plus": "methods_contour_rot30plus",
+                 "correction_curve2d": "curve2d", "correction_curve3d": "curve3d"}
+
+
+def _correction_summary() -> list[str]:
+    """DWT-BEM's success, final error and iterations with and without the correction, from
+    the rows' JSON records (rows not run yet are left out)."""
+    rows = []
+    for name, law in CORRECTION_OF.items():
+        paths = OUT / f"{name}.json", OUT / f"{law}.json"
+        if not all(p.exists() for p in paths):
+            continue
+        cells = []
+        for p in paths:
+            rec = json.loads(p.read_text())
+            m = rec["summary"]["dwt-bem"]
+            unit = rec["config"]["error_unit"]
+            cells.append(f"{100 * m['success_rate']:.0f} %, {m['final_error_mean']:.3g} {unit}, "
+                         f"{m['iterations_mean']:.1f} it")
+        rows.append(f"| {name} | {law} | {cells[1]} | {cells[0]} |")
+    if not rows:
+        return []
+    return ["| row | the law's row | the law: success, final error, iterations | corrected |",
+            "|---|---|---|---|", *rows, ""]
 
 
 def run(name: str, args: list[str], scenes: int, max_iters: int) -> int:
@@ -164,6 +219,8 @@ def write_markdown() -> None:
              "within one table (one run).", ""]
     for section, title in SECTIONS.items():
         lines += [f"## {title}", ""]
+        if section == "correction":
+            lines += [CORRECTION_TEXT, "", *_correction_summary()]
         for name, (sec, args) in RUNS.items():
             if sec != section:
                 continue
