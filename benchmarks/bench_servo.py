@@ -7,7 +7,8 @@ the outline points (P, 2) in pixels -> ShapeSignal (N = 256) ->
 alignment and correspondence -> Haar nodes at Q = J = 3 -> BEM A(nu) at three gripper
 points -> command, float64 on the CPU. Measured for one scene (target: at most 2 ms median)
 and a batch of B = 256 (target: at least 5,000 steps per second), with the fixed law
-(``adapt_gain=False``, no estimator) and with the default online gain + nu estimation.
+(``adapt_gain=False``, no estimator), with the default online gain + nu estimation, and with
+the fixed law's boundary response corrected online (``model_update="broyden"``).
 In the same run: one linear plant step (B = 256), one Neo-Hookean step (one scene) and one
 silhouette render + contour of the liver, so the ratios say where a loop spends its time.
 """
@@ -59,7 +60,9 @@ def main() -> None:
     print(f"control step, contour N=256, J=3, G=3, float64, {a.threads} thread(s)")
     results = {}
     for label, kw in (("fixed law", dict(adapt_gain=False, estimator=None)),
-                      ("online gain + nu", {})):
+                      ("online gain + nu", {}),
+                      ("fixed + broyden", dict(adapt_gain=False, estimator=None,
+                                               model_update="broyden"))):
         for B in (1, 256):
             servo = ShapeServo(levels=3, gain=2.0, max_step=60.0, coarse_to_fine=False, **kw)
             obs = obs1.expand(B, -1, -1).contiguous()
