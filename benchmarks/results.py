@@ -70,6 +70,8 @@ RUNS: dict[str, tuple[str, list[str]]] = {
                                                 *BROYDEN]),
     "correction_contour_rot30plus": ("correction", ["--modality", "contour", "--rotation", "45",
                                                     "--min-rotation", "30", *BROYDEN]),
+    "correction_contour_psm": ("correction", ["--modality", "contour", "--robot", "psm",
+                                              *BROYDEN]),
     "correction_curve2d": ("correction", ["--modality", "curve2d", *BROYDEN]),
     "correction_curve3d": ("correction", ["--modality", "curve3d", *BROYDEN]),
 }
@@ -92,14 +94,16 @@ CORRECTION_TEXT = (
     "DWT-BEM alone: the baselines of these scenes are in methods_contour, "
     "methods_contour_occ40, methods_contour_rot30 and methods_contour_rot30plus above (the "
     "same seed draws the same targets and occluders, and their episodes repeat run to run); "
-    "the curve rows compare with curve2d and curve3d above (the same settings otherwise: the "
-    "fixed law, and the 3D curve's momentum). Times are those of each run (compare within a "
-    "table).")
+    "correction_contour_psm with contour_psm (three PSMs in the loop: the measured gripper "
+    "motion is that of the tool tips); the curve rows with curve2d and curve3d above (the same "
+    "settings otherwise: the fixed law, and the 3D curve's momentum). Times are those of each "
+    "run (compare within a table).")
 
 # each correction row and the row of the law on the same scenes
 CORRECTION_OF = {"correction_contour": "contour", "correction_contour_occ40": "contour_occ40",
                  "correction_contour_rot30": "methods_contour_rot30",
                  "correction_contour_rot30plus": "methods_contour_rot30plus",
+                 "correction_contour_psm": "contour_psm",
                  "correction_curve2d": "curve2d", "correction_curve3d": "curve3d"}
 
 
@@ -213,7 +217,12 @@ def write_markdown() -> None:
              "refines to Q = 2 (64 nodes, ShapeServo's own default) where it went to Q = 1 "
              "(128 nodes) before; the baselines, re-run beside it, repeat their episodes "
              "except three of the Fourier baseline's diverging scenes (final errors of "
-             "13-61 px, which amplify round-off) that moved by up to 5 px. "
+             "13-61 px, which amplify round-off) that moved by up to 5 px. The twelfth "
+             "session added the rows with the online model correction (last section but "
+             "one), run with 37bd506 two at a time on a machine about 2x slower than the "
+             "eleventh session's (the law's contour row took 0.0025-0.0027 s per iteration "
+             "and scene there); the code of every other row is bit-identical (the contour "
+             "row's 20 scenes repeat their final errors and iterations exactly). "
              "Time columns are each run's own and vary with this "
              "machine's load by up to ~1.5x between runs; compare methods "
              "within one table (one run).", ""]

@@ -89,6 +89,11 @@ def test_hidden_rows_and_unusable_steps_are_not_updated():
     corr.step(2, one, A, du, nodes + 3.0, points + 3.0, gain, usable=torch.tensor([False]))
     corr.end()
     torch.testing.assert_close(corr._state[2]["D"], before)
+    # ... nor is the motion from the stand-in to the next observation: the scene starts again
+    corr.begin(1, "cpu")
+    corr.step(2, one, A, du, nodes + 4.0, points + 5.0, gain)
+    corr.end()
+    assert float(corr._state[2]["D"].abs().max()) == 0
 
 
 def test_corrects_a_model_that_under_predicts_one_gripper():

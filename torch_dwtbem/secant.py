@@ -102,8 +102,9 @@ class SecantCorrection:
     """Per-scene Broyden correction ``D`` of the BEM's boundary response, and its step.
 
     State per reconstruction level Q (a level change starts the scene's correction again:
-    its nodes are others): ``D`` (B, N d, G d), the last nodes (B, N d) and gripper points
-    (B, G d). :meth:`step` is called once per level group and call of the servo.
+    its nodes are others): ``D`` (B, N d, G d), the last nodes (B, N, d), which of them were
+    seen (B, N) and the last gripper points (B, G, d). :meth:`step` is called once per level
+    group and call of the servo, between :meth:`begin` and :meth:`end`.
 
     Args:
         damping: relative Tikhonov damping of the least-squares step
@@ -153,7 +154,8 @@ class SecantCorrection:
                 now or at the scene's last step are not updated (their motion is
                 interpolated, not measured).
             usable: (n,) bool, False where this step's observation must not update ``D``
-                (a stand-in for an unobserved scene); None: all usable.
+                (a stand-in for an unobserved scene): those scenes start again at their next
+                step; None: all usable.
 
         Returns:
             (n, G, d) the step ``J^+ du`` with ``J = A^+ / K + D`` (damped).
@@ -182,7 +184,8 @@ class SecantCorrection:
                               weights=weights)
         st["D"][idx] = J - model
         st["nodes"][idx], st["points"][idx], st["seen"][idx] = nodes, points, seen_now
-        self._level[idx] = q
+        # (a stand-in's nodes are no measurement to take the next motion from)
+        self._level[idx] = q if usable is None else torch.where(usable, q, -1)
         self._stepped[idx] = True
         step, _ = damped_solve(J, du.reshape(n, N * d), self.damping)
         return step.reshape(n, G, d)
