@@ -615,6 +615,36 @@ NB03 = [
     axes[1].set_title("scene 0 (image pixels)")
     plt.show()
     """),
+    md("""
+    ## Correcting the model online
+
+    The law's step `K A du` is the least-squares step of the boundary response `A^+ / K` the
+    model implies. `ShapeServo(model_update="broyden")` corrects that response with Broyden's
+    rule from the measured gripper and node motions of every step, and commands the damped
+    least-squares step of the corrected one. It starts as the law and then moves the grippers
+    the model under-predicts (see `docs/method.md` section 6 and the correction rows of
+    `docs/results.md`). The same scenes again, both ways:
+    """),
+    code("""
+    def make_corrected_servo():
+        return ShapeServo(levels=3, min_level=2, gain=2.0, max_step=60.0, tolerance=0.3,
+                          max_iterations=ITERS + 1, estimator=True, model_update="broyden")
+
+    corrected = run_episodes(make_corrected_servo(), scene, feedback, targets, max_iterations=ITERS)
+    for name, lg in (("the law", log), ("corrected", corrected)):
+        st = summarize(lg, 2.0)
+        print(f"{name:10s} success {st['success_rate']:.0%}, final error "
+              f"{st['final_error_mean']:.2f} px, iterations {lg.iterations.float().mean():.1f}")
+    plt.figure(figsize=(6, 3.5))
+    plt.semilogy(log.error.numpy(), "o-", ms=3, color="C0", label="the law")
+    plt.semilogy(corrected.error.numpy(), "s--", ms=3, color="C3", label="corrected")
+    plt.axhline(2.0, color="k", ls=":")
+    plt.xlabel("iteration")
+    plt.ylabel("contour error [px]")
+    handles, labels = plt.gca().get_legend_handles_labels()
+    plt.legend(handles[::SCENES], labels[::SCENES])
+    plt.show()
+    """),
 ]
 
 # ---------------------------------------------------------------------------------------------
