@@ -72,7 +72,8 @@ def main() -> None:
           f"({log.reason[0] or 'no reason'}), error {float(log.error[-1, 0]):.3f} px; grippers "
           f"{', '.join(f'{float(m):.1f}' for m in miss)} mm from their goals")
 
-    target = feedback.observe(targets.nodes, truth=True).values
+    target_signal = feedback.observe(targets.nodes, truth=True)
+    target = target_signal.values
 
     def outline(nodes: torch.Tensor) -> torch.Tensor:
         """(512,) the ground-truth samples at their best sub-sample shift to the target."""
@@ -120,8 +121,7 @@ def main() -> None:
         d = zero.clone()
         d[0, :, :2] = alpha * x6.reshape(3, 2)
         scene.move_grippers(d)
-        err = float(feedback.truth_error(scene.nodes, feedback.observe(targets.nodes, truth=True),
-                                         targets.nodes)[0])
+        err = float(feedback.truth_error(scene.nodes, target_signal, targets.nodes)[0])
         print(f"  plant after {alpha:.2f} x that step: {err:.3f} px")
 
 

@@ -432,6 +432,9 @@ class ShapeServo(nn.Module):
             ShapeError: mismatched modalities or sizes, non-finite gripper points.
         """
         d = self._check(current, target, gripper_points)
+        if self._secant is not None and current.kind == "surface":  # (before any work)
+            raise ShapeError("model_update='broyden': contours and curves only (a surface's "
+                             "slab has unseen nodes whose motion is not measured)")
         B, G = gripper_points.shape[:2]
         dtype, dev = current.values.dtype, current.values.device
         if target.batch_size == 1 and B > 1:
@@ -582,9 +585,6 @@ class ShapeServo(nn.Module):
         groups, step_data, failed = [], {}, {}
         secant_in: list = []  # model_update: each group's (q, idx, A, du, nodes, points, seen)
         if self._secant is not None:
-            if current.kind == "surface":
-                raise ShapeError("model_update='broyden': contours and curves only (a surface's "
-                                 "slab has unseen nodes whose motion is not measured)")
             self._secant.begin(B, dev)
         for q in levels_now:
             idx = torch.arange(B, device=dev) if single else torch.nonzero(self._level == q).flatten()
