@@ -99,6 +99,62 @@ CORRECTION_TEXT = (
     "settings otherwise: the fixed law, and the 3D curve's momentum). Times are those of each "
     "run (compare within a table).")
 
+INTRO = (
+    "Regenerate with `python benchmarks/results.py` (one `dwtbem bench` run per table; the "
+    "exact command is above each). Liver model, 20 reachable targets (grippers moved 1-3 cm), "
+    "seed 0, at most 60 iterations, errors from the simulator's ground truth: image-space rows "
+    "in px at 1280 x 720 (contours at their best cyclic shift, curves sample by sample), 3D "
+    "rows in mm (RMS over the surface nodes). Times are per scene on a 2-core CPU machine "
+    "with one torch thread (the batch's controller time divided by the number of scenes). "
+    "They vary with the machine's load by up to ~1.5x between runs, and the rows were run in "
+    "different sessions on machines up to ~2x apart in speed: compare times within one table "
+    "(one run), never across tables. Which code produced which row is listed at the end.")
+
+HISTORY_TEXT = (
+    "Rows are re-run when a change alters them; a change that leaves a row bit-identical "
+    "(checked on a few scenes, or on all 20) does not re-run it. The code of every row:")
+
+# (kept as a list so that the page's top stays short; newest last)
+HISTORY = [
+    "Session 4, 0ed1925: the contour and curve rows (image feedback also commands the "
+    "alignment's rotation; the estimator interpolates the observed motion across hidden nodes; "
+    "gripper points are kept inside a contour by a repeated test). Session 5's servo changes "
+    "(the one-nu BEM path without an estimator, a per-scene hold on model errors, the "
+    "keep-inside test on moved points only) leave them bit-identical (3 scenes of the "
+    "contour, hidden and rotated contour and curve rows).",
+    "Session 5: the surface rows with 890db82 (gripper points kept inside the slab's side "
+    "walls), the two feature-curve rows with 227d4b1 (curves run the fixed law, the 3D curve "
+    "at gain 3); methods_contour_fixed is new (dd73342).",
+    "Session 6: the fixed-law rows (curve2d, curve3d, methods_contour_fixed) with b3166d1 "
+    "(level groups of a per-scene-nu batch take the one-nu BEM path): final errors equal to 4 "
+    "decimals, only the times changed. The contour rows with the estimator with 11c8170: the "
+    "estimator takes the steps of every coarse-to-fine level group (before, batched scenes "
+    "stopped estimating once their levels differed), 1.3-1.8x the time per iteration.",
+    "Session 7 (a slower machine), 1f9bda9: every method of a run sees the same occluders "
+    "(each scene's from its own (seed, scene) generator), the data-driven baselines solve "
+    "without their hidden features, and every baseline holds at DWT-BEM's tolerance on its "
+    "own observed error (before, they always ran 60 iterations): methods_contour, _fixed, "
+    "_rot30, _occ40, methods_surface, contour_occ40, surface_occ30 and surface_occ30_psm. The "
+    "BEM now refuses points outside a closed body; with cc9a03b (a point the servo cannot step "
+    "inside by the centroid steps steps in along the inward normal) methods_contour_rot30plus, "
+    "contour_psm, surface, surface_psm and the four contour and two surface nu rows.",
+    "Session 8, 466c4ce: curve2d and curve3d (open boundaries and 3D curves carry the "
+    "boundary's least-squares rigid rotation to the grippers; the 3D-curve servo adds a "
+    "heavy-ball momentum of 0.5, chosen on seed 1). The other rows are bit-identical there "
+    "(4 scenes x 10 iterations of contour, hidden contour, surface, hidden surface and "
+    "linear contour).",
+    "Session 11, e991cae: every contour row (contour, contour_occ40, contour_psm, the four "
+    "contour nu rows and the five methods_contour rows): the benchmark's contour servo refines "
+    "to Q = 2 (64 nodes, ShapeServo's own default) where it went to Q = 1 (128 nodes). The "
+    "baselines, re-run beside it, repeat their episodes except three of the Fourier "
+    "baseline's diverging scenes (final errors of 13-61 px, which amplify round-off) that "
+    "moved by up to 5 px.",
+    "Session 12, 37bd506: the rows with the online model correction, two at a time, on a "
+    "machine about 2x slower than session 11's (the law's contour row took 0.0025-0.0027 s "
+    "per iteration and scene there). Every other row's code is bit-identical (the contour "
+    "row's 20 scenes repeat their final errors and iterations exactly).",
+]
+
 # each correction row and the row of the law on the same scenes
 CORRECTION_OF = {"correction_contour": "contour", "correction_contour_occ40": "contour_occ40",
                  "correction_contour_rot30": "methods_contour_rot30",
@@ -160,72 +216,7 @@ def _nu_spread(rec: dict) -> str:
 
 
 def write_markdown() -> None:
-    lines = ["# Results", "",
-             "Regenerate with `python benchmarks/results.py` (one `dwtbem bench` run per table; "
-             "the exact command is above each). Liver model, 20 scenes, seed 0, 60 iterations, "
-             "ground-truth errors from the simulator (image-space rows in px at 1280 x 720: "
-             "contours at their best cyclic shift, curves sample by sample; 3D rows in mm, "
-             "RMS over the surface nodes). Times are per scene on this 2-core CPU machine with "
-             "one torch thread: the batch's controller time divided by the number of scenes. "
-             "The contour and curve rows were re-run in the fourth session with the code "
-             "of commit 0ed1925 (image feedback also commands the alignment's rotation; "
-             "the estimator interpolates the observed motion across hidden nodes; "
-             "gripper points are kept inside a contour by a repeated test), two runs at "
-             "a time; the fifth session's servo changes (one-nu BEM path without an "
-             "estimator, per-scene hold on model errors, the repeated keep-inside test on "
-             "moved points only) leave them bit-identical (checked on 3 scenes of the "
-             "contour, hidden and rotated contour, and, before their defaults changed, "
-             "curve rows). The surface rows were re-run in the fifth session with the code "
-             "of commit 890db82 (gripper points kept inside the slab's side walls by a test "
-             "across its extrusion axis), and the two feature-curve rows with 227d4b1 "
-             "(curves run the fixed law, no online nu or gain; the 3D curve at gain 3); "
-             "methods_contour_fixed is new in the fifth session (run with dd73342). "
-             "In the sixth session the fixed-law rows (curve2d, curve3d, "
-             "methods_contour_fixed) were re-run with b3166d1 (level groups of a "
-             "per-scene-nu batch take the one-nu BEM path): their final errors are equal "
-             "to 4 decimals, only the times changed. The contour rows with the estimator "
-             "(contour, contour_occ40, contour_psm, the four contour nu rows and "
-             "methods_contour, _rot30, _rot30plus, _occ40) were re-run with 11c8170: the "
-             "estimator now takes the steps of every coarse-to-fine level group (before, "
-             "batched scenes stopped estimating once their levels differed), so they "
-             "estimate every step and their time per iteration is 1.3-1.8x higher. "
-             "In the seventh session (on a slower machine than the earlier sessions': "
-             "compare times within one table), with 1f9bda9: every method of a run sees "
-             "the same occluders (each scene's from its own (seed, scene) generator; "
-             "before, each method and each batch size drew new ones), the data-driven "
-             "baselines solve without their hidden features, and every baseline holds "
-             "at DWT-BEM's tolerance on its own observed error (before, they always ran "
-             "60 iterations): methods_contour, _fixed, _rot30, _occ40, methods_surface, "
-             "contour_occ40, surface_occ30 and surface_occ30_psm were re-run. The BEM "
-             "now refuses points outside a closed body, which held two scenes of "
-             "methods_contour_rot30plus as invalid; with cc9a03b (a point the servo "
-             "cannot step inside by the centroid steps steps in along the inward normal) "
-             "that row and the DWT-BEM rows contour_psm, surface, surface_psm and the "
-             "four contour and two surface nu rows were re-run. contour is from the "
-             "sixth session: that code is bit-identical on it "
-             "(3-4 scenes x 8-10 iterations; the contour row's 20 scenes reproduce its "
-             "final errors to 1e-13). In the eighth session curve2d and curve3d were "
-             "re-run with 466c4ce: the BEM of open boundaries (the image curve) and of "
-             "3D curves carries the boundary's least-squares rigid rotation to the "
-             "grippers (before, only its mean translation), and the benchmark's 3D-curve "
-             "servo adds a heavy-ball momentum of 0.5 (chosen on seed 1; restarted where "
-             "a scene's error rose); the other rows are bit-identical at that commit "
-             "(4 scenes x 10 iterations of contour, hidden contour, surface, hidden "
-             "surface and linear contour). In the eleventh session every contour row "
-             "(contour, contour_occ40, contour_psm, the four contour nu rows and the five "
-             "methods_contour rows) was re-run with e991cae: the benchmark's contour servo "
-             "refines to Q = 2 (64 nodes, ShapeServo's own default) where it went to Q = 1 "
-             "(128 nodes) before; the baselines, re-run beside it, repeat their episodes "
-             "except three of the Fourier baseline's diverging scenes (final errors of "
-             "13-61 px, which amplify round-off) that moved by up to 5 px. The twelfth "
-             "session added the rows with the online model correction (last section but "
-             "one), run with 37bd506 two at a time on a machine about 2x slower than the "
-             "eleventh session's (the law's contour row took 0.0025-0.0027 s per iteration "
-             "and scene there); the code of every other row is bit-identical (the contour "
-             "row's 20 scenes repeat their final errors and iterations exactly). "
-             "Time columns are each run's own and vary with this "
-             "machine's load by up to ~1.5x between runs; compare methods "
-             "within one table (one run).", ""]
+    lines = ["# Results", "", INTRO, ""]
     for section, title in SECTIONS.items():
         lines += [f"## {title}", ""]
         if section == "correction":
@@ -254,6 +245,8 @@ def write_markdown() -> None:
         if section == "nu":
             lines += _identifiability()
     lines += _slab_models()
+    lines += ["## How these rows were made", "", HISTORY_TEXT, "",
+              *[f"- {item}" for item in HISTORY], ""]
     (ROOT / "docs" / "results.md").write_text("\n".join(lines) + "\n")
 
 
