@@ -237,7 +237,7 @@ def write_markdown() -> None:
             cfg = rec["config"]
             lines.append("")
             lines.append(f"Plant: {cfg['material']}, nu = {cfg['nu']}; success threshold "
-                         f"{cfg['success_threshold']} {cfg['error_unit']}.")
+                         f"{cfg['success_threshold']} {cfg['error_unit']}.{_made_by(cfg)}")
             if section == "nu":
                 lines += ["", _nu_spread(rec)]
             lines.append(f"![{name}](results/{name}.png)")
@@ -248,6 +248,19 @@ def write_markdown() -> None:
     lines += ["## How these rows were made", "", HISTORY_TEXT, "",
               *[f"- {item}" for item in HISTORY], ""]
     (ROOT / "docs" / "results.md").write_text("\n".join(lines) + "\n")
+
+
+def _made_by(cfg: dict) -> str:
+    """" Run with ..." from a record's provenance (records made before it was kept: "")."""
+    p = cfg.get("provenance")
+    if not p:
+        return ""
+    code = "an unknown commit" if p.get("git_commit") is None else f"`{p['git_commit'][:7]}`"
+    if p.get("git_dirty"):
+        code += " with uncommitted changes"
+    wall = f", {cfg['wall_seconds']:.0f} s" if cfg.get("wall_seconds") is not None else ""
+    return (f" Run with {code} (torch {p.get('torch')}, {p.get('cpu_count')} CPUs, "
+            f"{p.get('started_utc', '?')[:10]}{wall}).")
 
 
 def _script_section(heading: str, name: str, command: str, text: str,

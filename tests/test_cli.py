@@ -4,6 +4,7 @@ import json
 import math
 
 import pytest
+import torch
 
 from torch_dwtbem.cli import main
 
@@ -26,6 +27,9 @@ def test_bench_writes_the_contract_json(tmp_path, one_thread, modality, capsys):
     rec = json.loads(out.read_text())
     assert set(rec) == {"config", "summary", "episodes"}
     assert rec["config"]["modality"] == modality and rec["config"]["scenes"] == 2
+    # which code and machine made it, and how long it took
+    assert rec["config"]["provenance"]["torch"] == torch.__version__
+    assert rec["config"]["wall_seconds"] > 0
     assert set(rec["summary"]) == set(methods)
     for s in rec["summary"].values():
         assert SUMMARY_KEYS <= set(s)

@@ -7,7 +7,8 @@ JSON record of the ``dwtbem bench`` contract (see ``architecture.md``)::
 
     {"config": {...}, "summary": {METHOD: {...}}, "episodes": [{...}, ...]}
 
-Errors are ground truth from the simulator: image-space modalities in px (contours at their
+``config["provenance"]`` says which code and machine made it
+(:func:`torch_dwtbem.provenance.provenance`). Errors are ground truth from the simulator: image-space modalities in px (contours at their
 best cyclic shift, curves sample by sample), 3D modalities in mm (RMS over surface nodes);
 ``surface_error_mm`` is reported for every modality.
 """
@@ -22,6 +23,7 @@ from collections.abc import Mapping, Sequence
 import torch
 
 from ._checks import ShapeError
+from .provenance import provenance
 from .servo import ShapeServo, correspond
 from .sim.arms import PSMRig
 from .sim.feedback import MODALITIES, Feedback
@@ -348,6 +350,8 @@ def run_benchmark(
                   torch_threads=torch.get_num_threads())
     if servo_options:  # (absent otherwise: the records of the benchmark's own settings)
         config["servo_options"] = dict(servo_options)
+    # which code and machine made the record (times only compare within one machine and run)
+    config["provenance"] = provenance()
     summary, episodes, logs, controllers = {}, [], {}, {}
     # one rig for all methods, placed on the rest grasp points (reach_targets left the scene
     # at rest); run_episodes resets its joints. A rig built from a previous method's final

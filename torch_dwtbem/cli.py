@@ -109,6 +109,7 @@ def _bench(args) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
     run = run_benchmark(
         mesh=args.mesh, modality=args.modality, methods=args.methods or ["dwt-bem"],
         scenes=args.scenes, seed=args.seed, occlusion=args.occlusion,
@@ -117,6 +118,7 @@ def _bench(args) -> int:
         estimate_nu=args.estimate_nu, servo_options=dict(args.servo_options) or None,
         progress=not args.no_progress,
     )
+    run.record["config"]["wall_seconds"] = time.perf_counter() - t0
     out = pathlib.Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(_json.dumps(run.record, indent=1))

@@ -1,0 +1,64 @@
+"""Where a result came from: the code, the libraries and the machine, for benchmark records.
+
+A benchmark row is only comparable with another when both say which code and which machine
+made them (times on a shared 2-core machine move by 1.5x between runs). :func:`provenance`
+collects that once per run; it never raises (a field it cannot read is None).
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import pathlib
+import platform
+import subprocess
+
+import numpy as np
+import torch
+
+__all__ = ["provenance"]
+
+_PACKAGE_DIR = pathlib.Path(__file__).resolve().parent
+
+
+def _git(*args: str) -> str | None:
+    """``git args`` in the package's checkout, stripped; None outside a checkout or without
+    git (an installed wheel has no repository)."""
+    try:
+        out = subprocess.run(["git", *args], cwd=_PACKAGE_DIR, capture_output=True, text=True,
+                             timeout=5, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def provenance() -> dict:
+    """The run's environment as a JSON-ready dict.
+
+    Keys: ``torch_dwtbem`` (version), ``git_commit`` (the checkout's HEAD, None outside one),
+    ``git_dirty`` (uncommitted changes to tracked files: the commit alone does not name the
+    code; None outside a checkout), ``torch``, ``numpy``, ``python``, ``platform``,
+    ``cpu_count``, ``torch_threads``, ``cuda_device`` (the GPU's name or None),
+    ``started_utc`` (ISO 8601).
+    """
+    from . import __version__  # (the package imports this module's users first)
+
+    commit = _git("rev-parse", "HEAD")
+    dirty = None
+    if commit is not None:
+        status = _git("status", "--porcelain", "--untracked-files=no")
+        dirty = None if status is None else bool(status)
+    cuda = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    return {
+        "torch_dwtbem": __version__,
+        "git_commit": commit,
+        "git_dirty": dirty,
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "cuda_device": cuda,
+        "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
