@@ -164,25 +164,37 @@ CORRECTION_OF = {"correction_contour": "contour", "correction_contour_occ40": "c
 
 
 def _correction_summary() -> list[str]:
-    """DWT-BEM's success, final error and iterations with and without the correction, from
-    the rows' JSON records (rows not run yet are left out)."""
+    """DWT-BEM's success, final error and iterations with and without the correction, and
+    the scenes paired (torch_dwtbem.compare), from the rows' JSON records (rows not run yet
+    are left out)."""
+    from torch_dwtbem.compare import compare_records
+
     rows = []
     for name, law in CORRECTION_OF.items():
         paths = OUT / f"{name}.json", OUT / f"{law}.json"
         if not all(p.exists() for p in paths):
             continue
+        corrected, plain = (json.loads(p.read_text()) for p in paths)
         cells = []
-        for p in paths:
-            rec = json.loads(p.read_text())
+        for rec in (plain, corrected):
             m = rec["summary"]["dwt-bem"]
             unit = rec["config"]["error_unit"]
             cells.append(f"{100 * m['success_rate']:.0f} %, {m['final_error_mean']:.3g} {unit}, "
                          f"{m['iterations_mean']:.1f} it")
-        rows.append(f"| {name} | {law} | {cells[1]} | {cells[0]} |")
+        r = compare_records(plain, corrected, methods=["dwt-bem"])["methods"]["dwt-bem"]
+        scenes = lambda idx: ", ".join(map(str, idx)) or "-"  # noqa: E731
+        rows.append(f"| {name} | {law} | {cells[0]} | {cells[1]} | {scenes(r['gained'])} | "
+                    f"{scenes(r['lost'])} | {r['lower']} / {r['higher']} | "
+                    f"{r['median_error_ratio']:.2f} |")
     if not rows:
         return []
-    return ["| row | the law's row | the law: success, final error, iterations | corrected |",
-            "|---|---|---|---|", *rows, ""]
+    return ["Paired by scene (`dwtbem compare LAW.json CORRECTED.json`): the scenes the "
+            "correction brought within the threshold (gained) or lost, how many of the 20 end "
+            "with a lower / higher final error than with the law, and the median ratio of "
+            "the final errors (corrected over the law).", "",
+            "| row | the law's row | the law: success, final error, iterations | corrected | "
+            "gained | lost | lower / higher | median error ratio |",
+            "|---|---|---|---|---|---|---|---|", *rows, ""]
 
 
 def run(name: str, args: list[str], scenes: int, max_iters: int) -> int:

@@ -1,4 +1,4 @@
-"""The ``dwtbem`` command: ``dwtbem demo`` (the main job) and ``dwtbem bench``."""
+"""The ``dwtbem`` command: ``dwtbem demo`` (the main job), ``dwtbem bench`` and ``dwtbem compare``."""
 
 from __future__ import annotations
 
@@ -97,6 +97,18 @@ def _build_parser() -> argparse.ArgumentParser:
                        "setting, e.g. slab_underside=fixed (repeatable; recorded in the JSON)")
     bench.add_argument("--threads", type=_positive_int, default=None, help="torch threads")
     bench.add_argument("--no-progress", action="store_true")
+
+    compare = sub.add_parser(
+        "compare", help="pair two bench records scene by scene",
+        description="Compare two dwtbem bench JSON records made on the same scenes (same "
+                    "mesh, modality, seed, scenes, occlusion, rotations, plant, robot and "
+                    "iterations): per method, the scenes b gained or lost, how often its "
+                    "final error is lower, a sign test and the median error ratio.")
+    compare.add_argument("a", help="the reference record (JSON)")
+    compare.add_argument("b", help="the record compared with it (JSON)")
+    compare.add_argument("--method", action="append", choices=METHODS, dest="methods",
+                         help="repeatable (default: every method in both)")
+    compare.add_argument("--json", default=None, help="also write the comparison here")
     return parser
 
 
@@ -130,6 +142,28 @@ def _bench(args) -> int:
                    threshold=cfg["success_threshold"], scenes=cfg["scenes"])
     print(table)
     print(f"wrote {out}, {out.with_suffix('.md')}, {out.with_suffix('.png')}")
+    return 0
+
+
+def _compare(args) -> int:
+    import json
+
+    from . import _json
+    from .compare import compare_records, comparison_table
+
+    a, b = pathlib.Path(args.a), pathlib.Path(args.b)
+    try:
+        records = [json.loads(p.read_text()) for p in (a, b)]
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"not a JSON record: {exc}") from None
+    result = compare_records(*records, methods=args.methods)
+    print(f"a: {a}\nb: {b}\n")
+    print(comparison_table(result))
+    if args.json:
+        out = pathlib.Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(_json.dumps({"a": str(a), "b": str(b), **result}, indent=1))
+        print(f"wrote {out}")
     return 0
 
 
@@ -191,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "demo":
             return _demo(args)
+        if args.command == "compare":
+            return _compare(args)
         return _bench(args)
     except (*_USER_ERRORS, EquilibriumError) as exc:  # bad input (or a mesh whose plant
         # cannot take the benchmark's moves even after redraws): say what, no traceback

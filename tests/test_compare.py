@@ -1,0 +1,102 @@
+"""Paired comparison of two bench records (`torch_dwtbem.compare`, `dwtbem compare`)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from torch_dwtbem._checks import ShapeError
+from torch_dwtbem.bench import run_benchmark
+from torch_dwtbem.cli import main
+from torch_dwtbem.compare import SCENE_KEYS, compare_records, comparison_table, sign_test
+
+CONFIG = dict(mesh="liver", modality="contour", scenes=4, seed=0, occlusion=0.0, rotation=0.0,
+              min_rotation=0.0, material="neo_hookean", nu=0.4, robot="none", max_iters=60,
+              error_unit="px")
+
+
+def _record(finals, successes, iterations, method="dwt-bem", seconds=0.001, **config):
+    episodes = [{"method": method, "scene": s, "success": ok, "initial_error": 20.0,
+                 "final_error": f, "iterations": it}
+                for s, (f, ok, it) in enumerate(zip(finals, successes, iterations, strict=True))]
+    return {"config": {**CONFIG, **config},
+            "summary": {method: {"seconds_per_iteration_median": seconds}},
+            "episodes": episodes}
+
+
+def test_sign_test_matches_the_binomial_tables():
+    # P(X <= 2) for X ~ Bin(20, 1/2) is 211 / 2^20; two-sided doubles it
+    assert sign_test(18, 2) == pytest.approx(2 * 211 / 2**20, rel=1e-12)
+    assert sign_test(0, 6) == pytest.approx(2 / 64) and sign_test(6, 0) == sign_test(0, 6)
+    assert sign_test(5, 5) == 1.0 and sign_test(0, 0) == 1.0
+    assert sign_test(3, 4) == 1.0  # (the doubled tail is capped at 1)
+
+
+def test_pairs_scene_by_scene():
+    a = _record([1.0, 3.0, 0.5, 2.5], [True, False, True, False], [30, 60, 20, 60])
+    b = _record([0.5, 1.0, 0.5, 4.0], [True, True, True, False], [20, 40, 20, 60],
+                seconds=0.002, servo_options={"model_update": "broyden"})  # (not a scene key)
+    r = compare_records(a, b)["methods"]["dwt-bem"]
+    assert r["scenes"] == 4 and r["success_a"] == 0.5 and r["success_b"] == 0.75
+    assert r["gained"] == [1] and r["lost"] == []
+    assert (r["lower"], r["higher"], r["ties"]) == (2, 1, 1)
+    assert r["median_error_ratio"] == pytest.approx((0.5 / 1.0 + 1.0) / 2)  # of 0.5, 1/3, 1, 1.6
+    assert r["final_error_mean_a"] == pytest.approx(7.0 / 4)
+    assert r["iterations_mean_b"] == pytest.approx(35.0)
+    assert r["seconds_per_iteration_b"] == 0.002
+    table = comparison_table(compare_records(a, b))
+    assert "| dwt-bem | 50 % -> 75 % | 1 | - |" in table and "2 / 1 / 1" in table
+
+
+def test_records_on_other_scenes_or_methods_are_refused():
+    a = _record([1.0], [True], [10], scenes=1)
+    for key, value in [("seed", 1), ("occlusion", 0.4), ("robot", "psm"), ("nu", 0.3)]:
+        assert key in SCENE_KEYS
+        with pytest.raises(ShapeError, match=f"not on the same scenes.*{key}"):
+            compare_records(a, _record([1.0], [True], [10], scenes=1, **{key: value}))
+    with pytest.raises(ShapeError, match="no method in both"):
+        compare_records(a, _record([1.0], [True], [10], method="fft", scenes=1))
+    with pytest.raises(ShapeError, match="'fft': not in both"):
+        compare_records(a, a, methods=["fft"])
+    with pytest.raises(ShapeError, match="expected a dwtbem bench record"):
+        compare_records(a, {"config": {}})
+
+
+def test_a_missing_final_error_is_left_out_of_the_counts():
+    a = _record([1.0, None], [True, False], [10, 60], scenes=2)
+    b = _record([0.5, 2.0], [True, False], [10, 60], scenes=2)
+    r = compare_records(a, b)["methods"]["dwt-bem"]
+    assert (r["lower"], r["higher"], r["ties"]) == (1, 0, 0)
+    assert r["final_error_mean_a"] == 1.0 and r["median_error_ratio"] == 0.5
+
+
+def test_the_same_scene_settings_give_the_same_scenes(one_thread):
+    # the premise of pairing: two runs with the same scene keys start every scene from the
+    # same target (a controller option changes the path, not the scene)
+    kw = dict(mesh="kidney", modality="contour", scenes=2, max_iterations=2, progress=False)
+    a = run_benchmark(**kw).record
+    b = run_benchmark(**kw, servo_options={"gain": 1.0}).record
+    for ea, eb in zip(a["episodes"], b["episodes"], strict=True):
+        assert ea["scene"] == eb["scene"] and ea["initial_error"] == eb["initial_error"]
+    r = compare_records(json.loads(json.dumps(a)), json.loads(json.dumps(b)))
+    assert r["methods"]["dwt-bem"]["scenes"] == 2
+    assert math.isfinite(r["methods"]["dwt-bem"]["median_error_ratio"])
+
+
+def test_cli_compare(tmp_path, capsys):
+    pa, pb, out = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "sub" / "cmp.json"
+    pa.write_text(json.dumps(_record([1.0, 3.0], [True, False], [10, 60], scenes=2)))
+    pb.write_text(json.dumps(_record([0.5, 1.5], [True, True], [10, 30], scenes=2)))
+    assert main(["compare", str(pa), str(pb), "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "| dwt-bem | 50 % -> 100 % | 1 | - |" in text and f"a: {pa}" in text
+    saved = json.loads(out.read_text())
+    assert saved["b"] == str(pb) and saved["methods"]["dwt-bem"]["gained"] == [1]
+    pb.write_text(json.dumps(_record([0.5], [True], [10], scenes=1)))
+    assert main(["compare", str(pa), str(pb)]) == 2
+    assert "not on the same scenes (scenes: 2 vs 1)" in capsys.readouterr().err
+    pb.write_text("not json")
+    assert main(["compare", str(pa), str(pb)]) == 2
+    assert "not a JSON record" in capsys.readouterr().err
