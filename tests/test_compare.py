@@ -89,11 +89,15 @@ def test_cli_compare(tmp_path, capsys):
     pa, pb, out = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "sub" / "cmp.json"
     pa.write_text(json.dumps(_record([1.0, 3.0], [True, False], [10, 60], scenes=2)))
     pb.write_text(json.dumps(_record([0.5, 1.5], [True, True], [10, 30], scenes=2)))
-    assert main(["compare", str(pa), str(pb), "--json", str(out)]) == 0
+    png = tmp_path / "sub" / "cmp.png"
+    assert main(["compare", str(pa), str(pb), "--json", str(out), "--png", str(png)]) == 0
+    assert png.stat().st_size > 1000
     text = capsys.readouterr().out
     assert "| dwt-bem | 50 % -> 100 % | 1 | - |" in text and f"a: {pa}" in text
     saved = json.loads(out.read_text())
     assert saved["b"] == str(pb) and saved["methods"]["dwt-bem"]["gained"] == [1]
+    assert saved["methods"]["dwt-bem"]["pairs"] == [[0, 1.0, 0.5], [1, 3.0, 1.5]]
+    assert saved["threshold"] is None  # (these records have no success threshold)
     pb.write_text(json.dumps(_record([0.5], [True], [10], scenes=1)))
     assert main(["compare", str(pa), str(pb)]) == 2
     assert "not on the same scenes (scenes: 2 vs 1)" in capsys.readouterr().err

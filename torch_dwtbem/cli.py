@@ -109,6 +109,7 @@ def _build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--method", action="append", choices=METHODS, dest="methods",
                          help="repeatable (default: every method in both)")
     compare.add_argument("--json", default=None, help="also write the comparison here")
+    compare.add_argument("--png", default=None, help="also plot the paired final errors here")
     return parser
 
 
@@ -164,6 +165,13 @@ def _compare(args) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(_json.dumps({"a": str(a), "b": str(b), **result}, indent=1))
         print(f"wrote {out}")
+    if args.png:
+        from .plots import plot_comparison
+
+        png = pathlib.Path(args.png)
+        png.parent.mkdir(parents=True, exist_ok=True)
+        plot_comparison(png, result, f"a ({a.stem})", f"b ({b.stem})")
+        print(f"wrote {png}")
     return 0
 
 

@@ -74,7 +74,8 @@ def compare_records(a: dict, b: dict, methods: list[str] | None = None,
         "ties" (how often b's final error is below / above / equal to a's), "sign_test_p",
         "final_error_mean_a", "final_error_mean_b", "median_error_ratio" (median over the
         scenes of b's final error over a's), "iterations_mean_a", "iterations_mean_b",
-        "seconds_per_iteration_a", "seconds_per_iteration_b"}}}.
+        "seconds_per_iteration_a", "seconds_per_iteration_b", "pairs" ([scene, a's final
+        error, b's] per paired scene)}}, "threshold" (a's success threshold or None)}.
 
     Raises:
         ShapeError: not two records, records on different scenes or in different units, a
@@ -125,8 +126,10 @@ def compare_records(a: dict, b: dict, methods: list[str] | None = None,
             "iterations_mean_b": _mean(eb[s]["iterations"] for s in scenes),
             "seconds_per_iteration_a": a["summary"][m].get("seconds_per_iteration_median"),
             "seconds_per_iteration_b": b["summary"][m].get("seconds_per_iteration_median"),
+            "pairs": [[s, ea[s]["final_error"], eb[s]["final_error"]] for s in scenes],
         }
     return {"unit": a["config"].get("error_unit"),
+            "threshold": a["config"].get("success_threshold"),
             "scene_keys": {k: a["config"].get(k) for k in SCENE_KEYS}, "methods": out}
 
 

@@ -6,7 +6,7 @@ import pathlib
 
 import numpy as np
 
-__all__ = ["plot_demo", "plot_benchmark", "plot_nu_profiles"]
+__all__ = ["plot_demo", "plot_benchmark", "plot_nu_profiles", "plot_comparison"]
 
 
 def _pyplot():
@@ -136,4 +136,39 @@ def plot_nu_profiles(path, rows: dict) -> None:
     axes[0, 0].set_ylabel("objective / its minimum")
     fig.tight_layout()
     fig.savefig(pathlib.Path(path), dpi=100)
+    plt.close(fig)
+
+
+def plot_comparison(path, result: dict, label_a: str = "a", label_b: str = "b") -> None:
+    """Paired final errors of :func:`torch_dwtbem.compare.compare_records` ``result``: one
+    panel per method, each scene a point (a's error across, b's up, log-log), the diagonal
+    (below it b did better) and the success threshold on both axes."""
+    plt = _pyplot()
+    methods = result["methods"]
+    fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 4.2), squeeze=False)
+    unit, thr = result["unit"], result.get("threshold")
+    for ax, (m, r) in zip(axes[0], methods.items(), strict=True):
+        pairs = np.array([(fa, fb) for _, fa, fb in r["pairs"]
+                          if fa is not None and fb is not None and fa > 0 and fb > 0])
+        if len(pairs):
+            lo, hi = pairs.min() / 1.5, pairs.max() * 1.5
+            ax.loglog([lo, hi], [lo, hi], color="0.6", lw=1)
+            ax.scatter(pairs[:, 0], pairs[:, 1], s=22, color="tab:blue", zorder=3)
+            for s, fa, fb in r["pairs"]:
+                if s in r["gained"] or s in r["lost"]:
+                    ax.annotate(str(s), (fa, fb), fontsize=7, xytext=(3, 3),
+                                textcoords="offset points")
+            ax.set_xlim(lo, hi)
+            ax.set_ylim(lo, hi)
+        if thr is not None:
+            ax.axvline(thr, color="tab:green", ls="--", lw=1)
+            ax.axhline(thr, color="tab:green", ls="--", lw=1, label=f"success ({thr:g} {unit})")
+        ax.set_xlabel(f"{label_a}: final error [{unit}]")
+        ax.set_ylabel(f"{label_b}: final error [{unit}]")
+        ax.set_title(f"{m}: lower {r['lower']}, higher {r['higher']} (of {r['scenes']})",
+                     fontsize=10)
+        if thr is not None:
+            ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(pathlib.Path(path), dpi=110)
     plt.close(fig)
