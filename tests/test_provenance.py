@@ -42,3 +42,29 @@ def test_provenance_outside_a_checkout_has_no_commit(tmp_path, monkeypatch):
     p = prov.provenance()
     assert p["git_commit"] is None and p["git_dirty"] is None
     assert p["torch"] == torch.__version__
+
+
+def test_dirty_means_the_package_changed_not_the_results(tmp_path, monkeypatch):
+    # a checkout of its own: a package folder and a results file, committed
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    pkg, results = tmp_path / "torch_dwtbem", tmp_path / "docs" / "results.json"
+    pkg.mkdir()
+    results.parent.mkdir()
+    (pkg / "code.py").write_text("x = 1\n")
+    results.write_text("{}")
+    try:
+        git("init", "-q")
+        git("add", ".")
+        git("-c", "user.name=t", "-c", "user.email=t@t", "-c", "commit.gpgsign=false",
+            "commit", "-qm", "init")
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("git cannot make a repository here")
+    monkeypatch.setattr(prov, "_PACKAGE_DIR", pkg)
+    p = prov.provenance()
+    assert p["git_commit"] == _head(tmp_path) and p["git_dirty"] is False
+    results.write_text('{"row": 1}')  # a benchmark wrote its result: still clean
+    assert prov.provenance()["git_dirty"] is False
+    (pkg / "new.py").write_text("y = 2\n")  # a new module changes the code
+    assert prov.provenance()["git_dirty"] is True

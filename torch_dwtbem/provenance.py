@@ -36,8 +36,8 @@ def provenance() -> dict:
     """The run's environment as a JSON-ready dict.
 
     Keys: ``torch_dwtbem`` (version), ``git_commit`` (the checkout's HEAD, None outside one),
-    ``git_dirty`` (uncommitted changes to tracked files: the commit alone does not name the
-    code; None outside a checkout), ``torch``, ``numpy``, ``python``, ``platform``,
+    ``git_dirty`` (uncommitted or untracked changes in the package or ``models/``: then the
+    commit alone does not name the code; None outside a checkout), ``torch``, ``numpy``, ``python``, ``platform``,
     ``cpu_count``, ``torch_threads``, ``cuda_device`` (the GPU's name or None),
     ``started_utc`` (ISO 8601).
     """
@@ -46,7 +46,9 @@ def provenance() -> dict:
     commit = _git("rev-parse", "HEAD")
     dirty = None
     if commit is not None:
-        status = _git("status", "--porcelain", "--untracked-files=no")
+        # the package's code and the organ models only: a benchmark writing its results
+        # into the docs must not mark the next row of the same run as dirty
+        status = _git("status", "--porcelain", "--", ".", "../models")
         dirty = None if status is None else bool(status)
     cuda = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
     return {
