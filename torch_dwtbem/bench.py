@@ -321,6 +321,9 @@ def run_benchmark(
             config; None: the benchmark's settings.
         progress: tqdm progress bars on stderr.
     """
+    # (first: the commit and start time of the code this process runs, before the targets
+    # take their minutes, in which the checkout may move on)
+    origin = provenance()
     if modality not in MODALITIES:
         raise ShapeError(f"modality: expected one of {MODALITIES}, got {modality!r}")
     estimate_nu = _estimate_nu_for(modality, estimate_nu)
@@ -351,7 +354,7 @@ def run_benchmark(
     if servo_options:  # (absent otherwise: the records of the benchmark's own settings)
         config["servo_options"] = dict(servo_options)
     # which code and machine made the record (times only compare within one machine and run)
-    config["provenance"] = provenance()
+    config["provenance"] = origin
     summary, episodes, logs, controllers = {}, [], {}, {}
     # one rig for all methods, placed on the rest grasp points (reach_targets left the scene
     # at rest); run_episodes resets its joints. A rig built from a previous method's final
