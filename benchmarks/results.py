@@ -23,6 +23,7 @@ OUT = ROOT / "docs" / "results"
 
 # name -> (section, bench arguments)
 BROYDEN = ["--servo-option", "model_update=broyden"]
+LAW = ["--servo-option", "model_update=none"]
 RUNS: dict[str, tuple[str, list[str]]] = {
     # closed loop, DWT-BEM, the servo issue's table (Neo-Hookean liver, nu = 0.4)
     "contour": ("servo", ["--modality", "contour"]),
@@ -72,8 +73,10 @@ RUNS: dict[str, tuple[str, list[str]]] = {
                                                     "--min-rotation", "30", *BROYDEN]),
     "correction_contour_psm": ("correction", ["--modality", "contour", "--robot", "psm",
                                               *BROYDEN]),
-    "correction_curve2d": ("correction", ["--modality", "curve2d", *BROYDEN]),
-    "correction_curve3d": ("correction", ["--modality", "curve3d", *BROYDEN]),
+    # feature curves run the correction by default (bench._servo_defaults): these are the
+    # same scenes with the paper's law
+    "law_curve2d": ("correction", ["--modality", "curve2d", *LAW]),
+    "law_curve3d": ("correction", ["--modality", "curve3d", *LAW]),
 }
 
 SECTIONS = {
@@ -86,18 +89,18 @@ SECTIONS = {
 
 
 CORRECTION_TEXT = (
-    "The contour and feature-curve rows again with `ShapeServo(model_update=\"broyden\")` "
-    "(docs/method.md "
-    "section 6): the law's boundary response `A^+ / K` is corrected online by Broyden's rule "
-    "from the measured gripper and node motions, and the command is the damped least-squares "
-    "step of the corrected response (the law's own step until there is a measured motion). "
-    "DWT-BEM alone: the baselines of these scenes are in methods_contour, "
-    "methods_contour_occ40, methods_contour_rot30 and methods_contour_rot30plus above (the "
-    "same seed draws the same targets and occluders, and their episodes repeat run to run); "
-    "correction_contour_psm with contour_psm (three PSMs in the loop: the measured gripper "
-    "motion is that of the tool tips); the curve rows with curve2d and curve3d above (the same "
-    "settings otherwise: the fixed law, and the 3D curve's momentum). Times are those of each "
-    "run (compare within a table).")
+    "`ShapeServo(model_update=\"broyden\")` (docs/method.md section 6) corrects the law's "
+    "boundary response `A^+ / K` online by Broyden's rule from the measured gripper and node "
+    "motions, and commands the damped least-squares step of the corrected response (the "
+    "law's own step until there is a measured motion). The benchmark runs it on the feature "
+    "curves (curve2d and curve3d above are corrected; law_curve2d and law_curve3d below are "
+    "the same scenes with the paper's law) and not on contours and surfaces. The "
+    "correction_contour rows are the contour rows again with it, DWT-BEM alone: the "
+    "baselines of these scenes are in methods_contour, methods_contour_occ40, "
+    "methods_contour_rot30 and methods_contour_rot30plus above (the same seed draws the same "
+    "targets and occluders, and their episodes repeat run to run); correction_contour_psm "
+    "goes with contour_psm (three PSMs in the loop: the measured gripper motion is that of "
+    "the tool tips). Times are those of each run (compare within a table).")
 
 INTRO = (
     "Regenerate with `python benchmarks/results.py` (one `dwtbem bench` run per table; the "
@@ -155,12 +158,12 @@ HISTORY = [
     "row's 20 scenes repeat their final errors and iterations exactly).",
 ]
 
-# each correction row and the row of the law on the same scenes
+# each row with the correction and the row of the law on the same scenes
 CORRECTION_OF = {"correction_contour": "contour", "correction_contour_occ40": "contour_occ40",
                  "correction_contour_rot30": "methods_contour_rot30",
                  "correction_contour_rot30plus": "methods_contour_rot30plus",
                  "correction_contour_psm": "contour_psm",
-                 "correction_curve2d": "curve2d", "correction_curve3d": "curve3d"}
+                 "curve2d": "law_curve2d", "curve3d": "law_curve3d"}
 
 
 def _correction_summary() -> list[str]:
@@ -192,7 +195,7 @@ def _correction_summary() -> list[str]:
             "correction brought within the threshold (gained) or lost, how many of the 20 end "
             "with a lower / higher final error than with the law, and the median ratio of "
             "the final errors (corrected over the law).", "",
-            "| row | the law's row | the law: success, final error, iterations | corrected | "
+            "| corrected row | the law's row | the law: success, final error, iterations | corrected | "
             "gained | lost | lower / higher | median error ratio |",
             "|---|---|---|---|---|---|---|---|", *rows, ""]
 

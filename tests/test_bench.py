@@ -81,6 +81,17 @@ def test_servo_options_replace_the_benchmarks_dwt_bem_settings(one_thread):
     assert plain.controllers["dwt-bem"].max_step == 60.0
 
 
+def test_feature_curves_run_the_online_correction_by_default(one_thread):
+    kw = dict(mesh="kidney", scenes=1, max_iterations=1, progress=False)
+    run = run_benchmark(modality="curve2d", **kw)
+    assert run.controllers["dwt-bem"].model_update == "broyden"
+    law = run_benchmark(modality="curve2d", servo_options={"model_update": "none"}, **kw)
+    assert law.controllers["dwt-bem"].model_update == "none"
+    assert bench._servo_defaults("curve3d", 0.0, 60)["model_update"] == "broyden"
+    for modality in ("contour", "surface"):  # (the paper's law)
+        assert bench._servo_defaults(modality, 0.0, 60)["model_update"] == "none"
+
+
 def test_bad_servo_options():
     with pytest.raises(ShapeError, match="servo_options: unknown ShapeServo keywords.*gian"):
         run_benchmark(scenes=1, servo_options={"gian": 2.0}, progress=False)
