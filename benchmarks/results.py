@@ -156,6 +156,11 @@ HISTORY = [
     "machine about 2x slower than session 11's (the law's contour row took 0.0025-0.0027 s "
     "per iteration and scene there). Every other row's code is bit-identical (the contour "
     "row's 20 scenes repeat their final errors and iterations exactly).",
+    "Session 13, 0fd9107: the benchmark's feature curves run the online correction "
+    "(validated paired on seed 1, docs/method.md section 6). curve2d and curve3d were re-run "
+    "with it and law_curve2d, law_curve3d (the paper's law on the same scenes) are new; they "
+    "replace the rows correction_curve2d and correction_curve3d of session 12. Records made "
+    "from this session on name their commit under the table.",
 ]
 
 # each row with the correction and the row of the law on the same scenes
