@@ -60,6 +60,14 @@ RUNS: dict[str, tuple[str, list[str]]] = {
     "methods_contour_occ40": ("methods", ["--modality", "contour", "--occlusion", "0.4",
                                           "--method", "dwt-bem", "--method", "fft",
                                           "--method", "dwt-jac"]),
+    # the two contour comparisons again on seed 1's targets (another 20 scenes)
+    "methods_contour_seed1": ("methods", ["--modality", "contour", "--method", "dwt-bem",
+                                          "--method", "fft", "--method", "dwt-jac", "--method",
+                                          "online-fem", "--seed", "1"]),
+    "methods_contour_rot30plus_seed1": ("methods", ["--modality", "contour", "--rotation", "45",
+                                                    "--min-rotation", "30", "--method",
+                                                    "dwt-bem", "--method", "fft", "--method",
+                                                    "dwt-jac", "--seed", "1"]),
     "methods_surface": ("methods", ["--modality", "surface", "--method", "dwt-bem",
                                     "--method", "dwt-jac", "--method", "online-fem"]),
     # DWT-BEM with its boundary response corrected online (ShapeServo model_update), alone:
@@ -105,7 +113,7 @@ CORRECTION_TEXT = (
 INTRO = (
     "Regenerate with `python benchmarks/results.py` (one `dwtbem bench` run per table; the "
     "exact command is above each). Liver model, 20 reachable targets (grippers moved 1-3 cm), "
-    "seed 0, at most 60 iterations, errors from the simulator's ground truth: image-space rows "
+    "seed 0 (two comparisons are repeated on seed 1's targets), at most 60 iterations, errors from the simulator's ground truth: image-space rows "
     "in px at 1280 x 720 (contours at their best cyclic shift, curves sample by sample), 3D "
     "rows in mm (RMS over the surface nodes). Times are per scene on a 2-core CPU machine "
     "with one torch thread (the batch's controller time divided by the number of scenes). "
@@ -160,7 +168,10 @@ HISTORY = [
     "(validated paired on seed 1, docs/method.md section 6). curve2d and curve3d were re-run "
     "with it and law_curve2d, law_curve3d (the paper's law on the same scenes) are new; they "
     "replace the rows correction_curve2d and correction_curve3d of session 12. Records made "
-    "from this session on name their commit under the table.",
+    "from this session on name their commit under the table. methods_contour_seed1 and "
+    "methods_contour_rot30plus_seed1 are new (11d68fb): the two contour comparisons on seed "
+    "1's targets, run with `dwtbem bench` directly, two at a time, with the arguments "
+    "results.py gives them.",
 ]
 
 # each row with the correction and the row of the law on the same scenes
@@ -205,10 +216,15 @@ def _correction_summary() -> list[str]:
             "|---|---|---|---|---|---|---|---|", *rows, ""]
 
 
+def _seed(args: list[str]) -> list[str]:
+    """Seed 0 unless the row names its own (the rows that repeat a comparison on seed 1)."""
+    return [] if "--seed" in args else ["--seed", "0"]
+
+
 def run(name: str, args: list[str], scenes: int, max_iters: int) -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "torch_dwtbem", "bench", *args, "--scenes", str(scenes),
-           "--max-iters", str(max_iters), "--seed", "0", "--threads", "1", "--no-progress",
+           "--max-iters", str(max_iters), *_seed(args), "--threads", "1", "--no-progress",
            "--json", str(OUT / f"{name}.json")]
     print("$", " ".join(cmd[2:]), flush=True)
     return subprocess.call(cmd, cwd=ROOT)
@@ -247,7 +263,8 @@ def write_markdown() -> None:
             path = OUT / f"{name}.json"
             lines.append(f"### {name}")
             lines.append("")
-            lines.append("`dwtbem bench " + " ".join(args) + " --scenes 20 --seed 0`")
+            lines.append("`dwtbem bench " + " ".join([*args, "--scenes", "20", *_seed(args)])
+                         + "`")
             lines.append("")
             if not path.exists():
                 lines += ["(not run)", ""]
