@@ -52,7 +52,7 @@ def test_dirty_means_the_package_changed_not_the_results(tmp_path, monkeypatch):
     pkg, results = tmp_path / "torch_dwtbem", tmp_path / "docs" / "results.json"
     pkg.mkdir()
     results.parent.mkdir()
-    (pkg / "code.py").write_text("x = 1\n")
+    (pkg / "__init__.py").write_text("x = 1\n")
     results.write_text("{}")
     try:
         git("init", "-q")
@@ -68,3 +68,11 @@ def test_dirty_means_the_package_changed_not_the_results(tmp_path, monkeypatch):
     assert prov.provenance()["git_dirty"] is False
     (pkg / "new.py").write_text("y = 2\n")  # a new module changes the code
     assert prov.provenance()["git_dirty"] is True
+    # a copy of the package that this repository does not track (an install inside someone
+    # else's checkout, e.g. a venv in a project) names no commit
+    stray = tmp_path / "venv" / "torch_dwtbem"
+    stray.mkdir(parents=True)
+    (stray / "__init__.py").write_text("x = 1\n")
+    monkeypatch.setattr(prov, "_PACKAGE_DIR", stray)
+    p = prov.provenance()
+    assert p["git_commit"] is None and p["git_dirty"] is None

@@ -8,9 +8,10 @@ JSON record of the ``dwtbem bench`` contract (see ``architecture.md``)::
     {"config": {...}, "summary": {METHOD: {...}}, "episodes": [{...}, ...]}
 
 ``config["provenance"]`` says which code and machine made it
-(:func:`torch_dwtbem.provenance.provenance`). Errors are ground truth from the simulator: image-space modalities in px (contours at their
-best cyclic shift, curves sample by sample), 3D modalities in mm (RMS over surface nodes);
-``surface_error_mm`` is reported for every modality.
+(:func:`torch_dwtbem.provenance.provenance`). Errors are ground truth from the simulator:
+image-space modalities in px (contours at their best cyclic shift, curves sample by sample),
+3D modalities in mm (RMS over surface nodes); ``surface_error_mm`` is reported for every
+modality.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The ``dwtbem`` command: ``dwtbem demo`` (the main job), ``dwtbem bench`` and ``dwtbem compare``."""
+"""The ``dwtbem`` command: ``dwtbem demo`` (the main job), ``dwtbem bench``, ``dwtbem compare``."""
 
 from __future__ import annotations
 

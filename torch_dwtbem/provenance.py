@@ -43,14 +43,20 @@ def provenance() -> dict:
     """
     from . import __version__  # (the package imports this module's users first)
 
-    commit = _git("rev-parse", "HEAD")
+    # only a checkout that tracks this very package names its code (an installed copy inside
+    # some other repository, e.g. a venv in a user's project, must not report that one's HEAD)
+    commit = _git("rev-parse", "HEAD") if _git("ls-files", "--error-unmatch",
+                                               "__init__.py") is not None else None
     dirty = None
     if commit is not None:
         # the package's code and the organ models only: a benchmark writing its results
         # into the docs must not mark the next row of the same run as dirty
         status = _git("status", "--porcelain", "--", ".", "../models")
         dirty = None if status is None else bool(status)
-    cuda = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    try:
+        cuda = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    except (RuntimeError, AssertionError):  # (a driver that answers is_available but no more)
+        cuda = None
     return {
         "torch_dwtbem": __version__,
         "git_commit": commit,
