@@ -113,9 +113,10 @@ CORRECTION_TEXT = (
 INTRO = (
     "Regenerate with `python benchmarks/results.py` (one `dwtbem bench` run per table; the "
     "exact command is above each). Liver model, 20 reachable targets (grippers moved 1-3 cm), "
-    "seed 0 (two comparisons are repeated on seed 1's targets), at most 60 iterations, errors from the simulator's ground truth: image-space rows "
-    "in px at 1280 x 720 (contours at their best cyclic shift, curves sample by sample), 3D "
-    "rows in mm (RMS over the surface nodes). Times are per scene on a 2-core CPU machine "
+    "seed 0 (two comparisons are repeated on seed 1's targets), at most 60 iterations, "
+    "errors from the simulator's ground truth: image-space rows in px at 1280 x 720 "
+    "(contours at their best cyclic shift, curves sample by sample), 3D rows in mm (RMS over "
+    "the surface nodes). Times are per scene on a 2-core CPU machine "
     "with one torch thread (the batch's controller time divided by the number of scenes). "
     "They vary with the machine's load by up to ~1.5x between runs, and the rows were run in "
     "different sessions on machines up to ~2x apart in speed: compare times within one table "
@@ -204,16 +205,20 @@ def _correction_summary() -> list[str]:
         scenes = lambda idx: ", ".join(map(str, idx)) or "-"  # noqa: E731
         rows.append(f"| {name} | {law} | {cells[0]} | {cells[1]} | {scenes(r['gained'])} | "
                     f"{scenes(r['lost'])} | {r['lower']} / {r['higher']} | "
-                    f"{r['median_error_ratio']:.2f} |")
+                    f"{_ratio(r['median_error_ratio'])} |")
     if not rows:
         return []
     return ["Paired by scene (`dwtbem compare LAW.json CORRECTED.json`): the scenes the "
             "correction brought within the threshold (gained) or lost, how many of the 20 end "
             "with a lower / higher final error than with the law, and the median ratio of "
             "the final errors (corrected over the law).", "",
-            "| corrected row | the law's row | the law: success, final error, iterations | corrected | "
-            "gained | lost | lower / higher | median error ratio |",
+            "| corrected row | the law's row | the law: success, final error, iterations | "
+            "corrected | gained | lost | lower / higher | median error ratio |",
             "|---|---|---|---|---|---|---|---|", *rows, ""]
+
+
+def _ratio(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
 
 
 def _seed(args: list[str]) -> list[str]:

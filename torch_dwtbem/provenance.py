@@ -35,11 +35,11 @@ def _git(*args: str) -> str | None:
 def provenance() -> dict:
     """The run's environment as a JSON-ready dict.
 
-    Keys: ``torch_dwtbem`` (version), ``git_commit`` (the checkout's HEAD, None outside one),
-    ``git_dirty`` (uncommitted or untracked changes in the package or ``models/``: then the
-    commit alone does not name the code; None outside a checkout), ``torch``, ``numpy``, ``python``, ``platform``,
-    ``cpu_count``, ``torch_threads``, ``cuda_device`` (the GPU's name or None),
-    ``started_utc`` (ISO 8601).
+    Keys: ``torch_dwtbem`` (version), ``git_commit`` (the HEAD of a checkout that tracks
+    the package, else None), ``git_dirty`` (uncommitted or untracked changes in the package
+    or ``models/``: then the commit alone does not name the code; None without a commit),
+    ``torch``, ``numpy``, ``python``, ``platform``, ``cpu_count``, ``torch_threads``,
+    ``cuda_device`` (the GPU's name or None), ``started_utc`` (ISO 8601).
     """
     from . import __version__  # (the package imports this module's users first)
 
