@@ -120,7 +120,9 @@ INTRO = (
     "with one torch thread (the batch's controller time divided by the number of scenes). "
     "They vary with the machine's load by up to ~1.5x between runs, and the rows were run in "
     "different sessions on machines up to ~2x apart in speed: compare times within one table "
-    "(one run), never across tables. Which code produced which row is listed at the end.")
+    "(one run), never across tables. DWT-BEM runs the paper's law except on the feature "
+    "curves, which add the online model correction (its section below). Which code produced "
+    "which row is listed at the end.")
 
 HISTORY_TEXT = (
     "Rows are re-run when a change alters them; a change that leaves a row bit-identical "
