@@ -189,7 +189,7 @@ def _correction_summary() -> list[str]:
     """DWT-BEM's success, final error and iterations with and without the correction, and
     the scenes paired (torch_dwtbem.compare), from the rows' JSON records (rows not run yet
     are left out)."""
-    from torch_dwtbem.compare import compare_records
+    from torch_dwtbem.compare import compare_records, format_number, format_scenes
 
     rows = []
     for name, law in CORRECTION_OF.items():
@@ -204,10 +204,10 @@ def _correction_summary() -> list[str]:
             cells.append(f"{100 * m['success_rate']:.0f} %, {m['final_error_mean']:.3g} {unit}, "
                          f"{m['iterations_mean']:.1f} it")
         r = compare_records(plain, corrected, methods=["dwt-bem"])["methods"]["dwt-bem"]
-        scenes = lambda idx: ", ".join(map(str, idx)) or "-"  # noqa: E731
-        rows.append(f"| {name} | {law} | {cells[0]} | {cells[1]} | {scenes(r['gained'])} | "
-                    f"{scenes(r['lost'])} | {r['lower']} / {r['higher']} | "
-                    f"{_ratio(r['median_error_ratio'])} |")
+        rows.append(f"| {name} | {law} | {cells[0]} | {cells[1]} | "
+                    f"{format_scenes(r['gained'])} | {format_scenes(r['lost'])} | "
+                    f"{r['lower']} / {r['higher']} | "
+                    f"{format_number(r['median_error_ratio'], '.2f')} |")
     if not rows:
         return []
     return ["Paired by scene (`dwtbem compare LAW.json CORRECTED.json`): the scenes the "
@@ -217,10 +217,6 @@ def _correction_summary() -> list[str]:
             "| corrected row | the law's row | the law: success, final error, iterations | "
             "corrected | gained | lost | lower / higher | median error ratio |",
             "|---|---|---|---|---|---|---|---|", *rows, ""]
-
-
-def _ratio(x: float | None) -> str:
-    return "-" if x is None else f"{x:.2f}"
 
 
 def _seed(args: list[str]) -> list[str]:

@@ -21,7 +21,8 @@ from statistics import median
 
 from ._checks import ShapeError
 
-__all__ = ["SCENE_KEYS", "compare_records", "comparison_table", "sign_test"]
+__all__ = ["SCENE_KEYS", "compare_records", "comparison_table", "format_number",
+           "format_scenes", "sign_test"]
 
 #: the config entries that fix the scenes, targets and occluders of a record
 SCENE_KEYS = ("mesh", "modality", "scenes", "seed", "occlusion", "rotation", "min_rotation",
@@ -138,7 +139,8 @@ def _mean(values) -> float | None:
     return sum(v) / len(v) if v else None
 
 
-def _num(x: float | None, fmt: str = ".3g") -> str:
+def format_number(x: float | None, fmt: str = ".3g") -> str:
+    """``x`` in ``fmt``, or "-" for a missing (None) or non-finite value."""
     return "-" if x is None or not math.isfinite(x) else format(x, fmt)
 
 
@@ -149,17 +151,19 @@ def comparison_table(result: dict, label_a: str = "a", label_b: str = "b") -> st
             f"[{u}] | median ratio {label_b} / {label_a} | lower / higher / tied | sign "
             f"test p | iterations | s / iteration |",
             "|---|---|---|---|---|---|---|---|---|---|"]
+    num = format_number
     for m, r in result["methods"].items():
         rows.append(
             f"| {m} | {100 * r['success_a']:.0f} % -> {100 * r['success_b']:.0f} % | "
-            f"{_scenes(r['gained'])} | {_scenes(r['lost'])} | "
-            f"{_num(r['final_error_mean_a'])} -> {_num(r['final_error_mean_b'])} | "
-            f"{_num(r['median_error_ratio'])} | {r['lower']} / {r['higher']} / {r['ties']} | "
-            f"{_num(r['sign_test_p'], '.2g')} | {_num(r['iterations_mean_a'], '.1f')} -> "
-            f"{_num(r['iterations_mean_b'], '.1f')} | {_num(r['seconds_per_iteration_a'])} -> "
-            f"{_num(r['seconds_per_iteration_b'])} |")
+            f"{format_scenes(r['gained'])} | {format_scenes(r['lost'])} | "
+            f"{num(r['final_error_mean_a'])} -> {num(r['final_error_mean_b'])} | "
+            f"{num(r['median_error_ratio'])} | {r['lower']} / {r['higher']} / {r['ties']} | "
+            f"{num(r['sign_test_p'], '.2g')} | {num(r['iterations_mean_a'], '.1f')} -> "
+            f"{num(r['iterations_mean_b'], '.1f')} | {num(r['seconds_per_iteration_a'])} -> "
+            f"{num(r['seconds_per_iteration_b'])} |")
     return "\n".join(rows)
 
 
-def _scenes(idx: list[int]) -> str:
+def format_scenes(idx: list[int]) -> str:
+    """Scene indices as "1, 10, 15", or "-" for none."""
     return "-" if not idx else ", ".join(str(i) for i in idx)
