@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from .._checks import ShapeError, check_finite, check_shape
+from .._linalg import solve
 from ..secant import damped_solve
 from ._common import BaselineInfo, check_pair, check_signal, saturate
 
@@ -160,7 +161,7 @@ def gripper_responses(
         kff = K[:, free][:, :, free]
         kfd = K[:, free][:, :, dirs]
         rhs = -kfd @ ud[dirs]
-        out[:, free] = torch.linalg.solve(kff, rhs)
+        out[:, free] = solve(kff, rhs)
     elif solver == "sparse":
         import scipy.sparse as sp
         import scipy.sparse.linalg as spla

@@ -73,6 +73,7 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import ShapeError, check_finite, check_shape
+from .._linalg import lu_factor_ex, solve
 from . import segments2d
 from .assembly import integrate_all
 from .boundary import Boundary
@@ -305,11 +306,11 @@ class JacobianParts:
         # X G = rows solved as G^T X^T = rows^T: G^T is a column-major view, so LAPACK gets it
         # without the copy that ``left=False`` makes (2x faster for batches of small systems)
         if self.alpha is None:
-            return torch.linalg.solve(G.mT, rows.mT).mT
+            return solve(G.mT, rows.mT).mT
         lam = self.alpha * torch.linalg.matrix_norm(G, ord=2) ** 2
         Gt = G.transpose(-1, -2)
         M = Gt @ G + lam[:, None, None] * self.RtR
-        return torch.linalg.solve(M.mT, rows.mT).mT @ Gt
+        return solve(M.mT, rows.mT).mT @ Gt
 
     def _check(self, nu: Tensor) -> None:
         if (not self.check_conditioning or self.capacity is None or self.alpha is not None
@@ -403,7 +404,7 @@ class JacobianParts:
             if not self.hpc_zero:
                 Hp = self.Hpc + Hp
             Gt = G.mT  # column-major: factored where it lies (LU is the input, no copy)
-            torch.linalg.lu_factor_ex(Gt, out=(Gt, piv, info))
+            lu_factor_ex(Gt, out=(Gt, piv, info))
             if bool(info.any()):
                 return None
             S = torch.linalg.lu_solve(Gt, piv, Gp.mT).mT
@@ -454,12 +455,12 @@ class JacobianParts:
                 self._fill_diagonal(G)
             Hp = self.Hpa if self.hpc_zero else self.Hpc + self.Hpa
             Gt = G.mT
-            torch.linalg.lu_factor_ex(Gt, out=(Gt, piv, info))
+            lu_factor_ex(Gt, out=(Gt, piv, info))
             if bool(info.any()):  # singular: linalg.solve's error, on the same G
                 G.copy_(self.Ga)
                 if fill:
                     self._fill_diagonal(G)
-                torch.linalg.solve(G.mT, self.Gpa.mT)
+                solve(G.mT, self.Gpa.mT)
             S = torch.linalg.lu_solve(Gt, piv, self.Gpa.mT).mT
             A = self._to_nodes(torch.baddbmm(Hp, S, self.Ha, beta=-1))  # S H - H_p
         finally:
@@ -533,7 +534,7 @@ def _capacity(Ua: Tensor, bnd: Boundary, layout: str = "point") -> Tensor:
     bottom = torch.cat([lengths[:, None, :], torch.zeros(B, 1, 1, dtype=L.dtype, device=L.device)], 2)
     rhs = torch.zeros(B, E + 1, 1, dtype=L.dtype, device=L.device)
     rhs[:, -1] = 1
-    sol = torch.linalg.solve(torch.cat([top, bottom], 1), rhs)
+    sol = solve(torch.cat([top, bottom], 1), rhs)
     return torch.exp(-sol[:, -1, 0])
 
 
@@ -641,7 +642,7 @@ def gap_fill_operator(bnd: Boundary, *, rcond: float = 1e-4) -> Tensor:
     # rows of visible nodes: identity; hidden rows: (D - W) x = 0 (a tiny decay keeps a gap
     # with no visible neighbour, e.g. a hidden hole, well posed: its residual is then 0)
     K = torch.diag_embed(vis + hid * deg * (1 + 1e-9)) - hid[..., None] * W
-    ext = torch.linalg.solve(K, torch.diag_embed(vis))
+    ext = solve(K, torch.diag_embed(vis))
     eye = torch.eye(N, dtype=dtype, device=dev)
     return aff + ext @ (eye - aff)
 

@@ -22,6 +22,7 @@ import torch
 from torch import Tensor
 
 from .._checks import ShapeError
+from .._linalg import lu_factor, solve
 from .kernels import effective_nu
 from .model import JacobianParts, _validate_nu
 
@@ -119,13 +120,13 @@ def predict_motion(parts: JacobianParts, nu, du: Tensor) -> Tensor:
     if parts.alpha is None:
         # factorise G^T, a column-major view of the row-major G (LAPACK takes it without a
         # transposing copy), and solve with its transpose: G y = rhs
-        LU, pivots = torch.linalg.lu_factor(G.mT)
+        LU, pivots = lu_factor(G.mT)
         y = torch.linalg.lu_solve(LU, pivots, rhs, adjoint=True)
     else:  # y = (G^T G + lambda R^T R)^-1 G^T rhs, lambda = alpha sigma_max(G)^2
         lam = parts.alpha * torch.linalg.matrix_norm(G, ord=2) ** 2
         RtR = parts.RtR.expand(K, B, Ed, Ed).reshape(K * B, Ed, Ed)
         Gt = G.transpose(-1, -2)
-        y = torch.linalg.solve(Gt @ G + lam[:, None, None] * RtR, Gt @ rhs)
+        y = solve(Gt @ G + lam[:, None, None] * RtR, Gt @ rhs)
     y = y.reshape(K, B, Ed)
     # G_p(nu) y - H_p(nu) x, G_p = G_pb + s G_pa (without 1/(1-nu), see above)
     Gpy = torch.addcmul(_mv(parts.Gpb, y), _mv(parts.Gpa, y), s)

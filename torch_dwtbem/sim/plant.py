@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from .._checks import ShapeError, check_finite, check_shape
+from .._linalg import solve
 from .materials import (
     MATERIALS,
     MaterialName,
@@ -316,7 +317,7 @@ class Scene:
 
             out = spla.splu(K.tocsc()).solve(rhs.detach().cpu().numpy())
             return torch.as_tensor(out, dtype=torch.float64, device=rhs.device)
-        return torch.linalg.solve(K, rhs)
+        return solve(K, rhs)
 
     def _linear_response(self, nu: float) -> torch.Tensor:
         x = self._X
