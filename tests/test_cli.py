@@ -2,6 +2,7 @@
 
 import json
 import math
+import time
 
 import pytest
 import torch
@@ -47,10 +48,32 @@ def test_bench_writes_the_contract_json(tmp_path, one_thread, modality, capsys):
 
 
 def test_bench_bad_input_is_a_clear_error(tmp_path, capsys):
-    code = main(["bench", "--mesh", "kidney", "--scenes", "1", "--occlusion", "1.5",
+    for option, value in (("--occlusion", "1.5"), ("--rotation", "-10"), ("--rotation", "inf"),
+                          ("--seed", "-1"), ("--nu", "0.5")):
+        with pytest.raises(SystemExit) as exit_:
+            main(["bench", "--scenes", "1", option, value, "--json", str(tmp_path / "x.json")])
+        assert exit_.value.code == 2
+        assert f"argument {option}: expected" in capsys.readouterr().err
+    # a value only the library checks: one line naming it, before any plant is built
+    code = main(["bench", "--mesh", "kidney", "--scenes", "1", "--servo-option", "gain=abc",
                  "--json", str(tmp_path / "x.json"), "--no-progress"])
     assert code == 2
-    assert "occlusion" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert err.startswith("dwtbem bench: error: gain: expected a number > 0, got 'abc'")
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_an_unwritable_output_fails_before_the_run(tmp_path, capsys):
+    """A bad --json / --out path is refused at once, not after the run it would lose."""
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    for argv, option in ((["demo", "--out", str(afile)], "--out"),
+                         (["bench", "--json", str(tmp_path)], "--json"),
+                         (["bench", "--json", str(afile / "x.json")], "--json")):
+        t0 = time.perf_counter()
+        assert main([*argv, "--no-progress"]) == 2
+        assert f"error: {option} " in capsys.readouterr().err
+        assert time.perf_counter() - t0 < 5  # (a run takes tens of seconds)
 
 
 def test_fourier_baseline_refuses_surfaces(tmp_path, capsys):
@@ -109,10 +132,13 @@ def test_bench_json_is_strict_with_null_for_missing_values(tmp_path, one_thread)
 
 @pytest.mark.parametrize("extra, word", [(["--mesh", "heart"], "heart"),
                                          (["--mesh", "{tmp}/nope.npz"], "nope.npz"),
-                                         (["--nu", "0.5"], "nu")])
+                                         (["--mesh", "{tmp}/x.json"], "x.json"),
+                                         (["--mesh", "{tmp}/bad.npz"], "bad.npz"),
+                                         (["--servo-option", "momentum=1.5"], "momentum")])
 def test_bench_bad_argument_is_one_line_not_a_traceback(tmp_path, capsys, extra, word):
     """A missing model or an out-of-range value: exit 2, one line on stderr, nothing run."""
     out = tmp_path / "x.json"
+    (tmp_path / "bad.npz").write_text("not a mesh")
     code = main(["bench", "--mesh", "kidney", "--scenes", "1", "--json", str(out),
                  "--no-progress", *(a.format(tmp=tmp_path) for a in extra)])
     err = capsys.readouterr().err

@@ -340,6 +340,8 @@ def run_benchmark(
     if robot not in ("psm", "none"):
         raise ShapeError(f"robot: expected 'psm' or 'none', got {robot!r}")
     servo_options = _checked_servo_options(servo_options)
+    if servo_options and "dwt-bem" in methods:  # their values, before the plant is built
+        ShapeServo(**{**_servo_defaults(modality, occlusion, max_iterations), **servo_options})
     if device == "cuda" and not torch.cuda.is_available():
         raise ShapeError("device: 'cuda' requested but no CUDA device is available")
     path = mesh if str(mesh).endswith(".npz") else default_mesh_path(mesh)

@@ -6,6 +6,7 @@ import argparse
 import ast
 import pathlib
 import sys
+import tempfile
 import time
 
 # Mistakes in the arguments surface as these (bad values: ValueError, incl. ShapeError; a
@@ -26,6 +27,48 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    """argparse type: an int >= 0 (a seed)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or value < 0:
+        raise argparse.ArgumentTypeError(f"expected an int >= 0, got {text}")
+    return value
+
+
+def _float_in(lo: float, hi: float, *, hi_open: bool = False):
+    """argparse type: a finite float in [lo, hi] (or [lo, hi))."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = float("nan")
+        ok = lo <= value < hi if hi_open else lo <= value <= hi
+        if not ok:  # (NaN fails both comparisons)
+            bracket = ")" if hi_open else "]"
+            raise argparse.ArgumentTypeError(f"expected a number in [{lo:g}, {hi:g}{bracket}, "
+                                             f"got {text}")
+        return value
+    parse.__name__ = "number"
+    return parse
+
+
+def _prepare_output(path: pathlib.Path, option: str, *, folder: bool) -> None:
+    """Create the output folder (``folder``) or the file's folder and make sure a file can be
+    written there, before any work: a long run is not lost to a bad path at its end."""
+    where = path if folder else path.parent
+    try:
+        where.mkdir(parents=True, exist_ok=True)
+        if not folder and path.is_dir():
+            raise IsADirectoryError(21, "is a folder, expected a file path")
+        with tempfile.TemporaryFile(dir=where):
+            pass
+    except OSError as exc:
+        raise ValueError(f"{option} {path}: cannot write there ({exc.strerror or exc})") from None
+
+
 def _servo_option(text: str) -> tuple[str, object]:
     """argparse type: ``KEY=VALUE``, VALUE a Python literal (0.25, 4, True, None) or else a
     string (fixed)."""
@@ -39,6 +82,16 @@ def _servo_option(text: str) -> tuple[str, object]:
     return key, value
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Ends an option's help with its default, unless that is None, False or empty (the help
+    then says what happens without the option)."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False or action.default == []:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def _build_parser() -> argparse.ArgumentParser:
     from .bench import METHODS
     from .sim.feedback import MODALITIES
@@ -48,58 +101,69 @@ def _build_parser() -> argparse.ArgumentParser:
         description="Wavelet + boundary-element shape servoing of soft tissue (DWT-BEM).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    fmt = _HelpFormatter
     demo = sub.add_parser(
-        "demo",
+        "demo", formatter_class=fmt,
         help="run the main job on embedded defaults (liver, contour feedback, 3 PSMs)",
         description="Closed-loop contour servoing of the default liver model: Neo-Hookean "
                     "plant, three simulated dVRK PSMs, online Poisson's ratio. Writes "
                     "demo.png, demo.json and demo.md to --out.",
     )
-    demo.add_argument("--out", default="dwtbem_demo", help="output folder (default: %(default)s)")
-    demo.add_argument("--scenes", type=_positive_int, default=4, help="scenes, one batch (default: 4)")
-    demo.add_argument("--max-iters", type=_positive_int, default=30, help="iterations (default: 30)")
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--out", default="dwtbem_demo", help="output folder")
+    demo.add_argument("--scenes", type=_positive_int, default=4, help="scenes, one batch")
+    demo.add_argument("--max-iters", type=_positive_int, default=30, help="iterations")
+    demo.add_argument("--seed", type=_non_negative_int, default=0,
+                      help="seed of the random targets")
     demo.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     bench = sub.add_parser("bench", help="batched multi-scene evaluation of the methods",
+                           formatter_class=fmt,
                            description="Run methods on the same seeded reachable targets.")
     bench.add_argument("--mesh", default="liver", help="model name (liver, kidney, pancreas) "
-                       "or a .npz path (default: liver)")
-    bench.add_argument("--modality", choices=MODALITIES, default="contour")
+                       "or a .npz path")
+    bench.add_argument("--modality", choices=MODALITIES, default="contour",
+                       help="feedback the servo sees")
     bench.add_argument("--method", action="append", choices=METHODS, dest="methods",
-                       help="repeatable (default: dwt-bem)")
-    bench.add_argument("--scenes", type=_positive_int, default=20)
-    bench.add_argument("--seed", type=int, default=0)
-    bench.add_argument("--occlusion", type=float, default=0.0,
-                       help="fraction of the outline / surface points hidden (default: 0)")
-    bench.add_argument("--max-iters", type=_positive_int, default=60)
+                       help="repeatable (without it: dwt-bem alone)")
+    bench.add_argument("--scenes", type=_positive_int, default=20,
+                       help="random reachable targets, run as one batch")
+    bench.add_argument("--seed", type=_non_negative_int, default=0,
+                       help="seed of the targets and occluders")
+    bench.add_argument("--occlusion", type=_float_in(0, 1, hi_open=True), default=0.0,
+                       help="fraction of the outline / surface points hidden")
+    bench.add_argument("--max-iters", type=_positive_int, default=60,
+                       help="iterations per episode")
     bench.add_argument("--json", required=True, help="output JSON path (a .md table and a "
                        ".png figure are written beside it)")
-    bench.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    bench.add_argument("--device", choices=("cpu", "cuda"), default="cpu",
+                       help="where DWT-BEM and the plant run")
     bench.add_argument("--material", choices=("neo_hookean", "corotational", "linear"),
-                       default="neo_hookean")
-    bench.add_argument("--nu", type=float, default=0.4, help="the plant's true nu (default 0.4)")
-    bench.add_argument("--rotation", type=float, default=0.0,
-                       help="largest rigid rotation of the targets [deg] (default 0)")
-    bench.add_argument("--min-rotation", type=float, default=0.0,
-                       help="smallest rotation magnitude [deg], random sign (default 0: "
-                       "uniform in [-rotation, rotation])")
-    bench.add_argument("--robot", choices=("psm", "none"), default="none")
+                       default="neo_hookean", help="the plant's energy")
+    bench.add_argument("--nu", type=_float_in(0, 0.5, hi_open=True), default=0.4,
+                       help="the plant's true Poisson's ratio")
+    bench.add_argument("--rotation", type=_float_in(0, 180), default=0.0,
+                       help="largest rigid rotation of the targets [deg]")
+    bench.add_argument("--min-rotation", type=_float_in(0, 180), default=0.0,
+                       help="smallest rotation magnitude [deg], random sign (0: uniform in "
+                       "[-rotation, rotation])")
+    bench.add_argument("--robot", choices=("psm", "none"), default="none",
+                       help="psm: simulated dVRK PSMs carry the grippers")
     est = bench.add_mutually_exclusive_group()
     est.add_argument("--estimate-nu", dest="estimate_nu", action="store_const", const=True,
-                     default=None, help="DWT-BEM estimates nu and its gain online (the "
-                     "default for contours and surfaces)")
+                     default=None, help="DWT-BEM estimates nu and its gain online (without "
+                     "either option: on for contours and surfaces, off for feature curves)")
     est.add_argument("--no-estimate-nu", dest="estimate_nu", action="store_const", const=False,
-                     help="keep DWT-BEM's nu and gain fixed (the default for feature curves)")
+                     help="keep DWT-BEM's nu and gain fixed")
     bench.add_argument("--servo-option", type=_servo_option, action="append", default=[],
                        dest="servo_options", metavar="KEY=VALUE",
                        help="a ShapeServo keyword for DWT-BEM in place of the benchmark's "
                        "setting, e.g. slab_underside=fixed (repeatable; recorded in the JSON)")
-    bench.add_argument("--threads", type=_positive_int, default=None, help="torch threads")
-    bench.add_argument("--no-progress", action="store_true")
+    bench.add_argument("--threads", type=_positive_int, default=None,
+                       help="torch threads (without it: torch's default; docs/results.md uses 1)")
+    bench.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     compare = sub.add_parser(
-        "compare", help="pair two bench records scene by scene",
+        "compare", help="pair two bench records scene by scene", formatter_class=fmt,
         description="Compare two dwtbem bench JSON records made on the same scenes (same "
                     "mesh, modality, seed, scenes, occlusion, rotations, plant, robot and "
                     "iterations): per method, the scenes b gained or lost, how often its "
@@ -107,7 +171,7 @@ def _build_parser() -> argparse.ArgumentParser:
     compare.add_argument("a", help="the reference record (JSON)")
     compare.add_argument("b", help="the record compared with it (JSON)")
     compare.add_argument("--method", action="append", choices=METHODS, dest="methods",
-                         help="repeatable (default: every method in both)")
+                         help="repeatable (without it: every method in both)")
     compare.add_argument("--json", default=None, help="also write the comparison here")
     compare.add_argument("--png", default=None, help="also plot the paired final errors here")
     return parser
@@ -120,6 +184,8 @@ def _bench(args) -> int:
     from .bench import markdown_table, run_benchmark
     from .plots import plot_benchmark
 
+    out = pathlib.Path(args.json)
+    _prepare_output(out, "--json", folder=False)
     if args.threads:
         torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
@@ -132,8 +198,6 @@ def _bench(args) -> int:
         progress=not args.no_progress,
     )
     run.record["config"]["wall_seconds"] = time.perf_counter() - t0
-    out = pathlib.Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(_json.dumps(run.record, indent=1))
     table = markdown_table(run.record)
     out.with_suffix(".md").write_text(table + "\n")
@@ -153,23 +217,28 @@ def _compare(args) -> int:
     from .compare import compare_records, comparison_table
 
     a, b = pathlib.Path(args.a), pathlib.Path(args.b)
-    try:
-        records = [json.loads(p.read_text()) for p in (a, b)]
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"not a JSON record: {exc}") from None
+    records = []
+    for name, path in (("a", a), ("b", b)):
+        try:
+            records.append(json.loads(path.read_text()))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{name} ({path}): not a JSON record: {exc}") from None
+        except UnicodeDecodeError:
+            raise ValueError(f"{name} ({path}): not a JSON record (binary file)") from None
+    for out, option in ((args.json, "--json"), (args.png, "--png")):
+        if out:
+            _prepare_output(pathlib.Path(out), option, folder=False)
     result = compare_records(*records, methods=args.methods)
     print(f"a: {a}\nb: {b}\n")
     print(comparison_table(result))
     if args.json:
         out = pathlib.Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(_json.dumps({"a": str(a), "b": str(b), **result}, indent=1))
         print(f"wrote {out}")
     if args.png:
         from .plots import plot_comparison
 
         png = pathlib.Path(args.png)
-        png.parent.mkdir(parents=True, exist_ok=True)
         plot_comparison(png, result, f"a ({a.stem})", f"b ({b.stem})")
         print(f"wrote {png}")
     return 0
@@ -184,14 +253,14 @@ def _demo(args) -> int:
     from .plots import plot_demo
     from .sim.camera import render_silhouette
 
+    out = pathlib.Path(args.out)
+    _prepare_output(out, "--out", folder=True)
     torch.set_num_threads(1)  # small tensors: one thread beats two contending ones
     t0 = time.perf_counter()
     run = run_benchmark(mesh="liver", modality="contour", methods=["dwt-bem"],
                         scenes=args.scenes, seed=args.seed, max_iterations=args.max_iters,
                         material="neo_hookean", robot="psm", progress=not args.no_progress)
     elapsed = time.perf_counter() - t0
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     record = run.record
     record["config"]["wall_seconds"] = elapsed
     (out / "demo.json").write_text(_json.dumps(record, indent=1))

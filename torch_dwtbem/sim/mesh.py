@@ -16,6 +16,7 @@ to torch.
 from __future__ import annotations
 
 import pathlib
+import zipfile
 from typing import Any
 
 import numpy as np
@@ -218,7 +219,14 @@ class TetMesh:
         path = pathlib.Path(path)
         if not path.exists():
             raise FileNotFoundError(f"mesh file not found: {path}")
-        with np.load(path, allow_pickle=False) as data:
+        try:
+            data = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, zipfile.BadZipFile) as exc:  # not an .npz archive
+            raise ShapeError(f"{path}: expected a mesh .npz (nodes, tets), got a file numpy "
+                             f"cannot read as one ({type(exc).__name__})") from None
+        if not isinstance(data, np.lib.npyio.NpzFile):  # a bare .npy array
+            raise ShapeError(f"{path}: expected a mesh .npz (nodes, tets), got one array")
+        with data:
             for key in ("nodes", "tets"):
                 if key not in data:
                     raise ShapeError(f"{path.name}: expected key {key!r}, got {sorted(data)}")
@@ -420,6 +428,9 @@ def default_mesh_path(name: str = "liver") -> pathlib.Path:
     Raises:
         FileNotFoundError: neither location holds the file.
     """
+    if not isinstance(name, str) or not name or pathlib.Path(name).name != name or "." in name:
+        raise FileNotFoundError(f"model {name!r}: expected a bundled model name "
+                                f"({', '.join(MODEL_NAMES)}) or a path to a .npz mesh")
     here = pathlib.Path(__file__).resolve().parent
     candidates = [here.parent / "data" / f"{name}.npz", here.parents[1] / "models" / f"{name}.npz"]
     for c in candidates:

@@ -54,9 +54,9 @@ def make_targets(scene, *, seed: int = 0, min_move: float = 0.01, max_move: floa
     """
     if not 0 <= min_move <= max_move:
         raise ShapeError(f"min_move, max_move: expected 0 <= min <= max, got {min_move}, {max_move}")
-    if not 0 <= min_rotation_deg <= max(rotation_deg, 0.0):
-        raise ShapeError("min_rotation_deg, rotation_deg: expected 0 <= min <= max, got "
-                         f"{min_rotation_deg}, {rotation_deg}")
+    if not 0 <= min_rotation_deg <= rotation_deg <= 180:  # (NaN fails too)
+        raise ShapeError("min_rotation_deg, rotation_deg: expected 0 <= min <= max <= 180 "
+                         f"(magnitudes [deg]), got {min_rotation_deg}, {rotation_deg}")
     g = torch.Generator().manual_seed(seed)
     B, G = scene.batch_size, scene.num_grippers
     pos = scene.gripper_positions.to(torch.float64)
