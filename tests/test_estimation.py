@@ -536,3 +536,46 @@ def test_estimator_accepts_valid_priors():
     est = PoissonEstimator(prior=torch.tensor([0.0, 0.3, 0.4999]), bounds=(0.1, 0.45))
     assert est.bounds == (0.1, 0.45)
     PoissonEstimator(prior=0.25, iterations=1, surrogate=2)
+
+
+@pytest.mark.parametrize("how", ["set", "load_state_dict"])
+def test_a_set_or_loaded_nu_is_the_estimate_from_then_on(how):
+    """Scenes the next steps carry no data on keep a nu set or loaded into the BEM (before,
+    they got the construction-time nu written back)."""
+    BEM, _ = _bem_or_skip()
+    gen = torch.Generator().manual_seed(21)
+    parts, dus, dps = make_steps(TRUE, k=3, gen=gen)
+    bem = BEM(torch.full((3,), 0.4, dtype=torch.float64))
+    est = PoissonEstimator(bem)
+    if how == "set":
+        bem.nu = torch.tensor([0.3, 0.25, 0.2], dtype=torch.float64)
+    else:
+        bem.load_state_dict(BEM(torch.tensor([0.3, 0.25, 0.2], dtype=torch.float64)).state_dict())
+    want = bem.nu.detach().clone()
+    torch.testing.assert_close(est.nu, want)
+    for p, u, q in zip(parts, dus, dps, strict=True):
+        q = q.clone()
+        q[1:] = 0  # only scene 0 moves
+        est.update(p, u, q)
+    nu = bem.nu.detach()
+    torch.testing.assert_close(nu[1:], want[1:], rtol=0, atol=1e-12)
+    torch.testing.assert_close(nu[0], TRUE[0], atol=1e-4, rtol=0)  # scene 0 is estimated
+    # a later change from outside is followed too; the estimator's own writes are not
+    # mistaken for one (scene 2 keeps what was set, through more steps)
+    bem.nu = torch.tensor([0.3, 0.1, 0.05], dtype=torch.float64)
+    est.update(parts[0], dus[0], torch.zeros_like(dps[0]))
+    torch.testing.assert_close(bem.nu.detach()[1:], torch.tensor([0.1, 0.05], dtype=torch.float64),
+                               rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    (dict(initial=float("nan")), "initial"),
+    (dict(initial=0.9), "initial"),
+    (dict(beta=float("nan")), "beta"),
+    (dict(beta=float("inf")), "beta"),
+    (dict(min_motion=float("nan")), "min_motion"),
+    (dict(window=True), "window"),
+])
+def test_estimator_non_finite_options_are_refused(kwargs, name):
+    with pytest.raises(ShapeError, match=name):
+        PoissonEstimator(**kwargs)

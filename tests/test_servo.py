@@ -532,6 +532,20 @@ def test_bad_options():
     for axis in ((0.0, 0.0, 0.0), (0.0, 1.0), (0.0, float("nan"), 1.0)):
         with pytest.raises(ShapeError, match="view_axis"):
             ShapeServo(view_axis=axis)
+    # every number is checked for type, finiteness and range (a string from the command
+    # line, NaN or inf would otherwise reach the loop: an inverted or zero gain reported as
+    # "running", a negative stall window failing with an IndexError)
+    nan, inf = float("nan"), float("inf")
+    for name, values in (("gain", ("abc", inf, nan, True)), ("rotation_gain", (nan, -1.0)),
+                         ("scale_gain", (inf,)), ("tolerance", (nan, -0.1)),
+                         ("node_threshold", (nan, 1.5)), ("min_completeness", (nan, -0.1)),
+                         ("stall_window", (0, -3, 2.5)), ("stall_ratio", (nan,)),
+                         ("max_iterations", (0, -1, 10.0)), ("max_angle", (nan, 0.0)),
+                         ("gain_bounds", ((-4, -0.5), (0, 0), (nan, nan), (4.0, 0.5), 2.0))):
+        for value in values:
+            with pytest.raises(ShapeError, match=name):
+                ShapeServo(**{name: value})
+    ShapeServo(gain=2, stall_window=3, max_iterations=10, gain_bounds=[1, 1])  # ints, a list
 
 
 def test_batch_size_change_without_reset():

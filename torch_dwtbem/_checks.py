@@ -7,7 +7,9 @@ Validation never uses ``assert`` (stripped by ``python -O``).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+import numbers
+from collections.abc import Callable, Sequence
 
 import torch
 
@@ -17,6 +19,7 @@ __all__ = [
     "check_finite",
     "check_mask",
     "check_power_of_two_divisible",
+    "check_number",
     "as_float_tensor",
 ]
 
@@ -98,6 +101,17 @@ def check_power_of_two_divisible(n: int, levels: int, name: str) -> None:
         raise ShapeError(
             f"{name}: expected a length divisible by 2**levels = {2**levels}, got {n}"
         )
+
+
+def check_number(value, name: str, expected: str, ok: Callable[[float], bool] = lambda v: True,
+                 *, integer: bool = False) -> None:
+    """Raise ShapeError unless ``value`` is a finite real number (an integer if ``integer``;
+    a bool, a string or a tensor is not) for which ``ok`` holds; ``expected`` says what is
+    wanted ("> 0", "an int >= 1")."""
+    kind = numbers.Integral if integer else numbers.Real
+    if (isinstance(value, bool) or not isinstance(value, kind) or not math.isfinite(value)
+            or not ok(value)):
+        raise ShapeError(f"{name}: expected {expected}, got {value!r}")
 
 
 def as_float_tensor(x, name: str, *, like: torch.Tensor | None = None) -> torch.Tensor:

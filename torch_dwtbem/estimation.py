@@ -25,7 +25,7 @@ from typing import Literal, NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._checks import ShapeError, check_finite
+from ._checks import ShapeError, check_finite, check_number
 from .bem.model import JacobianParts
 from .bem.prediction import predict_motion
 
@@ -556,12 +556,13 @@ class PoissonEstimator:
         surrogate: int | None = 12,
         flat_tolerance: float = 1e-9,
     ) -> None:
-        if not isinstance(window, int) or window < 1:
-            raise ShapeError(f"window: expected an int >= 1, got {window!r}")
+        check_number(window, "window", "an int >= 1", lambda v: v >= 1, integer=True)
         if method not in ("golden", "gauss_newton"):
             raise ShapeError(f"method: expected 'golden' or 'gauss_newton', got {method!r}")
-        if min_motion < 0 or min_relative_motion < 0 or beta < 0:
-            raise ShapeError("min_motion, min_relative_motion, beta: expected >= 0")
+        for name, value in (("min_motion", min_motion),
+                            ("min_relative_motion", min_relative_motion), ("beta", beta)):
+            check_number(value, name, "a number >= 0", lambda v: v >= 0)
+        check_number(initial, "initial", "a number in [0, 0.5)", lambda v: 0 <= v < 0.5)
         # checked here, not at the first update (where the message would be about the
         # surrogate's internals and the window would already hold the step)
         try:
@@ -594,8 +595,25 @@ class PoissonEstimator:
         self.iterations, self.estimate_scale = iterations, estimate_scale
         self.surrogate, self.flat_tolerance = surrogate, float(flat_tolerance)
         self._initial = _current_nu(bem) if bem is not None else torch.tensor(float(initial))
+        # the BEM's nu as this estimator last wrote or read it (see _follow_bem)
+        self._seen = self._initial.reshape(-1).clone() if bem is not None else None
         self._prior = prior
         self.reset()
+
+    def _follow_bem(self) -> None:
+        """Adopt the BEM's nu where it was changed from outside (``bem.nu = ...``,
+        ``load_state_dict``) since this estimator last wrote or read it: a set or loaded nu
+        is the estimate from then on, for the scenes the next steps carry no data on too
+        (else they would get the old estimate, or the initial nu, written back)."""
+        if self.bem is None:
+            return
+        current = _current_nu(self.bem).reshape(-1)
+        seen = self._seen
+        if seen is not None and current.shape == seen.shape and torch.equal(current, seen.to(current)):
+            return
+        self._seen = current.clone()
+        if seen is not None:  # (first look at a BEM given after construction: nothing changed)
+            self._nu = current.clone()
 
     def _step_source(self, parts, du: Tensor, rows: Tensor | None, batch_size: int):
         """The Jacobian source of a step whose rows (du (n, k)) are the batch scenes ``rows``
@@ -625,7 +643,9 @@ class PoissonEstimator:
 
     @property
     def nu(self) -> Tensor:
-        """(B,) latest estimate (the initial nu, broadcast, before any accepted step)."""
+        """(B,) latest estimate (the initial nu, broadcast, before any accepted step; the
+        BEM's nu once it is set or loaded from outside)."""
+        self._follow_bem()
         if self._nu is None:
             return self._initial.reshape(-1).clone()
         return self._nu
@@ -813,6 +833,7 @@ class PoissonEstimator:
             informative = torch.zeros(b, dtype=torch.bool, device=like.device)
         if self.bem is not None and self._nu is not None:
             _write_nu(self.bem, self._nu)
+            self._seen = _current_nu(self.bem).reshape(-1).clone()
         self.history.append(dict(nu=nu.clone(), used=used.clone(), steps=steps,
                                  objective=objective, informative=informative,
                                  scale=None if self._scale is None else self._scale.clone()))

@@ -35,7 +35,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from ._checks import ShapeError, check_power_of_two_divisible, check_shape
+from ._checks import ShapeError, check_number, check_power_of_two_divisible, check_shape
 from .alignment import (
     Alignment,
     _align,
@@ -314,26 +314,40 @@ class ShapeServo(nn.Module):
             )
         if model_update not in ("none", "broyden"):
             raise ShapeError(f"model_update: expected 'none' or 'broyden', got {model_update!r}")
-        if isinstance(update_damping, bool) or not isinstance(update_damping, (int, float)) \
-                or not update_damping >= 0:
-            raise ShapeError(f"update_damping: expected a number >= 0, got {update_damping!r}")
+        check_number(update_damping, "update_damping", "a number >= 0", lambda v: v >= 0)
         if rotation_source not in ("alignment", "bem"):
             raise ShapeError(f"rotation_source: expected 'alignment' or 'bem', got {rotation_source!r}")
         if hidden not in ("interpolate", "drop"):
             raise ShapeError(f"hidden: expected 'interpolate' or 'drop', got {hidden!r}")
-        if not gain > 0:
-            raise ShapeError(f"gain: expected > 0, got {gain!r}")
-        if max_step is not None and not max_step > 0:
-            raise ShapeError(f"max_step: expected None or > 0, got {max_step!r}")
-        if not 0 <= momentum < 1:
-            raise ShapeError(f"momentum: expected 0 <= beta < 1, got {momentum!r}")
-        if slab_thickness is not None and not float(slab_thickness) > 0:
-            raise ShapeError(f"slab_thickness: expected None or > 0, got {slab_thickness!r}")
+        check_number(gain, "gain", "a number > 0", lambda v: v > 0)
+        if max_step is not None:
+            check_number(max_step, "max_step", "None or a number > 0", lambda v: v > 0)
+        check_number(momentum, "momentum", "0 <= beta < 1", lambda v: 0 <= v < 1)
+        if slab_thickness is not None:
+            check_number(slab_thickness, "slab_thickness", "None or a number > 0",
+                         lambda v: v > 0)
+        for name, value in (("rotation_gain", rotation_gain), ("scale_gain", scale_gain),
+                            ("tolerance", tolerance)):
+            check_number(value, name, "a number >= 0", lambda v: v >= 0)
+        check_number(node_threshold, "node_threshold", "a number in [0, 1]",
+                     lambda v: 0 <= v <= 1)
+        check_number(min_completeness, "min_completeness", "a number in [0, 1]",
+                     lambda v: 0 <= v <= 1)
+        check_number(stall_ratio, "stall_ratio", "a number >= 0", lambda v: v >= 0)
+        check_number(stall_window, "stall_window", "an int >= 1", lambda v: v >= 1,
+                     integer=True)
+        check_number(max_iterations, "max_iterations", "an int >= 1", lambda v: v >= 1,
+                     integer=True)
+        check_number(max_angle, "max_angle", "a number > 0 [rad]", lambda v: v > 0)
+        bounds = tuple(gain_bounds) if isinstance(gain_bounds, (tuple, list)) else ()
+        if len(bounds) != 2:
+            raise ShapeError(f"gain_bounds: expected (low, high), got {gain_bounds!r}")
+        check_number(bounds[0], "gain_bounds[0]", "a number > 0", lambda v: v > 0)
+        check_number(bounds[1], "gain_bounds[1]", f"a number >= gain_bounds[0] = {bounds[0]}",
+                     lambda v: v >= bounds[0])
         if slab_underside not in ("follow", "fixed"):
             raise ShapeError(f"slab_underside: expected 'follow' or 'fixed', got {slab_underside!r}")
-        if isinstance(gripper_depth, bool) or not isinstance(gripper_depth, (int, float)) \
-                or not 0 < gripper_depth < 1:
-            raise ShapeError(f"gripper_depth: expected 0 < depth < 1, got {gripper_depth!r}")
+        check_number(gripper_depth, "gripper_depth", "0 < depth < 1", lambda v: 0 < v < 1)
         axis = [float(v) for v in view_axis]
         if len(axis) != 3 or not all(math.isfinite(v) for v in axis) or not any(axis):
             raise ShapeError(f"view_axis: expected 3 finite values, not all zero, got {view_axis!r}")
