@@ -70,6 +70,9 @@ def test_a_missing_final_error_is_left_out_of_the_counts():
     r = compare_records(a, b)["methods"]["dwt-bem"]
     assert (r["lower"], r["higher"], r["ties"]) == (1, 0, 0)
     assert r["final_error_mean_a"] == 1.0 and r["median_error_ratio"] == 0.5
+    # both means are over the same (paired) scenes: b's 2.0 of scene 1 is left out too
+    assert r["final_error_mean_b"] == 0.5 and r["unpaired"] == [1]
+    assert "no final error in a or b for scenes 1" in comparison_table(compare_records(a, b))
 
 
 def test_the_same_scene_settings_give_the_same_scenes(one_thread):

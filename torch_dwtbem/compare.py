@@ -7,8 +7,10 @@ on the pairs: which scenes it gained or lost, how often its final error is lower
 median ratio of the final errors. Means alone hide that (one scene that diverges moves the
 mean more than ten that improve).
 
-    >>> result = compare_records(json.load(open("a.json")), json.load(open("b.json")))
-    >>> print(comparison_table(result))
+    >>> import json
+    >>> from torch_dwtbem.compare import compare_records, comparison_table
+    >>> a, b = (json.load(open(f)) for f in ("a.json", "b.json"))  # doctest: +SKIP
+    >>> print(comparison_table(compare_records(a, b)))  # doctest: +SKIP
 
 Times are compared too, but they only mean something when both records come from the same
 machine under the same load (see ``config["provenance"]``).
@@ -73,8 +75,10 @@ def compare_records(a: dict, b: dict, methods: list[str] | None = None,
         "scenes" (paired scenes), "success_a", "success_b" (rates), "gained" and "lost"
         (scene indices that only b / only a brought within the threshold), "lower", "higher",
         "ties" (how often b's final error is below / above / equal to a's), "sign_test_p",
-        "final_error_mean_a", "final_error_mean_b", "median_error_ratio" (median over the
-        scenes of b's final error over a's), "iterations_mean_a", "iterations_mean_b",
+        "final_error_mean_a", "final_error_mean_b" (over the scenes with a final error in
+        both: the same scenes on both sides), "unpaired" (scenes whose final error is
+        missing, null, in either record), "median_error_ratio" (median over the scenes of
+        b's final error over a's), "iterations_mean_a", "iterations_mean_b",
         "seconds_per_iteration_a", "seconds_per_iteration_b", "pairs" ([scene, a's final
         error, b's] per paired scene)}}, "threshold" (a's success threshold or None)}.
 
@@ -100,10 +104,11 @@ def compare_records(a: dict, b: dict, methods: list[str] | None = None,
             raise ShapeError(f"method {m!r}: no scene in both records")
         lower = higher = ties = 0
         ratios = []
-        for s in scenes:
+        # (a record read back has null for a missing or non-finite final error)
+        paired = [s for s in scenes
+                  if ea[s]["final_error"] is not None and eb[s]["final_error"] is not None]
+        for s in paired:
             fa, fb = ea[s]["final_error"], eb[s]["final_error"]
-            if fa is None or fb is None:  # (a record read back: null for a missing value)
-                continue
             if abs(fb - fa) <= tie * max(abs(fa), abs(fb)):
                 ties += 1
             elif fb < fa:
@@ -120,8 +125,9 @@ def compare_records(a: dict, b: dict, methods: list[str] | None = None,
             "lost": [s for s in scenes if ea[s]["success"] and not eb[s]["success"]],
             "lower": lower, "higher": higher, "ties": ties,
             "sign_test_p": sign_test(lower, higher),
-            "final_error_mean_a": _mean(ea[s]["final_error"] for s in scenes),
-            "final_error_mean_b": _mean(eb[s]["final_error"] for s in scenes),
+            "final_error_mean_a": _mean(ea[s]["final_error"] for s in paired),
+            "final_error_mean_b": _mean(eb[s]["final_error"] for s in paired),
+            "unpaired": [s for s in scenes if s not in paired],
             "median_error_ratio": median(ratios) if ratios else None,
             "iterations_mean_a": _mean(ea[s]["iterations"] for s in scenes),
             "iterations_mean_b": _mean(eb[s]["iterations"] for s in scenes),
@@ -161,6 +167,11 @@ def comparison_table(result: dict, label_a: str = "a", label_b: str = "b") -> st
             f"{num(r['sign_test_p'], '.2g')} | {num(r['iterations_mean_a'], '.1f')} -> "
             f"{num(r['iterations_mean_b'], '.1f')} | {num(r['seconds_per_iteration_a'])} -> "
             f"{num(r['seconds_per_iteration_b'])} |")
+    for m, r in result["methods"].items():
+        if r.get("unpaired"):
+            rows.append(f"\n{m}: no final error in a or b for scenes "
+                        f"{format_scenes(r['unpaired'])} (left out of the final errors, the "
+                        f"ratio and the counts)")
     return "\n".join(rows)
 
 
