@@ -533,12 +533,3 @@ def test_online_fem_from_sim_scene():
         base_nodes)
     assert (J_wrong - J_fd).abs().max() > 1e-3 * J_fd.abs().max()
 
-
-def test_docstring_examples():
-    import doctest
-
-    from torch_dwtbem.baselines import fourier, jacobian
-
-    for mod in (fourier, jacobian):
-        result = doctest.testmod(mod, extraglobs={"torch": torch})
-        assert result.failed == 0 and result.attempted > 0

@@ -130,6 +130,7 @@ class Scene:
             gripper patches that overlap the fixed nodes or each other.
 
     Example:
+        >>> from torch_dwtbem.sim import Scene, TetMesh, default_mesh_path
         >>> scene = Scene(TetMesh.load(default_mesh_path("kidney")), batch_size=2)
         >>> nodes = scene.move_grippers(torch.full((2, 3, 3), 1e-3, dtype=torch.float64))
         >>> nodes.shape == (2, scene.mesh.num_nodes, 3)
