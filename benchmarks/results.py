@@ -266,8 +266,8 @@ def write_markdown() -> None:
             path = OUT / f"{name}.json"
             lines.append(f"### {name}")
             lines.append("")
-            lines.append("`dwtbem bench " + " ".join([*args, "--scenes", "20", *_seed(args)])
-                         + "`")
+            lines.append("`dwtbem bench " + " ".join([*args, "--scenes", "20", *_seed(args),
+                                                      "--threads", "1"]) + "`")
             lines.append("")
             if not path.exists():
                 lines += ["(not run)", ""]
