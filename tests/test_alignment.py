@@ -465,6 +465,18 @@ def test_align_signal_errors():
         align(c, ShapeSignal.contour(_outline(1), 128))
     with pytest.raises(ShapeError, match="ShapeSignal"):
         align(c, torch.zeros(1, 2, 64))
+    half = ShapeSignal(c.values.half(), c.mask, c.completeness, "contour")
+    with pytest.raises(ShapeError, match="float32 or float64"):
+        align(half, half)
+    with pytest.raises(ShapeError, match="float32 or float64"):
+        align_contours(_outline(1).half(), _outline(1).half())
+    for kwargs, name in ((dict(levels=-1), "levels"), (dict(levels=1.5), "levels"),
+                         (dict(min_overlap=float("nan")), "min_overlap"),
+                         (dict(max_angle=-1.0), "max_angle")):
+        with pytest.raises(ShapeError, match=name):
+            align(c, c, **kwargs)
+    with pytest.raises(ShapeError, match="iterations"):
+        align_contours(_outline(1), _outline(1), iterations=-1)
 
 
 def test_fixed_target_caches_follow_in_place_updates():

@@ -662,3 +662,25 @@ def test_no_interior_points_is_a_clear_error():
     b = Boundary.polyline(ring(32, 40.0)[None], True)
     with pytest.raises(ShapeError, match="M >= 1"):
         BEM(nu=0.3).jacobian(b, torch.zeros(1, 0, 2, dtype=F64))
+
+
+def test_inputs_no_solver_can_take_are_refused():
+    """An empty batch, half precision, complex nodes, a mesh without faces, a nu that is not a
+    number and a negative rod radius: one clear error at the entry point (they failed deep in
+    torch, or ran)."""
+    pts = blob(16)[None]
+    grip = torch.zeros(1, 2, 2, dtype=F64)
+    with pytest.raises(ShapeError, match=r"at least one scene \(B >= 1\)"):
+        Boundary.polyline(pts[:0], True)
+    with pytest.raises(ShapeError, match="float32 or float64"):
+        BEM().jacobian(Boundary.polyline(pts.half(), True), grip.half())
+    with pytest.raises(ShapeError, match="real values"):
+        Boundary.polyline(pts.to(torch.complex128), True)
+    with pytest.raises(ShapeError, match="at least one face"):
+        Boundary.mesh(torch.randn(1, 4, 3, dtype=F64), torch.zeros(0, 3, dtype=torch.int64))
+    for nu in ("0.3", True, object()):
+        with pytest.raises(ShapeError, match="nu: expected a float"):
+            BEM(nu)
+    with pytest.raises(ShapeError, match="curve_radius"):
+        BEM(curve_radius=-1.0)
+    assert BEM([0.3, 0.2]).nu.shape == (2,)  # sequences and arrays stay fine

@@ -417,6 +417,11 @@ def test_rotation_log_near_pi(theta):
 # ---- bad input ----------------------------------------------------------------------------
 
 
+def test_half_precision_is_refused_by_the_velocity_solve(psm):
+    with pytest.raises(ShapeError, match="float32 or float64"):
+        psm.servo_cv(torch.zeros(1, 6).half(), torch.zeros(1, 6).half(), 0.1)
+
+
 def test_bad_input(psm, repo):
     with pytest.raises(ShapeError, match=r"q: expected \(2, 6\), got \(2, 5\)"):
         psm.forward_kinematics(torch.zeros(2, 5, dtype=torch.float64))

@@ -356,3 +356,11 @@ def test_float32_and_to():
     cloud = ShapeSignal.surface_from_points(torch.randn(2, 400, 3) * torch.tensor([3, 2, 0.1]),
                                             grid_shape=(8, 8))
     assert cloud.values.dtype == torch.float32 and cloud.values.shape == (2, 3, 8, 8)
+
+
+def test_complex_and_empty_inputs_are_refused():
+    pts = wobbly(20)
+    with pytest.raises(ShapeError, match="real values"):
+        ShapeSignal.contour(pts.to(torch.complex128).numpy(), 16)
+    with pytest.raises(ShapeError, match="at least one scene"):
+        ShapeSignal.curve(pts[:0], 16)

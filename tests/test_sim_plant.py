@@ -184,6 +184,14 @@ def test_bad_inputs(kidney):
         Scene(kidney, mu=[1.0, 2.0, 3.0], batch_size=2)
     with pytest.raises(ValueError, match="material"):
         Scene(kidney, "stvk")
+    # an integer dtype truncated every node to 0 m; NaN / zero solver settings blamed the move
+    for kwargs, name in ((dict(dtype=torch.int64), "dtype"), (dict(dtype=torch.float16), "dtype"),
+                         (dict(rtol=float("nan")), "rtol"), (dict(rtol=-1.0), "rtol"),
+                         (dict(max_iterations=0), "max_iterations"),
+                         (dict(max_load_steps=0), "max_load_steps"),
+                         (dict(grasp_radius=float("nan")), "grasp_radius")):
+        with pytest.raises(ShapeError, match=name):
+            Scene(kidney, "linear", **kwargs)
     scene = Scene(kidney, "linear")
     with pytest.raises(ShapeError, match=r"delta: expected \(1, 3, 3\)"):
         scene.move_grippers(torch.zeros(1, 2, 3))

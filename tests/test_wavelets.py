@@ -321,3 +321,25 @@ def test_cached_matrix_first_built_in_inference_mode_supports_autograd():
         # d sum(cA_3) / dx = 2**(-3/2) for every sample (each sample is in one block)
         want = pywt.wavedec(np.ones(n), "haar", level=3)[0].sum() / n
         np.testing.assert_allclose(x.grad.numpy(), np.full((2, n), want), rtol=1e-12)
+
+
+@pytest.mark.parametrize("path", ["conv", "slice", "matrix", "auto"])
+def test_empty_inputs_give_empty_outputs_on_every_path(path):
+    """An empty batch (or N = 0) gives PyWavelets' empty shapes (the conv path used to fail
+    reshaping zero elements: "auto" picks it on a GPU)."""
+    for shape in ((0, 2, 16), (3, 0)):
+        x = torch.zeros(shape, dtype=torch.float64)
+        coeffs = haar_dwt1d(x, 2, path=path)
+        want = pywt.wavedec(x.numpy(), "haar", level=2) if x.shape[-1] else None
+        if want is not None:
+            assert [tuple(c.shape) for c in coeffs] == [w.shape for w in want]
+        assert haar_idwt1d(coeffs, path=path).shape == x.shape
+    if path != "matrix":
+        x = torch.zeros(0, 8, 8, dtype=torch.float64)
+        coeffs = haar_dwt2d(x, 2, path=path)
+        assert coeffs[0].shape == (0, 2, 2)
+        assert haar_idwt2d(coeffs, path=path).shape == x.shape
+
+
+def test_python_sequences_become_float64():
+    assert haar_dwt1d([1.0, 2.0, 3.0, 4.0], 1)[0].dtype == torch.float64

@@ -17,9 +17,11 @@ __all__ = [
     "ShapeError",
     "check_shape",
     "check_finite",
+    "check_scenes",
     "check_mask",
     "check_power_of_two_divisible",
     "check_number",
+    "check_solver_dtype",
     "as_float_tensor",
 ]
 
@@ -72,6 +74,14 @@ def check_shape(
     return bound
 
 
+def check_scenes(x: torch.Tensor, name: str) -> None:
+    """Raise ShapeError if the batch (dim 0) of ``x`` is empty: the shape pipeline (signals,
+    boundaries, alignment, servo, estimator) has nothing to do for no scenes, and torch's
+    FFT and reshapes fail on it with unrelated messages."""
+    if x.shape[0] == 0:
+        raise ShapeError(f"{name}: expected at least one scene (B >= 1), got {_fmt(x.shape)}")
+
+
 def check_finite(x: torch.Tensor, name: str) -> None:
     """Raise ShapeError if ``x`` holds NaN or inf."""
     if x.is_floating_point() and not bool(torch.isfinite(x).all()):
@@ -114,15 +124,28 @@ def check_number(value, name: str, expected: str, ok: Callable[[float], bool] = 
         raise ShapeError(f"{name}: expected {expected}, got {value!r}")
 
 
+def check_solver_dtype(x: torch.Tensor, name: str) -> None:
+    """Raise ShapeError unless ``x`` is float32 or float64: the solves, FFTs and eigen
+    decompositions behind the BEM, the alignment and the servo have no half-precision CPU
+    kernels (torch would fail deep inside)."""
+    if x.dtype not in (torch.float32, torch.float64):
+        raise ShapeError(f"{name}: expected float32 or float64 values, got {x.dtype} "
+                         "(convert with .double() or .float())")
+
+
 def as_float_tensor(x, name: str, *, like: torch.Tensor | None = None) -> torch.Tensor:
     """Convert array-likes to a floating tensor (float64 unless ``like``/input says otherwise)."""
     if isinstance(x, torch.Tensor):
         t = x
     else:
         try:
-            t = torch.as_tensor(x)
+            # Python numbers and sequences: float64 (torch.as_tensor would make float32)
+            py = isinstance(x, (list, tuple, float, int)) and not isinstance(x, bool)
+            t = torch.as_tensor(x, dtype=torch.float64) if py else torch.as_tensor(x)
         except (TypeError, ValueError, RuntimeError) as exc:
             raise ShapeError(f"{name}: expected a tensor or array, got {type(x).__name__}") from exc
+    if t.is_complex():  # (a cast would drop the imaginary part with only a warning)
+        raise ShapeError(f"{name}: expected real values, got {t.dtype}")
     if like is not None:
         return t.to(device=like.device, dtype=like.dtype)
     if not t.is_floating_point():

@@ -27,7 +27,14 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._checks import ShapeError, check_finite, check_shape
+from ._checks import (
+    ShapeError,
+    check_finite,
+    check_number,
+    check_scenes,
+    check_shape,
+    check_solver_dtype,
+)
 from .signals import _check_finite_cheap, _derived
 
 __all__ = [
@@ -521,7 +528,10 @@ def align_contours(
     """
     sizes = check_shape(current, ["B", "N", 2], "current")
     check_shape(target, ["B", "N", 2], "target", bind=sizes)
-    if not current.is_floating_point() or current.dtype != target.dtype:
+    _check_search_options(levels, min_overlap)
+    check_number(iterations, "iterations", "an int >= 0", lambda v: v >= 0, integer=True)
+    check_solver_dtype(current, "current")
+    if current.dtype != target.dtype:
         raise ShapeError(
             f"target: expected floating tensors of one dtype, got {current.dtype} and {target.dtype}"
         )
@@ -622,7 +632,8 @@ def _similarity(
         target = target.reshape(target.shape[0], -1, target.shape[-1])
     sizes = check_shape(current, ["B", "N", "2|3"], "current")
     check_shape(target, ["B", "N", sizes.get("2|3", current.shape[-1])], "target", bind=sizes)
-    if not current.is_floating_point() or current.dtype != target.dtype:
+    check_solver_dtype(current, "current")
+    if current.dtype != target.dtype:
         raise ShapeError(
             f"target: expected floating tensors of one dtype, got {current.dtype} and {target.dtype}"
         )
@@ -834,6 +845,8 @@ def _check_signals(current, target) -> None:
             f"target.values: expected the shape of current.values "
             f"{tuple(current.values.shape)}, got {tuple(target.values.shape)}"
         )
+    check_solver_dtype(current.values, "current.values")
+    check_scenes(current.values, "current.values")
     if current.kind == "surface":
         check_shape(current.values, ["B", 3, "H", "W"], "current.values")
     else:
@@ -909,8 +922,17 @@ def align(
     Raises:
         ShapeError: mismatched modalities or sizes, non-finite values, all-masked scenes.
     """
+    _check_search_options(levels, min_overlap)
+    if max_angle is not None:
+        check_number(max_angle, "max_angle", "None or a number > 0 [rad]", lambda v: v > 0)
     return _align(current, target, levels=levels, refine=refine, allow_scale=allow_scale,
                   min_overlap=min_overlap, max_angle=max_angle)[0]
+
+
+def _check_search_options(levels, min_overlap) -> None:
+    check_number(levels, "levels", "an int >= 0 (0: a search over every shift)", lambda v: v >= 0,
+                 integer=True)
+    check_number(min_overlap, "min_overlap", "a fraction in [0, 1]", lambda v: 0 <= v <= 1)
 
 
 def _align(current, target, *, levels: int = 3, refine: bool = True,

@@ -25,7 +25,7 @@ from typing import Literal, NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._checks import ShapeError, check_finite, check_number
+from ._checks import ShapeError, check_finite, check_number, check_solver_dtype
 from .bem.model import JacobianParts
 from .bem.prediction import predict_motion
 
@@ -130,9 +130,10 @@ class ChebyshevPrediction:
 def _flat(x, name: str, batch: int | None) -> Tensor:
     if not isinstance(x, Tensor):
         raise ShapeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
-    if x.dim() < 2 or (batch is not None and x.shape[0] != batch):
+    if x.dim() < 2 or (batch is not None and x.shape[0] != batch) or x.shape[0] == 0:
         want = "(B, n)" if batch is None else f"({batch}, n)"
-        raise ShapeError(f"{name}: expected {want}, got {tuple(x.shape)}")
+        raise ShapeError(f"{name}: expected {want} with B >= 1, got {tuple(x.shape)}")
+    check_solver_dtype(x, name)
     check_finite(x, name)
     return x.reshape(x.shape[0], -1)
 
@@ -747,6 +748,8 @@ class PoissonEstimator:
         """Validate a step and add it to the window: (accepted (B,), the step's scenes as a
         (B,) mask or None for all, a (B, n) tensor of the batch's dtype and device)."""
         du = _flat(du, "du", None)
+        if isinstance(parts, JacobianParts):  # motions in the BEM's dtype and device
+            du = du.to(parts.Hpa)
         dp = _flat(dp, "dp", du.shape[0]).to(du)
         given = tuple(dp.shape)
         # the rows of A: from the BEM's parts, else from the window's earlier steps (a

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ._checks import ShapeError, as_float_tensor, check_finite, check_shape
+from ._checks import ShapeError, as_float_tensor, check_finite, check_shape, check_solver_dtype
 
 __all__ = [
     "PSM_JOINT_NAMES",
@@ -558,6 +558,7 @@ class RobotKinematics(nn.Module):
             ShapeError: bad shapes or non-finite inputs; ValueError: bad options.
         """
         q = self._check_q(q)
+        check_solver_dtype(q, "q")  # (the damped least squares' eigh has no half kernels)
         if not isinstance(twist, torch.Tensor):
             twist = as_float_tensor(twist, "twist")
         twist = twist.to(dtype=q.dtype, device=q.device)

@@ -57,7 +57,14 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from ._checks import ShapeError, as_float_tensor, check_finite, check_mask, check_shape
+from ._checks import (
+    ShapeError,
+    as_float_tensor,
+    check_finite,
+    check_mask,
+    check_scenes,
+    check_shape,
+)
 
 __all__ = ["ShapeSignal", "resample_polyline", "segment_allocation", "fill_missing_1d",
            "fill_missing_grid"]
@@ -127,6 +134,7 @@ def _check_n_samples(n_samples, *, minimum: int = 4) -> int:
 def _as_points(points, name: str, dims) -> Tensor:
     points = as_float_tensor(points, name)
     sizes = check_shape(points, dims, name)
+    check_scenes(points, name)
     return points, sizes
 
 
@@ -287,6 +295,7 @@ def segment_allocation(points, n_samples: int, anchors, *, closed: bool) -> Tens
     """
     points = as_float_tensor(points, "points")
     check_shape(points, ["B", "P", "2|3"], "points")
+    check_scenes(points, "points")
     n_samples = _check_n_samples(n_samples)
     anchors = _check_anchors(anchors, points.shape[0], points.shape[1], points.device)
     seg, cum = _cumulative_length(points, closed)
@@ -804,6 +813,7 @@ class ShapeSignal:
             if mask is not None:
                 mask = torch.as_tensor(mask).unsqueeze(0)
         sizes = check_shape(points, ["B", "P", 3], "points")
+        check_scenes(points, "points")
         B, P = sizes["B"], sizes["P"]
         if (not isinstance(grid_shape, tuple | list) or len(grid_shape) != 2
                 or any(isinstance(g, bool) or not isinstance(g, int) or g < 2

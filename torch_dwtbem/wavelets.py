@@ -157,7 +157,10 @@ def _check_output_finite(x: Tensor, approx: Tensor, name: str) -> None:
         check_finite(x, name)
 
 
-def _resolve_path(path: str, device: torch.device, work: int, n: int, dim: int) -> str:
+def _resolve_path(path: str, device: torch.device, work: int, n: int, dim: int,
+                  empty: bool = False) -> str:
+    if empty:  # no values: the slicing path gives the empty outputs (conv cannot reshape them)
+        return "slice"
     if path != "auto":
         return path
     if device.type != "cpu":
@@ -287,7 +290,7 @@ def _dwt1d(x, levels, path: str, weight: Tensor | None, name: str = "x") -> list
     n = x.shape[-1]
     check_power_of_two_divisible(n, levels, name)
     _check_path(path)
-    p = _resolve_path(path, x.device, x.numel() * n, n, 1)
+    p = _resolve_path(path, x.device, x.numel() * n, n, 1, x.numel() == 0)
     if p == "slice":
         out = _dwt1d_slice(x, levels)
     elif p == "matrix":
@@ -303,7 +306,7 @@ def _dwt1d_unchecked(x: Tensor, levels: int) -> list[Tensor]:
     """:func:`_dwt1d` with path "auto" for a validated finite real (..., N) tensor and
     levels (internal hot paths: no checks, no finiteness scan)."""
     n = x.shape[-1]
-    p = _resolve_path("auto", x.device, x.numel() * n, n, 1)
+    p = _resolve_path("auto", x.device, x.numel() * n, n, 1, x.numel() == 0)
     if p == "slice":
         return _dwt1d_slice(x, levels)
     if p == "matrix":
@@ -371,7 +374,8 @@ def _idwt1d(coeffs, path: str, weight: Tensor | None) -> Tensor:
     _check_path(path)
     a = coeffs[0]
     n = a.shape[-1] << (len(coeffs) - 1)
-    p = _resolve_path(path, a.device, a.numel() * n << (len(coeffs) - 1), n, 1)
+    p = _resolve_path(path, a.device, a.numel() * n << (len(coeffs) - 1), n, 1,
+                      a.numel() == 0)
     if p == "slice":
         x = _idwt1d_slice(coeffs)
     elif p == "matrix":
@@ -416,7 +420,7 @@ def _dwt2d(x, levels, path: str, weight: Tensor | None, name: str = "x") -> list
     check_power_of_two_divisible(h, levels, f"{name} (height)")
     check_power_of_two_divisible(w, levels, f"{name} (width)")
     _check_path(path, ("auto", "conv", "slice"))
-    p = _resolve_path(path, x.device, 0, 0, 2)
+    p = _resolve_path(path, x.device, 0, 0, 2, x.numel() == 0)
     if p == "slice":
         out = _dwt2d_slice(x, levels)
     else:
@@ -479,7 +483,7 @@ def _idwt2d(coeffs, path: str, weight: Tensor | None) -> Tensor:
     _check_coeffs2d(coeffs)
     _check_path(path, ("auto", "conv", "slice"))
     a = coeffs[0]
-    p = _resolve_path(path, a.device, 0, 0, 2)
+    p = _resolve_path(path, a.device, 0, 0, 2, a.numel() == 0)
     if p == "slice":
         x = _idwt2d_slice(coeffs)
     else:

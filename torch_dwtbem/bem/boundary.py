@@ -26,7 +26,14 @@ import torch
 from torch import Tensor
 
 from .._caching import normal_tensors
-from .._checks import ShapeError, check_finite, check_mask, check_shape
+from .._checks import (
+    ShapeError,
+    as_float_tensor,
+    check_finite,
+    check_mask,
+    check_scenes,
+    check_shape,
+)
 
 __all__ = ["Boundary"]
 
@@ -89,8 +96,8 @@ class Boundary:
             (32, 2)
         """
         check_shape(nodes, ["B", "N", "2|3"], "nodes")
-        if not nodes.is_floating_point():
-            nodes = nodes.to(torch.float64)
+        check_scenes(nodes, "nodes")
+        nodes = as_float_tensor(nodes, "nodes")  # (integers: float64; complex: refused)
         check_finite(nodes, "nodes")
         B, N, d = nodes.shape
         counts = [N] if loops is None else [int(c) for c in loops]
@@ -164,11 +171,13 @@ class Boundary:
                 (zero-area) faces.
         """
         check_shape(nodes, ["B", "N", 3], "nodes")
-        if not nodes.is_floating_point():
-            nodes = nodes.to(torch.float64)
+        check_scenes(nodes, "nodes")
+        nodes = as_float_tensor(nodes, "nodes")  # (integers: float64; complex: refused)
         check_finite(nodes, "nodes")
         faces = torch.as_tensor(faces)
         check_shape(faces, ["F", "3|4"], "faces")
+        if faces.shape[0] == 0:
+            raise ShapeError(f"faces: expected at least one face, got {tuple(faces.shape)}")
         if faces.is_floating_point():
             raise ShapeError(f"faces: expected integer node ids, got {faces.dtype}")
         faces = faces.to(device=nodes.device, dtype=torch.int64)

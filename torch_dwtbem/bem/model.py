@@ -72,7 +72,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from .._checks import ShapeError, check_finite, check_shape
+from .._checks import ShapeError, check_finite, check_number, check_shape, check_solver_dtype
 from .._linalg import lu_factor_ex, solve
 from . import segments2d
 from .assembly import integrate_all
@@ -707,6 +707,8 @@ def _jacobian_parts(
         raise ShapeError(f"boundary: expected a Boundary, got {type(boundary).__name__}")
     B, N, d = boundary.nodes.shape
     check_shape(points, [B, "M", d], "points")
+    check_solver_dtype(boundary.nodes, "boundary.nodes")
+    check_solver_dtype(points, "points")
     if points.shape[1] == 0:
         raise ShapeError(f"points: expected (B, M, {d}) with M >= 1 interior points, got M = 0")
     check_finite(points, "points")
@@ -1141,7 +1143,12 @@ class BEM(nn.Module):
         if occlusion not in ("fill", "drop"):
             raise ValueError(f"occlusion: expected 'fill' or 'drop', got {occlusion!r}")
         self.occlusion = occlusion
-        nu_t = torch.as_tensor(nu, dtype=torch.float64)
+        try:
+            if isinstance(nu, (str, bytes, bool)):
+                raise TypeError
+            nu_t = torch.as_tensor(nu, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError):
+            raise ShapeError(f"nu: expected a float or a (B,) tensor, got {nu!r}") from None
         _validate_nu(nu_t, nu_t)
         effective_nu(0.0, plane)
         if regularization is not None and not (float(regularization) > 0):
@@ -1152,6 +1159,8 @@ class BEM(nn.Module):
         self.regularization = regularization
         self.regularizer = regularizer
         self.plane = plane
+        if curve_radius is not None:
+            check_number(curve_radius, "curve_radius", "None or a number > 0", lambda v: v > 0)
         self.curve_radius = curve_radius
         self.check_conditioning = check_conditioning
         if self.learnable:

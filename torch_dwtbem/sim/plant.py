@@ -31,7 +31,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 import torch
 
-from .._checks import ShapeError, check_finite, check_shape
+from .._checks import ShapeError, check_finite, check_number, check_shape
 from .._linalg import solve
 from .materials import (
     MATERIALS,
@@ -165,8 +165,14 @@ class Scene:
             raise ValueError(f"batch_size: expected an int >= 1, got {batch_size!r}")
         if solver not in ("auto", "sparse", "dense"):
             raise ValueError(f"solver: expected 'auto', 'sparse' or 'dense', got {solver!r}")
-        if not grasp_radius > 0:
-            raise ValueError(f"grasp_radius: expected > 0 m, got {grasp_radius!r}")
+        check_number(grasp_radius, "grasp_radius", "a number > 0 [m]", lambda v: v > 0)
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point or dtype.itemsize < 4:
+            raise ShapeError(f"dtype: expected torch.float32 or torch.float64, got {dtype!r}")
+        check_number(rtol, "rtol", "a number > 0", lambda v: v > 0)
+        for name, value in (("max_iterations", max_iterations), ("max_load_steps", max_load_steps)):
+            check_number(value, name, "an int >= 1", lambda v: v >= 1, integer=True)
+        check_number(clamped_iterations, "clamped_iterations", "an int >= 0", lambda v: v >= 0,
+                     integer=True)
         self.mesh = mesh
         self.material = material
         self.batch_size = B = batch_size
