@@ -196,6 +196,9 @@ def test_bad_inputs():
         a.distance(WaveletShape.from_signal(_signal(v), 3))
     with pytest.raises(ShapeError, match=r"weights: expected \(3,\), got \(2,\)"):
         a.distance(a, weights=[1.0, 0.5])
+    for bad in ([1.0, float("nan"), 1.0], [1.0, -0.5, 1.0]):  # (NaN gave a NaN distance)
+        with pytest.raises(ShapeError, match="weights: expected finite values >= 0"):
+            a.distance(a, weights=bad)
     with pytest.raises(ShapeError, match=r"level: expected an int in \[0, 2\], got 3"):
         a.nodes(3)
     with pytest.raises(ShapeError, match="other: expected a WaveletShape, got"):

@@ -324,7 +324,7 @@ class WaveletShape:
             (B,) ``sum_l weights[l] * rms_l`` in the signal's units; differentiable.
 
         Raises:
-            ShapeError: incompatible shapes or weights of the wrong length.
+            ShapeError: incompatible shapes or weights of the wrong length, negative or non-finite.
         """
         d = self.level_distances(other)
         if weights is None:
@@ -334,6 +334,8 @@ class WaveletShape:
             w = torch.as_tensor(weights, dtype=d.dtype, device=d.device)
             if w.shape != (self.levels + 1,):
                 raise ShapeError(f"weights: expected ({self.levels + 1},), got {tuple(w.shape)}")
+            if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
+                raise ShapeError(f"weights: expected finite values >= 0, got {w.tolist()}")
         return d @ w
 
     def rms_distance(self, other: WaveletShape) -> Tensor:
