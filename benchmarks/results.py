@@ -85,6 +85,16 @@ RUNS: dict[str, tuple[str, list[str]]] = {
     # same scenes with the paper's law
     "law_curve2d": ("correction", ["--modality", "curve2d", *LAW]),
     "law_curve3d": ("correction", ["--modality", "curve3d", *LAW]),
+    # the same comparisons on seed 1's targets (not used to choose the curves' setting)
+    "correction_contour_seed1": ("correction", ["--modality", "contour", *BROYDEN,
+                                                "--seed", "1"]),
+    "correction_contour_rot30plus_seed1": ("correction", ["--modality", "contour", "--rotation",
+                                                          "45", "--min-rotation", "30",
+                                                          *BROYDEN, "--seed", "1"]),
+    "curve2d_seed1": ("correction", ["--modality", "curve2d", "--seed", "1"]),
+    "law_curve2d_seed1": ("correction", ["--modality", "curve2d", *LAW, "--seed", "1"]),
+    "curve3d_seed1": ("correction", ["--modality", "curve3d", "--seed", "1"]),
+    "law_curve3d_seed1": ("correction", ["--modality", "curve3d", *LAW, "--seed", "1"]),
 }
 
 SECTIONS = {
@@ -182,7 +192,10 @@ CORRECTION_OF = {"correction_contour": "contour", "correction_contour_occ40": "c
                  "correction_contour_rot30": "methods_contour_rot30",
                  "correction_contour_rot30plus": "methods_contour_rot30plus",
                  "correction_contour_psm": "contour_psm",
-                 "curve2d": "law_curve2d", "curve3d": "law_curve3d"}
+                 "curve2d": "law_curve2d", "curve3d": "law_curve3d",
+                 "correction_contour_seed1": "methods_contour_seed1",
+                 "correction_contour_rot30plus_seed1": "methods_contour_rot30plus_seed1",
+                 "curve2d_seed1": "law_curve2d_seed1", "curve3d_seed1": "law_curve3d_seed1"}
 
 
 def _correction_summary() -> list[str]:
