@@ -185,6 +185,13 @@ HISTORY = [
     "methods_contour_rot30plus_seed1 are new (11d68fb): the two contour comparisons on seed "
     "1's targets, run with `dwtbem bench` directly, two at a time, with the arguments "
     "results.py gives them.",
+    "Session 14, 8cca4bd: the seed-1 validation of the online correction as rows "
+    "(correction_contour_seed1, correction_contour_rot30plus_seed1, curve2d_seed1, "
+    "law_curve2d_seed1, curve3d_seed1, law_curve3d_seed1; `python benchmarks/results.py "
+    "--jobs 2 --rows ...`): docs/method.md quoted their figures from session 13's runs, "
+    "which were not kept; the re-runs give the same figures. Session 14's other changes "
+    "(input checks, the multi-thread LU workaround, the estimator following a set nu) leave "
+    "a contour and a surface row's scenes bit-identical, checked on 4 and 3 scenes.",
 ]
 
 # each row with the correction and the row of the law on the same scenes
