@@ -684,3 +684,26 @@ def test_inputs_no_solver_can_take_are_refused():
     with pytest.raises(ShapeError, match="curve_radius"):
         BEM(curve_radius=-1.0)
     assert BEM([0.3, 0.2]).nu.shape == (2,)  # sequences and arrays stay fine
+
+
+def test_copies_leave_the_scratch_workspace_behind():
+    """After a no-grad call the module holds scratch buffers of that call's size; pickle,
+    deepcopy and torch.save must not carry them (25 MB for a 256-node contour before)."""
+    import copy
+    import io
+    import pickle
+
+    bem = BEM(nu=0.3)
+    empty = len(pickle.dumps(bem))
+    b = Boundary.polyline(ring(256, 100.0)[None], True)
+    pts = torch.tensor([[[10.0, 5.0], [-20.0, 3.0], [0.0, -30.0]]], dtype=F64)
+    with torch.no_grad():
+        A = bem.jacobian(b, pts)
+    assert "_workspace" in bem.__dict__  # (the case under test)
+    assert len(pickle.dumps(bem)) == empty
+    buf = io.BytesIO()
+    torch.save(bem, buf)
+    assert buf.tell() < 10_000
+    for other in (copy.deepcopy(bem), pickle.loads(pickle.dumps(bem))):
+        with torch.no_grad():
+            assert torch.equal(other.jacobian(b, pts), A)

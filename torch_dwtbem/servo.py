@@ -198,6 +198,14 @@ def _fill(values: Tensor, mask: Tensor, kind: str) -> Tensor:
 class ShapeServo(nn.Module):
     """The DWT-BEM controller: ``forward(current, target, gripper_points) -> (command, info)``.
 
+    A controller, not a differentiable layer: the command and the info are detached (for
+    gradients, use :class:`~torch_dwtbem.bem.BEM` and the signal classes, which are). The
+    episode state (level, history, adapted gain, the estimator's window) is kept on the
+    module outside ``state_dict()``, which holds the BEM's nu: ``copy.deepcopy`` continues an
+    episode, :meth:`reset` starts a new one. A scalar ``nu`` is estimated as one value for
+    the whole batch (its scenes then influence each other); a (B,) ``nu`` gives each scene
+    its own.
+
     Args (keyword-only):
         levels: Haar decomposition levels J of the signals.
         level: starting reconstruction level Q (default J: the coarsest nodes).

@@ -1169,6 +1169,13 @@ class BEM(nn.Module):
         else:
             self.register_buffer("nu_value", nu_t.clone())
 
+    def __getstate__(self) -> dict:
+        """Pickling, ``copy.deepcopy`` and ``torch.save`` leave the scratch workspace of the
+        last call behind (buffers of its size, up to tens of MB; a copy makes its own)."""
+        state = dict(self.__dict__)
+        state.pop("_workspace", None)
+        return state
+
     @property
     def nu(self) -> Tensor:
         """Poisson's ratio, shape () or (B,), in (0, 0.5)."""
