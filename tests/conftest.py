@@ -44,13 +44,25 @@ def repo() -> pathlib.Path:
     return REPO
 
 
+def _torch_threads(n: int):
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 @pytest.fixture
 def one_thread():
     """Small tensors: one torch thread beats two contending ones on a shared 2-core box."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    yield from _torch_threads(1)
+
+
+@pytest.fixture
+def two_threads():
+    """Two explicitly set torch threads (where torch's batched CPU LU fails: test_linalg)."""
+    yield from _torch_threads(2)
 
 
 @pytest.fixture(scope="session")

@@ -10,14 +10,6 @@ from torch_dwtbem import BEM, _linalg
 from torch_dwtbem.bem import Boundary
 
 
-@pytest.fixture
-def two_threads():
-    n = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(n)
-
-
 def _systems(B=3, n=200, k=9):
     g = torch.Generator().manual_seed(0)
     G = torch.randn(B, n, n, generator=g, dtype=torch.float64) + n * torch.eye(n, dtype=torch.float64)
