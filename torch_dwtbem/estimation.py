@@ -19,6 +19,7 @@ steps with too little motion and writes the estimate into a BEM's learnable nu.
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Callable, Sequence
 from typing import Literal, NamedTuple
 
@@ -440,13 +441,32 @@ def estimate_nu(
 # writing into a BEM
 
 
+# module -> its nu slot, found once (the search compares values: ~0.1 ms a call, and the
+# estimator reads and writes nu every step); dropped with the module
+_SLOTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def _find_nu_slot(module: nn.Module):
     """Locate where a module (or one of its submodules) keeps nu.
 
     Returns ("set", submodule) for a ``set_nu`` method, ("raw", tensor) for a parameter or
     buffer ``raw`` with ``submodule.nu == 0.5 * sigmoid(raw)``, or ("property", submodule)
-    for a settable ``nu`` property (e.g. a non-learnable BEM).
+    for a settable ``nu`` property (e.g. a non-learnable BEM). Kept per module while a raw
+    tensor is still one of its parameters or buffers (a replaced one is searched again).
     """
+    hit = _SLOTS.get(module)
+    if hit is not None:
+        kind, slot = hit
+        if kind != "raw" or any(t is slot for t in module.parameters()) or any(
+                t is slot for t in module.buffers()):
+            return hit
+    found = _search_nu_slot(module)
+    _SLOTS[module] = found
+    return found
+
+
+def _search_nu_slot(module: nn.Module):
+    """:func:`_find_nu_slot` without its cache."""
     for sub in module.modules():
         if callable(getattr(sub, "set_nu", None)):
             return "set", sub
