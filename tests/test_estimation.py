@@ -579,3 +579,19 @@ def test_a_set_or_loaded_nu_is_the_estimate_from_then_on(how):
 def test_estimator_non_finite_options_are_refused(kwargs, name):
     with pytest.raises(ShapeError, match=name):
         PoissonEstimator(**kwargs)
+
+
+def test_a_replaced_nu_parameter_is_found_again():
+    """The nu slot is kept per module; a parameter replaced by a new one (as an optimiser
+    setup might) is searched again, so the estimate goes into the module's current one."""
+    BEM, _ = _bem_or_skip()
+    gen = torch.Generator().manual_seed(22)
+    parts, dus, dps = make_steps(TRUE, k=3, gen=gen)
+    bem = BEM(torch.full((3,), 0.4, dtype=torch.float64))
+    est = PoissonEstimator(bem)
+    est.update(parts[0], dus[0], dps[0])
+    bem.raw_nu = nn.Parameter(torch.zeros(3, dtype=torch.float64))  # nu = 0.25
+    for p, u, q in zip(parts[1:], dus[1:], dps[1:], strict=True):
+        est.update(p, u, q)
+    torch.testing.assert_close(bem.nu.detach(), est.nu, rtol=0, atol=1e-9)
+    assert not torch.equal(bem.raw_nu.detach(), torch.zeros(3, dtype=torch.float64))
