@@ -655,3 +655,43 @@ def test_arm_commands_need_one_row_per_arm(psm):
     np.testing.assert_array_equal(fakes[1].q, q0n + 0.01)
     adapter.servo_jp(torch.as_tensor(q0n))
     assert [len(f.sent) for f in fakes] == [1, 1]
+
+
+class _LaggingArm:
+    """A fake dVRK client arm whose position loop has a steady following error: measured =
+    setpoint - lag. ``with_setpoint``: it offers ``setpoint_jp()`` as the CRTK client does."""
+
+    def __init__(self, q0, lag, with_setpoint):
+        self.setpoint = np.asarray(q0, dtype=np.float64).copy()
+        self.lag = np.asarray(lag, dtype=np.float64)
+        if with_setpoint:
+            self.setpoint_jp = lambda: self.setpoint.copy()
+
+    def measured_jp(self):
+        return self.setpoint - self.lag
+
+    def servo_jp(self, q):
+        self.setpoint = np.asarray(q, dtype=np.float64).copy()
+
+
+@pytest.mark.parametrize("with_setpoint", [True, False])
+def test_relative_commands_add_to_the_setpoint_not_the_measured_position(psm, with_setpoint):
+    """On the dVRK servo_jr adds to the setpoint. Integrating from the measured position added
+    the following error again at every tick: under a zero twist the setpoint drifted by
+    0.2 rad and 5 cm in one second at 1 kHz."""
+    q0 = psm_nominal_joints(0.12).reshape(-1).numpy()
+    lag = np.array([0.0, 2e-4, -5e-5, 0.0, 0.0, 0.0])
+    zero = torch.zeros(6, dtype=torch.float64)
+    raw = _LaggingArm(q0, lag, with_setpoint)
+    # without setpoint_jp the adapter starts from the measured position (it knows no other),
+    # then from what it sent: one lag, no drift; a bare arm without it drifts (not tested)
+    start = q0 if with_setpoint else q0 - lag
+    for arm in ((raw, DVRKArmAdapter(raw, psm)) if with_setpoint else (DVRKArmAdapter(raw, psm),)):
+        raw.setpoint = q0.copy()
+        for _ in range(200):
+            stream_twist(arm, zero, 1e-3, psm=psm)
+        np.testing.assert_allclose(raw.setpoint, start, rtol=0, atol=1e-12)
+    adapter = DVRKArmAdapter(_LaggingArm(q0, lag, with_setpoint), psm)
+    for _ in range(50):
+        adapter.servo_jr(np.zeros(6))
+    np.testing.assert_allclose(adapter.setpoint_jp()[0].numpy(), start, rtol=0, atol=1e-12)

@@ -966,6 +966,10 @@ class SimulatedPSM:
     def setpoint_js(self):
         return self.measured_js()
 
+    def setpoint_jp(self):
+        """(commanded joint positions, t): the measured ones (an ideal servo)."""
+        return self.measured_jp()
+
     def measured_cp(self):
         """(tool-tip pose (B?, 4, 4) in the base frame, t)."""
         return self._out(self.psm.forward_kinematics(self._q)), self.t
@@ -998,7 +1002,8 @@ class SimulatedPSM:
         self.t += 1.0 / self.rate
 
     def servo_jr(self, dq) -> None:
-        """Relative joint command: ``servo_jp(q + dq)``."""
+        """Relative joint command: ``servo_jp(setpoint + dq)`` (the setpoint is the measured
+        position here: an ideal servo)."""
         self.servo_jp(self._q + self._in_q(dq, "dq"))
 
     def servo_cp(self, pose, **options: Any) -> None:
@@ -1076,9 +1081,24 @@ class DVRKArmAdapter:
     """Drives real dVRK client arm objects with :class:`SimulatedPSM`'s interface.
 
     Pure duck typing: each arm needs ``measured_jp()`` (an array or ``(array, t)``) and
-    ``servo_jp(np.ndarray)``; ``measured_js``, ``move_jp``, ``enable``, ``home`` and ``jaw`` are
-    used when called. Nothing dVRK-specific is imported. Cartesian reads and ``servo_cp`` use
-    this library's kinematics (no PyKDL). One arm gives unbatched values, a list gives (B, ...).
+    ``servo_jp(np.ndarray)``; ``setpoint_jp``, ``measured_js``, ``move_jp``, ``enable``,
+    ``home`` and ``jaw`` are used when called. Nothing dVRK-specific is imported. Cartesian
+    reads and ``servo_cp`` use this library's kinematics (no PyKDL). One arm gives unbatched
+    values, a list gives (B, ...).
+
+    Relative commands (``servo_jr``, :func:`stream_twist`) add to the joint **setpoint**, as
+    the dVRK's own ``servo_jr`` does: the arm's ``setpoint_jp()`` where it has one, else the
+    last position this adapter sent, else (before any command) the measured position.
+    Integrating from the measured position would add the position loop's following error
+    to the command at every tick (the arm drifts under a zero twist).
+
+    Frames and conventions: Cartesian values are in the PSM's base frame, the remote centre
+    of motion (the dVRK's ``local/measured_cp``; its ``measured_cp`` also applies the arm's
+    configured base frame, which this adapter does not read). ``spatial.jacobian()`` is the
+    tool-tip Jacobian in that frame (linear rows: the tip's velocity), not cisst's
+    ``JacobianSpatial`` (which refers the velocity to the base origin); ``body.jacobian()``
+    matches the dVRK's. Reads return ``(value, t)`` (``t`` None when the arm gives none),
+    where the dVRK client returns the value alone unless asked.
 
     Args:
         arm: a dVRK Python client arm (``dvrk.psm``/crtk-style) or a list of them.
@@ -1101,6 +1121,7 @@ class DVRKArmAdapter:
         self.spatial = _JacobianView(lambda: self._out(self.psm.jacobian(self._q())))
         self.body = _JacobianView(self._body_jacobian)
         self._t0 = None
+        self._sent = None  # (B, 6) the last joint positions sent (servo_jp / move_jp)
 
     def _out(self, x):
         return x if self.batched else x[0]
@@ -1142,6 +1163,16 @@ class DVRKArmAdapter:
         q, t = self._read("measured_jp")
         return self._out(self.psm._check_q(q, "measured_jp")), t
 
+    def setpoint_jp(self):
+        """(joint setpoint, t): the arms' ``setpoint_jp()`` where they all have it, else the
+        last positions sent, else the measured ones (see the class docstring)."""
+        if all(callable(getattr(a, "setpoint_jp", None)) for a in self._arms):
+            q, t = self._read("setpoint_jp")
+            return self._out(self.psm._check_q(q, "setpoint_jp")), t
+        if self._sent is not None:
+            return self._out(self._sent.clone()), None
+        return self.measured_jp()
+
     def measured_cp(self):
         q, t = self._read("measured_jp")
         return self._out(self.psm.forward_kinematics(q)), t
@@ -1158,15 +1189,20 @@ class DVRKArmAdapter:
         q = self.psm._check_q(_arm_rows(q, self.batch_size, self.psm.n_joints, "q"), "q")
         q = torch.minimum(torch.maximum(q, self.psm.lower.to(q)), self.psm.upper.to(q))
         arr = q.detach().cpu().numpy()
-        return [getattr(a, name)(arr[i].copy()) for i, a in enumerate(self._arms)]
+        out = [getattr(a, name)(arr[i].copy()) for i, a in enumerate(self._arms)]
+        self._sent = q.detach().clone()
+        return out
 
     def servo_jp(self, q) -> None:
         """Send joint positions (clamped to the model's limits) to every arm."""
         self._send("servo_jp", q)
 
     def servo_jr(self, dq) -> None:
+        """Relative joint command: ``servo_jp(setpoint + dq)`` (see :meth:`setpoint_jp`)."""
         dq = as_float_tensor(dq, "dq").to(self.psm.dtype)
-        self.servo_jp(self._q() + _arm_rows(dq, self.batch_size, self.psm.n_joints, "dq"))
+        q = self.setpoint_jp()[0]
+        q = q if self.batched else q[None]
+        self.servo_jp(q + _arm_rows(dq, self.batch_size, self.psm.n_joints, "dq"))
 
     def servo_cp(self, pose, **options: Any) -> None:
         q = self._q()
@@ -1195,8 +1231,12 @@ def stream_twist(arm, twist: torch.Tensor, dt: float, *, psm: PSM | None = None,
                  **options: Any) -> torch.Tensor:
     """One velocity-control step as on the real dVRK (which has no ``servo_cv``).
 
-    Reads ``arm.measured_jp()``, computes ``q_next = psm.servo_cv(q, twist, dt)`` and sends
-    ``arm.servo_jp(q_next)``. Call it at the control rate.
+    Reads the joint setpoint ``arm.setpoint_jp()`` (``arm.measured_jp()`` for an arm without
+    one), computes ``q_next = psm.servo_cv(q, twist, dt)`` and sends ``arm.servo_jp(q_next)``.
+    Call it at the control rate. Integrating from the setpoint, as the dVRK's ``servo_jr``
+    does, keeps the position loop's following error out of the command (from the measured
+    position it would be added again at every tick, and the arm would drift under a zero
+    twist).
 
     Args:
         arm: :class:`SimulatedPSM`, :class:`DVRKArmAdapter` or anything with those methods.
@@ -1209,7 +1249,8 @@ def stream_twist(arm, twist: torch.Tensor, dt: float, *, psm: PSM | None = None,
         the commanded joint positions, shaped like the arm's reads.
     """
     psm = psm if psm is not None else arm.psm
-    q = as_float_tensor(_value(arm.measured_jp()), "measured_jp").to(psm.dtype)
+    source = "setpoint_jp" if callable(getattr(arm, "setpoint_jp", None)) else "measured_jp"
+    q = as_float_tensor(_value(getattr(arm, source)()), source).to(psm.dtype)
     single = q.dim() == 1
     q = q[None] if single else q
     twist = as_float_tensor(twist, "twist").to(dtype=q.dtype, device=q.device)
