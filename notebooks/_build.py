@@ -215,6 +215,8 @@ NB01 = [
     complete one. The filled-in samples are a chord across the gap, far from the true arc, but
     the masked RMS distance ignores them entirely; the wavelet distance weighs each coefficient
     by its observed fraction, so only the partly observed blocks at the ends of the gap count.
+    The cell prints how many there are: when the gap starts and ends on block boundaries there
+    are none, and both distances are exactly 0.
     """),
     code("""
     fractions = propagate_mask1d(occluded.mask, LEVELS)      # [f_J, f_J, f_{J-1}, ..., f_1]
@@ -235,6 +237,8 @@ NB01 = [
     filled_error = (occluded.values - signal.values).norm(dim=1)[0][hidden]
     print(f"filled-in samples: mean {filled_error.mean():.2f} px, max {filled_error.max():.2f} px "
           "from the truth")
+    partial = sum(int(((f > 0) & (f < 1)).sum()) for f in fractions[1:])
+    print(f"partly observed coefficients: {partial}")
     print(f"masked RMS distance {occ_shape.rms_distance(shape).item():.2e} px, wavelet distance "
           f"{occ_shape.distance(shape).item():.2e} px")
     """),
@@ -582,7 +586,10 @@ NB03 = [
 
     `run_episodes` runs all scenes as one batch until each is held (converged, stalled,
     timed out) or `ITERS` iterations have passed, and records the ground-truth error at the
-    best cyclic shift of the true outline (never the occluded observation).
+    best cyclic shift of the true outline (never the occluded observation). The status is the
+    supervisor's last word: "running" when the iterations ran out first (raise `ITERS`). The
+    nu estimate need not approach the plant's 0.4: from silhouettes nu is not identifiable
+    (docs/method.md section 7); the online gain is what the estimator contributes.
     """),
     code("""
     log = run_episodes(make_servo(), scene, feedback, targets, max_iterations=ITERS)
@@ -599,7 +606,8 @@ NB03 = [
     tips = [feedback.camera.project(t[0])[0] for t in (log.tips[0], log.tips[-1])]
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
-    axes[0].semilogy(log.error.numpy(), "o-", ms=3)
+    for b in range(log.error.shape[1]):
+        axes[0].semilogy(log.error[:, b].numpy(), "o-", ms=3, label=f"scene {b}")
     axes[0].axhline(2.0, color="k", ls=":", label="2 px")
     axes[0].set_xlabel("iteration")
     axes[0].set_ylabel("contour error [px]")
@@ -709,9 +717,12 @@ NB04 = [
     ## Servoing with and without the instrument
 
     The same targets are run twice, without occlusion and with `OCCLUSION` of the grid hidden
-    (settings of the issue: `levels=2`, nodes at `Q = 1`, gain 2, steps of at most 1 cm,
-    tolerance 0.2 mm). The plot is the simulator's ground truth: the RMS distance between the
-    true surface nodes and the target's.
+    (`levels=2`, nodes at `Q = 1`, gain 2, steps of at most 1 cm, tolerance 0.2 mm). The plot
+    is the simulator's ground truth: the RMS distance between the true surface nodes and the
+    target's, against the benchmark's success line for a 30 % hidden surface (1.5 mm).
+    Completeness is the observed fraction of the target's grid: a grid over the organ's
+    silhouette has corners off the surface, so it is below 1 even with nothing hidden. The
+    time per iteration of the first run includes warm-up (caches, allocator).
 
     Occlusion is an observability problem rather than an alignment one: the hidden cells carry
     no information about how the tissue under the instrument moved, the fill-in only
@@ -737,9 +748,9 @@ NB04 = [
     for (occlusion, log), color in zip(logs.items(), ["C0", "C3"], strict=True):
         plt.plot(1e3 * log.surface_error.numpy(), "o-", ms=3, color=color,
                  label=[f"{occlusion:.0%} hidden"] + [None] * (SCENES - 1))
-    plt.axhline(1.5, color="k", ls=":", label="1.5 mm")
+    plt.axhline(1.5, color="k", ls=":", label="1.5 mm (success, 30 % hidden)")
     plt.xlabel("iteration")
-    plt.ylabel("surface_error_mm")
+    plt.ylabel("surface error [mm] (RMS, ground truth)")
     plt.legend()
     plt.show()
     """),
@@ -790,7 +801,8 @@ NB05 = [
     md("""
     ## Observed motion pairs from the plant
 
-    A linear liver plant with true `nu = 0.3` is moved by random gripper steps of up to 5 mm.
+    A linear liver plant with true `nu = 0.3` is moved by random gripper steps of up to 5 mm
+    per coordinate.
     Before and after each step the camera's contour is decomposed; the new contour is put in
     correspondence with the old one (cyclic shift only, `servo.correspond(current, target)`), and the level-3
     nodes give `du_k` (px); the projected grippers give `dp_k` (px).

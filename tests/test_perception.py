@@ -98,6 +98,13 @@ def test_curve_from_pixels_orders_a_drawn_curve():
         assert (np.diff(c[:, 0]) >= 0).all()  # a graph of x: ordered along x
     rev = curve_from_pixels(pix, start=(600, 0))
     np.testing.assert_allclose(rev[0], [599, y[-1]], atol=1.5)
+    # two pieces: the larger is kept, and the warning says how much was dropped
+    gap = pix[(pix[:, 0] < 300) | (pix[:, 0] > 305)]
+    with pytest.warns(UserWarning, match=r"form 2 pieces .* kept the largest"):
+        part = curve_from_pixels(gap)
+    assert len(part) < 0.6 * len(x)
+    bridged = curve_from_pixels(gap, radius=8.0)  # (longer links: fewer points on the path)
+    np.testing.assert_allclose(bridged[[0, -1], 0], [40, 599], atol=1.5)
     with pytest.raises(ShapeError, match="pixels: expected at least 2"):
         curve_from_pixels(np.array([[1.0, 2.0]]))
     with pytest.raises(ShapeError, match="pixels: expected finite"):
@@ -210,6 +217,12 @@ def test_kiss_icp_bad_input(organ_patch):
         register_point_clouds(organ_patch, organ_patch, voxel_size=0.0)
     with pytest.raises(ShapeError, match="prealign"):
         register_point_clouds(organ_patch, organ_patch, prealign="icp")
+    # kernel 0 or NaN aborted the whole process inside kiss-icp (SOPHUS_ENSURE in SO3::exp)
+    for kwargs, name in ((dict(kernel=0.0), "kernel"), (dict(kernel=float("nan")), "kernel"),
+                         (dict(max_iterations=0), "max_iterations"), (dict(threads=-1), "threads"),
+                         (dict(max_correspondence_distance=-1.0), "max_correspondence_distance")):
+        with pytest.raises(ShapeError, match=name):
+            register_point_clouds(organ_patch, organ_patch, **kwargs)
 
 
 def test_negative_integer_masks_are_inside():

@@ -10,18 +10,19 @@ Camera-side helpers in numpy/OpenCV (one image at a time) that feed
 - :func:`curve_from_pixels`: an ordered open curve from unordered pixels or a thin mask.
 - :func:`depth_to_points`: depth image + pinhole intrinsics -> organised point cloud + mask.
 - :func:`register_point_clouds`: fine rigid registration with kiss-icp's voxel-map ICP after
-  a centroid / PCA pre-alignment (method.md section 4, last bullet).
+  a centroid / PCA pre-alignment (docs/method.md, section 3-4).
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 import torch
 
-from ._checks import ShapeError
+from ._checks import ShapeError, check_number
 
 __all__ = [
     "contour_from_mask",
@@ -139,9 +140,12 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
     """Order unordered curve pixels (or a thin mask) into an open polyline.
 
     The pixels become a neighbourhood graph (points closer than ``radius`` linked, edge
-    weight = distance; only its largest connected component is kept); the curve is the shortest path between the two ends of the
-    graph's longest geodesic (found by a double Dijkstra sweep). On a thin (1-2 px) curve that
-    is the curve itself; on thicker blobs it is a centre-ish path; branches are dropped.
+    weight = distance; only its largest connected component is kept, with a warning that
+    says how many points the other pieces had: a larger ``radius`` bridges gaps); the curve
+    is the shortest path between the two ends of the graph's longest geodesic (found by a
+    double Dijkstra sweep). On a thin (1-2 px) curve that is the curve itself; on thicker
+    blobs it is a centre-ish path; branches are dropped. A closed curve has no ends: about
+    half of it comes back (cut it open first).
     A thick mask should be thinned first (e.g. ``cv2.ximgproc.thinning``, not in the headless
     wheel).
 
@@ -192,6 +196,9 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
     ncomp, labels = connected_components(g, directed=False)
     if ncomp > 1:
         keep = np.flatnonzero(labels == np.bincount(labels).argmax())
+        warnings.warn(f"curve_from_pixels: the pixels form {ncomp} pieces at radius {r:.3g}; "
+                      f"kept the largest ({len(keep)} of {len(pts)} points); a larger radius "
+                      f"bridges the gaps", stacklevel=2)
         pts = pts[keep]
         g = g[keep][:, keep]
     d0 = dijkstra(g, directed=False, indices=0)
@@ -347,14 +354,21 @@ def register_point_clouds(
     found; ``fitness`` = fraction within ``voxel_size``, ``rmse`` = RMS distance of those.
     Success needs ``fitness >= min_fitness`` (default 0.8: the source must largely overlap the
     target; lower it for partial views) and ``rmse <= max_rmse`` (default ``0.5 voxel_size``;
-    a random cloud gives ~0.77 voxel_size).
+    a random cloud gives ~0.77 voxel_size). It says that the source lies on the target's
+    surface, not that the pose is right: a smooth organ surface can slide over itself, and a
+    partial source shifts the centroid pre-alignment (half of a liver depth cloud registered
+    onto the whole cloud, turned by 8 degrees, came out 21 degrees off with fitness 0.98 and
+    success True). Check the pose against tracked features where they exist.
 
     Args:
         source: (P, 3) points (array or tensor), P >= 10.
         target: (Q, 3) points, Q >= 10.
         voxel_size: map voxel and downsampling size (cloud units).
         max_correspondence_distance: default ``4 voxel_size``.
-        kernel: robust kernel scale, default ``voxel_size``.
+        kernel: kiss-icp's Geman-McClure scale ``k`` > 0: residuals r are weighted
+            ``k^2 / (k + r^2)^2``, so ``k`` is in squared length units (default
+            ``voxel_size``, the value kiss-icp's own pipeline starts from; in metres that is
+            a loose kernel).
         prealign: "centroid", "pca" or "none".
         max_iterations, convergence: kiss-icp's ICP settings.
         min_fitness, max_rmse: the success thresholds above.
@@ -382,6 +396,17 @@ def register_point_clouds(
         raise ShapeError(f"prealign: expected 'centroid', 'pca' or 'none', got {prealign!r}")
     if not 0 <= min_fitness <= 1:
         raise ShapeError(f"min_fitness: expected a number in [0, 1], got {min_fitness!r}")
+    # (kiss-icp aborts the process on kernel 0 or NaN: SOPHUS_ENSURE in SO3::exp)
+    for name, value in (("kernel", kernel), ("max_correspondence_distance",
+                                             max_correspondence_distance),
+                        ("max_rmse", max_rmse)):
+        if value is not None:
+            check_number(value, name, "None or a number > 0", lambda v: v > 0)
+    check_number(max_iterations, "max_iterations", "an int >= 1", lambda v: v >= 1,
+                 integer=True)
+    check_number(threads, "threads", "an int >= 0 (0: automatic)", lambda v: v >= 0,
+                 integer=True)
+    check_number(convergence, "convergence", "a number > 0", lambda v: v > 0)
     corr = 4.0 * voxel_size if max_correspondence_distance is None else \
         float(max_correspondence_distance)
     kern = voxel_size if kernel is None else float(kernel)
