@@ -695,3 +695,23 @@ def test_relative_commands_add_to_the_setpoint_not_the_measured_position(psm, wi
     for _ in range(50):
         adapter.servo_jr(np.zeros(6))
     np.testing.assert_allclose(adapter.setpoint_jp()[0].numpy(), start, rtol=0, atol=1e-12)
+
+
+def test_non_rigid_poses_and_non_finite_twists_are_refused(psm):
+    """A scaled base pose scaled every twist; a sheared IK target was chased into the limits."""
+    tw = torch.zeros(1, 6, dtype=torch.float64)
+    scaled = 3 * torch.eye(4, dtype=torch.float64)
+    with pytest.raises(ShapeError, match="base_pose: expected rigid"):
+        twist_world_to_base(tw, scaled)
+    with pytest.raises(ShapeError, match="twist: expected finite"):
+        twist_world_to_base(torch.full((1, 6), float("nan"), dtype=torch.float64),
+                            torch.eye(4, dtype=torch.float64))
+    q = psm_nominal_joints(0.12).reshape(1, 6)
+    pose = psm.forward_kinematics(q).clone()
+    pose[:, :3, :3] *= 2
+    with pytest.raises(ShapeError, match="pose: expected rigid"):
+        psm.inverse_kinematics(pose, q)
+    mirrored = psm.forward_kinematics(q).clone()
+    mirrored[:, :3, 0] *= -1  # orthonormal but det -1
+    with pytest.raises(ShapeError, match="pose: expected rigid"):
+        psm.inverse_kinematics(mirrored, q)

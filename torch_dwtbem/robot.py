@@ -681,7 +681,7 @@ class RobotKinematics(nn.Module):
         q = self._check_q(q0, "q0").clone()
         pose = as_float_tensor(pose, "pose").to(dtype=q.dtype, device=q.device)
         check_shape(pose, [q.shape[0], 4, 4], "pose")
-        check_finite(pose, "pose")
+        _check_rigid(pose, "pose")
         # bounded steps (m, rad per iteration) keep far starts from jumping branches
         options.setdefault("max_joint_velocity", math.inf)
         options.setdefault("max_linear_speed", 0.02)
@@ -815,15 +815,33 @@ def psm_base_pose_for(
     return T[0] if single else T
 
 
+def _check_rigid(T: torch.Tensor, name: str) -> None:
+    """Raise ShapeError unless every (..., 4, 4) ``T`` is a rigid transform (orthonormal,
+    right-handed rotation; last row 0 0 0 1): a scaled or sheared pose would silently scale
+    twists or be chased by the IK."""
+    check_finite(T, name)
+    tol = 1e-4 if T.dtype == torch.float32 else 1e-8
+    R = T[..., :3, :3]
+    eye = torch.eye(3, dtype=T.dtype, device=T.device)
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=T.dtype, device=T.device)
+    ok = ((R.transpose(-1, -2) @ R - eye).abs().amax((-1, -2)) < tol) & (
+        torch.linalg.det(R) > 0) & ((T[..., 3, :] - bottom).abs().amax(-1) < tol)
+    if not bool(ok.all()):
+        raise ShapeError(f"{name}: expected rigid transforms (orthonormal rotation, det +1, "
+                         f"last row 0 0 0 1)")
+
+
 def _rotate_twist(twist: torch.Tensor, base_pose: torch.Tensor, transpose: bool) -> torch.Tensor:
     twist = as_float_tensor(twist, "twist")
     check_shape(twist, ["B", 6], "twist")
+    check_finite(twist, "twist")
     base_pose = as_float_tensor(base_pose, "base_pose").to(dtype=twist.dtype,
                                                           device=twist.device)
     if base_pose.dim() == 2:
         check_shape(base_pose, [4, 4], "base_pose")
         base_pose = base_pose.expand(twist.shape[0], 4, 4)
     check_shape(base_pose, [twist.shape[0], 4, 4], "base_pose")
+    _check_rigid(base_pose, "base_pose")
     R = base_pose[:, :3, :3]
     R = R.transpose(1, 2) if transpose else R
     v = (R @ twist[:, :3, None]).squeeze(-1)
