@@ -105,6 +105,7 @@ def test_curve_from_pixels_orders_a_drawn_curve():
     assert len(part) < 0.6 * len(x)
     bridged = curve_from_pixels(gap, radius=8.0)  # (longer links: fewer points on the path)
     np.testing.assert_allclose(bridged[[0, -1], 0], [40, 599], atol=1.5)
+    assert len(curve_from_pixels(pix, smooth=np.int64(2))) == len(c)  # numpy ints are numbers
     with pytest.raises(ShapeError, match="pixels: expected at least 2"):
         curve_from_pixels(np.array([[1.0, 2.0]]))
     with pytest.raises(ShapeError, match="pixels: expected finite"):

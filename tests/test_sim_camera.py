@@ -272,6 +272,13 @@ def test_plane_depth_is_exact():
     # the interface's depth-map form of unproject
     full = cam.unproject(dr.depth)
     np.testing.assert_allclose(full[::8, ::8], pc.points, atol=1e-12)
+    # no depth at or behind the camera, as perception.depth_to_points (depth -1 was a point)
+    bad = dr.depth.copy()
+    bad[0, 0], bad[0, 8] = 0.0, -1.0
+    pcb = point_cloud(cam, bad, stride=8, frame="camera")
+    assert not pcb.valid[0, :2].any() and pcb.valid[0, 2:].all()
+    assert np.isnan(pcb.points[0, :2]).all()
+    assert point_cloud(cam, dr, stride=np.int64(8)).points.shape == (90, 160, 3)
 
 
 def test_sphere_depth_matches_ray_casting(sphere):

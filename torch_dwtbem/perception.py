@@ -72,9 +72,7 @@ def _smooth_chain(p: np.ndarray, sigma: float, *, closed: bool) -> np.ndarray:
 
 
 def _check_sigma(smooth) -> float:
-    if isinstance(smooth, bool) or not isinstance(smooth, int | float) or not smooth >= 0:
-        raise ShapeError(f"smooth: expected a Gaussian sigma >= 0 (in chain points), got "
-                         f"{smooth!r}")
+    check_number(smooth, "smooth", "a Gaussian sigma >= 0 (in chain points)", lambda v: v >= 0)
     return float(smooth)
 
 
@@ -87,6 +85,11 @@ def contour_from_mask(mask, *, all: bool = False, smooth: float = 0.0,
     centre) on a uint8 copy of the mask. Each outline is reordered to a positive shoelace
     area in (x, y) image coordinates (counter-clockwise in a y-up view) keeping OpenCV's first
     point as the start, and is not closed (no repeated end point).
+
+    Outer outlines only: holes are ignored. Where the mask touches the image border the outline
+    runs along the border (the organ is cut by the frame there; those samples are not its
+    boundary: mask them out of the signal). A part thinner than about 2 px is traced there
+    and back, with no area.
 
     Args:
         mask: (H, W) bool, integer (non-zero = inside) or float (> 0.5 = inside) array/tensor.
@@ -249,8 +252,8 @@ def depth_to_points(depth, fx: float, fy: float, cx: float, cy: float, *, stride
         raise ShapeError(f"depth: expected (..., H, W), got {tuple(d.shape)}")
     if not d.is_floating_point():
         d = d.to(torch.float64)
-    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-        raise ShapeError(f"stride: expected an int >= 1, got {stride!r}")
+    check_number(stride, "stride", "an int >= 1", lambda v: v >= 1, integer=True)
+    stride = int(stride)
     for name, val in (("fx", fx), ("fy", fy), ("cx", cx), ("cy", cy)):
         if not np.isfinite(float(val)):
             raise ShapeError(f"{name}: expected a finite number, got {val!r}")

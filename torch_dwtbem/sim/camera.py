@@ -948,7 +948,8 @@ def point_cloud(
     """Organised point cloud from a depth map (every ``stride``-th pixel in both axes).
 
     Args:
-        depth: (H, W) depth map [m] (NaN = no data) or a :class:`DepthRender`.
+        depth: (H, W) depth map [m] (NaN, 0 or negative = no data: NaN points, mask
+            False) or a :class:`DepthRender`.
     """
     dmap = depth.depth if isinstance(depth, DepthRender) else np.asarray(depth, np.float64)
     if dmap.shape != (camera.height, camera.width):
@@ -961,8 +962,10 @@ def point_cloud(
     cols = np.arange(0, camera.width, int(stride))
     pix = np.stack(np.meshgrid(cols, rows), -1).astype(np.float64)
     d = dmap[np.ix_(rows, cols)]
+    valid = np.isfinite(d) & (d > 0)  # (as perception.depth_to_points: no depth at or behind 0)
+    d = np.where(valid, d, np.nan)
     pts = camera.unproject(pix, d, frame=frame)
-    return PointCloud(pts, np.isfinite(d), pix)
+    return PointCloud(pts, valid, pix)
 
 
 # --------------------------------------------------------------------------- observations
