@@ -298,6 +298,13 @@ def test_data_driven_servo_bad_input():
     bad = make_signal(torch.full((2, 1, 8), float("nan"), dtype=torch.float64), "curve")
     with pytest.raises(ShapeError, match="finite"):
         servo(bad, sig, pts)
+    # a NaN or negative gain or damping would give NaN commands or servo away from the target
+    nan = float("nan")
+    for kwargs, name in ((dict(gain=nan), "gain"), (dict(gain=-1.0), "gain"),
+                         (dict(damping=nan), "damping"), (dict(tolerance=-1.0), "tolerance"),
+                         (dict(min_motion=-1.0), "min_motion")):
+        with pytest.raises(ShapeError, match=name):
+            DataDrivenServo(flat, **kwargs)
     with pytest.raises(ShapeError, match="ShapeSignal"):
         servo(torch.zeros(2, 1, 8), sig, pts)
     servo(sig, sig, pts)
@@ -431,6 +438,13 @@ def test_online_fem_jacobian_equals_plant_finite_differences():
         return (800.0 * cam[..., :2] / -cam[..., 2:]).flatten(1)
 
     servo = OnlineFEMServo(tets, fixed, gripped, observe, nu=0.4, eps=1e-6)
+    for kwargs, name in ((dict(gain=-1.0), "gain"), (dict(damping=-1.0), "damping"),
+                         (dict(max_step=0.0), "max_step")):
+        with pytest.raises(ShapeError, match=name):
+            OnlineFEMServo(tets, fixed, gripped, observe, nu=0.4, **kwargs)
+    blind = OnlineFEMServo(tets, fixed, gripped, lambda x: observe(x) * float("nan"), nu=0.4)
+    with pytest.raises(ShapeError, match=r"observe\(nodes\): expected finite"):
+        blind.interaction_jacobian(nodes0[None])
     J, f0 = servo.interaction_jacobian(nodes0[None].repeat(2, 1, 1))
     assert J.shape == (2, 8, 9)
     # the plant, moved by eps along each gripper DOF, finite differences taken here

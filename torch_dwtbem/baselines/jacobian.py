@@ -22,7 +22,13 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from .._checks import ShapeError, check_finite, check_power_of_two_divisible, check_shape
+from .._checks import (
+    ShapeError,
+    check_finite,
+    check_number,
+    check_power_of_two_divisible,
+    check_shape,
+)
 from ..secant import broyden_update, damped_solve
 from ._common import BaselineInfo, check_pair, saturate
 
@@ -115,10 +121,13 @@ class DataDrivenServo(nn.Module):
             raise ValueError(f"exploration_size: expected > 0, got {exploration_size}")
         if not 0.0 < broyden_alpha <= 1.0:
             raise ValueError(f"broyden_alpha: expected a value in (0, 1], got {broyden_alpha}")
-        if damping < 0:
-            raise ValueError(f"damping: expected >= 0, got {damping}")
-        if max_step is not None and not max_step > 0:
-            raise ValueError(f"max_step: expected > 0 or None, got {max_step}")
+        check_number(gain, "gain", "a number > 0", lambda v: v > 0)
+        check_number(damping, "damping", "a number >= 0", lambda v: v >= 0)
+        if max_step is not None:
+            check_number(max_step, "max_step", "None or a number > 0", lambda v: v > 0)
+        for name, value in (("min_motion", min_motion), ("tolerance", tolerance)):
+            if value is not None:
+                check_number(value, name, "None or a number >= 0", lambda v: v >= 0)
         self.feature_fn = feature_fn
         self.gain = float(gain)
         self.exploration_steps = exploration_steps

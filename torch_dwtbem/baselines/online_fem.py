@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .._checks import ShapeError, check_finite, check_shape
+from .._checks import ShapeError, check_finite, check_number, check_shape
 from .._linalg import solve
 from ..secant import damped_solve
 from ._common import BaselineInfo, check_pair, check_signal, saturate
@@ -250,6 +250,10 @@ class OnlineFEMServo(nn.Module):
             raise ValueError(f"eps: expected > 0, got {eps}")
         if not 0.0 <= nu < 0.5:
             raise ValueError(f"nu: expected a value in [0, 0.5), got {nu}")
+        check_number(gain, "gain", "a number > 0", lambda v: v > 0)
+        check_number(damping, "damping", "a number >= 0", lambda v: v >= 0)
+        if max_step is not None:
+            check_number(max_step, "max_step", "None or a number > 0", lambda v: v > 0)
         tets_t = torch.as_tensor(np.asarray(tets) if not isinstance(tets, torch.Tensor) else tets)
         check_shape(tets_t, ["T", 4], "tets")
         self.register_buffer("tets", tets_t.to(torch.int64), persistent=False)
@@ -341,6 +345,7 @@ class OnlineFEMServo(nn.Module):
         stacked = torch.cat([nodes[:, None], nodes[:, None] + self.eps * U], dim=1)
         feats = self.observe(stacked.reshape(B * (D + 1), V, 3))
         check_shape(feats, [B * (D + 1), "F"], "observe(nodes)")
+        check_finite(feats, "observe(nodes)")
         feats = feats.view(B, D + 1, -1)
         J = (feats[:, 1:] - feats[:, :1]).transpose(1, 2) / self.eps
         return J, feats[:, 0]
@@ -350,6 +355,7 @@ class OnlineFEMServo(nn.Module):
         B = s["B"]
         G = len(self.gripped)
         check_shape(gripper_points, [B, G, "2|3"], "gripper_points")
+        check_finite(gripper_points, "gripper_points")
         J, f_model = self.interaction_jacobian(nodes)
         if self.feature_fn is not None:
             if current is None or isinstance(target, torch.Tensor):
