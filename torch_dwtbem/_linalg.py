@@ -13,6 +13,8 @@ the torch call itself.
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 from torch import Tensor
 
@@ -34,17 +36,12 @@ def lu_factor_ex(A: Tensor, *, out: tuple[Tensor, Tensor, Tensor] | None = None)
         if out is None:
             return torch.linalg.lu_factor_ex(A)
         return torch.linalg.lu_factor_ex(A, out=out)
-    n = A.shape[-1]
     batch = A.shape[:-2]
     if out is None:
-        flat = A.reshape(-1, n, n)
-        parts = [torch.linalg.lu_factor_ex(M) for M in flat]
-        LU = torch.stack([p[0] for p in parts]).reshape(*batch, n, n)
-        piv = torch.stack([p[1] for p in parts]).reshape(*batch, n)
-        info = torch.stack([p[2] for p in parts]).reshape(batch)
-        return LU, piv, info
+        out = (torch.empty_like(A), A.new_empty((*batch, A.shape[-1]), dtype=torch.int32),
+               A.new_empty(batch, dtype=torch.int32))
     LU, piv, info = out
-    for idx in _indices(batch):  # into the given buffers (in place when LU is A itself)
+    for idx in itertools.product(*map(range, batch)):  # into the buffers (in place if LU is A)
         torch.linalg.lu_factor_ex(A[idx], out=(LU[idx], piv[idx], info[idx]))
     return LU, piv, info
 
@@ -73,12 +70,3 @@ def solve(A: Tensor, B: Tensor) -> Tensor:
     X = [torch.linalg.solve(a, b) for a, b in zip(As, Bs, strict=True)]
     return torch.stack(X).reshape(*batch, n, k)
 
-
-def _indices(batch: torch.Size):
-    """Every index tuple of a batch shape, row-major."""
-    if len(batch) == 0:
-        yield ()
-        return
-    for i in range(batch[0]):
-        for rest in _indices(batch[1:]):
-            yield (i, *rest)

@@ -16,26 +16,23 @@ _USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, IsADirectoryErro
                 NotADirectoryError, PermissionError)
 
 
-def _positive_int(text: str) -> int:
-    """argparse type: an int >= 1 (0 iterations or threads runs nothing useful)."""
-    try:
-        value = int(text)
-    except ValueError:  # else argparse names the function: "invalid _positive_int value"
-        value = None
-    if value is None or value < 1:
-        raise argparse.ArgumentTypeError(f"expected an int >= 1, got {text}")
-    return value
+def _int_at_least(low: int):
+    """argparse type: an int >= ``low`` (1 for counts: 0 iterations or threads runs nothing
+    useful; 0 for a seed)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:  # else argparse names the function: "invalid parse value"
+            value = None
+        if value is None or value < low:
+            raise argparse.ArgumentTypeError(f"expected an int >= {low}, got {text}")
+        return value
+    parse.__name__ = "int"
+    return parse
 
 
-def _non_negative_int(text: str) -> int:
-    """argparse type: an int >= 0 (a seed)."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = None
-    if value is None or value < 0:
-        raise argparse.ArgumentTypeError(f"expected an int >= 0, got {text}")
-    return value
+_positive_int = _int_at_least(1)
+_non_negative_int = _int_at_least(0)
 
 
 def _float_in(lo: float, hi: float, *, hi_open: bool = False):

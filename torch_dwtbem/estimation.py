@@ -26,7 +26,7 @@ from typing import Literal, NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._checks import ShapeError, check_finite, check_number, check_solver_dtype
+from ._checks import ShapeError, check_finite, check_number, check_scenes, check_solver_dtype
 from .bem.model import JacobianParts
 from .bem.prediction import predict_motion
 
@@ -131,9 +131,10 @@ class ChebyshevPrediction:
 def _flat(x, name: str, batch: int | None) -> Tensor:
     if not isinstance(x, Tensor):
         raise ShapeError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
-    if x.dim() < 2 or (batch is not None and x.shape[0] != batch) or x.shape[0] == 0:
+    if x.dim() < 2 or (batch is not None and x.shape[0] != batch):
         want = "(B, n)" if batch is None else f"({batch}, n)"
-        raise ShapeError(f"{name}: expected {want} with B >= 1, got {tuple(x.shape)}")
+        raise ShapeError(f"{name}: expected {want}, got {tuple(x.shape)}")
+    check_scenes(x, name)
     check_solver_dtype(x, name)
     check_finite(x, name)
     return x.reshape(x.shape[0], -1)
