@@ -312,6 +312,25 @@ def test_velocity_limits(psm):
     assert float(got[0, 3:].norm()) == pytest.approx(0.1, rel=0.01)
 
 
+def test_cartesian_limits_hold_on_the_achieved_twist(psm):
+    # anywhere in the joint ranges, singular configurations included: the damped solution
+    # shrinks (v / L, w) as a whole and can turn it, so |w| alone overshot by up to 7 % before
+    gen = torch.Generator().manual_seed(11)
+    q = random_q(2000, margin=0.0, gen=gen)
+    twist = torch.randn(2000, 6, generator=gen, dtype=torch.float64) * torch.tensor(
+        [0.05] * 3 + [1.0] * 3, dtype=torch.float64)
+    res = psm.joint_velocity(q, twist, 1e-3, max_linear_speed=0.01, max_angular_speed=0.1,
+                             max_joint_velocity=math.inf)
+    got = (psm.jacobian(q) @ res.qdot[..., None]).squeeze(-1)
+    assert float(got[:, :3].norm(dim=1).max()) <= 0.01 * (1 + 2e-9)
+    assert float(got[:, 3:].norm(dim=1).max()) <= 0.1 * (1 + 2e-9)
+    damped = res.damping > 0
+    assert bool(damped.any())  # the sample reaches the damped region where it mattered
+    # away from it the limits act on the twist alone: nothing else is scaled
+    clear = ~damped & ~res.locked.any(1)
+    assert bool((res.scale[clear] == 1).all())
+
+
 def test_servo_cv_float32():
     psm = PSM.from_urdf().to(torch.float32)
     q = random_q(4, margin=0.2, insertion=(0.08, 0.2)).float()
@@ -655,6 +674,37 @@ def test_arm_commands_need_one_row_per_arm(psm):
     np.testing.assert_array_equal(fakes[1].q, q0n + 0.01)
     adapter.servo_jp(torch.as_tensor(q0n))
     assert [len(f.sent) for f in fakes] == [1, 1]
+
+
+def test_adapter_refuses_servo_jumps_and_sends_nothing(psm):
+    """servo_cp sent one IK solution at once: a pose 5 cm away went to the position loop as
+    one jump. Servo commands beyond speed limit x max_servo_interval are refused now."""
+    q0 = psm_nominal_joints(0.1).reshape(-1).numpy()
+    fakes = [FakeDVRKArm(q0), FakeDVRKArm(q0)]
+    arms = DVRKArmAdapter(fakes, psm)
+    far = psm.forward_kinematics(torch.as_tensor(q0)[None])[0].clone()
+    far[2, 3] -= 0.05  # 5 cm deeper: ~5 cm of insertion
+    with pytest.raises(ValueError, match=r"joint insertion of arm 0 would move 0\.05.* more "
+                                         r"than 0\.02 .*move_jp / move_cp"):
+        arms.servo_cp(far)
+    jump = np.zeros(6)
+    jump[1] = 0.2  # 0.2 rad of pitch: more than 1.5 rad/s x 0.1 s
+    with pytest.raises(ValueError, match=r"joint pitch of arm 1 would move 0\.2 from"):
+        arms.servo_jr(torch.as_tensor(np.stack([0 * jump, jump])))
+    with pytest.raises(ValueError, match=r"joint pitch of arm 0 would move 0\.2 from"):
+        arms.servo_jp(torch.as_tensor(q0 + jump))
+    assert not any(f.sent for f in fakes)  # nothing went to either arm
+    # streaming and small steps pass; large moves go through move_jp; the check can be lifted
+    stream_twist(arms, torch.tensor([[0.01, 0, 0, 0, 0, 0.1]] * 2, dtype=torch.float64), 1e-3)
+    arms.servo_jr(torch.as_tensor(0.5 * jump))
+    assert [len(f.sent) for f in fakes] == [2, 2]
+    assert arms.move_jp(torch.as_tensor(q0 + jump)).wait()
+    lifted = DVRKArmAdapter(FakeDVRKArm(q0), psm, max_servo_interval=None)
+    lifted.servo_cp(far)
+    np.testing.assert_allclose(lifted._arms[0].q[2], q0[2] + 0.05, atol=1e-6)
+    for bad in (0.0, -1.0, math.nan, "x"):
+        with pytest.raises(ValueError, match="max_servo_interval"):
+            DVRKArmAdapter(FakeDVRKArm(q0), psm, max_servo_interval=bad)
 
 
 class _LaggingArm:

@@ -240,7 +240,8 @@ class JointVelocity(NamedTuple):
 
     qdot (B, n) joint velocities; sigma_min (B,) smallest singular value of the scaled
     Jacobian (all joints); damping (B,) the damping lambda used; locked (B, n) bool, joints held at a limit;
-    scale (B,) factor (<= 1) applied to meet the joint velocity limits.
+    scale (B,) factor (<= 1) applied to meet the joint velocity limits and the Cartesian
+    speed limits on the achieved twist ``J qdot``.
     """
 
     qdot: torch.Tensor
@@ -536,8 +537,9 @@ class RobotKinematics(nn.Module):
         within ``dt`` are given the velocity that lands them on it (zero if already there and
         pushed outward; a joint outside its range moves back at most at its speed limit) and
         the others re-solve for the remaining twist; repeated until no joint crosses. The twist
-        is first clipped to the Cartesian speed limits, then all joint velocities are scaled by
-        one factor to meet the joint speed limits (direction kept).
+        is first clipped to the Cartesian speed limits; then all joint velocities are scaled by
+        one factor (direction kept) so that the achieved twist ``J qdot`` meets the Cartesian
+        limits and every joint its speed limit.
 
         Args:
             q: (B, n) joint positions.
@@ -635,8 +637,20 @@ class RobotKinematics(nn.Module):
             back = torch.where(outside, torch.maximum(torch.minimum(back, vmax), -vmax), back)
             qd_locked = torch.where(hit, back, qd_locked)
             locked = locked | hit
-        ratio = (qd.abs() / vmax).amax(dim=1)
-        scale = torch.where(ratio > 1.0, 1.0 / ratio.clamp_min(1.0), torch.ones_like(ratio))
+        # the damped solution contracts the scaled twist (v / L, w) as a whole, not v and w
+        # apart: near a singularity the achieved |w| exceeded its limit by up to 7 % (in ~5 %
+        # of random configurations), so the achieved twist J qdot is checked and the joint
+        # velocities scaled back along their direction (an undamped solve meets the limit up
+        # to round-off: left as it is)
+        cart = torch.ones(B, dtype=q.dtype, device=q.device)
+        if max_linear_speed is not None or max_angular_speed is not None:
+            got = (J @ qd[..., None]).squeeze(-1)
+            for limit, part in ((max_linear_speed, got[:, :3]), (max_angular_speed, got[:, 3:])):
+                if limit is not None:
+                    over = part.norm(dim=1) / limit
+                    cart = torch.where(over > 1 + 1e-9, torch.minimum(cart, 1 / over), cart)
+        ratio = (cart[:, None] * qd.abs() / vmax).amax(dim=1)
+        scale = cart * torch.where(ratio > 1.0, 1.0 / ratio.clamp_min(1.0), torch.ones_like(ratio))
         qd = qd * scale[:, None]
         return JointVelocity(qd, sigma, lam2.sqrt(), locked, scale)
 
@@ -1118,12 +1132,21 @@ class DVRKArmAdapter:
     matches the dVRK's. Reads return ``(value, t)`` (``t`` None when the arm gives none),
     where the dVRK client returns the value alone unless asked.
 
+    Servo commands (``servo_jp``, ``servo_jr``, ``servo_cp``, :func:`stream_twist`) go
+    straight to the arm's position loop, which does not interpolate: each is meant to be a
+    small step of a stream. One that would move a joint from its setpoint by more than its
+    URDF speed limit times ``max_servo_interval`` (e.g. a ``servo_cp`` to a pose 5 cm away)
+    is refused with a ValueError and nothing is sent to any arm; ``move_jp`` / ``move_cp``
+    (the arm's own trajectory generator) make large moves.
+
     Args:
         arm: a dVRK Python client arm (``dvrk.psm``/crtk-style) or a list of them.
         psm: kinematics (None: the shipped PSM).
+        max_servo_interval: [s] the check above (0.1: 0.15 rad for the first two joints, 2 cm
+            of insertion); None disables it.
     """
 
-    def __init__(self, arm, psm: PSM | None = None):
+    def __init__(self, arm, psm: PSM | None = None, *, max_servo_interval: float | None = 0.1):
         self.batched = isinstance(arm, (list, tuple))
         self._arms = list(arm) if self.batched else [arm]
         if not self._arms:
@@ -1140,6 +1163,8 @@ class DVRKArmAdapter:
         self.body = _JacobianView(self._body_jacobian)
         self._t0 = None
         self._sent = None  # (B, 6) the last joint positions sent (servo_jp / move_jp)
+        self.max_servo_interval = _positive_option("max_servo_interval", max_servo_interval,
+                                                   none=True)
 
     def _out(self, x):
         return x if self.batched else x[0]
@@ -1206,13 +1231,36 @@ class DVRKArmAdapter:
         q = as_float_tensor(q, "q").to(self.psm.dtype)
         q = self.psm._check_q(_arm_rows(q, self.batch_size, self.psm.n_joints, "q"), "q")
         q = torch.minimum(torch.maximum(q, self.psm.lower.to(q)), self.psm.upper.to(q))
+        if name == "servo_jp":
+            self._check_servo_step(q)
         arr = q.detach().cpu().numpy()
         out = [getattr(a, name)(arr[i].copy()) for i, a in enumerate(self._arms)]
         self._sent = q.detach().clone()
         return out
 
+    def _check_servo_step(self, q: torch.Tensor) -> None:
+        """Refuse servo positions q (B, n) too far from the setpoint (see the class
+        docstring), before anything is sent."""
+        if self.max_servo_interval is None:
+            return
+        ref = self.setpoint_jp()[0]
+        ref = ref if self.batched else ref[None]
+        step = (q - ref.to(q)).abs()
+        limit = self.psm.velocity_limits.to(q) * self.max_servo_interval
+        over = step > limit
+        if bool(over.any()):
+            b, j = [int(v) for v in torch.nonzero(over)[0]]
+            raise ValueError(
+                f"servo_jp: joint {self.psm.joint_names[j]} of arm {b} would move "
+                f"{float(step[b, j]):.4g} from its setpoint in one servo command, more than "
+                f"{float(limit[j]):.4g} (its speed limit x max_servo_interval = "
+                f"{self.max_servo_interval:g} s); nothing was sent. Stream smaller steps "
+                "(stream_twist), use move_jp / move_cp for large moves, or raise "
+                "max_servo_interval")
+
     def servo_jp(self, q) -> None:
-        """Send joint positions (clamped to the model's limits) to every arm."""
+        """Send joint positions (clamped to the model's limits) to every arm (refused when
+        too far from the setpoint: see the class docstring)."""
         self._send("servo_jp", q)
 
     def servo_jr(self, dq) -> None:
