@@ -513,6 +513,14 @@ def test_online_fem_servo_closed_loop_and_cond():
         servo(None, target, torch.zeros(1, 2, 3), nodes=plant(p))
     with pytest.raises(ShapeError, match="target"):
         servo(None, make_signal(torch.zeros(1, 2, 8)), p, nodes=plant(p))
+    # non-finite gripper points or observations raise (they gave a finite command, or NaN
+    # reached the SVD)
+    with pytest.raises(ShapeError, match="gripper_points"):
+        servo(None, target, torch.full_like(p, math.nan), nodes=plant(p))
+    nan_view = OnlineFEMServo(tets, fixed, gripped, lambda x: observe(x) * math.nan, nu=0.4,
+                              rest_nodes=nodes0, linearize="rest")
+    with pytest.raises(ShapeError, match=r"observe\(nodes\)"):
+        nan_view(None, target, p, nodes=plant(p))
 
 
 def test_online_fem_from_sim_scene():
