@@ -17,7 +17,7 @@ nu is identified when the spread is large against the residual and the best nu i
 truth; where the spread is a fraction of the residual, any mismatch moves the minimum
 anywhere on [0, 0.5). Writes ``<out>/nu_identifiability.{json,md,png}``.
 
-    python benchmarks/nu_identifiability.py                  # 10 rows, 20 scenes: ~8 min
+    python benchmarks/nu_identifiability.py                  # 12 rows, 20 scenes: ~10 min
     python benchmarks/nu_identifiability.py --scenes 4 --rows contour_linear_30
 """
 
@@ -49,6 +49,9 @@ ROWS = {
     "surface_fixed_linear_45": ("surface", "linear", 0.45, FIXED),
     "surface_fixed_shallow_linear_30": ("surface", "linear", 0.30, FIXED_SHALLOW),
     "surface_fixed_shallow_linear_45": ("surface", "linear", 0.45, FIXED_SHALLOW),
+    # plane stress (nu -> nu / (1 + nu)) instead of plane strain for the outline's 2D model
+    "contour_stress_linear_30": ("contour", "linear", 0.30, {"plane": "stress"}),
+    "contour_stress_linear_45": ("contour", "linear", 0.45, {"plane": "stress"}),
     "contour_nh_30": ("contour", "neo_hookean", 0.30, {}),
     "contour_nh_45": ("contour", "neo_hookean", 0.45, {}),
 }
