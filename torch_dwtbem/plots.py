@@ -121,8 +121,12 @@ def plot_nu_profiles(path, rows: dict) -> None:
         rows: name -> dict(nu=(P,), objective=(P, B), truth=float).
     """
     plt = _pyplot()
-    fig, axes = plt.subplots(1, len(rows), figsize=(4.2 * len(rows), 3.6), squeeze=False)
-    for ax, (name, row) in zip(axes[0], rows.items(), strict=True):
+    cols = min(4, len(rows))  # a grid: a dozen rows in one line were too wide to read
+    lines = -(-len(rows) // cols)
+    fig, axes = plt.subplots(lines, cols, figsize=(4.2 * cols, 3.4 * lines), squeeze=False)
+    for ax in axes.flat[len(rows):]:
+        ax.set_visible(False)
+    for ax, (name, row) in zip(axes.flat, rows.items(), strict=False):
         nu = np.asarray(row["nu"])
         obj = np.asarray(row["objective"])
         ratio = obj / np.maximum(obj.min(0, keepdims=True), np.finfo(float).tiny)
@@ -133,7 +137,8 @@ def plot_nu_profiles(path, rows: dict) -> None:
         ax.set_xlabel("nu")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
-    axes[0, 0].set_ylabel("objective / its minimum")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("objective / its minimum")
     fig.tight_layout()
     fig.savefig(pathlib.Path(path), dpi=100)
     plt.close(fig)
