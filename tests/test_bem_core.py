@@ -586,6 +586,40 @@ def test_jacobian_nu_override():
         bem.jacobian(b, pts, nu=0.7)
 
 
+def test_nu_is_checked_where_it_is_and_moved_to_the_geometry():
+    """A tensor nu on another device than the parts (a CPU module's nu with cuda geometry)
+    met them in the premix factors and raised; it is checked, then moved (autograd kept)."""
+    from torch_dwtbem.bem.model import _validate_nu
+
+    like = torch.empty(1, dtype=F64, device="meta")  # stands for a second device
+    x = torch.tensor(0.3, dtype=F64, requires_grad=True)
+    out = _validate_nu(x, like)
+    assert out.device.type == "meta" and out.requires_grad
+    assert _validate_nu(torch.tensor([0.1, 0.2], dtype=F64), like).device.type == "meta"
+    with pytest.raises(ValueError, match="nu"):
+        _validate_nu(torch.tensor(0.7, dtype=F64), like)
+
+
+@pytest.mark.gpu
+def test_cpu_module_on_cuda_geometry():
+    """A CPU BEM on cuda boundaries and points: every public path gives the CPU values."""
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    nodes, pts = blob(32)[None], PTS[None]
+    u = 0.01 * torch.randn(1, 32, 2, dtype=F64)
+    cpu_b, cuda_b = Boundary.polyline(nodes, True), Boundary.polyline(nodes.cuda(), True)
+    for options in ({}, {"regularization": 1e-3}):
+        bem = BEM(nu=0.35, learnable=False, **options)
+        with torch.no_grad():
+            torch.testing.assert_close(bem.jacobian(cuda_b, pts.cuda()).cpu(),
+                                       bem.jacobian(cpu_b, pts), rtol=1e-9, atol=1e-12)
+        torch.testing.assert_close(
+            bem.displacement_gradient(cuda_b, u.cuda(), pts.cuda()).cpu(),
+            bem.displacement_gradient(cpu_b, u, pts), rtol=1e-9, atol=1e-12)
+        torch.testing.assert_close(bem.rotation(cuda_b, u.cuda(), pts.cuda()).cpu(),
+                                   bem.rotation(cpu_b, u, pts), rtol=1e-9, atol=1e-12)
+
+
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
 def test_nonfinite_jacobian_raises(bad):
     """A non-finite entry anywhere in A (here through one bad pre-integrated entry, in a batch

@@ -115,3 +115,24 @@ def test_slab_model_runs_the_surface_row_per_model(one_thread, tmp_path):
     assert "| surface | 0 | fixed_shallow (slab_underside=fixed, gripper_depth=0.25) |" in md
     with pytest.raises(SystemExit):
         module.main(["--models", "thick", "--out", str(tmp_path)])
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("modality, options", [
+    ("contour", {"rotation": 10.0}),  # the targets' rotation: drawn on the CPU
+    ("contour", {"robot": "psm"}),
+    ("curve3d", {}),
+    ("surface", {}),
+])
+def test_run_benchmark_on_cuda_follows_the_cpu_run(modality, options):
+    """`dwtbem bench --device cuda`: DWT-BEM on the GPU, the plant and the camera on the CPU.
+    Its first control step raised before (the camera's z axis and the failed-scene mask were
+    CPU tensors meeting cuda commands; rotated targets mixed the devices too)."""
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    kw = dict(mesh="kidney", modality=modality, scenes=2, max_iterations=3, progress=False,
+              **options)
+    gpu = run_benchmark(device="cuda", **kw).record
+    cpu = run_benchmark(device="cpu", **kw).record
+    for g, c in zip(gpu["episodes"], cpu["episodes"], strict=True):
+        assert g["final_error"] == pytest.approx(c["final_error"], rel=1e-6, abs=1e-9)

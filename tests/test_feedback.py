@@ -385,6 +385,23 @@ def test_to_world_angular_and_approach(kidney, moved):
     torch.testing.assert_close(torch.atan2(d[..., 1], d[..., 0]), angle, rtol=1e-9, atol=1e-9)
 
 
+def test_to_world_makes_no_tensor_on_the_default_device(kidney, moved):
+    """The camera's z axis was made on the default device (CPU): every cuda bench run failed
+    on its first command (a (3,) CPU tensor times a cuda one)."""
+    _, pos = moved
+    fb = Feedback(kidney, "contour", 2)
+    B, G = pos.shape[:2]
+    cmd = ServoCommand(torch.ones(B, G, 2, dtype=torch.float64),
+                       torch.full((B, G), 0.1, dtype=torch.float64),
+                       torch.full((B, G), 0.02, dtype=torch.float64))
+    want = fb.to_world(cmd, pos)
+    with torch.device("meta"):  # a tensor made without device= would land here
+        got = fb.to_world(cmd, pos)
+    for g, w in zip(got, want, strict=True):
+        assert g.device.type == "cpu"
+        torch.testing.assert_close(g, w, rtol=0, atol=0)
+
+
 def test_to_world_3d_passthrough(kidney, moved):
     _, pos = moved
     fb = Feedback(kidney, "curve3d", 2)

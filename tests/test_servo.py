@@ -189,6 +189,22 @@ def test_target_batch_one_broadcasts():
     torch.testing.assert_close(cmd.linear, ref.linear)
 
 
+def test_current_on_the_device_target_and_points_anywhere(device):
+    """The command follows ``current``'s device; a target or gripper points elsewhere (a
+    CPU target with a cuda observation) are moved, not mixed (a same-dtype CPU target was
+    kept as it was and raised in the alignment). Three steps with the online estimator."""
+    tgt = contour(bump=0.03, shift=(3.0, 2.0))
+    ref_servo, servo = ShapeServo(levels=3), ShapeServo(levels=3)
+    pts = grippers()
+    for k in range(3):
+        cur = contour(bump=0.01 * k)
+        ref, ref_info = ref_servo(cur, tgt, pts)
+        cmd, info = servo(cur.to(device=device), tgt, pts)
+        assert cmd.linear.device.type == device.type
+        torch.testing.assert_close(cmd.linear.cpu(), ref.linear, rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(info.nu.cpu(), ref_info.nu, rtol=1e-9, atol=1e-12)
+
+
 def test_float32_matches_float64():
     tgt = contour(bump=0.03, shift=(3.0, 2.0))
     c64, _ = ShapeServo(levels=3)(contour(), tgt, grippers())

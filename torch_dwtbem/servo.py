@@ -465,8 +465,9 @@ class ShapeServo(nn.Module):
                 mask=target.mask.expand(B, *target.mask.shape[1:]),
                 completeness=target.completeness.expand(B),
             )
-        target = target.to(dtype=dtype, device=dev) if target.values.dtype != dtype else target
-        points = gripper_points.to(dtype)
+        if target.values.dtype != dtype or target.values.device != dev:
+            target = target.to(dtype=dtype, device=dev)
+        points = gripper_points.to(device=dev, dtype=dtype)
         # a new batch, sampling, modality or gripper count is a new episode (the windows and
         # histories of the old one do not fit it)
         signature = (B, current.kind, tuple(current.values.shape[1:]), G, dtype, dev)

@@ -100,7 +100,9 @@ def _validate_nu(nu, like: Tensor) -> Tensor:
         ok = bool(((v >= 0) & (v < 0.5)).all())
     if not ok:
         raise ValueError(f"nu: expected Poisson's ratio in [0, 0.5), got {v.cpu().tolist()}")
-    return nu
+    # (checked where it is) a tensor nu keeps its dtype and autograd but goes to the
+    # geometry's device: a CPU module's nu meets cuda parts in the premix factors
+    return nu.to(device=like.device)
 
 
 _SOLVE_CHUNK = 64  # scenes per batched solve in JacobianParts.jacobian
@@ -1203,7 +1205,7 @@ class BEM(nn.Module):
         )
 
     def _nu_for(self, like: Tensor) -> Tensor:
-        return self.nu.to(like.dtype)
+        return self.nu.to(device=like.device, dtype=like.dtype)
 
     def jacobian(self, boundary: Boundary, points: Tensor, *, nu: Tensor | float | None = None
                  ) -> Tensor:

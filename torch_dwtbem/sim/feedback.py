@@ -281,7 +281,8 @@ class Feedback:
             cam = cam + torch.stack([torch.zeros_like(depth), torch.zeros_like(depth),
                                      approach.to(dtype) * depth], -1)
         delta = self.camera.vector_to_world(cam)
-        axis = self.camera.vector_to_world(torch.tensor([0.0, 0.0, 1.0], dtype=dtype))
+        axis = self.camera.vector_to_world(
+            torch.tensor([0.0, 0.0, 1.0], dtype=dtype, device=delta.device))
         rot = torch.zeros_like(delta) if angular is None else angular.to(dtype)[..., None] * axis
         return delta, rot
 

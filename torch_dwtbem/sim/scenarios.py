@@ -59,7 +59,8 @@ def make_targets(scene, *, seed: int = 0, min_move: float = 0.01, max_move: floa
                          f"(magnitudes [deg]), got {min_rotation_deg}, {rotation_deg}")
     g = torch.Generator().manual_seed(seed)
     B, G = scene.batch_size, scene.num_grippers
-    pos = scene.gripper_positions.to(torch.float64)
+    # (on the CPU with the generator's draws: the targets are host data, moved by the plant)
+    pos = scene.gripper_positions.detach().to("cpu", torch.float64)
     phi = 2 * math.pi * torch.rand(B, G, generator=g, dtype=torch.float64)
     length = min_move + (max_move - min_move) * torch.rand(B, G, generator=g, dtype=torch.float64)
     delta = torch.stack([length * phi.cos(), length * phi.sin(), torch.zeros_like(phi)], -1)
@@ -130,7 +131,7 @@ class EpisodeLog:
             it was and the others go on).
         iterations: (B,) iterations until the scene was held (or K).
         unit: "px" or "m".
-        tips: list of (B, G, 3) tool-tip / gripper positions per iteration [m].
+        tips: list of (B, G, 3) tool-tip / gripper positions per iteration [m] (on the CPU).
     """
 
     error: Tensor
@@ -192,7 +193,7 @@ def run_episodes(
     B = scene.batch_size
     errors = [feedback.truth_error(scene.nodes, target_signal, targets.nodes)]
     surf = [surface_error(scene.nodes, targets.nodes, feedback.mesh)]
-    seconds, obs_s, plant_s, nus, conds, tips = [], [], [], [], [], [scene.gripper_positions]
+    seconds, obs_s, plant_s, nus, conds, tips = [], [], [], [], [], [scene.gripper_positions.cpu()]
     held_at = torch.full((B,), -1, dtype=torch.long)
     failed = torch.zeros(B, dtype=torch.bool)  # scenes whose plant could not follow
     status = reason = ("running",) * B
@@ -204,7 +205,7 @@ def run_episodes(
         command, info = _controller_call(controller, current, target_signal, points, scene)
         t2 = time.perf_counter()
         delta, rotation = feedback.to_world(command, scene.gripper_positions)
-        keep = (~failed).to(delta.dtype)[:, None, None]
+        keep = (~failed).to(device=delta.device, dtype=delta.dtype)[:, None, None]
         delta, rotation = delta * keep, rotation * keep
         if rig is not None:
             q_before = rig.q.clone()
@@ -243,7 +244,7 @@ def run_episodes(
                      else torch.full((B,), float("nan")))
         errors.append(feedback.truth_error(scene.nodes, target_signal, targets.nodes))
         surf.append(surface_error(scene.nodes, targets.nodes, feedback.mesh))
-        tips.append(scene.gripper_positions)
+        tips.append(scene.gripper_positions.cpu())
         held = torch.tensor([s not in ("running", "refining", "exploring", "servoing")
                              for s in status])
         held_at = torch.where(held & (held_at < 0), torch.tensor(k + 1), held_at)
