@@ -136,3 +136,46 @@ def test_run_benchmark_on_cuda_follows_the_cpu_run(modality, options):
     cpu = run_benchmark(device="cpu", **kw).record
     for g, c in zip(gpu["episodes"], cpu["episodes"], strict=True):
         assert g["final_error"] == pytest.approx(c["final_error"], rel=1e-6, abs=1e-9)
+
+
+@pytest.mark.parametrize("modality", ["contour", "curve2d", "curve3d", "surface"])
+def test_controllers_make_no_tensor_on_the_default_device(modality, monkeypatch, one_thread):
+    """Every method's control step keeps to its inputs' device: run under a `meta` default
+    device, a tensor made without ``device=`` lands there and any mix with the CPU inputs
+    raises. (The bug class behind `dwtbem bench --device cuda` failing on its first step;
+    a GPU-free stand-in for the cuda test above.)"""
+    from torch_dwtbem.bench import make_controller
+    from torch_dwtbem.sim import Scene, TetMesh, default_mesh_path
+    from torch_dwtbem.sim.feedback import Feedback
+    from torch_dwtbem.sim.scenarios import _controller_call
+
+    real = torch.as_tensor
+
+    def as_tensor(x, *args, **kwargs):  # a tensor as it is (the mode would move it)
+        return x if isinstance(x, torch.Tensor) and not args and not kwargs else real(
+            x, *args, **kwargs)
+
+    mesh = TetMesh.load(default_mesh_path("kidney"))
+    for method in bench.METHODS:
+        if method == "fft" and modality == "surface":
+            continue
+        scene = Scene(mesh, "linear", batch_size=2)
+        feedback = Feedback(mesh, modality, 2)
+        feedback.place_occluders(scene.nodes)
+        moved = scene.move_grippers(
+            torch.full((2, scene.num_grippers, 3), 0.005, dtype=torch.float64)).clone()
+        target = feedback.observe(moved, truth=True)
+        scene.reset()
+        current = feedback.observe(scene.nodes)
+        points = feedback.gripper_points(scene.gripper_positions)
+        controller = make_controller(method, modality=modality, scene=scene, feedback=feedback,
+                                     target_nodes=moved)
+        want = _controller_call(controller, current, target, points, scene)[0]
+        with monkeypatch.context() as m:
+            m.setattr(torch, "as_tensor", as_tensor)
+            for _ in range(5):  # past the data-driven baselines' exploration moves
+                with torch.device("meta"):
+                    got = _controller_call(controller, current, target, points, scene)[0]
+        got = getattr(got, "linear", got)
+        assert got.device.type == "cpu", method
+        assert getattr(want, "linear", want).shape == got.shape, method
