@@ -179,3 +179,19 @@ def test_controllers_make_no_tensor_on_the_default_device(modality, monkeypatch,
         got = getattr(got, "linear", got)
         assert got.device.type == "cpu", method
         assert getattr(want, "linear", want).shape == got.shape, method
+
+
+def test_observation_noise_is_seeded_recorded_and_the_same_for_every_method(one_thread):
+    kw = dict(mesh="kidney", modality="contour", scenes=2, max_iterations=3, progress=False)
+    noisy = run_benchmark(methods=("dwt-bem", "fft"), pixel_noise=1.0, **kw)
+    assert noisy.record["config"]["pixel_noise"] == 1.0
+    assert "depth_noise" not in noisy.record["config"]
+    clean = run_benchmark(methods=("dwt-bem",), **kw)
+    assert "pixel_noise" not in clean.record["config"]  # noise-free records keep their config
+    again = run_benchmark(methods=("fft", "dwt-bem"), pixel_noise=1.0, **kw)
+    for m in ("dwt-bem", "fft"):  # the same noise whichever method runs first
+        a, b = noisy.logs[m], again.logs[m]
+        torch.testing.assert_close(a.error, b.error, rtol=0, atol=0)
+    assert not torch.equal(noisy.logs["dwt-bem"].error[1:], clean.logs["dwt-bem"].error[1:])
+    with pytest.raises(ShapeError, match="pixel_noise"):
+        run_benchmark(methods=("dwt-bem",), pixel_noise=-1.0, **kw)

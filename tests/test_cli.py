@@ -21,13 +21,15 @@ def test_bench_writes_the_contract_json(tmp_path, one_thread, modality, capsys):
     out = tmp_path / "run.json"
     methods = ["dwt-bem", "dwt-jac"]
     args = ["bench", "--mesh", "kidney", "--modality", modality, "--scenes", "2",
-            "--max-iters", "3", "--material", "linear", "--json", str(out), "--no-progress"]
+            "--max-iters", "3", "--material", "linear", "--json", str(out), "--no-progress",
+            "--pixel-noise", "0.25"]
     for m in methods:
         args += ["--method", m]
     assert main(args) == 0
     rec = json.loads(out.read_text())
     assert set(rec) == {"config", "summary", "episodes"}
     assert rec["config"]["modality"] == modality and rec["config"]["scenes"] == 2
+    assert rec["config"]["pixel_noise"] == 0.25 and "depth_noise" not in rec["config"]
     # which code and machine made it, and how long it took
     assert rec["config"]["provenance"]["torch"] == torch.__version__
     assert rec["config"]["wall_seconds"] > 0
@@ -49,7 +51,8 @@ def test_bench_writes_the_contract_json(tmp_path, one_thread, modality, capsys):
 
 def test_bench_bad_input_is_a_clear_error(tmp_path, capsys):
     for option, value in (("--occlusion", "1.5"), ("--rotation", "-10"), ("--rotation", "inf"),
-                          ("--seed", "-1"), ("--nu", "0.5")):
+                          ("--seed", "-1"), ("--nu", "0.5"), ("--pixel-noise", "-0.5"),
+                          ("--depth-noise", "nan")):
         with pytest.raises(SystemExit) as exit_:
             main(["bench", "--scenes", "1", option, value, "--json", str(tmp_path / "x.json")])
         assert exit_.value.code == 2

@@ -385,6 +385,20 @@ def test_to_world_angular_and_approach(kidney, moved):
     torch.testing.assert_close(torch.atan2(d[..., 1], d[..., 0]), angle, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("modality", ["contour", "curve3d", "surface"])
+def test_noise_restarts_with_reset_noise(kidney, moved, modality):
+    """Frames get fresh noise; reset_noise() replays the same frames (so every method of a
+    benchmark run sees the same noise)."""
+    nodes, _ = moved
+    fb = Feedback(kidney, modality, 2, pixel_noise=0.5, depth_noise=5e-4, seed=4)
+    first, second = fb.observe(nodes).values, fb.observe(nodes).values
+    clean = Feedback(kidney, modality, 2, seed=4).observe(nodes).values
+    assert not torch.equal(first, second) and not torch.equal(first, clean)
+    fb.reset_noise()
+    torch.testing.assert_close(fb.observe(nodes).values, first, rtol=0, atol=0)
+    torch.testing.assert_close(fb.observe(nodes).values, second, rtol=0, atol=0)
+
+
 def test_to_world_makes_no_tensor_on_the_default_device(kidney, moved):
     """The camera's z axis was made on the default device (CPU): every cuda bench run failed
     on its first command (a (3,) CPU tensor times a cuda one)."""

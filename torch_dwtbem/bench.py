@@ -302,6 +302,8 @@ def run_benchmark(
     robot: str = "none",
     estimate_nu: bool | None = None,
     servo_options: Mapping | None = None,
+    pixel_noise: float = 0.0,
+    depth_noise: float = 0.0,
     progress: bool = True,
 ) -> BenchmarkRun:
     """Run ``methods`` on the same ``scenes`` reachable targets; return the contract's record.
@@ -326,6 +328,11 @@ def run_benchmark(
         servo_options: DWT-BEM's :class:`~torch_dwtbem.servo.ShapeServo` keywords in place
             of the benchmark's (e.g. ``{"slab_underside": "fixed"}``), recorded in the
             config; None: the benchmark's settings.
+        pixel_noise: Gaussian noise sigma [px] on every observed image point (outline
+            points, curve pixels, surface points before their depth lookup).
+        depth_noise: Gaussian noise sigma [m] on observed depths (3D curves, surfaces).
+            Both are seeded by ``seed`` (each method sees the same noise); the errors are
+            measured on the noise-free ground truth; recorded in the config when nonzero.
         progress: tqdm progress bars on stderr.
     """
     # (first: the commit and start time of the code this process runs, before the targets
@@ -347,7 +354,8 @@ def run_benchmark(
     path = mesh if str(mesh).endswith(".npz") else default_mesh_path(mesh)
     tet = TetMesh.load(path)
     scene = Scene(tet, material, nu=nu, batch_size=scenes, device=device)
-    feedback = Feedback(tet, modality, scenes, occlusion=occlusion, seed=seed)
+    feedback = Feedback(tet, modality, scenes, occlusion=occlusion, seed=seed,
+                        pixel_noise=pixel_noise, depth_noise=depth_noise)
     # (a draw the plant cannot reach, e.g. a 3 cm move of a small kidney, is drawn again)
     targets = reachable_targets(scene, seed=seed, rotation_deg=rotation,
                                 min_rotation_deg=min_rotation)
@@ -362,6 +370,9 @@ def run_benchmark(
                   torch_threads=torch.get_num_threads())
     if servo_options:  # (absent otherwise: the records of the benchmark's own settings)
         config["servo_options"] = dict(servo_options)
+    for name, sigma in (("pixel_noise", pixel_noise), ("depth_noise", depth_noise)):
+        if sigma:  # (likewise: noise-free records keep their config)
+            config[name] = float(sigma)
     # which code and machine made the record (times only compare within one machine and run)
     config["provenance"] = origin
     summary, episodes, logs, controllers = {}, [], {}, {}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import math
 import pathlib
 import sys
 import tempfile
@@ -145,6 +146,11 @@ def _build_parser() -> argparse.ArgumentParser:
                        "[-rotation, rotation])")
     bench.add_argument("--robot", choices=("psm", "none"), default="none",
                        help="psm: simulated dVRK PSMs carry the grippers")
+    bench.add_argument("--pixel-noise", type=_float_in(0, math.inf, hi_open=True), default=0.0,
+                       help="Gaussian noise sigma [px] on observed image points (errors stay "
+                       "measured on the noise-free ground truth)")
+    bench.add_argument("--depth-noise", type=_float_in(0, math.inf, hi_open=True), default=0.0,
+                       help="Gaussian noise sigma [m] on observed depths (curve3d, surface)")
     est = bench.add_mutually_exclusive_group()
     est.add_argument("--estimate-nu", dest="estimate_nu", action="store_const", const=True,
                      default=None, help="DWT-BEM estimates nu and its gain online (without "
@@ -192,6 +198,7 @@ def _bench(args) -> int:
         max_iterations=args.max_iters, device=args.device, material=args.material, nu=args.nu,
         rotation=args.rotation, min_rotation=args.min_rotation, robot=args.robot,
         estimate_nu=args.estimate_nu, servo_options=dict(args.servo_options) or None,
+        pixel_noise=args.pixel_noise, depth_noise=args.depth_noise,
         progress=not args.no_progress,
     )
     run.record["config"]["wall_seconds"] = time.perf_counter() - t0

@@ -155,8 +155,9 @@ class Feedback:
         self.pixel_noise, self.depth_noise = float(pixel_noise), float(depth_noise)
         self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
+        self._sensor_seeds = [int(self.rng.integers(2**31)) for _ in range(batch_size)]
         self.sensors = [CameraSensor(self.camera, pixel_noise=pixel_noise, depth_noise=depth_noise,
-                                     seed=int(self.rng.integers(2**31))) for _ in range(batch_size)]
+                                     seed=s) for s in self._sensor_seeds]
         self.truth = CameraSensor(self.camera)
         if modality in ("curve2d", "curve3d"):
             if mesh.feature_curve is None or len(mesh.feature_curve) < 4:
@@ -174,6 +175,12 @@ class Feedback:
     @property
     def unit(self) -> str:
         return "px" if self.dim == 2 else "m"
+
+    def reset_noise(self) -> None:
+        """Restart every scene's noise stream from its seed: each episode run (each method of
+        a benchmark) then sees the same noise, frame by frame (no effect without noise)."""
+        for sensor, seed in zip(self.sensors, self._sensor_seeds, strict=True):
+            sensor.rng = np.random.default_rng(seed)
 
     # ------------------------------------------------------------------ occluders
     def place_occluders(self, nodes: Tensor) -> None:

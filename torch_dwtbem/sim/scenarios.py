@@ -172,7 +172,7 @@ def run_episodes(
         controller: ``controller(current, target, gripper_points) -> (command, info)``
             (:class:`~torch_dwtbem.servo.ShapeServo` or a baseline).
         scene: the plant (:class:`~torch_dwtbem.sim.Scene`), reset here.
-        feedback: the modality's :class:`Feedback`.
+        feedback: the modality's :class:`Feedback` (its noise restarted here).
         targets: from :func:`reach_targets`.
         max_iterations: iteration limit.
         rig: PSMs in the loop, or None (grippers move exactly as commanded).
@@ -183,6 +183,7 @@ def run_episodes(
         :class:`EpisodeLog`.
     """
     scene.reset()
+    feedback.reset_noise()  # (every method of a run sees the same noise)
     if rig is not None:
         rig.reset()
     if hasattr(controller, "reset"):
