@@ -95,6 +95,16 @@ RUNS: dict[str, tuple[str, list[str]]] = {
     "law_curve2d_seed1": ("correction", ["--modality", "curve2d", *LAW, "--seed", "1"]),
     "curve3d_seed1": ("correction", ["--modality", "curve3d", "--seed", "1"]),
     "law_curve3d_seed1": ("correction", ["--modality", "curve3d", *LAW, "--seed", "1"]),
+    # observation noise on the same scenes as methods_contour and methods_surface
+    "noise_contour_05px": ("noise", ["--modality", "contour", "--pixel-noise", "0.5",
+                                     "--method", "dwt-bem", "--method", "fft",
+                                     "--method", "dwt-jac"]),
+    "noise_contour_1px": ("noise", ["--modality", "contour", "--pixel-noise", "1.0",
+                                    "--method", "dwt-bem", "--method", "fft",
+                                    "--method", "dwt-jac"]),
+    "noise_surface": ("noise", ["--modality", "surface", "--pixel-noise", "0.5",
+                                "--depth-noise", "0.0005", "--method", "dwt-bem",
+                                "--method", "dwt-jac"]),
 }
 
 SECTIONS = {
@@ -103,7 +113,15 @@ SECTIONS = {
     "nu": "Online Poisson's ratio (start 0.4)",
     "methods": "DWT-BEM against the baselines, same scenes",
     "correction": "DWT-BEM with the online model correction (model_update=broyden)",
+    "noise": "Observation noise",
 }
+
+NOISE_TEXT = (
+    "Gaussian noise on every observed point (`--pixel-noise` px on outline points and "
+    "image points, `--depth-noise` m on depths), seeded: every method of a row sees the "
+    "same noise, frame by frame. The errors are still measured on the noise-free ground "
+    "truth. The same scenes without noise: methods_contour (contours) and methods_surface "
+    "(surfaces).")
 
 
 CORRECTION_TEXT = (
@@ -280,6 +298,8 @@ def write_markdown() -> None:
         lines += [f"## {title}", ""]
         if section == "correction":
             lines += [CORRECTION_TEXT, "", *_correction_summary()]
+        if section == "noise":
+            lines += [NOISE_TEXT, ""]
         for name, (sec, args) in RUNS.items():
             if sec != section:
                 continue
@@ -297,7 +317,8 @@ def write_markdown() -> None:
             cfg = rec["config"]
             lines.append("")
             lines.append(f"Plant: {cfg['material']}, nu = {cfg['nu']}; success threshold "
-                         f"{cfg['success_threshold']} {cfg['error_unit']}.{_made_by(cfg)}")
+                         f"{cfg['success_threshold']} {cfg['error_unit']}.{_noise(cfg)}"
+                         f"{_made_by(cfg)}")
             if section == "nu":
                 lines += ["", _nu_spread(rec)]
             lines.append(f"![{name}](results/{name}.png)")
@@ -308,6 +329,16 @@ def write_markdown() -> None:
     lines += ["## How these rows were made", "", HISTORY_TEXT, "",
               *[f"- {item}" for item in HISTORY], ""]
     (ROOT / "docs" / "results.md").write_text("\n".join(lines) + "\n")
+
+
+def _noise(cfg: dict) -> str:
+    """" Observation noise: ..." from a record's config ("" without noise)."""
+    parts = []
+    if cfg.get("pixel_noise"):
+        parts.append(f"{cfg['pixel_noise']:g} px")
+    if cfg.get("depth_noise"):
+        parts.append(f"{1e3 * cfg['depth_noise']:g} mm in depth")
+    return f" Observation noise (sigma): {', '.join(parts)}." if parts else ""
 
 
 def _made_by(cfg: dict) -> str:
