@@ -424,6 +424,35 @@ def test_noise_is_reproducible_and_has_the_requested_size(sphere):
     assert 0.3 < drop.visible.mean() < 0.7
 
 
+def test_contour_noise_is_the_segmentations_smoothed_like_the_outline(sphere):
+    """Noise on the pixel chain before the outline's smoothing (linear: the smoothed outline
+    plus the smoothed noise). White noise added after it made the arc-length sampling a
+    random walk: a sample-wise error of several px at 0.5 px of noise."""
+    from torch_dwtbem.perception import _smooth_chain
+    from torch_dwtbem.signals import ShapeSignal
+
+    cam, nodes, faces, R, dist = sphere
+    clean = observe_contour(cam, nodes, faces, smooth=2.0).points
+    noisy = observe_contour(cam, nodes, faces, smooth=2.0, pixel_noise=0.5, generator=3).points
+    draw = np.random.default_rng(3).normal(0.0, 0.5, clean.shape)  # the same generator
+    np.testing.assert_allclose(noisy - clean, _smooth_chain(draw, 2.0, closed=True),
+                               rtol=0, atol=1e-9)
+    # without smoothing the raw chain gets the raw draw
+    raw = observe_contour(cam, nodes, faces)
+    np.testing.assert_allclose(observe_contour(cam, nodes, faces, pixel_noise=0.5,
+                                               generator=3).points - raw.points,
+                               np.random.default_rng(3).normal(0.0, 0.5, raw.points.shape),
+                               rtol=0, atol=1e-9)
+
+    def samplewise_rms(p):
+        a = ShapeSignal.contour(torch.as_tensor(p)[None], 256).values
+        b = ShapeSignal.contour(torch.as_tensor(clean)[None], 256).values
+        return float((a - b).square().sum(1).mean().sqrt())
+
+    assert samplewise_rms(noisy) < 0.5
+    assert samplewise_rms(clean + draw) > 2 * samplewise_rms(noisy)  # the white-noise model
+
+
 def test_observe_points_dropout(sphere):
     """Explicit positions lose features as node ids do (same draws, same generator)."""
     cam, nodes, faces, R, dist = sphere

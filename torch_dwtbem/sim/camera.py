@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from .._checks import ShapeError, check_shape
-from ..perception import contour_from_mask
+from ..perception import _smooth_chain, contour_from_mask
 
 __all__ = [
     "PinholeCamera",
@@ -1026,7 +1026,12 @@ def observe_contour(
 
     The outline is the largest outer contour of the amodal mask (``cv2.findContours``,
     ``CHAIN_APPROX_NONE``: points on pixel centres); a point is invisible where an occluder
-    covers its pixel. Pixel noise (Gaussian, sigma in px) is added after the test.
+    covers its pixel. Pixel noise models the segmentation's: Gaussian, sigma in px per chain
+    point, added to the pixel chain *before* the ``smooth`` filter, as a perception pipeline
+    smooths a noisy mask's outline (the filter is linear: the smoothed outline plus the
+    smoothed noise). White noise added after it would turn the arc-length sampling into a
+    random walk (0.5 px on the liver's ~2000-point outline: a 6 px RMS sample-wise error of
+    its 256-sample signal, against 0.3 px smoothed).
 
     Args:
         camera, nodes (V, 3), faces (F, 3), occluders, cull: as :func:`render_silhouette`.
@@ -1040,7 +1045,8 @@ def observe_contour(
     pts = _contour_from_mask(sil.mask, smooth)
     visible = ~_lookup(sil.occlusion, pts, outside=False)
     if pixel_noise > 0 and len(pts):
-        pts = pts + _rng(generator).normal(0.0, pixel_noise, pts.shape)
+        noise = _rng(generator).normal(0.0, pixel_noise, pts.shape)
+        pts = pts + (_smooth_chain(noise, smooth, closed=True) if smooth > 0 else noise)
     return ContourObservation(_hide(pts, visible, hidden), visible, sil)
 
 
