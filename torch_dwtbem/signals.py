@@ -721,6 +721,11 @@ class ShapeSignal:
         Raises:
             ShapeError: wrong ranks, P < 4, N not a power of two, non-finite points, masks of
                 the wrong shape or with no visible segment, bad anchors.
+
+        Dense noisy outlines (a pixel chain) should be smoothed along the chain first
+        (:func:`~torch_dwtbem.perception.contour_from_mask` ``smooth=2``): white noise on
+        closely spaced points accumulates in the arc length, and the samples drift along the
+        outline by several times the noise.
         """
         return cls._polyline(points, n_samples, mask, anchors, samples_per_segment,
                              closed=True)
