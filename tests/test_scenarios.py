@@ -426,3 +426,35 @@ def test_a_plant_failure_stops_that_scene_only(kidney):
     moved = (log.tips[-1][1] - log.tips[0][1])[0]
     torch.testing.assert_close(moved, torch.tensor([0.004, 0.0, 0.0], dtype=D), rtol=0,
                                atol=1e-12)
+
+
+class _Scripted(torch.nn.Module):
+    """Zero commands with a scripted status per step and scene (statuses[k][b])."""
+
+    def __init__(self, statuses):
+        super().__init__()
+        self.statuses, self.k = statuses, 0
+
+    def forward(self, current, target, gripper_points):
+        from types import SimpleNamespace
+
+        B, G = gripper_points.shape[:2]
+        status = self.statuses[min(self.k, len(self.statuses) - 1)]
+        self.k += 1
+        info = SimpleNamespace(status=status, reason=("",) * B)
+        return torch.zeros(B, G, 3, dtype=D), info
+
+
+def test_iterations_count_to_the_final_hold(kidney):
+    """A scene that holds, resumes and holds again counts to its last hold (it counted to
+    the first: with noise, a converged scene's observed error can rise above the tolerance
+    again and the servo resumes); a scene that ends running counts every iteration."""
+    scene = Scene(kidney, "linear", batch_size=3)
+    feedback = Feedback(kidney, "surface", 3)
+    targets = reach_targets(scene, *make_targets(scene, seed=0))
+    script = [("converged", "running", "running"), ("running", "stalled", "running"),
+              ("running", "stalled", "running"), ("converged", "stalled", "running"),
+              ("converged", "stalled", "converged")]
+    log = run_episodes(_Scripted(script), scene, feedback, targets, max_iterations=5)
+    assert log.iterations.tolist() == [4, 2, 5]
+    assert log.status == ("converged", "stalled", "converged")

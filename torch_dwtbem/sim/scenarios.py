@@ -129,7 +129,8 @@ class EpisodeLog:
         status, reason: final per-scene supervisor status and reason ("plant_failed" when
             the plant found no equilibrium for a commanded move: that scene is stopped where
             it was and the others go on).
-        iterations: (B,) iterations until the scene was held (or K).
+        iterations: (B,) iterations until the scene's final hold (K if it ended running); a
+            scene that resumed counts from its last hold (noise-free holds last).
         unit: "px" or "m".
         tips: list of (B, G, 3) tool-tip / gripper positions per iteration [m] (on the CPU).
     """
@@ -248,7 +249,9 @@ def run_episodes(
         tips.append(scene.gripper_positions.cpu())
         held = torch.tensor([s not in ("running", "refining", "exploring", "servoing")
                              for s in status])
-        held_at = torch.where(held & (held_at < 0), torch.tensor(k + 1), held_at)
+        # the start of the hold that lasts: a scene can resume (a supervisor's hold is
+        # re-decided every step, and noise can lift a held scene's observed error again)
+        held_at = torch.where(held, torch.where(held_at < 0, k + 1, held_at), -1)
         if progress is not None:
             progress.update(1)
             progress.set_postfix_str(
