@@ -210,6 +210,12 @@ HISTORY = [
     "which were not kept; the re-runs give the same figures. Session 14's other changes "
     "(input checks, the multi-thread LU workaround, the estimator following a set nu) leave "
     "a contour and a surface row's scenes bit-identical, checked on 4 and 3 scenes.",
+    "Session 15, e54b20e: the observation-noise rows are new (`--pixel-noise`, "
+    "`--depth-noise`; contour noise on the pixel chain before the outline's smoothing; an "
+    "episode's iterations count to its last hold). The session's other changes (CUDA device "
+    "fixes, the robot's Cartesian limits on the achieved twist) leave the noise-free "
+    "contour and surface rows bit-identical (4 scenes x 15 iterations each, and a 4-scene "
+    "contour run with PSMs).",
 ]
 
 # each row with the correction and the row of the law on the same scenes
