@@ -201,8 +201,9 @@ def test_current_on_the_device_target_and_points_anywhere(device):
         ref, ref_info = ref_servo(cur, tgt, pts)
         cmd, info = servo(cur.to(device=device), tgt, pts)
         assert cmd.linear.device.type == device.type
-        torch.testing.assert_close(cmd.linear.cpu(), ref.linear, rtol=1e-9, atol=1e-9)
-        torch.testing.assert_close(info.nu.cpu(), ref_info.nu, rtol=1e-9, atol=1e-12)
+        # (cuda: other reduction orders; the golden search may end a bracket apart)
+        torch.testing.assert_close(cmd.linear.cpu(), ref.linear, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(info.nu.cpu(), ref_info.nu, rtol=0, atol=1e-4)
 
 
 def test_float32_matches_float64():
