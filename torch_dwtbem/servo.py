@@ -234,6 +234,12 @@ class ShapeServo(nn.Module):
         tolerance: convergence threshold on ``info.error`` (feedback units).
         stall_window, stall_ratio: the error must fall by ``stall_ratio`` (relative) over
             ``stall_window`` iterations, else refine or stop.
+        hold_margin: hysteresis of the holds: a converged scene stays held while its error
+            is within this relative margin above ``tolerance``, a stalled one while it is
+            within it above its error when it stalled; beyond, the scene resumes. Noisy
+            observations otherwise lift a held scene's error and it resumes at once. None:
+            every step decides afresh. (Noise-free, a held scene's error does not change:
+            the same either way.)
         max_iterations: time-out.
         min_completeness: hold below this observed fraction of the target's domain.
         estimator: a :class:`~torch_dwtbem.estimation.PoissonEstimator` (its ``bem`` is set
@@ -297,6 +303,7 @@ class ShapeServo(nn.Module):
         tolerance: float = 0.0,
         stall_window: int = 6,
         stall_ratio: float = 0.02,
+        hold_margin: float | None = 0.25,
         max_iterations: int = 60,
         min_completeness: float = 0.3,
         estimator: PoissonEstimator | bool | None = None,
@@ -342,6 +349,8 @@ class ShapeServo(nn.Module):
         check_number(min_completeness, "min_completeness", "a number in [0, 1]",
                      lambda v: 0 <= v <= 1)
         check_number(stall_ratio, "stall_ratio", "a number >= 0", lambda v: v >= 0)
+        if hold_margin is not None:
+            check_number(hold_margin, "hold_margin", "a number >= 0 or None", lambda v: v >= 0)
         check_number(stall_window, "stall_window", "an int >= 1", lambda v: v >= 1,
                      integer=True)
         check_number(max_iterations, "max_iterations", "an int >= 1", lambda v: v >= 1,
@@ -366,6 +375,7 @@ class ShapeServo(nn.Module):
         self.scale_gain = float(scale_gain)
         self.hidden, self.node_threshold = hidden, float(node_threshold)
         self.tolerance, self.stall_window, self.stall_ratio = tolerance, stall_window, stall_ratio
+        self.hold_margin = None if hold_margin is None else float(hold_margin)
         self.max_iterations, self.min_completeness = max_iterations, min_completeness
         self.allow_scale = allow_scale
         self.slab_thickness, self.view_axis = slab_thickness, tuple(view_axis)
@@ -399,6 +409,8 @@ class ShapeServo(nn.Module):
         self._step_factor: Tensor | None = None
         self._last_linear: Tensor | None = None  # (B, G, d) the last linear command sent
         self._signature: tuple | None = None
+        # per scene: (status, the error it is held against, reason) of a lasting hold
+        self._holds: list[tuple[str, float, str] | None] = []
         if getattr(self, "estimator", None) is not None:
             self.estimator.reset()
         if getattr(self, "_secant", None) is not None:
@@ -839,8 +851,13 @@ class ShapeServo(nn.Module):
         since = self._since_refine.tolist()
         past: dict = {}
         status, reason = [], []
-        for b in range(error.shape[0]):
+        B = error.shape[0]
+        if len(self._holds) != B:
+            self._holds = [None] * B
+        margin = self.hold_margin
+        for b in range(B):
             e = errors[b]
+            hold, self._holds[b] = self._holds[b], None  # (kept below while it lasts)
             if fractions[b] < self.min_completeness:
                 status.append("occluded")
                 reason.append(f"completeness {fractions[b]:.2f} below "
@@ -849,10 +866,18 @@ class ShapeServo(nn.Module):
             if e <= self.tolerance:
                 status.append("converged")
                 reason.append(f"error {e:.4g} <= tolerance {self.tolerance:.4g}")
+                self._holds[b] = ("converged", self.tolerance, reason[-1])
                 continue
             if self.iteration >= self.max_iterations:
                 status.append("timeout")
                 reason.append(f"{self.max_iterations} iterations reached (error {e:.4g})")
+                continue
+            if (hold is not None and margin is not None and hold[0] == "converged"
+                    and e <= (1 + margin) * hold[1]):
+                status.append("converged")
+                reason.append(f"{hold[2]} (now {e:.4g}, within the {100 * margin:.0f} % "
+                              "hold margin): holding")
+                self._holds[b] = hold
                 continue
             window = int(min(since[b], n_hist - 1))
             stalled = False
@@ -872,6 +897,16 @@ class ShapeServo(nn.Module):
                 status.append("stalled")
                 reason.append(f"error {e:.4g} fell less than {100 * self.stall_ratio:.0f} % "
                               f"over {self.stall_window} iterations")
+                # held against its first stalled error (a hold kept so far keeps its own)
+                self._holds[b] = hold if hold is not None and hold[0] == "stalled" else (
+                    "stalled", e, reason[-1])
+                continue
+            if (hold is not None and margin is not None and hold[0] == "stalled"
+                    and e <= (1 + margin) * hold[1]):
+                status.append("stalled")
+                reason.append(f"{hold[2]} (now {e:.4g}, within the {100 * margin:.0f} % "
+                              "hold margin): holding")
+                self._holds[b] = hold
                 continue
             status.append("running")
             reason.append("")
