@@ -105,6 +105,10 @@ RUNS: dict[str, tuple[str, list[str]]] = {
     "noise_surface": ("noise", ["--modality", "surface", "--pixel-noise", "0.5",
                                 "--depth-noise", "0.0005", "--method", "dwt-bem",
                                 "--method", "dwt-jac"]),
+    # DWT-BEM's holds with hysteresis (ShapeServo hold_margin), with and without noise
+    "noise_contour_1px_hold": ("noise", ["--modality", "contour", "--pixel-noise", "1.0",
+                                         "--servo-option", "hold_margin=0.25"]),
+    "contour_hold": ("noise", ["--modality", "contour", "--servo-option", "hold_margin=0.25"]),
 }
 
 SECTIONS = {
@@ -121,7 +125,10 @@ NOISE_TEXT = (
     "image points, `--depth-noise` m on depths), seeded: every method of a row sees the "
     "same noise, frame by frame. The errors are still measured on the noise-free ground "
     "truth. The same scenes without noise: methods_contour (contours) and methods_surface "
-    "(surfaces).")
+    "(surfaces). The supervisor decides every step afresh by default, so under noise its "
+    "holds do not last and the episodes run to the limit; noise_contour_1px_hold and "
+    "contour_hold (without noise) give DWT-BEM's holds a hysteresis "
+    "(`ShapeServo(hold_margin=0.25)`).")
 
 
 CORRECTION_TEXT = (

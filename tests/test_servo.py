@@ -434,6 +434,48 @@ def test_stall_refines_then_stops():
     assert int(info.level[0]) == 2
 
 
+def _statuses(servo: ShapeServo, errors) -> tuple[list[str], str]:
+    """The supervisor's statuses of one scene for a hand-made error sequence, and its last
+    reason."""
+    servo.reset()
+    servo._since_refine = torch.zeros(1, dtype=torch.long)
+    servo._level = torch.full((1,), servo.min_level)
+    out = []
+    for e in errors:
+        status, reason = servo._supervise(torch.tensor([e], dtype=D), torch.ones(1, dtype=D))
+        servo.iteration += 1
+        out.append(status[0])
+    return out, reason[0]
+
+
+def test_holds_last_within_the_margin():
+    """Noise moves a held scene's observed error: deciding every step afresh (the default),
+    a converged scene resumes as soon as noise lifts it above the tolerance, and a stalled
+    one as soon as noise makes it fall. With ``hold_margin`` holds last within it."""
+    kw = dict(levels=3, tolerance=1.0, coarse_to_fine=False, hold_margin=0.25)
+    converged = [2.0, 0.9, 1.1, 1.2, 1.3]  # 1.3 is beyond 1.25 x the tolerance
+    got, why = _statuses(ShapeServo(stall_window=10, **kw), converged[:4])
+    assert got == ["running", "converged", "converged", "converged"]
+    assert "hold margin" in why
+    got, _ = _statuses(ShapeServo(stall_window=10, **kw), converged)
+    assert got[-1] == "running"
+    got, _ = _statuses(ShapeServo(stall_window=10, **{**kw, "hold_margin": None}), converged)
+    assert got == ["running", "converged", "running", "running", "running"]
+    stalled = [3.0, 3.0, 3.0, 2.85, 2.9]  # a noisy 5 % fall after the stall
+    got, why = _statuses(ShapeServo(stall_window=2, **kw), stalled)
+    assert got == ["running", "running", "stalled", "stalled", "stalled"]
+    assert "hold margin" in why
+    got, _ = _statuses(ShapeServo(stall_window=2, **{**kw, "hold_margin": None}), stalled)
+    assert got == ["running", "running", "stalled", "running", "running"]
+    # a falling error beyond 1.25 x the stalled error releases the hold
+    got, _ = _statuses(ShapeServo(stall_window=2, **kw), [3.0, 3.0, 3.0, 5.0, 5.0, 4.0])
+    assert got == ["running", "running", "stalled", "stalled", "stalled", "running"]
+    for bad in (-0.1, float("nan"), "x"):
+        with pytest.raises((ShapeError, ValueError, TypeError), match="hold_margin"):
+            ShapeServo(hold_margin=bad)
+    assert ShapeServo().hold_margin is None  # (the default: the benchmark's rows)
+
+
 def test_falling_error_keeps_running():
     servo = ShapeServo(levels=3, stall_window=2)
     for k in range(6):  # the target gets closer every call: 5 % per step

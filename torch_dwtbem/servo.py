@@ -234,12 +234,13 @@ class ShapeServo(nn.Module):
         tolerance: convergence threshold on ``info.error`` (feedback units).
         stall_window, stall_ratio: the error must fall by ``stall_ratio`` (relative) over
             ``stall_window`` iterations, else refine or stop.
-        hold_margin: hysteresis of the holds: a converged scene stays held while its error
-            is within this relative margin above ``tolerance``, a stalled one while it is
-            within it above its error when it stalled; beyond, the scene resumes. Noisy
-            observations otherwise lift a held scene's error and it resumes at once. None:
-            every step decides afresh. (Noise-free, a held scene's error does not change:
-            the same either way.)
+        hold_margin: hysteresis of the holds (e.g. 0.25 with noisy observations): a
+            converged scene stays held while its error is within this relative margin above
+            ``tolerance``, a stalled one while it is within it above its error when it
+            stalled; beyond, the scene resumes. None (default): every step decides afresh,
+            so noise that lifts a held scene's error (or makes a stalled one fall) resumes
+            it at once; noise-free, a stalled scene whose window still holds higher errors
+            resumes too (3 of the benchmark's 20 contour scenes).
         max_iterations: time-out.
         min_completeness: hold below this observed fraction of the target's domain.
         estimator: a :class:`~torch_dwtbem.estimation.PoissonEstimator` (its ``bem`` is set
@@ -303,7 +304,7 @@ class ShapeServo(nn.Module):
         tolerance: float = 0.0,
         stall_window: int = 6,
         stall_ratio: float = 0.02,
-        hold_margin: float | None = 0.25,
+        hold_margin: float | None = None,
         max_iterations: int = 60,
         min_completeness: float = 0.3,
         estimator: PoissonEstimator | bool | None = None,
