@@ -218,11 +218,16 @@ HISTORY = [
     "(input checks, the multi-thread LU workaround, the estimator following a set nu) leave "
     "a contour and a surface row's scenes bit-identical, checked on 4 and 3 scenes.",
     "Session 15, e54b20e: the observation-noise rows are new (`--pixel-noise`, "
-    "`--depth-noise`; contour noise on the pixel chain before the outline's smoothing; an "
-    "episode's iterations count to its last hold). The session's other changes (CUDA device "
-    "fixes, the robot's Cartesian limits on the achieved twist) leave the noise-free "
-    "contour and surface rows bit-identical (4 scenes x 15 iterations each, and a 4-scene "
-    "contour run with PSMs).",
+    "`--depth-noise`; contour noise on the pixel chain before the outline's smoothing). "
+    "From e54b20e an episode's iterations count to its last hold: a scene that resumes after "
+    "a hold counted to its first one. Noise-free, 3 of the contour row's 20 scenes resume "
+    "after a stall (2, 6, 7: the code now reports 42, 47, 48 iterations where the row says "
+    "37, 39, 43; its other columns are unchanged); the noise-free rows were not re-run for "
+    "it, so their iterations column counts to the first hold. The session's other changes "
+    "(CUDA device fixes, the robot's Cartesian limits on the achieved twist) leave the "
+    "contour row's 20 scenes and the surface row's 20 scenes as at 354adb6 (every final "
+    "error, status and nu; only those iterations differ), checked in full. "
+    "noise_contour_1px_hold and contour_hold (ShapeServo hold_margin) are new.",
 ]
 
 # each row with the correction and the row of the law on the same scenes
