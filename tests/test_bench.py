@@ -125,7 +125,7 @@ def test_slab_model_runs_the_surface_row_per_model(one_thread, tmp_path):
     ("surface", {}),
 ])
 def test_run_benchmark_on_cuda_follows_the_cpu_run(modality, options):
-    """`dwtbem bench --device cuda`: DWT-BEM on the GPU, the plant and the camera on the CPU.
+    """`dwtbem bench --device cuda`: DWT-BEM and the plant on the GPU, the camera on the CPU.
     Its first control step raised before (the camera's z axis and the failed-scene mask were
     CPU tensors meeting cuda commands; rotated targets mixed the devices too)."""
     if not torch.cuda.is_available():
