@@ -856,6 +856,17 @@ class ShapeServo(nn.Module):
         if len(self._holds) != B:
             self._holds = [None] * B
         margin = self.hold_margin
+
+        def lasting(b: int, e: float, hold, kind: str) -> bool:
+            """Keep scene b's ``kind`` hold while e is within the margin of its error."""
+            if hold is None or margin is None or hold[0] != kind or e > (1 + margin) * hold[1]:
+                return False
+            status.append(kind)
+            reason.append(f"{hold[2]} (now {e:.4g}, within the {100 * margin:.0f} % hold "
+                          "margin): holding")
+            self._holds[b] = hold
+            return True
+
         for b in range(B):
             e = errors[b]
             hold, self._holds[b] = self._holds[b], None  # (kept below while it lasts)
@@ -873,12 +884,7 @@ class ShapeServo(nn.Module):
                 status.append("timeout")
                 reason.append(f"{self.max_iterations} iterations reached (error {e:.4g})")
                 continue
-            if (hold is not None and margin is not None and hold[0] == "converged"
-                    and e <= (1 + margin) * hold[1]):
-                status.append("converged")
-                reason.append(f"{hold[2]} (now {e:.4g}, within the {100 * margin:.0f} % "
-                              "hold margin): holding")
-                self._holds[b] = hold
+            if lasting(b, e, hold, "converged"):
                 continue
             window = int(min(since[b], n_hist - 1))
             stalled = False
@@ -902,12 +908,7 @@ class ShapeServo(nn.Module):
                 self._holds[b] = hold if hold is not None and hold[0] == "stalled" else (
                     "stalled", e, reason[-1])
                 continue
-            if (hold is not None and margin is not None and hold[0] == "stalled"
-                    and e <= (1 + margin) * hold[1]):
-                status.append("stalled")
-                reason.append(f"{hold[2]} (now {e:.4g}, within the {100 * margin:.0f} % "
-                              "hold margin): holding")
-                self._holds[b] = hold
+            if lasting(b, e, hold, "stalled"):
                 continue
             status.append("running")
             reason.append("")

@@ -1205,7 +1205,7 @@ class BEM(nn.Module):
         )
 
     def _nu_for(self, like: Tensor) -> Tensor:
-        return self.nu.to(device=like.device, dtype=like.dtype)
+        return self.nu.to(like.dtype)
 
     def jacobian(self, boundary: Boundary, points: Tensor, *, nu: Tensor | float | None = None
                  ) -> Tensor:
