@@ -308,8 +308,24 @@ def test_velocity_limits(psm):
     qn = psm.servo_cv(qq, tw, 1e-3, max_linear_speed=0.01, max_angular_speed=0.1,
                       max_joint_velocity=math.inf)
     got = _achieved_twist(psm, qq, qn, 1e-3)
-    assert float(got[0, :3].norm()) == pytest.approx(0.01, rel=0.01)
-    assert float(got[0, 3:].norm()) == pytest.approx(0.1, rel=0.01)
+    # one factor for v and w (the binding limit's, here |w|: 0.1 / 4): the screw is kept;
+    # clipped apart, |v| went to its own limit (0.01) and the pivot point moved
+    torch.testing.assert_close(got, tw * 0.025, rtol=0.01, atol=1e-5)
+
+
+def test_clipped_pivot_keeps_its_pivot_point(psm):
+    """A pivot about a point 5 cm from the tip (v = w x r), over both speed limits, became a
+    pivot about a point 0.2 m away when |v| and |w| were clipped apart."""
+    q = psm_nominal_joints(0.12).reshape(1, 6)
+    w = torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64)
+    r = torch.tensor([0.05, 0.0, 0.0], dtype=torch.float64)
+    tw = torch.cat([torch.linalg.cross(w, r), w])[None]  # |v| = 0.1, |w| = 2
+    res = psm.joint_velocity(q, tw, 1e-3, max_linear_speed=0.05, max_angular_speed=0.5,
+                             max_joint_velocity=math.inf)
+    got = (psm.jacobian(q) @ res.qdot[..., None]).squeeze(-1)[0]
+    torch.testing.assert_close(got, tw[0] * 0.25, rtol=1e-6, atol=1e-9)
+    pivot = float(got[:3].norm() / got[3:].norm())  # |v| / |w| = the pivot's distance
+    assert pivot == pytest.approx(0.05, rel=1e-6)
 
 
 def test_cartesian_limits_hold_on_the_achieved_twist(psm):
@@ -577,6 +593,16 @@ def test_simulated_psm_batched(psm):
         stream_twist(arm, torch.zeros(6, dtype=torch.float64), 1e-3)
 
 
+class FakeClock:
+    """The adapter's time source in tests: time passes only when told."""
+
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
 class FakeDVRKArm:
     """Stands in for a dVRK Python client arm: numpy in, (numpy, t) out."""
 
@@ -621,7 +647,8 @@ class FakeDVRKArm:
 def test_dvrk_adapter_with_fake_arm(psm):
     q0 = psm_nominal_joints(0.1).numpy() + 0.05
     fake = FakeDVRKArm(q0)
-    arm = DVRKArmAdapter(fake, psm)
+    clock = FakeClock()
+    arm = DVRKArmAdapter(fake, psm, clock=clock)
     assert arm.enable() and arm.home()
     assert arm.move_jp(torch.as_tensor(q0)).wait()
     q, t = arm.measured_jp()
@@ -634,6 +661,7 @@ def test_dvrk_adapter_with_fake_arm(psm):
     np.testing.assert_allclose(fake.sent[0], q1.numpy())
     torch.testing.assert_close(q1, psm.servo_cv(torch.as_tensor(q0)[None], twist[None],
                                                 1e-3)[0])
+    clock.t += 0.05  # 0.01 rad in one command: fine after 50 ms, not 1 ms after the last
     arm.servo_cp(psm.forward_kinematics(torch.as_tensor(q0 + 0.01)[None])[0])
     np.testing.assert_allclose(fake.q, q0 + 0.01, atol=1e-8)
     arm.jaw.open()
@@ -681,7 +709,8 @@ def test_adapter_refuses_servo_jumps_and_sends_nothing(psm):
     one jump. Servo commands beyond speed limit x max_servo_interval are refused now."""
     q0 = psm_nominal_joints(0.1).reshape(-1).numpy()
     fakes = [FakeDVRKArm(q0), FakeDVRKArm(q0)]
-    arms = DVRKArmAdapter(fakes, psm)
+    clock = FakeClock()
+    arms = DVRKArmAdapter(fakes, psm, clock=clock)
     far = psm.forward_kinematics(torch.as_tensor(q0)[None])[0].clone()
     far[2, 3] -= 0.05  # 5 cm deeper: ~5 cm of insertion
     with pytest.raises(ValueError, match=r"joint insertion of arm 0 would move 0\.05.* more "
@@ -696,6 +725,7 @@ def test_adapter_refuses_servo_jumps_and_sends_nothing(psm):
     assert not any(f.sent for f in fakes)  # nothing went to either arm
     # streaming and small steps pass; large moves go through move_jp; the check can be lifted
     stream_twist(arms, torch.tensor([[0.01, 0, 0, 0, 0, 0.1]] * 2, dtype=torch.float64), 1e-3)
+    clock.t += 0.1
     arms.servo_jr(torch.as_tensor(0.5 * jump))
     assert [len(f.sent) for f in fakes] == [2, 2]
     assert arms.move_jp(torch.as_tensor(q0 + jump)).wait()
@@ -705,6 +735,124 @@ def test_adapter_refuses_servo_jumps_and_sends_nothing(psm):
     for bad in (0.0, -1.0, math.nan, "x"):
         with pytest.raises(ValueError, match="max_servo_interval"):
             DVRKArmAdapter(FakeDVRKArm(q0), psm, max_servo_interval=bad)
+
+
+def test_adapter_check_follows_the_stream_rate(psm):
+    """The check bounded each command by speed limit x 0.1 s whatever the rate: streamed
+    every millisecond with dt = 1.0 (a unit slip), the tip moved 24.5 cm in 0.15 s."""
+    q0 = psm_nominal_joints(0.12).reshape(-1).numpy()
+    fake, clock = FakeDVRKArm(q0), FakeClock()
+    arm = DVRKArmAdapter(fake, psm, clock=clock)
+    twist = torch.tensor([0.0, 0.0, 0.01, 0.0, 0.0, 0.0], dtype=torch.float64)
+    stream_twist(arm, twist, 1e-3)  # the first command may cover max_servo_interval
+    for _ in range(20):  # at the rate dt says: every step passes
+        clock.t += 1e-3
+        stream_twist(arm, twist, 1e-3)
+    assert len(fake.sent) == 21
+    clock.t += 1e-3
+    with pytest.raises(ValueError, match=r"insertion of arm 0 would move 0\.01 .* more than "
+                                         r"0\.0004 .*x 0\.002 s: twice the time since"):
+        stream_twist(arm, twist, 1.0)  # 1 cm in 1 ms
+    assert len(fake.sent) == 21
+    clock.t += 0.2  # after a pause the window is back to max_servo_interval (2 cm)
+    stream_twist(arm, twist, 1.0)
+    assert len(fake.sent) == 22
+    # a target outside the limits: the refusal says it was clamped
+    clock.t += 1e-3
+    q = torch.as_tensor(fake.q).clone()
+    q[2] = -0.05
+    with pytest.raises(ValueError, match=r"asked -0\.05, outside its limits: clamped to 0"):
+        arm.servo_jp(q)
+
+
+def test_adapter_moves_restart_the_stream_from_the_measured_position(psm):
+    """Without setpoint_jp the adapter kept the last position it had servoed to: after
+    home(), a zero twist sent the arm straight back to where the stream had left it."""
+    q0 = psm_nominal_joints(0.12).reshape(-1).numpy()
+    fake, clock = FakeDVRKArm(q0), FakeClock()
+    arm = DVRKArmAdapter(fake, psm, clock=clock)
+    yaw = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0, 0.5], dtype=torch.float64)
+    for _ in range(50):
+        clock.t += 1e-3
+        stream_twist(arm, yaw, 1e-3)
+    moved = fake.q.copy()
+    assert np.abs(moved - q0).max() > 0.02
+    fake.q = q0.copy()  # the arm's own homing (the fake's home() does not move it)
+    assert arm.home()
+    clock.t += 1e-3
+    stream_twist(arm, torch.zeros(6, dtype=torch.float64), 1e-3)
+    np.testing.assert_allclose(fake.sent[-1], q0, rtol=0, atol=1e-12)
+    # move_cp: the IK, then the arm's move_jp; the next stream starts where the arm is
+    target = psm.forward_kinematics(torch.as_tensor(moved)[None])[0]
+    assert arm.move_cp(target).wait()
+    np.testing.assert_allclose(fake.q, moved, atol=1e-8)
+    with pytest.raises(ShapeError, match=r"pose: expected \(4, 4\) or \(1, 4, 4\), got "
+                                         r"\(3, 4\)"):
+        arm.move_cp(target[:3])
+    with pytest.raises(ShapeError, match=r"pose: expected"):
+        SimulatedPSM(psm).servo_cp(target[:3, :3])
+
+
+def test_adapter_jaw_and_reads_cover_every_arm(psm):
+    """jaw.open() returned the last arm's handle only; measured_js gave zero velocities for
+    arms that report none."""
+    q0 = psm_nominal_joints(0.12).reshape(-1).numpy()
+
+    class Handle:
+        def __init__(self):
+            self.waited = False
+
+        def wait(self, *a, **k):
+            self.waited = True
+            return True
+
+    class Jaw:
+        def __init__(self):
+            self.handle = Handle()
+
+        def open(self, *a):
+            return self.handle
+
+    fakes = [FakeDVRKArm(q0), FakeDVRKArm(q0)]
+    for f in fakes:
+        f.jaw = Jaw()
+    arms = DVRKArmAdapter(fakes, psm)
+    assert arms.jaw.open().wait()
+    assert all(f.jaw.handle.waited for f in fakes)
+    assert arms.measured_jv()[0].shape == (2, 6)
+
+    class Bare:
+        def measured_jp(self):
+            return q0.copy()
+
+        def servo_jp(self, q):
+            pass
+
+    bare = DVRKArmAdapter(Bare(), psm)
+    for read in (bare.measured_js, bare.measured_jv, bare.measured_cv):
+        with pytest.raises(AttributeError, match="no measured_js"):
+            read()
+
+
+def test_adapter_keeps_the_setpoints_of_arms_that_moved_before_a_failure(psm):
+    q0 = psm_nominal_joints(0.12).reshape(-1).numpy()
+
+    class Failing(FakeDVRKArm):
+        def servo_jp(self, q):
+            raise RuntimeError("arm 1 is not enabled")
+
+    class NoSetpoint(FakeDVRKArm):
+        pass
+
+    clock = FakeClock()
+    arms = DVRKArmAdapter([NoSetpoint(q0), Failing(q0)], psm, clock=clock)
+    dq = np.zeros(6)
+    dq[0] = 0.01
+    with pytest.raises(RuntimeError, match="not enabled"):
+        arms.servo_jr(torch.as_tensor(dq))
+    sp = arms.setpoint_jp()[0].numpy()
+    np.testing.assert_allclose(sp[0], q0 + dq, rtol=0, atol=1e-12)  # arm 0 did move
+    np.testing.assert_allclose(sp[1], q0, rtol=0, atol=1e-12)  # arm 1 did not
 
 
 class _LaggingArm:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import pathlib
+import time
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -537,7 +538,8 @@ class RobotKinematics(nn.Module):
         within ``dt`` are given the velocity that lands them on it (zero if already there and
         pushed outward; a joint outside its range moves back at most at its speed limit) and
         the others re-solve for the remaining twist; repeated until no joint crosses. The twist
-        is first clipped to the Cartesian speed limits; then all joint velocities are scaled by
+        is first scaled by one factor (v and w together: the screw is kept) to the Cartesian
+        speed limits; then all joint velocities are scaled by
         one factor (direction kept) so that the achieved twist ``J qdot`` meets the Cartesian
         limits and every joint its speed limit.
 
@@ -585,13 +587,15 @@ class RobotKinematics(nn.Module):
             check_shape(vmax, [n], "max_joint_velocity")
             if bool((vmax <= 0).any()) or bool(torch.isnan(vmax).any()):
                 raise ValueError("max_joint_velocity: expected positive values")
+        # one factor for v and w: clipping them apart turned the commanded screw (a pivot
+        # about a point 5 cm from the tip became one about a point 0.2 m away)
         v, w = twist[:, :3], twist[:, 3:]
-        if max_linear_speed is not None:
-            nv = v.norm(dim=1, keepdim=True)
-            v = v * torch.clamp(max_linear_speed / nv.clamp_min(1e-300), max=1.0)
-        if max_angular_speed is not None:
-            nw = w.norm(dim=1, keepdim=True)
-            w = w * torch.clamp(max_angular_speed / nw.clamp_min(1e-300), max=1.0)
+        clip = torch.ones(B, 1, dtype=q.dtype, device=q.device)
+        for limit, part in ((max_linear_speed, v), (max_angular_speed, w)):
+            if limit is not None:
+                norm = part.norm(dim=1, keepdim=True)
+                clip = torch.minimum(clip, limit / norm.clamp_min(1e-300))
+        v, w = v * clip, w * clip
         L = length_scale
         x = torch.cat([v / L, w], 1)  # scaled twist (B, 6)
         J, _ = self._jacobian(q, pose=False)
@@ -1040,9 +1044,8 @@ class SimulatedPSM:
 
     def servo_cp(self, pose, **options: Any) -> None:
         """Cartesian command through IK (a few DLS iterations from the current joints)."""
-        pose = as_float_tensor(pose, "pose").to(dtype=self._q.dtype, device=self._q.device)
-        pose = pose if pose.dim() == 3 else pose[None].expand(self.batch_size, 4, 4)
-        self.servo_jp(self.psm.inverse_kinematics(pose, self._q, **options))
+        self.servo_jp(self.psm.inverse_kinematics(_pose_rows(pose, self._q), self._q,
+                                                  **options))
 
     def move_jp(self, q) -> _Done:
         """Move to joint positions (instantaneous in simulation); returns a handle."""
@@ -1052,9 +1055,7 @@ class SimulatedPSM:
         return _Done()
 
     def move_cp(self, pose) -> _Done:
-        pose = as_float_tensor(pose, "pose").to(dtype=self._q.dtype, device=self._q.device)
-        pose = pose if pose.dim() == 3 else pose[None].expand(self.batch_size, 4, 4)
-        return self.move_jp(self.psm.inverse_kinematics(pose, self._q))
+        return self.move_jp(self.psm.inverse_kinematics(_pose_rows(pose, self._q), self._q))
 
 
 def _arm_rows(q: torch.Tensor, batch_size: int, n: int, name: str) -> torch.Tensor:
@@ -1069,6 +1070,19 @@ def _arm_rows(q: torch.Tensor, batch_size: int, n: int, name: str) -> torch.Tens
     return rows.expand(batch_size, n)
 
 
+def _pose_rows(pose, q: torch.Tensor) -> torch.Tensor:
+    """A pose (4, 4) for every arm, or (B, 4, 4) one per arm, as (B, 4, 4) like q (B, n)."""
+    pose = as_float_tensor(pose, "pose").to(dtype=q.dtype, device=q.device)
+    B = q.shape[0]
+    if pose.shape not in ((4, 4), (1, 4, 4), (B, 4, 4)):
+        raise ShapeError(f"pose: expected (4, 4) or ({B}, 4, 4), got {tuple(pose.shape)}")
+    return pose.reshape(-1, 4, 4).expand(B, 4, 4)
+
+
+# a servo command may cover twice the time since the previous one (DVRKArmAdapter)
+_SERVO_SLACK = 2.0
+
+
 def _value(read):
     """CRTK reads may return ``value`` or ``(value, t, ...)``: take the value."""
     if isinstance(read, tuple):
@@ -1081,13 +1095,12 @@ class _AdapterJaw:
         self._arms = arms
 
     def _call(self, name, *args):
-        out = None
-        for a in self._arms:
-            jaw = getattr(a, "jaw", None)
-            if jaw is None or not hasattr(jaw, name):
-                raise AttributeError(f"arm: its jaw has no {name}()")
-            out = getattr(jaw, name)(*args)
-        return out if out is not None else _Done()
+        """Every arm's jaw; one handle whose ``wait()`` waits for all of them (the last
+        arm's handle alone let a caller go on while the others were still moving)."""
+        jaws = [getattr(a, "jaw", None) for a in self._arms]
+        if any(j is None or not callable(getattr(j, name, None)) for j in jaws):
+            raise AttributeError(f"arm: its jaw has no {name}()")
+        return _AdapterMove([getattr(j, name)(*args) for j in jaws])
 
     def open(self, *args):
         return self._call("open", *args)
@@ -1108,19 +1121,26 @@ class _AdapterMove:
                 ok = ok and (r is None or bool(r))
         return ok
 
+    def is_busy(self) -> bool:
+        return any(bool(h.is_busy()) for h in self._handles
+                   if h is not None and callable(getattr(h, "is_busy", None)))
+
 
 class DVRKArmAdapter:
     """Drives real dVRK client arm objects with :class:`SimulatedPSM`'s interface.
 
     Pure duck typing: each arm needs ``measured_jp()`` (an array or ``(array, t)``) and
     ``servo_jp(np.ndarray)``; ``setpoint_jp``, ``measured_js``, ``move_jp``, ``enable``,
-    ``home`` and ``jaw`` are used when called. Nothing dVRK-specific is imported. Cartesian
+    ``home`` and ``jaw`` are used when called (``move_cp`` is this library's IK, then the
+    arm's ``move_jp``). Nothing dVRK-specific is imported. Cartesian
     reads and ``servo_cp`` use this library's kinematics (no PyKDL). One arm gives unbatched
     values, a list gives (B, ...).
 
     Relative commands (``servo_jr``, :func:`stream_twist`) add to the joint **setpoint**, as
     the dVRK's own ``servo_jr`` does: the arm's ``setpoint_jp()`` where it has one, else the
-    last position this adapter sent, else (before any command) the measured position.
+    last position this adapter servoed to, else the measured position (before any servo
+    command, and after ``move_jp`` / ``move_cp`` / ``home`` / ``enable`` / ``disable``, whose
+    motion the adapter does not follow).
     Integrating from the measured position would add the position loop's following error
     to the command at every tick (the arm drifts under a zero twist).
 
@@ -1135,18 +1155,26 @@ class DVRKArmAdapter:
     Servo commands (``servo_jp``, ``servo_jr``, ``servo_cp``, :func:`stream_twist`) go
     straight to the arm's position loop, which does not interpolate: each is meant to be a
     small step of a stream. One that would move a joint from its setpoint by more than its
-    URDF speed limit times ``max_servo_interval`` (e.g. a ``servo_cp`` to a pose 5 cm away)
-    is refused with a ValueError and nothing is sent to any arm; ``move_jp`` / ``move_cp``
-    (the arm's own trajectory generator) make large moves.
+    URDF speed limit times the time it may cover is refused with a ValueError and nothing is
+    sent to any arm. That time is twice the time since the previous servo command (the
+    stream's period, with room for a late tick), at most ``max_servo_interval`` (also the
+    first command's, and after a move or a refusal the window grows back to it with the
+    pause). So a stream faster than twice the speed limits is refused (e.g.
+    :func:`stream_twist` called every millisecond with ``dt=1.0``), as is a ``servo_cp`` to
+    a pose 5 cm away. ``move_jp`` / ``move_cp`` (the arm's own trajectory generator) make
+    large moves. Targets outside the joint limits are clamped to them before the check (as
+    :class:`SimulatedPSM` does); a refusal says so.
 
     Args:
         arm: a dVRK Python client arm (``dvrk.psm``/crtk-style) or a list of them.
         psm: kinematics (None: the shipped PSM).
-        max_servo_interval: [s] the check above (0.1: 0.15 rad for the first two joints, 2 cm
-            of insertion); None disables it.
+        max_servo_interval: [s] the longest time one servo command may cover (0.1: 0.15 rad
+            for the first two joints, 2 cm of insertion); None disables the check.
+        clock: monotonic time source [s] for the check (a fake one in tests).
     """
 
-    def __init__(self, arm, psm: PSM | None = None, *, max_servo_interval: float | None = 0.1):
+    def __init__(self, arm, psm: PSM | None = None, *, max_servo_interval: float | None = 0.1,
+                 clock=time.monotonic):
         self.batched = isinstance(arm, (list, tuple))
         self._arms = list(arm) if self.batched else [arm]
         if not self._arms:
@@ -1161,10 +1189,13 @@ class DVRKArmAdapter:
         self.jaw = _AdapterJaw(self._arms)
         self.spatial = _JacobianView(lambda: self._out(self.psm.jacobian(self._q())))
         self.body = _JacobianView(self._body_jacobian)
-        self._t0 = None
-        self._sent = None  # (B, 6) the last joint positions sent (servo_jp / move_jp)
+        self._sent = None  # (B, 6) the last joint positions servoed to (None: unknown)
+        self._last_servo = None  # clock() of the last servo command sent (None: a new stream)
         self.max_servo_interval = _positive_option("max_servo_interval", max_servo_interval,
                                                    none=True)
+        if not callable(clock):
+            raise TypeError(f"clock: expected a callable returning seconds, got {clock!r}")
+        self._clock = clock
 
     def _out(self, x):
         return x if self.batched else x[0]
@@ -1198,9 +1229,14 @@ class DVRKArmAdapter:
                 ts.append(r[3] if len(r) > 3 else None)
             as_t = lambda xs: torch.as_tensor(np.stack(xs)).to(self.psm.dtype)  # noqa: E731
             return self._out(as_t(pos)), self._out(as_t(vel)), self._out(as_t(eff)), ts[0]
-        q, t = self._read("measured_jp")
-        z = torch.zeros_like(q)
-        return self._out(q), self._out(z), self._out(z), t
+        # zeros would pass for a resting arm: say that the velocities are not known
+        raise AttributeError("arm: no measured_js(), so joint velocities and efforts are not "
+                             "available (measured_jp gives the positions)")
+
+    def measured_jv(self):
+        """(joint velocities (B?, 6), t) from the arms' ``measured_js()``."""
+        _, vel, _, t = self.measured_js()
+        return vel, t
 
     def measured_jp(self):
         q, t = self._read("measured_jp")
@@ -1230,33 +1266,63 @@ class DVRKArmAdapter:
     def _send(self, name: str, q: torch.Tensor):
         q = as_float_tensor(q, "q").to(self.psm.dtype)
         q = self.psm._check_q(_arm_rows(q, self.batch_size, self.psm.n_joints, "q"), "q")
+        asked = q
         q = torch.minimum(torch.maximum(q, self.psm.lower.to(q)), self.psm.upper.to(q))
-        if name == "servo_jp":
-            self._check_servo_step(q)
+        servo = name == "servo_jp"
+        if servo:
+            self._check_servo_step(q, asked)
         arr = q.detach().cpu().numpy()
-        out = [getattr(a, name)(arr[i].copy()) for i, a in enumerate(self._arms)]
-        self._sent = q.detach().clone()
+        out = []
+        try:
+            for i, a in enumerate(self._arms):
+                out.append(getattr(a, name)(arr[i].copy()))
+        finally:
+            if servo:
+                # the arms before a failing one did move: their setpoints are what was sent
+                sent = q.detach().clone()
+                if len(out) < len(self._arms):
+                    ref = self.setpoint_jp()[0]
+                    ref = (ref if self.batched else ref[None]).to(sent)
+                    sent[len(out):] = ref[len(out):]
+                self._sent = sent
+                self._last_servo = self._clock()
+            else:  # the arm's own trajectory: where it is going is not a servo setpoint
+                self._moved()
         return out
 
-    def _check_servo_step(self, q: torch.Tensor) -> None:
-        """Refuse servo positions q (B, n) too far from the setpoint (see the class
-        docstring), before anything is sent."""
+    def _moved(self) -> None:
+        """After a move, home, enable or disable: the setpoint is the arm's (measured) and
+        the next servo command starts a new stream."""
+        self._sent = None
+        self._last_servo = None
+
+    def _check_servo_step(self, q: torch.Tensor, asked: torch.Tensor) -> None:
+        """Refuse servo positions q (B, n) (asked: before clamping to the limits) too far
+        from the setpoint (see the class docstring), before anything is sent."""
         if self.max_servo_interval is None:
             return
+        window = self.max_servo_interval
+        if self._last_servo is not None:
+            window = min(window, _SERVO_SLACK * max(self._clock() - self._last_servo, 0.0))
         ref = self.setpoint_jp()[0]
         ref = ref if self.batched else ref[None]
         step = (q - ref.to(q)).abs()
-        limit = self.psm.velocity_limits.to(q) * self.max_servo_interval
+        limit = self.psm.velocity_limits.to(q) * window
         over = step > limit
         if bool(over.any()):
             b, j = [int(v) for v in torch.nonzero(over)[0]]
+            clamped = ""
+            if float(asked[b, j]) != float(q[b, j]):
+                clamped = (f" (asked {float(asked[b, j]):.4g}, outside its limits: clamped to "
+                           f"{float(q[b, j]):.4g})")
             raise ValueError(
                 f"servo_jp: joint {self.psm.joint_names[j]} of arm {b} would move "
-                f"{float(step[b, j]):.4g} from its setpoint in one servo command, more than "
-                f"{float(limit[j]):.4g} (its speed limit x max_servo_interval = "
-                f"{self.max_servo_interval:g} s); nothing was sent. Stream smaller steps "
-                "(stream_twist), use move_jp / move_cp for large moves, or raise "
-                "max_servo_interval")
+                f"{float(step[b, j]):.4g} from its setpoint in one servo command{clamped}, "
+                f"more than {float(limit[j]):.4g} (its speed limit x {window:.3g} s: twice "
+                f"the time since the previous servo command, at most max_servo_interval = "
+                f"{self.max_servo_interval:g} s); nothing was sent. Stream smaller steps at "
+                "the rate they were computed for (stream_twist's dt), use move_jp / move_cp "
+                "for large moves, or raise max_servo_interval")
 
     def servo_jp(self, q) -> None:
         """Send joint positions (clamped to the model's limits) to every arm (refused when
@@ -1271,15 +1337,24 @@ class DVRKArmAdapter:
         self.servo_jp(q + _arm_rows(dq, self.batch_size, self.psm.n_joints, "dq"))
 
     def servo_cp(self, pose, **options: Any) -> None:
+        """Cartesian servo command: this library's IK from the measured joints, then
+        :meth:`servo_jp` (refused like it when the pose is far)."""
         q = self._q()
-        pose = as_float_tensor(pose, "pose").to(dtype=q.dtype)
-        pose = pose if pose.dim() == 3 else pose[None].expand(self.batch_size, 4, 4)
-        self.servo_jp(self.psm.inverse_kinematics(pose, q, **options))
+        self.servo_jp(self.psm.inverse_kinematics(_pose_rows(pose, q), q, **options))
 
     def move_jp(self, q) -> _AdapterMove:
+        """The arms' own trajectory to joint positions (clamped to the limits); returns a
+        handle whose ``wait()`` waits for every arm."""
         return _AdapterMove(self._send("move_jp", q))
 
+    def move_cp(self, pose, **options: Any) -> _AdapterMove:
+        """Large Cartesian move: this library's IK from the measured joints, then
+        :meth:`move_jp` (the arms' own trajectory generator)."""
+        q = self._q()
+        return self.move_jp(self.psm.inverse_kinematics(_pose_rows(pose, q), q, **options))
+
     def _each(self, name: str, *args):
+        self._moved()
         return all(bool(r) if r is not None else True
                    for r in (getattr(a, name)(*args) for a in self._arms))
 
