@@ -353,3 +353,35 @@ def test_anisotropic_quad_rule():
     torch.testing.assert_close((w * (t - 0.125).abs()).sum(),
                                torch.tensor((0.125**2 + 0.875**2) / 2, dtype=F64),
                                rtol=1e-14, atol=0)
+
+
+def test_gradient_in_the_points_alone_survives_later_calls():
+    """With only the gripper points requiring a gradient (fixed nu, geometry without one),
+    3D parts took the in-place path: autograd saved its scratch G, which the next call of
+    the same size overwrote, and the first backward failed."""
+    D = torch.float64
+    V = torch.tensor([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]],
+                     dtype=D) * 10
+    F = torch.tensor([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5],
+                      [3, 1, 5], [0, 3, 5]])
+    curve = torch.stack([torch.linspace(0, 30, 6, dtype=D),
+                         3 * torch.sin(torch.linspace(0, 3, 6, dtype=D)),
+                         torch.zeros(6, dtype=D)], -1)[None]
+    cases = [(lambda: Boundary.mesh(V[None], F), [[0.0, 0.0, 0.0]], [[1.0, 1.0, 0.0]]),
+             (lambda: Boundary.mesh(V[None], F[:4]), [[0.0, 0.0, 3.0]], [[1.0, 1.0, 3.0]]),
+             (lambda: Boundary.polyline(curve, False), [[10.0, 2.0, 3.0]], [[20.0, -1.0, 2.0]])]
+    bem = BEM(nu=0.3, learnable=False)
+    for make, p1, p2 in cases:
+        pa = torch.tensor([p1], dtype=D, requires_grad=True)
+        A1 = bem.jacobian(make(), pa)
+        first = torch.autograd.grad(A1.sum(), pa, retain_graph=True)[0]
+        bem.jacobian(make(), torch.tensor([p2], dtype=D))  # same sizes, other values
+        torch.testing.assert_close(torch.autograd.grad(A1.sum(), pa)[0], first, rtol=0, atol=0)
+        parts = bem.precompute(make(), pa)
+        A = parts.jacobian(0.3)
+        parts.jacobian(0.35)
+        torch.testing.assert_close(torch.autograd.grad(A.sum(), pa)[0], first, rtol=0, atol=0)
+    # and the gradient is right (space curve: one point, float64)
+    b = cases[2][0]()
+    pt = torch.tensor([cases[2][1]], dtype=D, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda p: bem.jacobian(b, p), (pt,))

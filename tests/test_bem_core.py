@@ -741,3 +741,34 @@ def test_copies_leave_the_scratch_workspace_behind():
     for other in (copy.deepcopy(bem), pickle.loads(pickle.dumps(bem))):
         with torch.no_grad():
             assert torch.equal(other.jacobian(b, pts), A)
+
+
+def test_learnable_nu_stays_below_half_in_float32():
+    """0.5 sigmoid(raw) rounds to exactly 0.5 in float32 once raw passes ~17 (Adam with a
+    large step got there in 13 iterations), and jacobian then refused the module's own nu."""
+    bem = BEM(nu=0.4).float()
+    with torch.no_grad():
+        bem.raw_nu.fill_(30.0)
+    assert bem.nu.dtype == torch.float32 and float(bem.nu.detach()) < 0.5
+    nodes = blob(32)[None]
+    for dtype in (torch.float32, F64):  # also when cast to the geometry's dtype
+        A = bem.jacobian(Boundary.polyline(nodes.to(dtype), True), PTS[None].to(dtype))
+        assert bool(torch.isfinite(A).all())
+    A.sum().backward()  # the clamp keeps a graph (its gradient is 0 there, as the sigmoid's)
+    assert bem.raw_nu.grad is not None
+    with pytest.raises(ValueError, match=r"nu: expected Poisson's ratio in \[0, 0\.5\)"):
+        bem.jacobian(Boundary.polyline(nodes, True), PTS[None], nu=0.5)  # a caller's 0.5: no
+
+
+def test_nu_shape_and_option_errors_say_what_is_wrong():
+    bem = BEM(nu=0.3)
+    with pytest.raises(ShapeError, match=r"nu: expected \(\) or \(\) \(the module's nu\), got "
+                                         r"\(2,\)"):
+        bem.nu = torch.tensor([0.2, 0.3])
+    per_scene = BEM(nu=torch.full((5,), 0.3))
+    with pytest.raises(ShapeError, match=r"\(the module's nu: make it with one nu"):
+        per_scene.jacobian(Boundary.polyline(blob(32)[None].expand(2, -1, -1), True),
+                           PTS[None].expand(2, -1, -1))
+    for bad in ("a", float("nan"), -1.0, True):
+        with pytest.raises(ValueError, match="regularization: expected None or alpha > 0"):
+            BEM(regularization=bad)

@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import Literal
 
 import torch
@@ -377,14 +378,24 @@ class JacobianParts:
     def _jacobian(self, nu: Tensor) -> Tensor:
         if self.premixed:
             return self._jacobian_premixed(nu)
-        if self.alpha is None and not (torch.is_grad_enabled() and (
-                nu.requires_grad or self.Ga.requires_grad or self.Gb.requires_grad)):
+        if self.alpha is None and not self._needs_graph(nu):
             A = self._jacobian_inplace(nu)
             if A is not None:
                 return A
         nu_r, f, G, _, Gp, Hp = self._operators(nu)
         A = self._to_nodes(self._sh(self._apply(nu, Gp, G), nu_r, f) - Hp)
         return self._translation_fix(A)
+
+    def _needs_graph(self, nu: Tensor) -> bool:
+        """True when A must keep a graph: then the in-place path's scratch G, which autograd
+        would save for the backward and the next call overwrite, is not used. Any part counts
+        (the points' rows alone need it too: with only the points requiring a gradient, a
+        second call broke the first one's backward)."""
+        if not torch.is_grad_enabled():
+            return False
+        return nu.requires_grad or any(
+            isinstance(v, Tensor) and v.requires_grad
+            for v in (getattr(self, f.name) for f in dataclasses.fields(self)))
 
     def _jacobian_inplace(self, nu: Tensor) -> Tensor | None:
         """:meth:`_jacobian` without autograd and regularisation, the same operations on
@@ -649,6 +660,21 @@ def gap_fill_operator(bnd: Boundary, *, rcond: float = 1e-4) -> Tensor:
     return aff + ext @ (eye - aff)
 
 
+
+def _check_regularization(regularization) -> None:
+    """ValueError unless None or a number alpha > 0 (a string gave float()'s bare message)."""
+    if regularization is None:
+        return
+    ok = isinstance(regularization, numbers.Real) and not isinstance(regularization, bool)
+    if not (ok and float(regularization) > 0 and math.isfinite(float(regularization))):
+        raise ValueError(f"regularization: expected None or alpha > 0, got {regularization!r}")
+
+
+def _below_half(dtype: torch.dtype) -> float:
+    """The largest value below 0.5 in ``dtype``: a learnable nu, 0.5 sigmoid(raw), rounds to
+    0.5 itself in float32 once raw passes ~17 (an optimiser step can take it there)."""
+    return 0.5 - torch.finfo(dtype).eps / 2
+
 def jacobian_parts(
     boundary: Boundary,
     points: Tensor,
@@ -716,8 +742,7 @@ def _jacobian_parts(
     check_finite(points, "points")
     if regularizer not in ("difference", "identity"):
         raise ValueError(f"regularizer: expected 'difference' or 'identity', got {regularizer!r}")
-    if regularization is not None and not (float(regularization) > 0):
-        raise ValueError(f"regularization: expected None or alpha > 0, got {regularization!r}")
+    _check_regularization(regularization)
     if occlusion not in ("fill", "drop"):
         raise ValueError(f"occlusion: expected 'fill' or 'drop', got {occlusion!r}")
     effective_nu(0.0, plane)
@@ -1153,8 +1178,7 @@ class BEM(nn.Module):
             raise ShapeError(f"nu: expected a float or a (B,) tensor, got {nu!r}") from None
         _validate_nu(nu_t, nu_t)
         effective_nu(0.0, plane)
-        if regularization is not None and not (float(regularization) > 0):
-            raise ValueError(f"regularization: expected None or alpha > 0, got {regularization!r}")
+        _check_regularization(regularization)
         if regularizer not in ("difference", "identity"):
             raise ValueError(f"regularizer: expected 'difference' or 'identity', got {regularizer!r}")
         self.learnable = bool(learnable)
@@ -1182,13 +1206,17 @@ class BEM(nn.Module):
     def nu(self) -> Tensor:
         """Poisson's ratio, shape () or (B,), in (0, 0.5)."""
         if self.learnable:
-            return 0.5 * torch.sigmoid(self.raw_nu)
+            return (0.5 * torch.sigmoid(self.raw_nu)).clamp(max=_below_half(self.raw_nu.dtype))
         return self.nu_value
 
     @nu.setter
     def nu(self, value) -> None:
         value = torch.as_tensor(value, dtype=torch.float64)
         _validate_nu(value, value)
+        shape = (self.raw_nu if self.learnable else self.nu_value).shape
+        if value.dim() and value.shape != shape:
+            raise ShapeError(f"nu: expected () or {tuple(shape)} (the module's nu), got "
+                             f"{tuple(value.shape)}; make a new BEM for another shape")
         with torch.no_grad():
             if self.learnable:
                 x = (2 * value).clamp(1e-12, 1 - 1e-12).to(self.raw_nu)
@@ -1205,7 +1233,8 @@ class BEM(nn.Module):
         )
 
     def _nu_for(self, like: Tensor) -> Tensor:
-        return self.nu.to(like.dtype)
+        """The module's nu in ``like``'s dtype (below 0.5 there too)."""
+        return self.nu.to(like.dtype).clamp(max=_below_half(like.dtype))
 
     def jacobian(self, boundary: Boundary, points: Tensor, *, nu: Tensor | float | None = None
                  ) -> Tensor:
@@ -1222,15 +1251,20 @@ class BEM(nn.Module):
         module keeps the 2D closed-form buffers between calls (about 4 x B x (E + M) x 4E
         floats) instead of allocating them anew: the parts never leave this call.
         """
-        if nu is None:
+        own = nu is None
+        if own:
             nu = self.nu
         elif not isinstance(nu, Tensor):  # a Python number: in the geometry's dtype, exactly
             nu = torch.tensor(float(nu), dtype=boundary.nodes.dtype, device=boundary.nodes.device)
         if nu.dim() > 1 or (nu.dim() == 1 and nu.shape[0] not in (1, boundary.batch_size)):
-            raise ShapeError(f"nu: expected () or ({boundary.batch_size},), got {tuple(nu.shape)}")
+            whose = " (the module's nu: make it with one nu or one per scene)" if own else ""
+            raise ShapeError(f"nu: expected () or ({boundary.batch_size},){whose}, got "
+                             f"{tuple(nu.shape)}")
 
         def nu_for(like: Tensor) -> Tensor:
-            return nu.to(device=like.device, dtype=like.dtype)
+            out = nu.to(device=like.device, dtype=like.dtype)
+            # the module's own nu is below 0.5 in its dtype, and must stay so in like's
+            return out.clamp(max=_below_half(like.dtype)) if own else out
 
         grads = torch.is_grad_enabled() and (
             nu.requires_grad or boundary.nodes.requires_grad
