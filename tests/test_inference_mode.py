@@ -87,3 +87,37 @@ def test_first_call_in_inference_mode_leaves_later_calls_working():
                          timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.strip().endswith("ok")
+
+
+def test_servo_episode_steps_in_and_out_of_inference_mode():
+    """An episode stepped partly under inference_mode (an evaluation pass) crashed on its next
+    ordinary step: its levels, counters and windows were inference tensors updated in place.
+    The mixed episode now gives the commands of an ordinary one, for every servo option."""
+    import math
+
+    import torch
+
+    from torch_dwtbem import ShapeServo, ShapeSignal
+
+    P = 64
+    th = torch.arange(P, dtype=torch.float64) * (2 * math.pi / P)
+
+    def outline(r2):
+        r = 100 + r2 * torch.cos(2 * th)
+        return torch.stack([1.3 * r * th.cos() + 300, r * th.sin() + 200], -1)[None]
+
+    tgt = ShapeSignal.contour(outline(8.0), P)
+    for kw in ({}, dict(adapt_gain=False, estimator=None), dict(model_update="broyden"),
+               dict(momentum=0.5, hold_margin=0.25)):
+        mixed = ShapeServo(levels=3, gain=2.0, max_step=20.0, **kw)
+        plain = ShapeServo(levels=3, gain=2.0, max_step=20.0, **kw)
+        cur = outline(0.0)
+        grip = torch.tensor([[[300.0, 200.0], [350.0, 220.0], [260.0, 180.0]]],
+                            dtype=torch.float64)
+        for k in range(7):
+            with torch.inference_mode(k % 3 == 0):
+                cmd, _ = mixed(ShapeSignal.contour(cur.clone(), P), tgt, grip.clone())
+            ref, _ = plain(ShapeSignal.contour(cur, P), tgt, grip)
+            torch.testing.assert_close(cmd.linear.clone(), ref.linear, rtol=0, atol=0)
+            cur = cur + 0.3 * (outline(8.0) - cur)
+            grip = grip + ref.linear

@@ -1061,3 +1061,28 @@ def test_broyden_batch_equals_scenes_alone():
     plain(cat(*firsts), cat(*tgts), grippers(3))
     p2, _ = plain(cat(*seconds), cat(*tgts), grippers(3) + cmd1.linear)
     assert float((p2.linear - cmd2.linear).abs().max()) > 1e-3  # the correction acted
+
+
+def test_gripper_points_far_outside_the_outline_hold_with_a_reason():
+    """Points 1000 px off (a wrong frame or unit) were all moved onto one boundary point and
+    the step ran on ('running', cond(A) 6e16, the same command for every gripper)."""
+    P = 64
+    th = torch.arange(P, dtype=torch.float64) * (2 * math.pi / P)
+
+    def outline(a):
+        r = 100 + a * torch.cos(2 * th)
+        return torch.stack([1.3 * r * th.cos() + 300, r * th.sin() + 200], -1)[None]
+
+    grip = torch.tensor([[[300.0, 200.0], [350.0, 220.0], [260.0, 180.0]]], dtype=torch.float64)
+    cur, tgt = ShapeSignal.contour(outline(0.0), P), ShapeSignal.contour(outline(8.0), P)
+    servo = ShapeServo(levels=3, gain=2.0, max_step=20.0, adapt_gain=False, estimator=None)
+    cmd, info = servo(cur, tgt, grip + 1000.0)
+    assert info.status == ("invalid",)
+    assert "gripper 0 of scene 0 lies 1307 outside the observed outline" in info.reason[0]
+    assert bool((cmd.linear == 0).all())
+    # a small crossing is still corrected, not refused
+    near = grip.clone()
+    near[0, 1, 0] = 300 + 1.3 * 100 + 5.0  # 5 px right of the outline's widest point
+    servo.reset()
+    cmd, info = servo(cur, tgt, near)
+    assert info.status != ("invalid",) and bool(torch.isfinite(cmd.linear).all())

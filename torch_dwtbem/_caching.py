@@ -14,7 +14,7 @@ import functools
 
 import torch
 
-__all__ = ["normal_tensors"]
+__all__ = ["normal_tensors", "thaw"]
 
 
 def normal_tensors(fn):
@@ -29,3 +29,39 @@ def normal_tensors(fn):
             return fn(*args, **kwargs)
 
     return wrapper
+
+
+def thaw(value, _seen: set | None = None):
+    """``value`` with every inference tensor in it replaced by a normal copy.
+
+    Episode state kept between calls (a servo's levels and histories, an estimator's window)
+    is built by whatever mode the call ran in; an evaluation pass under
+    ``torch.inference_mode()`` left inference tensors that the next ordinary step could not
+    update in place. Lists, dicts and this library's objects held in ``value`` are walked and
+    updated in place (tuples rebuilt); parameters and buffers of modules are left alone (they
+    are made outside inference mode). Returns ``value`` (or its rebuilt tuple / tensor)."""
+    if isinstance(value, torch.Tensor):
+        return value.clone() if value.is_inference() else value
+    _seen = set() if _seen is None else _seen
+    if id(value) in _seen:
+        return value
+    _seen.add(id(value))
+    if isinstance(value, list):
+        value[:] = [thaw(v, _seen) for v in value]
+    elif isinstance(value, dict):
+        for k in list(value):
+            value[k] = thaw(value[k], _seen)
+    elif isinstance(value, tuple):
+        items = [thaw(v, _seen) for v in value]
+        if any(a is not b for a, b in zip(items, value, strict=True)):
+            return type(value)(*items) if hasattr(value, "_fields") else tuple(items)
+    elif type(value).__module__.startswith("torch_dwtbem") and hasattr(value, "__dict__"):
+        skip = ("_parameters", "_buffers", "_modules") if isinstance(value, torch.nn.Module) else ()
+        state = vars(value)
+        for k in list(state):
+            if k not in skip:
+                state[k] = thaw(state[k], _seen)
+        if isinstance(value, torch.nn.Module):
+            for m in value.children():
+                thaw(m, _seen)
+    return value

@@ -35,6 +35,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
+from ._caching import thaw
 from ._checks import ShapeError, check_number, check_power_of_two_divisible, check_shape
 from .alignment import (
     Alignment,
@@ -467,6 +468,12 @@ class ShapeServo(nn.Module):
             ShapeError: mismatched modalities or sizes, non-finite gripper points.
         """
         d = self._check(current, target, gripper_points)
+        # state left by steps under inference_mode is made of inference tensors, which an
+        # ordinary step cannot update in place: thaw it once when the mode changes back
+        if torch.is_inference_mode_enabled():
+            self.__dict__["_inference_state"] = True
+        elif self.__dict__.pop("_inference_state", False):
+            thaw(self)
         if self._secant is not None and current.kind == "surface":  # (before any work)
             raise ShapeError("model_update='broyden': contours and curves only (a surface's "
                              "slab has unseen nodes whose motion is not measured)")
@@ -584,7 +591,11 @@ class ShapeServo(nn.Module):
                     du_nodes = _hold_underside(du_nodes)
                 p = _keep_inside_grid(p, shape_q.nodes(q), offset) + self.gripper_depth * offset[:, None]
             elif current.kind != "surface":
-                p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour")
+                # (a far-outside gripper is refused only where the outline is seen enough
+                # to say so: a mostly hidden one holds as occluded below)
+                seen_enough = current.completeness if whole else current.completeness[idx]
+                p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour",
+                                 refuse_far=seen_enough >= self.min_completeness)
             nu_q = nu if whole else nu[idx]
             if (self.estimator is None and not bem_rotation
                     and not (torch.is_grad_enabled()
@@ -950,8 +961,13 @@ def _hold_underside(du: Tensor) -> Tensor:
     return torch.cat([du[:, :half], torch.zeros_like(du[:, half:])], 1)
 
 
+# gripper points outside a contour by more than this fraction of its bounding-box diagonal
+# are refused (the scene holds as "invalid"), not moved inside
+_FAR_OUTSIDE = 0.25
+
+
 def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float = 0.5,
-                 passes: int = 4) -> Tensor:
+                 passes: int = 4, refuse_far: Tensor | None = None) -> Tensor:
     """Gripper points (B, M, d) kept at least ``margin`` mean segment lengths from a polyline
     of nodes (B, N, d) and, for closed 2D contours, inside it.
 
@@ -961,9 +977,11 @@ def _keep_inside(points: Tensor, nodes: Tensor, *, closed: bool, margin: float =
     point plus ``margin`` segment lengths inwards (2D) or away from the curve (3D). A moved
     point can land near another element (a concave bend, a corner): the test runs again on
     it, up to ``passes`` times. Only the moved points are tested again (each on its own
-    scene's polyline: the others cannot have changed), so the repeats cost little.
+    scene's polyline: the others cannot have changed), so the repeats cost little. A point
+    far outside a closed 2D outline is refused (see :func:`_keep_inside_once`).
     """
-    moved, bad = _keep_inside_once(points, nodes, closed=closed, margin=margin)
+    moved, bad = _keep_inside_once(points, nodes, closed=closed, margin=margin,
+                                   refuse_far=refuse_far)
     if bad is None or passes <= 1:
         return moved
     scene, which = torch.nonzero(bad, as_tuple=True)
@@ -1034,11 +1052,29 @@ def _step_in_along_normal(points: Tensor, nodes: Tensor, margin: float, passes: 
     return points
 
 
+def _refuse_far_outside(dmin: Tensor, inside: Tensor, nodes: Tensor, scenes: Tensor) -> None:
+    """ValueError when a point (distance dmin (B, M) from the closed outline nodes (B, N, 2),
+    ``inside`` (B, M) bool) lies outside it by more than ``_FAR_OUTSIDE`` of its size, in the
+    scenes ``scenes`` (B,) bool: not a small crossing to correct but a wrong frame or unit
+    (1000 px off, every gripper went to the same boundary point and the step ran on)."""
+    extent = torch.linalg.vector_norm(nodes.amax(1) - nodes.amin(1), dim=-1)  # (B,)
+    far = ~inside & (dmin > _FAR_OUTSIDE * extent[:, None]) & scenes.to(inside.device)[:, None]
+    if bool(far.any()):
+        b, g = [int(v) for v in torch.nonzero(far)[0]]
+        raise ValueError(
+            f"gripper_points: gripper {g} of scene {b} lies {float(dmin[b, g]):.4g} outside "
+            f"the observed outline, more than {_FAR_OUTSIDE:g} of its size "
+            f"({float(extent[b]):.4g}): are the points in the feedback's frame and units?")
+
+
 def _keep_inside_once(points: Tensor, nodes: Tensor, *, closed: bool, margin: float,
-                      slack: float = 0.0) -> tuple[Tensor, Tensor | None]:
+                      slack: float = 0.0, refuse_far: Tensor | None = None
+                      ) -> tuple[Tensor, Tensor | None]:
     """One pass of :func:`_keep_inside`: the points and which of them moved ((B, M) bool;
     ``points`` itself and None when none moves). A point moves when it is closer to the
-    polyline than ``margin (1 - slack)`` mean segment lengths (or outside a closed 2D one)."""
+    polyline than ``margin (1 - slack)`` mean segment lengths (or outside a closed 2D one).
+    ``refuse_far`` (B,) bool: scenes where a point far outside a closed 2D polyline raises
+    (:func:`_refuse_far_outside`; None: none)."""
     a = nodes
     b = torch.roll(nodes, -1, 1) if closed else nodes[:, 1:]
     a = a if closed else nodes[:, :-1]
@@ -1052,6 +1088,8 @@ def _keep_inside_once(points: Tensor, nodes: Tensor, *, closed: bool, margin: fl
         bad = bad | ~inside
         if not bool(bad.any()):  # the usual case: every point is well inside
             return points, None
+        if refuse_far is not None:
+            _refuse_far_outside(dmin, inside, nodes, refuse_far)
         nearest = _nearest(foot, k)
         centroid = nodes.mean(1, keepdim=True)
         # inward = towards the interior: from the boundary point towards the polygon's centroid

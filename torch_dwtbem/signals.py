@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import operator
 import weakref
 from dataclasses import dataclass
 from typing import Literal
@@ -123,9 +124,14 @@ def _sum_squares(x: Tensor, dim: int) -> Tensor:
 
 
 def _check_n_samples(n_samples, *, minimum: int = 4) -> int:
-    if isinstance(n_samples, bool) or not isinstance(n_samples, int):
+    # any integer (numpy's, a 0-d integer tensor) through __index__, as haar_dwt1d's levels
+    try:
+        if isinstance(n_samples, bool):
+            raise TypeError
+        n_samples = operator.index(n_samples)
+    except TypeError:
         raise ShapeError(f"n_samples: expected an int power of two >= {minimum}, "
-                         f"got {n_samples!r}")
+                         f"got {n_samples!r}") from None
     if n_samples < minimum or n_samples & (n_samples - 1):
         raise ShapeError(f"n_samples: expected a power of two >= {minimum}, got {n_samples}")
     return n_samples
