@@ -414,6 +414,7 @@ def main() -> int:
     parser.add_argument("--max-iters", type=int, default=60)
     parser.add_argument("--markdown-only", action="store_true")
     a = parser.parse_args()
+    failed = False
     if not a.markdown_only:
         rows = [r for r in a.rows.split(",") if r]
         unknown = sorted(set(rows) - set(RUNS))
@@ -423,10 +424,11 @@ def main() -> int:
                 if (n in rows if rows else a.only in n)]
         with ThreadPoolExecutor(a.jobs) as pool:
             codes = list(pool.map(lambda t: run(t[0], t[1], a.scenes, a.max_iters), todo))
-        if any(codes):
+        failed = any(codes)
+        if failed:
             print("some runs failed:", [n for (n, _), c in zip(todo, codes, strict=True) if c])
     write_markdown()
-    return 0
+    return 1 if failed else 0  # (the table is rebuilt either way, from the files present)
 
 
 if __name__ == "__main__":

@@ -62,7 +62,8 @@ def test_bench_bad_input_is_a_clear_error(tmp_path, capsys):
                  "--json", str(tmp_path / "x.json"), "--no-progress"])
     assert code == 2
     err = capsys.readouterr().err
-    assert err.startswith("dwtbem bench: error: gain: expected a number > 0, got 'abc'")
+    assert err.startswith("dwtbem bench: error: servo_options {'gain': 'abc'}: gain: expected "
+                          "a number > 0, got 'abc'")
     assert not (tmp_path / "x.json").exists()
 
 
@@ -280,3 +281,78 @@ def test_servo_option_needs_key_and_value(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["bench", "--json", str(tmp_path / "x.json"), "--servo-option", "fixed"])
     assert exc.value.code == 2 and "expected KEY=VALUE" in capsys.readouterr().err
+
+
+def test_bench_refuses_before_any_episode(tmp_path, capsys):
+    """Refused only when its turn came, a second method threw the first one's episodes away;
+    a repeated method gave duplicate episodes; depth noise on a contour was recorded but
+    never applied; a servo flag written 'false' was a truthy string; a bad view_axis gave a
+    TypeError traceback."""
+    out = tmp_path / "x.json"
+    cases = [
+        (["--modality", "surface", "--method", "dwt-bem", "--method", "fft"],
+         "method 'fft': Fourier contour servoing needs a contour or curve, not a surface"),
+        (["--method", "dwt-bem", "--method", "dwt-bem"], "method: 'dwt-bem' given twice"),
+        (["--depth-noise", "0.001"], "depth_noise: only for depth feedback"),
+        (["--servo-option", "coarse_to_fine=maybe"],
+         "coarse_to_fine: expected True or False, got 'maybe'"),
+        (["--servo-option", "view_axis=None"], "view_axis: expected 3 finite values"),
+        (["--servo-option", "regularization=foo"], "regularization: expected None or alpha"),
+    ]
+    for extra, message in cases:
+        t0 = time.perf_counter()
+        code = main(["bench", "--mesh", "kidney", "--scenes", "1", "--json", str(out),
+                     "--no-progress", *extra])
+        err = capsys.readouterr().err
+        assert code == 2 and message in err and err.count("\n") == 1, (extra, err)
+        assert time.perf_counter() - t0 < 5 and not out.exists()
+
+
+def test_servo_option_words_for_true_false_none():
+    from torch_dwtbem.cli import _servo_option
+
+    assert _servo_option("coarse_to_fine=false") == ("coarse_to_fine", False)
+    assert _servo_option("allow_scale=True") == ("allow_scale", True)
+    assert _servo_option("hold_margin=none") == ("hold_margin", None)
+    assert _servo_option("hidden=drop") == ("hidden", "drop")
+
+
+def test_outputs_never_replace_a_record(tmp_path, capsys):
+    """--json X.md had the table overwrite the record (X.png: the figure), exit 0; compare
+    --json B.json replaced an input record with the comparison."""
+    for name in ("x.md", "x.PNG"):
+        assert main(["bench", "--json", str(tmp_path / name), "--no-progress"]) == 2
+        assert "expected a .json path" in capsys.readouterr().err
+    rec = tmp_path / "a.json"
+    assert main(["bench", "--mesh", "kidney", "--scenes", "1", "--max-iters", "1", "--json",
+                 str(rec), "--no-progress"]) == 0
+    before = rec.read_text()
+    capsys.readouterr()
+    for option in ("--json", "--png"):
+        assert main(["compare", str(rec), str(rec), option, str(rec)]) == 2
+        assert "that is one of the records compared" in capsys.readouterr().err
+    assert rec.read_text() == before
+
+
+def test_each_finished_method_is_saved_before_the_next(tmp_path, one_thread, monkeypatch):
+    """Results lived in memory until the end: a crash in a later method lost every method."""
+    import torch_dwtbem.bench as bench
+
+    real = bench.run_episodes
+    calls = []
+
+    def crash_second(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("the second method crashed")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(bench, "run_episodes", crash_second)
+    out = tmp_path / "x.json"
+    with pytest.raises(RuntimeError, match="second method crashed"):
+        main(["bench", "--mesh", "kidney", "--scenes", "1", "--max-iters", "1", "--json",
+              str(out), "--no-progress", "--method", "dwt-bem", "--method", "dwt-jac"])
+    rec = json.loads(out.read_text())
+    assert rec["config"]["incomplete"] == ["dwt-jac"]
+    assert list(rec["summary"]) == ["dwt-bem"] and len(rec["episodes"]) == 1
+    assert not list(tmp_path.glob(".*.tmp"))  # the atomic writes left no temporary file

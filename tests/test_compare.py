@@ -107,3 +107,25 @@ def test_cli_compare(tmp_path, capsys):
     pb.write_text("not json")
     assert main(["compare", str(pa), str(pb)]) == 2
     assert "not a JSON record" in capsys.readouterr().err
+
+
+def test_malformed_records_and_differing_settings_are_reported():
+    """An episode without final_error gave a KeyError traceback; a noisy record was paired
+    with a noise-free one (or broyden with the law) without a word."""
+    a = _record([1.0, 2.0], [True, False], [10, 20])
+    b = _record([0.5, 3.0], [True, False], [12, 22], pixel_noise=1.0,
+                servo_options={"model_update": "broyden"})
+    r = compare_records(a, b)
+    assert r["settings_differ"] == {"servo_options": [None, {"model_update": "broyden"}],
+                                    "pixel_noise": [None, 1.0]}
+    assert "settings that differ (a vs b): servo_options: None vs {'model_update'" in \
+        comparison_table(r)
+    assert compare_records(a, a)["settings_differ"] == {}
+    broken = json.loads(json.dumps(a))
+    del broken["episodes"][1]["final_error"]
+    with pytest.raises(ShapeError, match="record b: episode 1 has no final_error"):
+        compare_records(a, broken)
+    twice = json.loads(json.dumps(a))
+    twice["episodes"].append(dict(twice["episodes"][0]))
+    with pytest.raises(ShapeError, match="record a: method 'dwt-bem' has scene 0 twice"):
+        compare_records(twice, a)

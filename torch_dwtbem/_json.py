@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import pathlib
 
-__all__ = ["finite_or_none", "dumps"]
+__all__ = ["finite_or_none", "dumps", "write_atomic"]
 
 
 def finite_or_none(obj):
@@ -28,3 +30,15 @@ def dumps(obj, **kwargs) -> str:
     """``json.dumps`` of :func:`finite_or_none` (obj); raises ValueError if any non-finite
     value is left (e.g. inside a type the conversion does not walk)."""
     return json.dumps(finite_or_none(obj), allow_nan=False, **kwargs)
+
+
+def write_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file beside it and a rename: an
+    interrupted write leaves the old file (or none), never a truncated record."""
+    path = pathlib.Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

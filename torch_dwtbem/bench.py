@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import torch
 
@@ -189,7 +189,8 @@ def _servo_defaults(modality: str, occlusion: float, max_iterations: int) -> dic
         # scene (dwtbem compare), the corrected final error was lower in 18 / 20 (image
         # curve) and 14 / 20 (3D curve) of seed 0's liver scenes and in 20 / 20 of seed 1's
         # for both (success 90 -> 100 % and 70 -> 100 % there); on contours it was a coin
-        # flip (lower in 7-10 / 20), so contours and surfaces keep the paper's law
+        # flip on seed 0 (lower in 7-10 / 20) and seed 1's unrotated targets (10 / 20), 13 / 20
+        # on seed 1's rotated ones, so contours and surfaces keep the paper's law
         model_update="broyden" if modality in ("curve2d", "curve3d") else "none",
         # image feedback: each gripper also turns by the alignment's angle between current and
         # target (rotated targets rotate the held patches too; without it the turn must come
@@ -216,10 +217,14 @@ def _checked_servo_options(options: Mapping | None) -> dict:
     known = set(inspect.signature(ShapeServo.__init__).parameters) - {"self", *_SERVO_OWN}
     unknown = sorted(str(k) for k in options if k not in known)
     if unknown:
-        raise ShapeError(f"servo_options: unknown ShapeServo keywords {unknown} (nu_model and "
-                         f"estimate_nu set nu, estimator and adapt_gain); expected some of "
+        raise ShapeError(f"servo_options: unknown ShapeServo keywords {unknown} (nu, "
+                         f"estimator and adapt_gain are the benchmark's: its nu_model and "
+                         f"estimate_nu, --estimate-nu / --no-estimate-nu); expected some of "
                          f"{sorted(known)}")
     return dict(options)
+
+
+_FFT_SURFACE = "method 'fft': Fourier contour servoing needs a contour or curve, not a surface"
 
 
 def make_controller(method: str, *, modality: str, scene: Scene, feedback: Feedback,
@@ -250,7 +255,7 @@ def make_controller(method: str, *, modality: str, scene: Scene, feedback: Feedb
                     tolerance=None)
         if method == "fft":
             if modality == "surface":
-                raise ShapeError("method 'fft': Fourier contour servoing needs a contour or curve")
+                raise ShapeError(_FFT_SURFACE)
             return _ShiftCorresponded(FourierServo(harmonics=6, **opts), **stop)
         return _ShiftCorresponded(DWTJacServo(levels=3 if modality != "surface" else 2, **opts),
                                   **stop)
@@ -305,6 +310,7 @@ def run_benchmark(
     pixel_noise: float = 0.0,
     depth_noise: float = 0.0,
     progress: bool = True,
+    on_method: Callable[[dict], None] | None = None,
 ) -> BenchmarkRun:
     """Run ``methods`` on the same ``scenes`` reachable targets; return the contract's record.
 
@@ -334,6 +340,9 @@ def run_benchmark(
             Both are seeded by ``seed`` (each method sees the same noise); the errors are
             measured on the noise-free ground truth; recorded in the config when nonzero.
         progress: tqdm progress bars on stderr.
+        on_method: called after each method but the last with the record so far (its
+            config's ``incomplete`` lists the methods still to run), e.g. to save it: a
+            crash in a later method then loses only that method's episodes.
     """
     # (first: the commit and start time of the code this process runs, before the targets
     # take their minutes, in which the checkout may move on)
@@ -341,14 +350,27 @@ def run_benchmark(
     if modality not in MODALITIES:
         raise ShapeError(f"modality: expected one of {MODALITIES}, got {modality!r}")
     estimate_nu = _estimate_nu_for(modality, estimate_nu)
-    for m in methods:
+    # every check before the first episode: a method refused after the others had run
+    # threw their results away
+    for i, m in enumerate(methods):
         if m not in METHODS:
             raise ShapeError(f"method: expected one of {METHODS}, got {m!r}")
+        if m in methods[:i]:
+            raise ShapeError(f"method: {m!r} given twice (each method runs once per record)")
+    if modality == "surface" and "fft" in methods:
+        raise ShapeError(_FFT_SURFACE)
+    if depth_noise and modality in ("contour", "curve2d"):
+        raise ShapeError(f"depth_noise: only for depth feedback (curve3d, surface); a "
+                         f"{modality} is seen in the image alone (use pixel_noise)")
     if robot not in ("psm", "none"):
         raise ShapeError(f"robot: expected 'psm' or 'none', got {robot!r}")
     servo_options = _checked_servo_options(servo_options)
     if servo_options and "dwt-bem" in methods:  # their values, before the plant is built
-        ShapeServo(**{**_servo_defaults(modality, occlusion, max_iterations), **servo_options})
+        try:
+            ShapeServo(**{**_servo_defaults(modality, occlusion, max_iterations),
+                          **servo_options})
+        except (TypeError, ValueError) as exc:  # (ShapeError included)
+            raise ShapeError(f"servo_options {servo_options}: {exc}") from None
     if device == "cuda" and not torch.cuda.is_available():
         raise ShapeError("device: 'cuda' requested but no CUDA device is available")
     path = mesh if str(mesh).endswith(".npz") else default_mesh_path(mesh)
@@ -416,6 +438,10 @@ def run_benchmark(
                 "target_rotation_deg": float(torch.rad2deg(targets.rotation[b, 0, 2])),
                 "reason": log.reason[b],
             })
+        todo = list(methods)[list(methods).index(method) + 1:]
+        if on_method is not None and todo:
+            on_method({"config": {**config, "incomplete": todo}, "summary": dict(summary),
+                       "episodes": list(episodes)})
     record = {"config": config, "summary": summary, "episodes": episodes}
     return BenchmarkRun(record, logs, feedback, targets, scene, controllers)
 

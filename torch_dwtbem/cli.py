@@ -17,23 +17,26 @@ _USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, IsADirectoryErro
                 NotADirectoryError, PermissionError)
 
 
-def _int_at_least(low: int):
+def _int_at_least(low: int, below: int | None = None):
     """argparse type: an int >= ``low`` (1 for counts: 0 iterations or threads runs nothing
-    useful; 0 for a seed)."""
+    useful; 0 for a seed) and < ``below`` if given."""
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:  # else argparse names the function: "invalid parse value"
             value = None
-        if value is None or value < low:
-            raise argparse.ArgumentTypeError(f"expected an int >= {low}, got {text}")
+        if value is None or value < low or (below is not None and value >= below):
+            upper = "" if below is None else f" and < {below}"
+            raise argparse.ArgumentTypeError(f"expected an int >= {low}{upper}, got {text}")
         return value
     parse.__name__ = "int"
     return parse
 
 
 _positive_int = _int_at_least(1)
-_non_negative_int = _int_at_least(0)
+# torch's CPU generator keeps a seed's low 32 bits: seed + 2^32 drew the same targets (and
+# numpy's occluders and noise other ones)
+_seed = _int_at_least(0, 2**32)
 
 
 def _float_in(lo: float, hi: float, *, hi_open: bool = False):
@@ -58,6 +61,8 @@ def _prepare_output(path: pathlib.Path, option: str, *, folder: bool) -> None:
     written there, before any work: a long run is not lost to a bad path at its end."""
     where = path if folder else path.parent
     try:
+        if folder and path.exists() and not path.is_dir():
+            raise NotADirectoryError(20, "is a file, expected a folder")
         where.mkdir(parents=True, exist_ok=True)
         if not folder and path.is_dir():
             raise IsADirectoryError(21, "is a folder, expected a file path")
@@ -67,12 +72,20 @@ def _prepare_output(path: pathlib.Path, option: str, *, folder: bool) -> None:
         raise ValueError(f"{option} {path}: cannot write there ({exc.strerror or exc})") from None
 
 
+# spellings of True / False / None a shell user writes (Python's literals also parse)
+_WORDS = {"true": True, "yes": True, "on": True, "false": False, "no": False, "off": False,
+          "none": None, "null": None}
+
+
 def _servo_option(text: str) -> tuple[str, object]:
-    """argparse type: ``KEY=VALUE``, VALUE a Python literal (0.25, 4, True, None) or else a
-    string (fixed)."""
+    """argparse type: ``KEY=VALUE``, VALUE a Python literal (0.25, 4, True, None), true /
+    false / none in any case, or else a string (fixed). ("false" kept as a string was
+    truthy: coarse_to_fine=false left coarse-to-fine on.)"""
     key, sep, raw = text.partition("=")
     if not sep or not key.isidentifier():
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE (a ShapeServo keyword), got {text}")
+    if raw.strip().lower() in _WORDS:
+        return key, _WORDS[raw.strip().lower()]
     try:
         value = ast.literal_eval(raw)
     except (ValueError, SyntaxError):
@@ -110,7 +123,7 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="dwtbem_demo", help="output folder")
     demo.add_argument("--scenes", type=_positive_int, default=4, help="scenes, one batch")
     demo.add_argument("--max-iters", type=_positive_int, default=30, help="iterations")
-    demo.add_argument("--seed", type=_non_negative_int, default=0,
+    demo.add_argument("--seed", type=_seed, default=0,
                       help="seed of the random targets")
     demo.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -125,7 +138,7 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="repeatable (without it: dwt-bem alone)")
     bench.add_argument("--scenes", type=_positive_int, default=20,
                        help="random reachable targets, run as one batch")
-    bench.add_argument("--seed", type=_non_negative_int, default=0,
+    bench.add_argument("--seed", type=_seed, default=0,
                        help="seed of the targets and occluders")
     bench.add_argument("--occlusion", type=_float_in(0, 1, hi_open=True), default=0.0,
                        help="fraction of the outline / surface points hidden")
@@ -188,10 +201,20 @@ def _bench(args) -> int:
     from .plots import plot_benchmark
 
     out = pathlib.Path(args.json)
+    if out.suffix.lower() in (".md", ".png"):  # the table or the figure would replace it
+        raise ValueError(f"--json {out}: expected a .json path (the table and the figure go "
+                         f"beside it as {out.stem}.md and {out.stem}.png)")
     _prepare_output(out, "--json", folder=False)
     if args.threads:
         torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
+
+    def save(partial: dict) -> None:  # after each method: a later crash loses only its own
+        partial["config"]["wall_seconds"] = time.perf_counter() - t0
+        _json.write_atomic(out, _json.dumps(partial, indent=1))
+        print(f"saved {out} (still to run: {', '.join(partial['config']['incomplete'])})",
+              file=sys.stderr)
+
     run = run_benchmark(
         mesh=args.mesh, modality=args.modality, methods=args.methods or ["dwt-bem"],
         scenes=args.scenes, seed=args.seed, occlusion=args.occlusion,
@@ -199,12 +222,12 @@ def _bench(args) -> int:
         rotation=args.rotation, min_rotation=args.min_rotation, robot=args.robot,
         estimate_nu=args.estimate_nu, servo_options=dict(args.servo_options) or None,
         pixel_noise=args.pixel_noise, depth_noise=args.depth_noise,
-        progress=not args.no_progress,
+        progress=not args.no_progress, on_method=save,
     )
     run.record["config"]["wall_seconds"] = time.perf_counter() - t0
-    out.write_text(_json.dumps(run.record, indent=1))
+    _json.write_atomic(out, _json.dumps(run.record, indent=1))
     table = markdown_table(run.record)
-    out.with_suffix(".md").write_text(table + "\n")
+    _json.write_atomic(out.with_suffix(".md"), table + "\n")
     cfg = run.record["config"]
     scale = 1.0 if cfg["error_unit"] == "px" else 1e3
     plot_benchmark(out.with_suffix(".png"), run.logs, scale=scale, unit=cfg["error_unit"],
@@ -231,13 +254,17 @@ def _compare(args) -> int:
             raise ValueError(f"{name} ({path}): not a JSON record (binary file)") from None
     for out, option in ((args.json, "--json"), (args.png, "--png")):
         if out:
+            for path in (a, b):  # the comparison would replace the record it reads
+                if pathlib.Path(out).resolve() == path.resolve():
+                    raise ValueError(f"{option} {out}: that is one of the records compared; "
+                                     "write the comparison elsewhere")
             _prepare_output(pathlib.Path(out), option, folder=False)
     result = compare_records(*records, methods=args.methods)
     print(f"a: {a}\nb: {b}\n")
     print(comparison_table(result))
     if args.json:
         out = pathlib.Path(args.json)
-        out.write_text(_json.dumps({"a": str(a), "b": str(b), **result}, indent=1))
+        _json.write_atomic(out, _json.dumps({"a": str(a), "b": str(b), **result}, indent=1))
         print(f"wrote {out}")
     if args.png:
         from .plots import plot_comparison
@@ -261,6 +288,13 @@ def _demo(args) -> int:
     _prepare_output(out, "--out", folder=True)
     torch.set_num_threads(1)  # small tensors: one thread beats two contending ones
     t0 = time.perf_counter()
+
+    def save(partial: dict) -> None:  # after each method: a later crash loses only its own
+        partial["config"]["wall_seconds"] = time.perf_counter() - t0
+        _json.write_atomic(out, _json.dumps(partial, indent=1))
+        print(f"saved {out} (still to run: {', '.join(partial['config']['incomplete'])})",
+              file=sys.stderr)
+
     run = run_benchmark(mesh="liver", modality="contour", methods=["dwt-bem"],
                         scenes=args.scenes, seed=args.seed, max_iterations=args.max_iters,
                         material="neo_hookean", robot="psm", progress=not args.no_progress)
@@ -298,9 +332,9 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``dwtbem`` console script; returns the exit status."""
     parser = _build_parser()
     args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return 0
+    if args.command is None:  # (a usage error, as argparse's own: exit 2)
+        parser.print_help(sys.stderr)
+        return 2
     from .sim.plant import EquilibriumError  # (after parsing: --help needs no torch)
 
     try:

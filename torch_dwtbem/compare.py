@@ -23,7 +23,7 @@ from statistics import median
 
 from ._checks import ShapeError
 
-__all__ = ["SCENE_KEYS", "compare_records", "comparison_table", "format_number",
+__all__ = ["SCENE_KEYS", "SETTING_KEYS", "compare_records", "comparison_table", "format_number",
            "format_scenes", "sign_test"]
 
 #: the config entries that fix the scenes, targets and occluders of a record
@@ -42,6 +42,14 @@ def sign_test(wins: int, losses: int) -> float:
     return min(1.0, 2 * tail)
 
 
+#: config entries that may differ between paired records (what the comparison is about),
+#: reported with the result
+SETTING_KEYS = ("nu_model", "estimate_nu", "servo_options", "pixel_noise", "depth_noise",
+                "device", "incomplete")
+# every episode needs these (compare reads them)
+_EPISODE_KEYS = ("method", "scene", "success", "final_error", "iterations")
+
+
 def _episodes(record: dict, method: str) -> dict[int, dict]:
     return {e["scene"]: e for e in record["episodes"] if e["method"] == method}
 
@@ -51,6 +59,17 @@ def _check_records(a: dict, b: dict) -> None:
         if not isinstance(rec, dict) or not {"config", "summary", "episodes"} <= set(rec):
             raise ShapeError(f"record {name}: expected a dwtbem bench record with 'config', "
                              f"'summary' and 'episodes'")
+        if not isinstance(rec["episodes"], list) or not isinstance(rec["config"], dict):
+            raise ShapeError(f"record {name}: 'episodes' must be a list and 'config' a dict")
+        seen = set()
+        for i, e in enumerate(rec["episodes"]):
+            missing = [k for k in _EPISODE_KEYS if not isinstance(e, dict) or k not in e]
+            if missing:
+                raise ShapeError(f"record {name}: episode {i} has no {', '.join(missing)}")
+            if (e["method"], e["scene"]) in seen:
+                raise ShapeError(f"record {name}: method {e['method']!r} has scene "
+                                 f"{e['scene']} twice")
+            seen.add((e["method"], e["scene"]))
     differ = [k for k in SCENE_KEYS if a["config"].get(k) != b["config"].get(k)]
     if differ:
         pairs = ", ".join(f"{k}: {a['config'].get(k)!r} vs {b['config'].get(k)!r}"
@@ -80,7 +99,8 @@ def compare_records(a: dict, b: dict, methods: list[str] | None = None,
         missing, null, in either record), "median_error_ratio" (median over the scenes of
         b's final error over a's), "iterations_mean_a", "iterations_mean_b",
         "seconds_per_iteration_a", "seconds_per_iteration_b", "pairs" ([scene, a's final
-        error, b's] per paired scene)}}, "threshold" (a's success threshold or None)}.
+        error, b's] per paired scene)}}, "threshold" (a's success threshold or None),
+        "settings_differ" ({key: [a's, b's]} for the :data:`SETTING_KEYS` that differ)}.
 
     Raises:
         ShapeError: not two records, records on different scenes or in different units, a
@@ -135,9 +155,12 @@ def compare_records(a: dict, b: dict, methods: list[str] | None = None,
             "seconds_per_iteration_b": b["summary"][m].get("seconds_per_iteration_median"),
             "pairs": [[s, ea[s]["final_error"], eb[s]["final_error"]] for s in scenes],
         }
+    settings = {k: [a["config"].get(k), b["config"].get(k)] for k in SETTING_KEYS
+                if a["config"].get(k) != b["config"].get(k)}
     return {"unit": a["config"].get("error_unit"),
             "threshold": a["config"].get("success_threshold"),
-            "scene_keys": {k: a["config"].get(k) for k in SCENE_KEYS}, "methods": out}
+            "scene_keys": {k: a["config"].get(k) for k in SCENE_KEYS},
+            "settings_differ": settings, "methods": out}
 
 
 def _mean(values) -> float | None:
@@ -172,6 +195,10 @@ def comparison_table(result: dict, label_a: str = "a", label_b: str = "b") -> st
             rows.append(f"\n{m}: no final error in a or b for scenes "
                         f"{format_scenes(r['unpaired'])} (left out of the final errors, the "
                         f"ratio and the counts)")
+    differ = result.get("settings_differ") or {}
+    if differ:
+        rows.append("\nsettings that differ (" + label_a + " vs " + label_b + "): " + "; ".join(
+            f"{k}: {va!r} vs {vb!r}" for k, (va, vb) in differ.items()))
     return "\n".join(rows)
 
 

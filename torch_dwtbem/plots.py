@@ -73,13 +73,16 @@ def plot_benchmark(path, logs: dict, *, scale: float, unit: str, threshold: floa
     plt = _pyplot()
     fig, axes = plt.subplots(1, 5, figsize=(22, 4.2))
     names = list(logs)
+    # one colour per method in every panel (the condition panel skips methods without one,
+    # which shifted the colour cycle there)
+    colour = {name: f"C{i % 10}" for i, name in enumerate(names)}
     for name in names:
         log = logs[name]
         err = scale * log.error.numpy()
         med = np.median(err, 1)
-        axes[0].semilogy(np.arange(len(med)), med, label=name)
+        axes[0].semilogy(np.arange(len(med)), med, label=name, color=colour[name])
         t = np.cumsum(log.seconds.numpy() / scenes)  # after iteration k
-        axes[1].loglog(t, med[1:len(t) + 1], label=name)
+        axes[1].loglog(t, med[1:len(t) + 1], label=name, color=colour[name])
         cond = log.condition.numpy()
         finite = np.isfinite(cond)
         if finite.any():
@@ -87,7 +90,8 @@ def plot_benchmark(path, logs: dict, *, scale: float, unit: str, threshold: floa
             rows = finite.any(1)
             med_c = np.full(len(cond), np.nan)
             med_c[rows] = np.nanmedian(np.where(finite, cond, np.nan)[rows], 1)
-            axes[4].semilogy(np.arange(1, len(cond) + 1), med_c, label=name)
+            axes[4].semilogy(np.arange(1, len(cond) + 1), med_c, label=name,
+                             color=colour[name])
     for ax in axes[:2]:
         ax.axhline(threshold, color="k", ls="--", lw=0.8)
         ax.set_ylabel(f"median error [{unit}]")
@@ -99,7 +103,8 @@ def plot_benchmark(path, logs: dict, *, scale: float, unit: str, threshold: floa
     axes[2].axhline(threshold, color="k", ls="--", lw=0.8)
     axes[2].set_yscale("log")
     axes[2].set_ylabel(f"final error [{unit}]")
-    axes[3].bar(names, [float(np.median(logs[n].seconds.numpy())) / scenes for n in names])
+    axes[3].bar(names, [float(np.median(logs[n].seconds.numpy())) / scenes for n in names],
+                color=[colour[n] for n in names])
     axes[3].set_yscale("log")
     axes[3].set_ylabel("controller s / iteration / scene")
     axes[4].set_xlabel("iteration")

@@ -367,7 +367,16 @@ class ShapeServo(nn.Module):
         if slab_underside not in ("follow", "fixed"):
             raise ShapeError(f"slab_underside: expected 'follow' or 'fixed', got {slab_underside!r}")
         check_number(gripper_depth, "gripper_depth", "0 < depth < 1", lambda v: 0 < v < 1)
-        axis = [float(v) for v in view_axis]
+        # a string ("false") is truthy: flags must be bools (allow_scale: or None)
+        for name, value in (("coarse_to_fine", coarse_to_fine), ("learnable_nu", learnable_nu),
+                            ("adapt_gain", adapt_gain), ("allow_scale", allow_scale)):
+            if not isinstance(value, bool) and not (name == "allow_scale" and value is None):
+                raise ShapeError(f"{name}: expected True or False"
+                                 f"{' or None' if name == 'allow_scale' else ''}, got {value!r}")
+        try:
+            axis = [float(v) for v in view_axis]
+        except (TypeError, ValueError):
+            axis = []
         if len(axis) != 3 or not all(math.isfinite(v) for v in axis) or not any(axis):
             raise ShapeError(f"view_axis: expected 3 finite values, not all zero, got {view_axis!r}")
         self.levels, self.start_level, self.min_level = levels, level, min_level
