@@ -458,3 +458,19 @@ def test_iterations_count_to_the_final_hold(kidney):
     log = run_episodes(_Scripted(script), scene, feedback, targets, max_iterations=5)
     assert log.iterations.tolist() == [4, 2, 5]
     assert log.status == ("converged", "stalled", "converged")
+
+
+def test_a_scene_still_moving_at_the_limit_ends_timed_out(kidney):
+    """With the servo's limit equal to the loop's, its timeout came one call too late:
+    records ended 'running' with an empty reason."""
+    scene = Scene(kidney, "linear", batch_size=2)
+    feedback = Feedback(kidney, "surface", 2)
+    targets = reach_targets(scene, *make_targets(scene, seed=0))
+    log = run_episodes(_Scripted([("converged", "running")]), scene, feedback, targets,
+                       max_iterations=3)
+    assert log.status == ("converged", "timeout")
+    assert log.reason == ("", "3 iterations reached (the episode's limit)")
+    # stopped early (every scene held): nothing timed out
+    log = run_episodes(_Scripted([("converged", "stalled")]), scene, feedback, targets,
+                       max_iterations=3, stop_when_held=True)
+    assert log.status == ("converged", "stalled")

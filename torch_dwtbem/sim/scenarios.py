@@ -261,6 +261,14 @@ def run_episodes(
             break
     K = len(seconds)
     iterations = torch.where(held_at < 0, torch.tensor(K), held_at)
+    if K == max_iterations:
+        # the loop's limit ends the episode: a scene still moving there timed out (with the
+        # servo's limit equal to the loop's, the supervisor's own timeout came one call
+        # later, so records ended "running" with no reason)
+        active = ("running", "refining", "exploring", "servoing")
+        reason = tuple(f"{max_iterations} iterations reached (the episode's limit)"
+                       if s in active else r for s, r in zip(status, reason, strict=True))
+        status = tuple("timeout" if s in active else s for s in status)
     return EpisodeLog(
         error=torch.stack(errors).cpu(), surface_error=torch.stack(surf).cpu(),
         seconds=torch.tensor(seconds), observe_seconds=torch.tensor(obs_s),
