@@ -250,3 +250,17 @@ def test_depth_to_points_negative_stride_views():
         np.testing.assert_array_equal(pts, ref)
         np.testing.assert_array_equal(mask, ref_mask)
         np.testing.assert_allclose(pts[..., 2], view)
+
+
+def test_curve_from_pixels_refuses_3d_points():
+    """(P, 3) 3D points were read as a 3-pixel-wide mask: a curve of pixel indices came back."""
+    from torch_dwtbem._checks import ShapeError
+    from torch_dwtbem.perception import curve_from_pixels
+
+    t = np.linspace(0, 1, 10)
+    pts3 = np.stack([0.1 * t, 0.05 * t**2, 0.3 + 0.01 * t], 1)
+    with pytest.raises(ShapeError, match=r"\(P, 3\) float64 values look like 3D points"):
+        curve_from_pixels(pts3)
+    mask = np.zeros((5, 3))
+    mask[:, 1] = 1.0  # a binary float mask three pixels wide is still a mask
+    assert len(curve_from_pixels(mask)) >= 2

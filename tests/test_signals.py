@@ -364,3 +364,20 @@ def test_complex_and_empty_inputs_are_refused():
         ShapeSignal.contour(pts.to(torch.complex128).numpy(), 16)
     with pytest.raises(ShapeError, match="at least one scene"):
         ShapeSignal.curve(pts[:0], 16)
+
+
+def test_points_one_value_into_a_buffer_resample_like_a_copy():
+    """A float64 numpy view one value into a flat buffer (x, y pairs after a count header)
+    is C-contiguous but not aligned to complex128: the complex gather crashed the process."""
+    import numpy as np
+
+    P = 100
+    t = np.linspace(0, 2 * np.pi, P, endpoint=False)
+    xy = np.stack([300 + 80 * np.cos(t), 200 + 50 * np.sin(t)], 1)
+    flat = np.concatenate([[float(P)], xy.ravel()])
+    view = flat[1:].reshape(1, P, 2)
+    for make in (ShapeSignal.contour, ShapeSignal.curve):
+        ref = make(view.copy(), 64).values
+        torch.testing.assert_close(make(view, 64).values, ref, rtol=0, atol=0)
+        tview = torch.from_numpy(flat.copy())[1:].view(1, P, 2)
+        torch.testing.assert_close(make(tview, 64).values, ref, rtol=0, atol=0)

@@ -496,3 +496,38 @@ def test_sensor_batch_equals_loop(sphere):
     np.testing.assert_array_equal(sb.pixels[0], sb.pixels[2])  # one shared grid
     cb = s1.contour_batch(batch, faces)
     assert len(cb) == 3 and cb[2].points.shape[0] > cb[0].points.shape[0]
+
+
+def test_camera_takes_float32_calibrations_and_missing_depths():
+    """A float32 extrinsic (orthonormal to ~4e-8) was refused at 1e-9 without saying why;
+    unproject of a depth map put depth-0 pixels (no return) at the camera centre; a
+    misspelt frame was taken as the camera's; a non-numeric focal length gave a raw error."""
+    import numpy as np
+    import pytest
+    import torch
+
+    from torch_dwtbem._checks import ShapeError
+    from torch_dwtbem.sim.camera import PinholeCamera
+
+    cam = PinholeCamera.look_at((0.1, 0.05, 0.5), (0, 0, 0), f=1000, width=640, height=480)
+    T32 = cam.world_to_camera.astype(np.float32)
+    for T in (T32, torch.as_tensor(T32)):
+        c = PinholeCamera(1000, 1000, 319.5, 239.5, 640, 480, T)
+        assert c.world_to_camera.dtype == np.float64
+        np.testing.assert_allclose(c.world_to_camera, cam.world_to_camera, atol=1e-6)
+    bad = cam.world_to_camera.copy()
+    bad[0, 0] += 1e-6
+    with pytest.raises(ShapeError, match=r"\|R R\^T - I\| = 8.9e-07.*tolerance 1e-09"):
+        PinholeCamera(1000, 1000, 319.5, 239.5, 640, 480, bad)
+    depth = np.full((4, 5), 0.4)
+    depth[1, 2], depth[2, 3] = 0.0, -1.0
+    pts = cam.unproject(depth)
+    assert np.isnan(pts[1, 2]).all() and np.isnan(pts[2, 3]).all()
+    assert np.isfinite(pts[0]).all()
+    pts_t = cam.unproject(torch.as_tensor(depth))
+    assert bool(torch.isnan(pts_t[1, 2]).all()) and bool(torch.isfinite(pts_t[0]).all())
+    with pytest.raises(ShapeError, match="frame: expected 'world' or 'camera', got 'World'"):
+        cam.project(np.zeros((1, 3)), frame="World")
+    for value in ("a", None):
+        with pytest.raises(ShapeError, match="fx: expected a number"):
+            PinholeCamera(value, 1000, 319.5, 239.5, 640, 480, T32)

@@ -177,6 +177,13 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
             raise ShapeError(f"pixels: expected numeric values, got dtype {arr.dtype}")
         pts = arr.astype(np.float64)
     elif arr.ndim == 2:
+        if arr.shape[1] == 3 and np.issubdtype(arr.dtype, np.floating) and not np.isin(
+                arr, (0.0, 1.0)).all():
+            # (P, 3) non-binary floats are 3D points, not a 3-pixel-wide mask (they were read
+            # as one and gave a curve of pixel indices)
+            raise ShapeError(f"pixels: (P, 3) {arr.dtype} values look like 3D points; this "
+                             "orders image pixels ((P, 2) points or an (H, W) mask). A 3D "
+                             "curve goes to ShapeSignal.curve as it is")
         ys, xs = np.nonzero(_binary_uint8(arr, "pixels"))
         pts = np.stack([xs, ys], axis=1).astype(np.float64)
     else:

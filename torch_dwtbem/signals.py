@@ -234,8 +234,12 @@ def _interp_at(points: Tensor, cum: Tensor, seg: Tensor, t: Tensor, closed: bool
     frac = torch.where(positive, (t - s0) / torch.where(positive, length, 1.0), 0.0)
     B, P, C = points.shape
     nxt = (idx + 1) % P if closed else (idx + 1).clamp(max=P - 1)
+    # (view_as_complex needs the storage offset even and the data aligned to the complex
+    # type: a numpy view one value into a buffer, e.g. after a count header, crashed the
+    # process in the gather)
     if C == 2 and points.dtype in (torch.float32, torch.float64) and points.stride(-1) == 1 \
-            and points.stride(-2) == 2:
+            and points.stride(-2) == 2 and points.storage_offset() % 2 == 0 \
+            and points.data_ptr() % (2 * points.element_size()) == 0:
         # a 2D point as one complex number: one gather of 16 (8) bytes per sample (the same
         # values as the row gather below, faster)
         cv = torch.view_as_complex(points)

@@ -191,6 +191,13 @@ def _fill_triangles(
 # --------------------------------------------------------------------------- camera
 
 
+
+def _frame(frame) -> str:
+    """``frame`` checked: "world" or "camera" (anything else was taken as the camera's)."""
+    if frame not in ("world", "camera"):
+        raise ShapeError(f"frame: expected 'world' or 'camera', got {frame!r}")
+    return frame
+
 @dataclass(frozen=True, eq=False)
 class PinholeCamera:
     """Pinhole camera: intrinsics in pixels and the world -> camera pose.
@@ -217,13 +224,22 @@ class PinholeCamera:
     world_to_camera: np.ndarray = field(default_factory=lambda: np.eye(4))
 
     def __post_init__(self):
+        def number(name: str) -> float:
+            value = getattr(self, name)
+            try:
+                if isinstance(value, (str, bytes, bool)):
+                    raise TypeError
+                return float(value)
+            except (TypeError, ValueError):
+                raise ShapeError(f"{name}: expected a number, got {value!r}") from None
+
         for name in ("fx", "fy"):
-            value = float(getattr(self, name))
+            value = number(name)
             if not math.isfinite(value) or value <= 0:
                 raise ShapeError(f"{name}: expected a focal length > 0 px, got {value}")
             object.__setattr__(self, name, value)
         for name in ("cx", "cy"):
-            value = float(getattr(self, name))
+            value = number(name)
             if not math.isfinite(value):
                 raise ShapeError(f"{name}: expected a finite principal point, got {value}")
             object.__setattr__(self, name, value)
@@ -232,17 +248,22 @@ class PinholeCamera:
             if int(value) != value or int(value) < 1:
                 raise ShapeError(f"{name}: expected a positive int, got {value!r}")
             object.__setattr__(self, name, int(value))
-        T = _to_numpy(self.world_to_camera, "world_to_camera", [4, 4]).copy()
+        raw = _to_numpy(self.world_to_camera, "world_to_camera", [4, 4])
+        # a calibration saved in float32 is orthonormal to ~1e-7 only: checked at its own
+        # precision (1e-9 refused it), then kept in float64
+        single = str(getattr(self.world_to_camera, "dtype", "")).endswith("float32")
+        tol = 1e-5 if single else 1e-9
+        T = raw.astype(np.float64, copy=True)
         R = T[:3, :3]
-        if (
-            np.abs(R @ R.T - np.eye(3)).max() > 1e-9
-            or np.linalg.det(R) < 0
-            or np.abs(T[3] - [0, 0, 0, 1]).max() > 0
-        ):
+        ortho = np.abs(R @ R.T - np.eye(3)).max()
+        bottom = np.abs(T[3] - [0, 0, 0, 1]).max()
+        if ortho > tol or np.linalg.det(R) < 0 or bottom > tol:
             raise ShapeError(
                 "world_to_camera: expected a rigid transform (rotation with det +1, "
-                "last row 0 0 0 1)"
+                f"last row 0 0 0 1); got |R R^T - I| = {ortho:.2g}, det R = "
+                f"{np.linalg.det(R):.4g}, last row off by {bottom:.2g} (tolerance {tol:g})"
             )
+        T[3] = [0, 0, 0, 1]
         T.setflags(write=False)
         object.__setattr__(self, "world_to_camera", T)
 
@@ -390,7 +411,7 @@ class PinholeCamera:
         elif points.shape[-1:] != (3,):
             raise ShapeError(f"points: expected (*, 3), got {tuple(points.shape)}")
         points = _floating(points)
-        pc = self.to_camera(points) if frame == "world" else points
+        pc = self.to_camera(points) if _frame(frame) == "world" else points
         z = pc[..., 2]
         u = self.fx * pc[..., 0] / z + self.cx
         v = self.fy * pc[..., 1] / z + self.cy
@@ -402,12 +423,15 @@ class PinholeCamera:
 
         Args:
             pixels: (..., 2) pixel coordinates, with ``depth`` (...) camera z [m]; or, with
-                ``depth=None``, a depth map (H, W) (NaN = empty) -> organised point cloud.
+                ``depth=None``, a depth map (H, W) (NaN, 0 or negative = no return, as RGB-D
+                sensors report it) -> organised point cloud.
             frame: frame of the returned points.
         Returns:
-            points (..., 3) [m] (for a depth map: (H, W, 3), NaN where the depth is NaN); a
-            tensor (differentiable) if ``pixels`` or ``depth`` is one, else numpy.
+            points (..., 3) [m] (for a depth map: (H, W, 3), NaN where there is no return,
+            as :func:`depth_to_points` masks it); a tensor (differentiable) if ``pixels`` or
+            ``depth`` is one, else numpy.
         """
+        frame = _frame(frame)
         if depth is None:
             if isinstance(pixels, torch.Tensor):  # stays a tensor: differentiable in depth
                 depth = _floating(pixels)
@@ -415,6 +439,11 @@ class PinholeCamera:
                 depth = np.asarray(pixels, dtype=np.float64)
             if depth.ndim != 2:
                 raise ShapeError(f"depth: expected (H, W), got {tuple(depth.shape)}")
+            # a depth of 0 (or below) is a missing return, not a point at the camera centre
+            if isinstance(depth, torch.Tensor):
+                depth = torch.where(depth > 0, depth, torch.full_like(depth, float("nan")))
+            else:
+                depth = np.where(depth > 0, depth, np.nan)
             rows, cols = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
             pixels = np.stack([cols, rows], -1).astype(np.float64)
         torch_in = isinstance(pixels, torch.Tensor) or isinstance(depth, torch.Tensor)
