@@ -474,3 +474,14 @@ def test_a_scene_still_moving_at_the_limit_ends_timed_out(kidney):
     log = run_episodes(_Scripted([("converged", "stalled")]), scene, feedback, targets,
                        max_iterations=3, stop_when_held=True)
     assert log.status == ("converged", "stalled")
+
+
+def test_rotated_targets_do_not_depend_on_where_the_scene_is(kidney):
+    """The rotation was about the grippers' current centroid while reach_targets applies the
+    motions from rest: on a scene not at rest the same seed gave targets 13.8 mm off."""
+    scene = Scene(kidney, "linear", batch_size=2)
+    fresh = make_targets(scene, seed=3, rotation_deg=30.0)
+    scene.move_grippers(torch.full((2, scene.num_grippers, 3), 5e-3, dtype=D))
+    moved = make_targets(scene, seed=3, rotation_deg=30.0)
+    for a, b in zip(fresh, moved, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)

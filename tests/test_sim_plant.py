@@ -221,3 +221,29 @@ def test_liver_neo_hookean_large_steps():
         r = scene.internal_forces()[0, scene.free_nodes].norm()
         assert r <= 1e-8 * scene.last_info.initial_residual[0]
     assert torch.isfinite(x).all()
+
+
+def test_scene_state_is_not_aliased(kidney):
+    """move_grippers returned the scene's own tensor (an in-place edit moved the scene), and
+    rest_nodes shared TetMesh.nodes' memory (an edit moved the mesh and the next Scene)."""
+    mesh = TetMesh(kidney.nodes.copy(), kidney.tets, kidney.fixed, kidney.grasp_points)
+    before = mesh.nodes.copy()
+    scene = Scene(mesh, "linear", batch_size=2)
+    out = scene.move_grippers(torch.full((2, scene.num_grippers, 3), 1e-3, dtype=torch.float64))
+    disp = scene.displacements.clone()
+    out += 0.01
+    scene.nodes.add_(0.01)
+    scene.rest_nodes.add_(0.05)
+    torch.testing.assert_close(scene.displacements, disp, rtol=0, atol=0)
+    np.testing.assert_array_equal(mesh.nodes, before)
+    assert Scene(mesh, "linear", batch_size=np.int64(1)).batch_size == 1  # numpy ints too
+    with pytest.raises(ValueError, match="batch_size: expected an int >= 1, got True"):
+        Scene(mesh, "linear", batch_size=True)
+
+
+def test_a_repeated_tet_is_refused(kidney):
+    """A duplicated tet counted its stiffness twice and opened the surface, silently."""
+    tets = np.concatenate([kidney.tets, kidney.tets[5:6, [1, 0, 2, 3]][:, [1, 0, 2, 3]]])
+    with pytest.raises(ShapeError, match=r"tets: expected each tet once, got 1 repeated "
+                                         r"\(first: tet 5"):
+        TetMesh(kidney.nodes, tets, kidney.fixed, kidney.grasp_points)

@@ -142,6 +142,14 @@ class TetMesh:
             )
         if np.any(np.sort(tets, axis=1)[:, 1:] == np.sort(tets, axis=1)[:, :-1]):
             raise ShapeError("tets: expected 4 distinct node ids per tet, got a repeated id")
+        # the same tet twice counts its stiffness twice and removes its face from the surface
+        # (two copies share it), so the surface was no longer closed, without a word
+        _, first, counts = np.unique(np.sort(tets, axis=1), axis=0, return_index=True,
+                                     return_counts=True)
+        if np.any(counts > 1):
+            dup = int(np.sort(first[counts > 1])[0])
+            raise ShapeError(f"tets: expected each tet once, got {int((counts - 1).sum())} "
+                             f"repeated (first: tet {dup}, nodes {tets[dup].tolist()})")
         used = np.zeros(V, dtype=bool)
         used[tets.ravel()] = True
         if not used.all():

@@ -26,6 +26,7 @@ Failures (line search fails or elements invert at every load-step split, no conv
 
 from __future__ import annotations
 
+import operator
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -161,8 +162,13 @@ class Scene:
             mesh = TetMesh.load(mesh)
         if material not in MATERIALS:
             raise ValueError(f"material: expected one of {MATERIALS}, got {material!r}")
-        if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
-            raise ValueError(f"batch_size: expected an int >= 1, got {batch_size!r}")
+        given = batch_size
+        try:  # any integer (numpy's too, as Feedback takes it), not a bool
+            batch_size = None if isinstance(given, bool) else operator.index(given)
+        except TypeError:
+            batch_size = None
+        if batch_size is None or batch_size < 1:
+            raise ValueError(f"batch_size: expected an int >= 1, got {given!r}")
         if solver not in ("auto", "sparse", "dense"):
             raise ValueError(f"solver: expected 'auto', 'sparse' or 'dense', got {solver!r}")
         check_number(grasp_radius, "grasp_radius", "a number > 0 [m]", lambda v: v > 0)
@@ -206,7 +212,9 @@ class Scene:
         # ---- DOF bookkeeping (float64 on the compute device)
         dev = self.device
         f64 = torch.float64
-        self._X = torch.as_tensor(mesh.nodes, dtype=f64, device=dev)
+        # a copy: as_tensor shared the mesh's array, so an in-place edit of rest_nodes moved
+        # TetMesh.nodes (and the next Scene's grasp points) and vice versa
+        self._X = torch.as_tensor(mesh.nodes, dtype=f64, device=dev).clone()
         self._tets = torch.as_tensor(mesh.tets, device=dev)
         grip = np.concatenate(patches)
         self._grip = torch.as_tensor(grip, device=dev)
@@ -352,18 +360,26 @@ class Scene:
 
     @property
     def nodes(self) -> torch.Tensor:
-        """(B, V, 3) current node positions [m]."""
-        return self._x.to(self.dtype)
+        """(B, V, 3) current node positions [m] (a copy: editing it leaves the scene as it
+        is)."""
+        return self._x.to(self.dtype, copy=True)
 
     @property
     def displacements(self) -> torch.Tensor:
         """(B, V, 3) current displacements from rest [m]."""
-        return (self._x - self._X).to(self.dtype)
+        return (self._x - self._X).to(self.dtype, copy=True)
 
     @property
     def rest_nodes(self) -> torch.Tensor:
-        """(V, 3) rest positions [m]."""
-        return self._X.to(self.dtype)
+        """(V, 3) rest positions [m] (a copy)."""
+        return self._X.to(self.dtype, copy=True)
+
+    @property
+    def rest_gripper_positions(self) -> torch.Tensor:
+        """(B, G, 3) gripper points at rest, the grasp points [m]."""
+        G = self._grasp0.shape[0]
+        return torch.as_tensor(self._grasp0, dtype=torch.float64, device=self.device).expand(
+            self.batch_size, G, 3).to(self.dtype, copy=True)
 
     @property
     def gripper_positions(self) -> torch.Tensor:

@@ -47,7 +47,7 @@ def make_targets(scene, *, seed: int = 0, min_move: float = 0.01, max_move: floa
 
     Each gripper moves in the horizontal (image) plane by a random direction and a length
     uniform in [min_move, max_move]; with ``rotation_deg`` > 0 the gripper configuration is also
-    rotated rigidly about the vertical (viewing) axis through its centroid by an angle of
+    rotated rigidly about the vertical (viewing) axis through its centroid at rest by an angle of
     random sign whose magnitude is uniform in [min_rotation_deg, rotation_deg] (and each gripper
     turns by the same angle); min_rotation_deg = 0 gives the angle uniform in
     [-rotation_deg, rotation_deg].
@@ -59,8 +59,11 @@ def make_targets(scene, *, seed: int = 0, min_move: float = 0.01, max_move: floa
                          f"(magnitudes [deg]), got {min_rotation_deg}, {rotation_deg}")
     g = torch.Generator().manual_seed(seed)
     B, G = scene.batch_size, scene.num_grippers
-    # (on the CPU with the generator's draws: the targets are host data, moved by the plant)
-    pos = scene.gripper_positions.detach().to("cpu", torch.float64)
+    # the grippers at rest: the motions are applied from rest (reach_targets resets the
+    # scene), so a scene left elsewhere rotated its targets about the wrong centroid (on the
+    # CPU with the generator's draws: the targets are host data, moved by the plant)
+    rest = getattr(scene, "rest_gripper_positions", None)
+    pos = (scene.gripper_positions if rest is None else rest).detach().to("cpu", torch.float64)
     phi = 2 * math.pi * torch.rand(B, G, generator=g, dtype=torch.float64)
     length = min_move + (max_move - min_move) * torch.rand(B, G, generator=g, dtype=torch.float64)
     delta = torch.stack([length * phi.cos(), length * phi.sin(), torch.zeros_like(phi)], -1)
