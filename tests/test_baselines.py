@@ -555,3 +555,16 @@ def test_online_fem_from_sim_scene():
         base_nodes)
     assert (J_wrong - J_fd).abs().max() > 1e-3 * J_fd.abs().max()
 
+
+
+def test_dwt_jac_threshold_and_exploration_within_max_step():
+    """threshold >= 1 trusted no coefficient (the controller sat still, no error); the
+    exploration moves ignored max_step (5 px with max_step = 1)."""
+    from torch_dwtbem.baselines import DWTJacServo
+
+    for bad in (1.0, 2.0, -0.1, float("nan")):
+        with pytest.raises(ShapeError, match=r"threshold: expected a number in \[0, 1\)"):
+            DWTJacServo(threshold=bad)
+    servo = DWTJacServo(levels=2, exploration_size=5.0, max_step=1.0)
+    move = servo._exploration_move(0, 1, 3, 2, torch.zeros(1, dtype=torch.float64))
+    assert float(move.norm(dim=-1).max()) == 1.0

@@ -152,7 +152,7 @@ def test_prior_pulls():
 def test_estimator_skips_tiny_motion_and_keeps_window():
     gen = torch.Generator().manual_seed(4)
     est = PoissonEstimator(window=3, min_motion=1e-6, initial=0.4)
-    torch.testing.assert_close(est.nu, torch.tensor([0.4]))
+    torch.testing.assert_close(est.nu, torch.tensor([0.4], dtype=torch.float64))  # (float64)
     # old steps from another nu, then `window` steps from the truth: only those count
     old_parts, old_du, old_dp = make_steps(torch.full((3,), 0.1, dtype=torch.float64), k=3,
                                            gen=gen)
@@ -595,3 +595,36 @@ def test_a_replaced_nu_parameter_is_found_again():
         est.update(p, u, q)
     torch.testing.assert_close(bem.nu.detach(), est.nu, rtol=0, atol=1e-9)
     assert not torch.equal(bem.raw_nu.detach(), torch.zeros(3, dtype=torch.float64))
+
+
+def test_estimate_nu_checks_what_the_estimator_checks():
+    """estimate_nu took iterations=0 (the coarse grid's midpoint came back), a prior or an
+    initial of 0.7, NaN beta; float32 motions failed against float64 parts in a matmul; the
+    estimator's wrong du width gave a raw matmul error; its float32 initial leaked 6e-9."""
+    from torch_dwtbem import BEM
+    from torch_dwtbem.bem import Boundary
+
+    D = torch.float64
+    gen = torch.Generator().manual_seed(3)
+    b, n = 2, 32
+    t = 2 * math.pi * torch.arange(n, dtype=D) / n
+    true = torch.tensor([0.2, 0.35], dtype=D)
+    grip = torch.tensor([[20.0, 10.0], [-30.0, 5.0], [0.0, -40.0]], dtype=D)
+    nodes = torch.stack([130 * torch.cos(t), 100 * torch.sin(t)], -1).expand(b, n, 2)
+    P = BEM(0.4).precompute(Boundary.polyline(nodes.contiguous(), True),
+                            grip.expand(b, 3, 2).contiguous())
+    du = (torch.randn(b, n, 2, generator=gen, dtype=D)).reshape(b, -1)
+    dp = (P.jacobian(true) @ du[..., None])[..., 0]
+    for kw, msg in ((dict(iterations=0), "iterations: expected an int >= 1"),
+                    (dict(prior=0.7), r"prior: expected nu in \[0, 0\.5\)"),
+                    (dict(initial=0.7), r"initial: expected nu in \[0, 0\.5\)"),
+                    (dict(beta=float("nan")), "beta: expected a number >= 0")):
+        with pytest.raises(ShapeError, match=msg):
+            estimate_nu(P, [du], [dp], **kw)
+    got = estimate_nu(P, [du.float()], [dp.float()]).nu
+    torch.testing.assert_close(got, true, rtol=0, atol=1e-5)
+    est = PoissonEstimator(initial=0.4)
+    assert est.nu.dtype == D and float(est.nu[0]) == 0.4
+    assert float(PoissonEstimator(initial=0.45, bounds=(0.0, 0.3)).nu[0]) == 0.3
+    with pytest.raises(ShapeError, match=r"du: expected \(2, 64\) \(the nodal displacements"):
+        est.update(P, du[:, :10], dp)

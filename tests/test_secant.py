@@ -144,3 +144,15 @@ def test_helpers_are_the_baselines():
     x, cond = damped_solve(torch.eye(3, dtype=D)[None], torch.ones(1, 3, dtype=D), 0.0)
     torch.testing.assert_close(x, torch.ones(1, 3, dtype=D))
     assert float(cond) == pytest.approx(1.0)
+
+
+def test_numerically_rank_deficient_jacobian_reports_inf():
+    """A DOF that did not move during exploration left a zero column: smin was round-off and
+    the condition read ~3e16, not the documented inf."""
+    J = torch.randn(2, 6, 4, dtype=D, generator=torch.Generator().manual_seed(0))
+    J[:, :, 2] = 0.0
+    J[1, :, 2] = 1e-17 * J[1, :, 0]  # round-off, not a direction
+    _, cond = damped_solve(J, torch.ones(2, 6, dtype=D), 1e-3)
+    assert bool(torch.isinf(cond).all())
+    _, cond = damped_solve(J[:, :, [0, 1, 3]], torch.ones(2, 6, dtype=D), 1e-3)
+    assert bool(torch.isfinite(cond).all())

@@ -383,6 +383,11 @@ def estimate_nu(
     dus = [_flat(du, f"du_list[{i}]", None) for i, du in enumerate(du_list)]
     b = dus[0].shape[0]
     dus = [_flat(du, f"du_list[{i}]", b) for i, du in enumerate(dus)]
+    parts = next((fn for fn in fns if isinstance(fn, JacobianParts)), None)
+    if parts is not None and dus[0].is_floating_point():
+        # in the parts' dtype and device, as PoissonEstimator.update takes them (float32
+        # motions against float64 parts failed in a matmul)
+        dus = [du.to(parts.Ga) for du in dus]
     dps = [_flat(dp, f"dp_list[{i}]", b).to(dus[0]) for i, dp in enumerate(dp_list)]
     if any(dp.shape != dps[0].shape for dp in dps):
         raise ShapeError("dp_list: expected every step's (B, M*d) of the same size, got "
@@ -403,10 +408,16 @@ def estimate_nu(
         raise ShapeError(f"bounds: expected 0 <= low < high < 0.5, got {bounds}")
     lo = torch.full((b,), lo_f, dtype=like.dtype, device=like.device)
     hi = torch.full((b,), hi_f, dtype=like.dtype, device=like.device)
+    # the same checks as PoissonEstimator's (iterations=0 returned the coarse grid's
+    # midpoint, a prior of 0.7 pulled the fit outside Poisson's range, NaN beta was ignored)
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+        raise ShapeError(f"iterations: expected an int >= 1, got {iterations!r}")
+    check_number(beta, "beta", "a number >= 0", lambda v: v >= 0)
     init = torch.as_tensor(initial).to(like).expand(b).clone()
     pri = init if prior is None else torch.as_tensor(prior).to(like).expand(b).clone()
-    if beta < 0:
-        raise ShapeError(f"beta: expected >= 0, got {beta}")
+    for name, v in (("initial", init), ("prior", pri)):
+        if not bool(((v >= 0) & (v < 0.5)).all()):
+            raise ShapeError(f"{name}: expected nu in [0, 0.5), got {v.tolist()}")
     if not isinstance(flat_tolerance, (int, float)) or not flat_tolerance >= 0:
         raise ShapeError(f"flat_tolerance: expected a float >= 0, got {flat_tolerance!r}")
     if method not in ("golden", "gauss_newton"):
@@ -616,7 +627,9 @@ class PoissonEstimator:
         self.beta, self.bounds, self.method = float(beta), bounds, method
         self.iterations, self.estimate_scale = iterations, estimate_scale
         self.surrogate, self.flat_tolerance = surrogate, float(flat_tolerance)
-        self._initial = _current_nu(bem) if bem is not None else torch.tensor(float(initial))
+        # (float64: a float32 0.4 is 0.4000000059604645, carried into float64 results)
+        self._initial = _current_nu(bem) if bem is not None else torch.tensor(
+            min(max(float(initial), lo_f), hi_f), dtype=torch.float64)
         # the BEM's nu as this estimator last wrote or read it (see _follow_bem)
         self._seen = self._initial.reshape(-1).clone() if bem is not None else None
         self._prior = prior
@@ -780,6 +793,12 @@ class PoissonEstimator:
         if width is not None and dp.shape[1] != width:
             raise ShapeError(f"dp: expected ({given[0]}, {width}) (the rows of the step's "
                              f"Jacobian), got {given}")
+        if isinstance(parts, JacobianParts):  # and its columns: the nodal displacements
+            cols = parts.nodal_width
+            if du.shape[1] != cols:
+                raise ShapeError(f"du: expected ({du.shape[0]}, {cols}) (the nodal "
+                                 f"displacements of the step's Jacobian), got "
+                                 f"{tuple(du.shape)}")
         group = None
         if scenes is not None:
             if not isinstance(batch_size, int) or batch_size < 1:

@@ -90,7 +90,10 @@ def damped_solve(
     smax = s[:, 0]
     smin = s[:, -1]
     inf = torch.full_like(smax, float("inf"))
-    cond = torch.where(smin > 0, smax / smin.clamp_min(torch.finfo(s.dtype).tiny), inf)
+    # rank deficient as matrix_rank counts it (a zero column left smin at round-off, ~1e-17
+    # of smax, and cond read 3e16 instead of inf)
+    rank_tol = smax * max(jacobian.shape[-2:]) * torch.finfo(s.dtype).eps
+    cond = torch.where(smin > rank_tol, smax / smin.clamp_min(torch.finfo(s.dtype).tiny), inf)
     lam = (damping * smax**2).unsqueeze(-1)
     denom = s**2 + lam
     gain = torch.where(denom > 0, s / denom.clamp_min(torch.finfo(s.dtype).tiny), 0.0)

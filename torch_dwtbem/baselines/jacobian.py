@@ -176,7 +176,10 @@ class DataDrivenServo(nn.Module):
         D = G * d
         move = torch.zeros(B, D, dtype=like.dtype, device=like.device)
         sign = 1.0 if (k // D) % 2 == 0 else -1.0
-        move[:, k % D] = sign * self.exploration_size
+        # max_step bounds every command, the exploration's too (one DOF per move: its norm)
+        size = self.exploration_size if self.max_step is None else min(
+            self.exploration_size, self.max_step)
+        move[:, k % D] = sign * size
         return move.view(B, G, d)
 
     # ---------------------------------------------------------------- forward
@@ -373,6 +376,8 @@ class DWTJacServo(DataDrivenServo):
             raise ValueError(f"levels: expected an int >= 1, got {levels!r}")
         if not isinstance(level, int) or not 0 <= level <= levels:
             raise ValueError(f"level: expected an int in [0, {levels}], got {level!r}")
+        # (frac > threshold: 1 or more trusts no coefficient, and the controller sat still)
+        check_number(threshold, "threshold", "a number in [0, 1)", lambda v: 0 <= v < 1)
         self.levels = levels
         self.level = level
         self.threshold = threshold

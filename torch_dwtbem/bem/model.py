@@ -386,6 +386,15 @@ class JacobianParts:
         A = self._to_nodes(self._sh(self._apply(nu, Gp, G), nu_r, f) - Hp)
         return self._translation_fix(A)
 
+    @property
+    def nodal_width(self) -> int:
+        """N*d: the columns of A (the nodal displacements it takes)."""
+        if self.nodal_cols is not None:
+            return int(self.nodal_cols.shape[-1])
+        if self.nodal is not None:
+            return int(self.nodal.shape[-1]) * self.dim
+        return int(self.Ga.shape[-1])
+
     def _needs_graph(self, nu: Tensor) -> bool:
         """True when A must keep a graph: then the in-place path's scratch G, which autograd
         would save for the backward and the next call overwrite, is not used. Any part counts
