@@ -28,6 +28,10 @@ RUNS: dict[str, tuple[str, list[str]]] = {
     # closed loop, DWT-BEM, the servo issue's table (Neo-Hookean liver, nu = 0.4)
     "contour": ("servo", ["--modality", "contour"]),
     "contour_occ40": ("servo", ["--modality", "contour", "--occlusion", "0.4"]),
+    # the same, the hidden arcs closed by their chords (no points under the occluder, as a
+    # camera sees it; contour_occ40 keeps their true positions under the mask)
+    "contour_occ40_modal": ("servo", ["--modality", "contour", "--occlusion", "0.4",
+                                      "--occlusion-mode", "modal"]),
     "curve2d": ("servo", ["--modality", "curve2d"]),
     "curve3d": ("servo", ["--modality", "curve3d"]),
     "surface": ("servo", ["--modality", "surface"]),

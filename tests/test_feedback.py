@@ -457,3 +457,27 @@ def test_truth_error_contour_is_best_shift_rms(kidney, moved):
     assert bool((got > 1.0).all())  # ~1 cm moves are many pixels
     torch.testing.assert_close(fb.truth_error(rest, target, rest),
                                torch.zeros(2, dtype=torch.float64), rtol=0, atol=1e-9)
+
+
+def test_modal_occlusion_closes_hidden_runs_by_their_chords(kidney):
+    """occlusion_mode='modal': a camera has no points under the occluder, so each hidden run
+    of the outline becomes the chord between the seen points beside it (amodal, the default,
+    keeps the true positions under the mask)."""
+    import numpy as np
+
+    from torch_dwtbem.sim.feedback import _chord_fill
+
+    t = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    pts = np.stack([100 * np.cos(t), 60 * np.sin(t)], 1)
+    vis = np.ones(40, dtype=bool)
+    vis[10:15] = False
+    vis[[38, 39, 0, 1]] = False  # a run across the start
+    out = _chord_fill(pts, vis)
+    np.testing.assert_array_equal(out[vis], pts[vis])
+    for run, a, b in (([10, 11, 12, 13, 14], 9, 15), ([38, 39, 0, 1], 37, 2)):
+        frac = np.arange(1, len(run) + 1) / (len(run) + 1)
+        np.testing.assert_allclose(out[run], pts[a] + frac[:, None] * (pts[b] - pts[a]),
+                                   rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(_chord_fill(pts, np.ones(40, dtype=bool)), pts)
+    with pytest.raises(ShapeError, match="'modal' is implemented for contours only"):
+        Feedback(kidney, "surface", 1, occlusion_mode="modal")

@@ -309,6 +309,7 @@ def run_benchmark(
     servo_options: Mapping | None = None,
     pixel_noise: float = 0.0,
     depth_noise: float = 0.0,
+    occlusion_mode: str = "amodal",
     progress: bool = True,
     on_method: Callable[[dict], None] | None = None,
 ) -> BenchmarkRun:
@@ -339,6 +340,10 @@ def run_benchmark(
         depth_noise: Gaussian noise sigma [m] on observed depths (3D curves, surfaces).
             Both are seeded by ``seed`` (each method sees the same noise); the errors are
             measured on the noise-free ground truth; recorded in the config when nonzero.
+        occlusion_mode: "amodal" (hidden outline points keep their true positions, which
+            fixes the seen part's sampling) or "modal" (contours: hidden runs closed by their
+            chords, as a camera would have to), :class:`~torch_dwtbem.sim.feedback.Feedback`;
+            recorded in the config when modal.
         progress: tqdm progress bars on stderr.
         on_method: called after each method but the last with the record so far (its
             config's ``incomplete`` lists the methods still to run), e.g. to save it: a
@@ -359,6 +364,10 @@ def run_benchmark(
             raise ShapeError(f"method: {m!r} given twice (each method runs once per record)")
     if modality == "surface" and "fft" in methods:
         raise ShapeError(_FFT_SURFACE)
+    if occlusion_mode not in ("amodal", "modal"):
+        raise ShapeError(f"occlusion_mode: expected 'amodal' or 'modal', got {occlusion_mode!r}")
+    if occlusion_mode == "modal" and modality != "contour":
+        raise ShapeError("occlusion_mode: 'modal' is implemented for contours only")
     if depth_noise and modality in ("contour", "curve2d"):
         raise ShapeError(f"depth_noise: only for depth feedback (curve3d, surface); a "
                          f"{modality} is seen in the image alone (use pixel_noise)")
@@ -377,7 +386,8 @@ def run_benchmark(
     tet = TetMesh.load(path)
     scene = Scene(tet, material, nu=nu, batch_size=scenes, device=device)
     feedback = Feedback(tet, modality, scenes, occlusion=occlusion, seed=seed,
-                        pixel_noise=pixel_noise, depth_noise=depth_noise)
+                        pixel_noise=pixel_noise, depth_noise=depth_noise,
+                        occlusion_mode=occlusion_mode)
     # (a draw the plant cannot reach, e.g. a 3 cm move of a small kidney, is drawn again)
     targets = reachable_targets(scene, seed=seed, rotation_deg=rotation,
                                 min_rotation_deg=min_rotation)
@@ -395,6 +405,8 @@ def run_benchmark(
     for name, sigma in (("pixel_noise", pixel_noise), ("depth_noise", depth_noise)):
         if sigma:  # (likewise: noise-free records keep their config)
             config[name] = float(sigma)
+    if occlusion_mode != "amodal":
+        config["occlusion_mode"] = occlusion_mode
     # which code and machine made the record (times only compare within one machine and run)
     config["provenance"] = origin
     summary, episodes, logs, controllers = {}, [], {}, {}

@@ -142,6 +142,10 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="seed of the targets and occluders")
     bench.add_argument("--occlusion", type=_float_in(0, 1, hi_open=True), default=0.0,
                        help="fraction of the outline / surface points hidden")
+    bench.add_argument("--occlusion-mode", choices=("amodal", "modal"), default="amodal",
+                       help="contours: 'modal' closes each hidden arc by its chord (a camera "
+                            "sees nothing under the occluder); 'amodal' keeps the hidden "
+                            "points' true positions under the mask")
     bench.add_argument("--max-iters", type=_positive_int, default=60,
                        help="iterations per episode")
     bench.add_argument("--json", required=True, help="output JSON path (a .md table and a "
@@ -222,7 +226,7 @@ def _bench(args) -> int:
         rotation=args.rotation, min_rotation=args.min_rotation, robot=args.robot,
         estimate_nu=args.estimate_nu, servo_options=dict(args.servo_options) or None,
         pixel_noise=args.pixel_noise, depth_noise=args.depth_noise,
-        progress=not args.no_progress, on_method=save,
+        occlusion_mode=args.occlusion_mode, progress=not args.no_progress, on_method=save,
     )
     run.record["config"]["wall_seconds"] = time.perf_counter() - t0
     _json.write_atomic(out, _json.dumps(run.record, indent=1))

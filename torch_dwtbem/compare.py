@@ -45,7 +45,7 @@ def sign_test(wins: int, losses: int) -> float:
 #: config entries that may differ between paired records (what the comparison is about),
 #: reported with the result
 SETTING_KEYS = ("nu_model", "estimate_nu", "servo_options", "pixel_noise", "depth_noise",
-                "device", "incomplete")
+                "occlusion_mode", "device", "incomplete")
 # every episode needs these (compare reads them)
 _EPISODE_KEYS = ("method", "scene", "success", "final_error", "iterations")
 

@@ -130,16 +130,27 @@ class Feedback:
         seed: noise and occluder placement.
         contour_smooth: Gaussian sigma (outline points) smoothing the silhouette's pixel chain
             (its staircase otherwise jitters the arc-length sampling by ~1 px).
+        occlusion_mode: "amodal" (the hidden outline points keep their true positions under
+            the mask, which fixes the seen part's arc-length sampling as a complete view
+            would) or "modal" (contours: each hidden run is replaced by the straight chord
+            between the seen points beside it, as a camera that sees nothing under the
+            occluder could close the gap).
     """
 
     def __init__(
         self, mesh, modality: Modality, batch_size: int, *, camera: PinholeCamera | None = None,
         n_samples: int = 256, surface_shape: tuple[int, int] = (16, 16), occlusion: float = 0.0,
         pixel_noise: float = 0.0, depth_noise: float = 0.0, seed: int = 0,
-        contour_smooth: float = 2.0,
+        contour_smooth: float = 2.0, occlusion_mode: str = "amodal",
     ) -> None:
         if modality not in MODALITIES:
             raise ShapeError(f"modality: expected one of {MODALITIES}, got {modality!r}")
+        if occlusion_mode not in ("amodal", "modal"):
+            raise ShapeError(f"occlusion_mode: expected 'amodal' or 'modal', got "
+                             f"{occlusion_mode!r}")
+        if occlusion_mode == "modal" and modality != "contour":
+            raise ShapeError("occlusion_mode: 'modal' is implemented for contours only")
+        self.occlusion_mode = occlusion_mode
         if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer) \
                 or batch_size < 1:
             raise ShapeError(f"batch_size: expected an int >= 1, got {batch_size!r}")
@@ -231,7 +242,8 @@ class Feedback:
         if self.modality == "contour":
             obs = [sensors[b].contour(v[b], self.faces, smooth=self.contour_smooth)
                    for b in range(B)]
-            return _stack_contours(obs, self.n_samples, dtype)
+            return _stack_contours(obs, self.n_samples, dtype,
+                                   modal=self.occlusion_mode == "modal" and not truth)
         if self.modality in ("curve2d", "curve3d"):
             obs = [sensors[b].curve(v[b], self.faces, self.curve) for b in range(B)]
             key = "pixels" if self.modality == "curve2d" else "points"
@@ -371,13 +383,41 @@ def _distance_to_polyline(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
     return np.linalg.norm(points[:, None] - proj, axis=-1).min(1)
 
 
-def _stack_contours(obs: Sequence, n_samples: int, dtype) -> ShapeSignal:
-    """Per-scene contours of different lengths -> one batched ShapeSignal (resampled each)."""
+def _chord_fill(points: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """A closed outline (P, 2) with each hidden run (``visible`` (P,) False) replaced by
+    evenly spaced points on the chord between the seen points beside it (a copy)."""
+    out = np.array(points, dtype=np.float64, copy=True)
+    P = len(out)
+    if visible.all() or not visible.any():
+        return out
+    start = int(np.flatnonzero(visible)[0])  # walk from a seen point: runs never wrap
+    order = (start + np.arange(P)) % P
+    vis = visible[order]
+    k = 0
+    while k < P:
+        if vis[k]:
+            k += 1
+            continue
+        j = k
+        while j < P and not vis[j]:
+            j += 1
+        a, b = out[order[k - 1]], out[order[j % P]]  # the seen points before and after
+        t = (np.arange(1, j - k + 1) / (j - k + 1))[:, None]
+        out[order[k:j]] = a + t * (b - a)
+        k = j
+    return out
+
+
+def _stack_contours(obs: Sequence, n_samples: int, dtype, *, modal: bool = False
+                    ) -> ShapeSignal:
+    """Per-scene contours of different lengths -> one batched ShapeSignal (resampled each;
+    ``modal``: hidden runs closed by their chords, :func:`_chord_fill`)."""
     sigs = []
     for o in obs:
         if len(o.points) < 4:
             raise ShapeError("contour: the tissue is not in view (fewer than 4 outline points)")
-        pts = torch.as_tensor(o.points, dtype=dtype)[None]
+        points = _chord_fill(o.points, np.asarray(o.visible)) if modal else o.points
+        pts = torch.as_tensor(points, dtype=dtype)[None]
         vis = torch.as_tensor(o.visible)[None]
         sigs.append(ShapeSignal.contour(pts, n_samples, vis if not bool(vis.all()) else None))
     return ShapeSignal(
