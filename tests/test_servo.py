@@ -1080,6 +1080,14 @@ def test_gripper_points_far_outside_the_outline_hold_with_a_reason():
     assert info.status == ("invalid",)
     assert "gripper 0 of scene 0 lies 1307 outside the observed outline" in info.reason[0]
     assert bool((cmd.linear == 0).all())
+    # behind a hidden arc the boundary is the fill's chord, and a gripper under the occluder
+    # can lie far outside it: moved inside, not refused (the modal-occlusion row had 11 of
+    # 20 scenes refused that way)
+    mask = torch.ones(1, P, dtype=torch.bool)
+    mask[:, :20] = False
+    servo.reset()
+    _, info = servo(ShapeSignal.contour(outline(0.0), P, mask), tgt, grip + 1000.0)
+    assert info.status != ("invalid",)
     # a small crossing is still corrected, not refused
     near = grip.clone()
     near[0, 1, 0] = 300 + 1.3 * 100 + 5.0  # 5 px right of the outline's widest point

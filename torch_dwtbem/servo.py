@@ -600,11 +600,12 @@ class ShapeServo(nn.Module):
                     du_nodes = _hold_underside(du_nodes)
                 p = _keep_inside_grid(p, shape_q.nodes(q), offset) + self.gripper_depth * offset[:, None]
             elif current.kind != "surface":
-                # (a far-outside gripper is refused only where the outline is seen enough
-                # to say so: a mostly hidden one holds as occluded below)
-                seen_enough = current.completeness if whole else current.completeness[idx]
+                # (a far-outside gripper is refused only where the whole outline is seen:
+                # across a hidden arc the boundary is a stand-in, the fill's chord, and a
+                # gripper under the occluder can lie far outside it)
+                seen = current.completeness if whole else current.completeness[idx]
                 p = _keep_inside(p, boundary.nodes, closed=current.kind == "contour",
-                                 refuse_far=seen_enough >= self.min_completeness)
+                                 refuse_far=seen >= 1.0)
             nu_q = nu if whole else nu[idx]
             if (self.estimator is None and not bem_rotation
                     and not (torch.is_grad_enabled()
