@@ -32,6 +32,11 @@ RUNS: dict[str, tuple[str, list[str]]] = {
     # camera sees it; contour_occ40 keeps their true positions under the mask)
     "contour_occ40_modal": ("servo", ["--modality", "contour", "--occlusion", "0.4",
                                       "--occlusion-mode", "modal"]),
+    # ... with the servo giving the hidden arcs the length the target's perimeter leaves
+    "contour_occ40_modal_target_length": ("servo", ["--modality", "contour", "--occlusion",
+                                                    "0.4", "--occlusion-mode", "modal",
+                                                    "--servo-option",
+                                                    "hidden_length=target"]),
     "curve2d": ("servo", ["--modality", "curve2d"]),
     "curve3d": ("servo", ["--modality", "curve3d"]),
     "surface": ("servo", ["--modality", "surface"]),

@@ -1094,3 +1094,35 @@ def test_gripper_points_far_outside_the_outline_hold_with_a_reason():
     servo.reset()
     cmd, info = servo(cur, tgt, near)
     assert info.status != ("invalid",) and bool(torch.isfinite(cmd.linear).all())
+
+
+def test_hidden_length_target_respaces_a_chord_closed_outline():
+    """A camera closes a hidden arc by its chord: the seen samples then drift off the
+    target's material points (4.3 px after the best alignment on an ellipse with 40 %
+    hidden). hidden_length='target' gives the hidden runs the length the target's perimeter
+    leaves them, and the seen samples fall back on the target's."""
+    import numpy as np
+
+    from torch_dwtbem.alignment import align
+    from torch_dwtbem.servo import _respace_to_target
+    from torch_dwtbem.sim.feedback import _chord_fill
+
+    P = 2000
+    t = np.linspace(0, 2 * np.pi, P, endpoint=False)
+    pts = np.stack([300 + 150 * np.cos(t), 200 + 90 * np.sin(t)], 1)
+    vis = np.ones(P, dtype=bool)
+    vis[300:1100] = False
+    tgt = ShapeSignal.contour(torch.as_tensor(pts)[None], 256)
+    chord = ShapeSignal.contour(torch.as_tensor(_chord_fill(pts, vis))[None], 256,
+                                torch.as_tensor(vis)[None])
+    assert float(align(chord, tgt, levels=0).residual) > 4.0
+    fixed = _respace_to_target(chord, tgt)
+    assert float(align(fixed, tgt, levels=0).residual) < 0.01
+    assert float(fixed.completeness) == pytest.approx(0.6, abs=0.01)
+    with pytest.raises(ShapeError, match="hidden_length: expected 'observed' or 'target'"):
+        ShapeServo(hidden_length="chord")
+    # a complete outline is left as it is
+    grip = torch.tensor([[[300.0, 200.0], [380.0, 220.0], [240.0, 180.0]]], dtype=D)
+    a, _ = ShapeServo(levels=3, hidden_length="target")(tgt, tgt, grip)
+    b, _ = ShapeServo(levels=3)(tgt, tgt, grip)
+    torch.testing.assert_close(a.linear, b.linear, rtol=0, atol=0)

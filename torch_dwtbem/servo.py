@@ -49,7 +49,7 @@ from .bem import BEM, Boundary, local_rotation
 from .descriptors import WaveletShape
 from .estimation import PoissonEstimator
 from .secant import SecantCorrection
-from .signals import ShapeSignal, fill_missing_1d, fill_missing_grid
+from .signals import ShapeSignal, _interp_at, fill_missing_1d, fill_missing_grid
 from .wavelets import propagate_mask1d
 
 __all__ = ["ServoCommand", "ServoInfo", "ShapeServo", "correspond"]
@@ -275,6 +275,12 @@ class ShapeServo(nn.Module):
             under-predicts (an interior gripper that barely moves the outline) get the larger
             step they need. Contours and curves; "none" (default) is the paper's law.
             Measured in method.md section 6.
+        hidden_length: "observed" (default): a partly hidden contour is used as sampled.
+            "target": it is first resampled so that its seen arcs keep the target's sample
+            spacing, the hidden runs taking the length the target's perimeter leaves them
+            (a camera closes a hidden arc by a chord, and the chord's shorter length moved
+            every seen sample off the target's material points). Measured in method.md,
+            Known limitations.
 
     Example:
         >>> servo = ShapeServo(levels=3, gain=2.0)
@@ -319,6 +325,7 @@ class ShapeServo(nn.Module):
         gain_bounds: tuple[float, float] = (0.5, 4.0),
         model_update: Literal["none", "broyden"] = "none",
         update_damping: float = 1e-3,
+        hidden_length: Literal["observed", "target"] = "observed",
     ) -> None:
         super().__init__()
         if not isinstance(levels, int) or levels < 1:
@@ -405,6 +412,10 @@ class ShapeServo(nn.Module):
             raise ShapeError("adapt_gain: expected an estimator with estimate_scale=True")
         self.estimator = estimator or None
         self.adapt_gain, self.gain_bounds = bool(adapt_gain), tuple(gain_bounds)
+        if hidden_length not in ("observed", "target"):
+            raise ShapeError(f"hidden_length: expected 'observed' or 'target', got "
+                             f"{hidden_length!r}")
+        self.hidden_length = hidden_length
         self.model_update = model_update
         self._secant = SecantCorrection(update_damping) if model_update == "broyden" else None
         self.reset()
@@ -510,6 +521,9 @@ class ShapeServo(nn.Module):
         # the alignment also returns the correspondence (what :func:`correspond` computes
         # from its shift: the same shifted values and mask, computed once)
         blind = None
+        if self.hidden_length == "target" and current.kind == "contour" \
+                and not bool(current.mask.all()):
+            current = _respace_to_target(current, target)
         try:
             alignment, moved, moved_mask = _align(
                 current, target, levels=self.levels, allow_scale=self.allow_scale,
@@ -961,6 +975,31 @@ def _unit_masks(mask: Tensor, levels: int, dtype: torch.dtype) -> list[Tensor]:
             _UNIT_MASKS.clear()
         _UNIT_MASKS[key] = masks
     return masks
+
+
+def _respace_to_target(current: ShapeSignal, target: ShapeSignal) -> ShapeSignal:
+    """A partly hidden closed contour resampled so that its seen arcs keep the target's
+    sample spacing: the hidden runs (whatever stands in for them, e.g. a chord) get the
+    length the target's perimeter leaves them, shared in proportion to their own (at least
+    5 % of it). Values (B, 2, N) and mask (B, N) as ``current``'s."""
+    pts = current.values.transpose(1, 2)  # (B, N, 2)
+    B, N, _ = pts.shape
+    seg = (torch.roll(pts, -1, 1) - pts).norm(dim=-1)  # (B, N), segment k: k -> k + 1
+    seen = current.mask & torch.roll(current.mask, -1, 1)
+    tp = target.values.transpose(1, 2)
+    L_t = (torch.roll(tp, -1, 1) - tp).norm(dim=-1).sum(1)  # (B,)
+    L_seen = (seg * seen).sum(1)
+    L_hid = (seg * ~seen).sum(1)
+    left = (L_t - L_seen).clamp_min(0.05 * L_t)
+    scale = torch.where(L_hid > 0, left / L_hid.clamp_min(1e-300), torch.ones_like(L_hid))
+    vseg = torch.where(seen, seg, seg * scale[:, None])
+    cum = torch.cat([torch.zeros_like(vseg[:, :1]), torch.cumsum(vseg, 1)], 1)
+    total = cum[:, -1:]
+    t = total * torch.arange(N, dtype=pts.dtype, device=pts.device) / N
+    vals, idx = _interp_at(pts.contiguous(), cum, vseg.contiguous(), t, True)
+    mask = seen.gather(1, idx)
+    return ShapeSignal(vals.transpose(1, 2).contiguous(), mask, mask.to(pts.dtype).mean(1),
+                       "contour")
 
 
 def _hold_underside(du: Tensor) -> Tensor:
