@@ -292,13 +292,6 @@ def _demo(args) -> int:
     _prepare_output(out, "--out", folder=True)
     torch.set_num_threads(1)  # small tensors: one thread beats two contending ones
     t0 = time.perf_counter()
-
-    def save(partial: dict) -> None:  # after each method: a later crash loses only its own
-        partial["config"]["wall_seconds"] = time.perf_counter() - t0
-        _json.write_atomic(out, _json.dumps(partial, indent=1))
-        print(f"saved {out} (still to run: {', '.join(partial['config']['incomplete'])})",
-              file=sys.stderr)
-
     run = run_benchmark(mesh="liver", modality="contour", methods=["dwt-bem"],
                         scenes=args.scenes, seed=args.seed, max_iterations=args.max_iters,
                         material="neo_hookean", robot="psm", progress=not args.no_progress)
