@@ -47,7 +47,8 @@ def scene2(kidney):
 def _fake_scene(B: int, G: int = 3):
     g = torch.Generator().manual_seed(5)
     pos = 0.03 * torch.randn(B, G, 3, generator=g, dtype=D)
-    return types.SimpleNamespace(batch_size=B, num_grippers=G, gripper_positions=pos)
+    return types.SimpleNamespace(batch_size=B, num_grippers=G, gripper_positions=pos,
+                                 rest_gripper_positions=pos)
 
 
 # ----------------------------------------------------------------------------- targets
@@ -319,7 +320,7 @@ class _FragileScene:
     batch_size, num_grippers = 3, 3
 
     def __init__(self):
-        self.gripper_positions = torch.zeros(3, 3, 3, dtype=D)
+        self.gripper_positions = self.rest_gripper_positions = torch.zeros(3, 3, 3, dtype=D)
         self.reset()
 
     def reset(self):

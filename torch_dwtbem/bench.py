@@ -27,7 +27,7 @@ from ._checks import ShapeError
 from .provenance import provenance
 from .servo import ShapeServo, correspond
 from .sim.arms import PSMRig
-from .sim.feedback import MODALITIES, Feedback
+from .sim.feedback import MODALITIES, Feedback, check_occlusion_mode
 from .sim.mesh import TetMesh, default_mesh_path
 from .sim.plant import Scene
 from .sim.scenarios import EpisodeLog, reachable_targets, run_episodes, summarize
@@ -364,10 +364,7 @@ def run_benchmark(
             raise ShapeError(f"method: {m!r} given twice (each method runs once per record)")
     if modality == "surface" and "fft" in methods:
         raise ShapeError(_FFT_SURFACE)
-    if occlusion_mode not in ("amodal", "modal"):
-        raise ShapeError(f"occlusion_mode: expected 'amodal' or 'modal', got {occlusion_mode!r}")
-    if occlusion_mode == "modal" and modality != "contour":
-        raise ShapeError("occlusion_mode: 'modal' is implemented for contours only")
+    check_occlusion_mode(occlusion_mode, modality)
     if depth_noise and modality in ("contour", "curve2d"):
         raise ShapeError(f"depth_noise: only for depth feedback (curve3d, surface); a "
                          f"{modality} is seen in the image alone (use pixel_noise)")
@@ -414,7 +411,7 @@ def run_benchmark(
     # at rest); run_episodes resets its joints. A rig built from a previous method's final
     # gripper positions would start every later method's tool tips off the grippers
     rig = PSMRig(scene.gripper_positions) if robot == "psm" else None
-    for method in methods:
+    for i, method in enumerate(methods):
         controller = make_controller(method, modality=modality, scene=scene, feedback=feedback,
                                      target_nodes=targets.nodes, occlusion=occlusion,
                                      max_iterations=max_iterations, nu=nu_model,
@@ -450,7 +447,7 @@ def run_benchmark(
                 "target_rotation_deg": float(torch.rad2deg(targets.rotation[b, 0, 2])),
                 "reason": log.reason[b],
             })
-        todo = list(methods)[list(methods).index(method) + 1:]
+        todo = list(methods[i + 1:])
         if on_method is not None and todo:
             on_method({"config": {**config, "incomplete": todo}, "summary": dict(summary),
                        "episodes": list(episodes)})

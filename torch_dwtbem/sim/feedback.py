@@ -145,12 +145,7 @@ class Feedback:
     ) -> None:
         if modality not in MODALITIES:
             raise ShapeError(f"modality: expected one of {MODALITIES}, got {modality!r}")
-        if occlusion_mode not in ("amodal", "modal"):
-            raise ShapeError(f"occlusion_mode: expected 'amodal' or 'modal', got "
-                             f"{occlusion_mode!r}")
-        if occlusion_mode == "modal" and modality != "contour":
-            raise ShapeError("occlusion_mode: 'modal' is implemented for contours only")
-        self.occlusion_mode = occlusion_mode
+        self.occlusion_mode = check_occlusion_mode(occlusion_mode, modality)
         if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer) \
                 or batch_size < 1:
             raise ShapeError(f"batch_size: expected an int >= 1, got {batch_size!r}")
@@ -381,6 +376,15 @@ def _distance_to_polyline(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
     t = ((points[:, None] - a[None]) * ab[None]).sum(-1) / np.maximum((ab**2).sum(-1), 1e-300)
     proj = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
     return np.linalg.norm(points[:, None] - proj, axis=-1).min(1)
+
+
+def check_occlusion_mode(mode: str, modality: str) -> str:
+    """``mode`` if it is one :class:`Feedback` takes for ``modality``, else ShapeError."""
+    if mode not in ("amodal", "modal"):
+        raise ShapeError(f"occlusion_mode: expected 'amodal' or 'modal', got {mode!r}")
+    if mode == "modal" and modality != "contour":
+        raise ShapeError("occlusion_mode: 'modal' is implemented for contours only")
+    return mode
 
 
 def _chord_fill(points: np.ndarray, visible: np.ndarray) -> np.ndarray:

@@ -62,8 +62,7 @@ def make_targets(scene, *, seed: int = 0, min_move: float = 0.01, max_move: floa
     # the grippers at rest: the motions are applied from rest (reach_targets resets the
     # scene), so a scene left elsewhere rotated its targets about the wrong centroid (on the
     # CPU with the generator's draws: the targets are host data, moved by the plant)
-    rest = getattr(scene, "rest_gripper_positions", None)
-    pos = (scene.gripper_positions if rest is None else rest).detach().to("cpu", torch.float64)
+    pos = scene.rest_gripper_positions.detach().to("cpu", torch.float64)
     phi = 2 * math.pi * torch.rand(B, G, generator=g, dtype=torch.float64)
     length = min_move + (max_move - min_move) * torch.rand(B, G, generator=g, dtype=torch.float64)
     delta = torch.stack([length * phi.cos(), length * phi.sin(), torch.zeros_like(phi)], -1)
@@ -159,6 +158,10 @@ def _controller_call(controller, current, target, points, scene):
     return controller(current, target, points)
 
 
+# the statuses of a scene still moving (servo and baselines); any other is a hold
+_ACTIVE = ("running", "refining", "exploring", "servoing")
+
+
 def run_episodes(
     controller,
     scene,
@@ -250,8 +253,7 @@ def run_episodes(
         errors.append(feedback.truth_error(scene.nodes, target_signal, targets.nodes))
         surf.append(surface_error(scene.nodes, targets.nodes, feedback.mesh))
         tips.append(scene.gripper_positions.cpu())
-        held = torch.tensor([s not in ("running", "refining", "exploring", "servoing")
-                             for s in status])
+        held = torch.tensor([s not in _ACTIVE for s in status])
         # the start of the hold that lasts: a scene can resume (a supervisor's hold is
         # re-decided every step, and noise can lift a held scene's observed error again)
         held_at = torch.where(held, torch.where(held_at < 0, k + 1, held_at), -1)
@@ -268,10 +270,9 @@ def run_episodes(
         # the loop's limit ends the episode: a scene still moving there timed out (with the
         # servo's limit equal to the loop's, the supervisor's own timeout came one call
         # later, so records ended "running" with no reason)
-        active = ("running", "refining", "exploring", "servoing")
         reason = tuple(f"{max_iterations} iterations reached (the episode's limit)"
-                       if s in active else r for s, r in zip(status, reason, strict=True))
-        status = tuple("timeout" if s in active else s for s in status)
+                       if s in _ACTIVE else r for s, r in zip(status, reason, strict=True))
+        status = tuple("timeout" if s in _ACTIVE else s for s in status)
     return EpisodeLog(
         error=torch.stack(errors).cpu(), surface_error=torch.stack(surf).cpu(),
         seconds=torch.tensor(seconds), observe_seconds=torch.tensor(obs_s),
