@@ -196,3 +196,20 @@ def test_observation_noise_is_seeded_recorded_and_the_same_for_every_method(one_
     assert not torch.equal(noisy.logs["dwt-bem"].error[1:], clean.logs["dwt-bem"].error[1:])
     with pytest.raises(ShapeError, match="pixel_noise"):
         run_benchmark(methods=("dwt-bem",), pixel_noise=-1.0, **kw)
+
+
+def test_occlusion_views_draws_each_scene_with_the_requested_share_hidden(tmp_path, capsys):
+    """benchmarks/occlusion_views.py: the band hides the requested share of each rest outline
+    (the benchmark's instruments), one line per scene, and the figure is written."""
+    spec = importlib.util.spec_from_file_location(
+        "occlusion_views", ROOT / "benchmarks" / "occlusion_views.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    assert module.main(["--scenes", "2", "--out", str(tmp_path)]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("scene")]
+    assert len(lines) == 2
+    for ln in lines:
+        hidden = float(ln.split(":")[1].split("%")[0])
+        assert 35.0 <= hidden <= 45.0, ln
+        assert "of 3 grippers outside" in ln
+    assert (tmp_path / "occlusion_views.png").stat().st_size > 1000
