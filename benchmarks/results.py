@@ -1,6 +1,7 @@
 """Regenerate the results in docs/results.md: every table row is one `dwtbem bench` run.
 
-    python benchmarks/results.py                 # all rows (about an hour on 2 CPU cores)
+    python benchmarks/results.py                 # all rows: hours (the 19 records that
+                                                 # store config.wall_seconds took 2.5 h)
     python benchmarks/results.py --only contour  # rows whose name contains "contour"
     python benchmarks/results.py --jobs 2        # two runs at a time
     python benchmarks/results.py --rows contour,surface   # exactly these rows
@@ -333,8 +334,10 @@ def write_markdown() -> None:
             path = OUT / f"{name}.json"
             lines.append(f"### {name}")
             lines.append("")
+            # (the command as run() runs it, --json included: the option is required)
             lines.append("`dwtbem bench " + " ".join([*args, "--scenes", "20", *_seed(args),
-                                                      "--threads", "1"]) + "`")
+                                                      "--threads", "1", "--json",
+                                                      f"docs/results/{name}.json"]) + "`")
             lines.append("")
             if not path.exists():
                 lines += ["(not run)", ""]

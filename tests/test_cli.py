@@ -314,6 +314,10 @@ def test_servo_option_words_for_true_false_none():
     assert _servo_option("coarse_to_fine=false") == ("coarse_to_fine", False)
     assert _servo_option("allow_scale=True") == ("allow_scale", True)
     assert _servo_option("hold_margin=none") == ("hold_margin", None)
+    # a keyword with a string default takes the word as its string choice ("none" is
+    # model_update's default law, which the words had turned into a refused None)
+    assert _servo_option("model_update=none") == ("model_update", "none")
+    assert _servo_option("model_update='none'") == ("model_update", "none")
     assert _servo_option("hidden=drop") == ("hidden", "drop")
 
 

@@ -80,10 +80,18 @@ _WORDS = {"true": True, "yes": True, "on": True, "false": False, "no": False, "o
 def _servo_option(text: str) -> tuple[str, object]:
     """argparse type: ``KEY=VALUE``, VALUE a Python literal (0.25, 4, True, None), true /
     false / none in any case, or else a string (fixed). ("false" kept as a string was
-    truthy: coarse_to_fine=false left coarse-to-fine on.)"""
+    truthy: coarse_to_fine=false left coarse-to-fine on.) A keyword whose default is a
+    string takes VALUE as that string (``model_update=none`` is the choice "none", which the
+    words had made None)."""
     key, sep, raw = text.partition("=")
     if not sep or not key.isidentifier():
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE (a ShapeServo keyword), got {text}")
+    if isinstance(_servo_default(key), str):
+        try:
+            value = ast.literal_eval(raw)  # (a quoted string: its text)
+        except (ValueError, SyntaxError):
+            value = None
+        return key, value if isinstance(value, str) else raw.strip()
     if raw.strip().lower() in _WORDS:
         return key, _WORDS[raw.strip().lower()]
     try:
@@ -91,6 +99,17 @@ def _servo_option(text: str) -> tuple[str, object]:
     except (ValueError, SyntaxError):
         value = raw
     return key, value
+
+
+def _servo_default(key: str):
+    """The default of :class:`~torch_dwtbem.servo.ShapeServo`'s keyword ``key`` (None when
+    it has none or no such keyword: the benchmark names unknown keywords)."""
+    import inspect
+
+    from .servo import ShapeServo
+
+    param = inspect.signature(ShapeServo.__init__).parameters.get(key)
+    return None if param is None or param.default is inspect.Parameter.empty else param.default
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
