@@ -175,7 +175,7 @@ def _servo_defaults(modality: str, occlusion: float, max_iterations: int) -> dic
         # 0.522 / 0.537 at Q = 2) for 1.7x / 1.4x the median time per iteration (the two
         # levels run side by side; a Q = 1 step's LU costs 8x a Q = 2 one)
         min_level=2 if modality == "contour" else 1,
-        # silhouettes under-predict the needed motion ~2x (method.md section 9); the tracked
+        # silhouettes under-predict the needed motion ~2x (docs/method.md section 6); the tracked
         # surface grid sits on the held material and converged fastest at 2 as well; the 3D
         # curve (fixed law, see ESTIMATE_NU) reached 45 / 55 / 55 / 45 % at gains 1 / 2 / 3 / 4
         gain=2.0 if image or surface else 3.0,

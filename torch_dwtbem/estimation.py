@@ -3,7 +3,7 @@
 Between control steps k and k+1 the observed boundary displacement ``du_k`` and the measured
 gripper displacement ``dp_k`` satisfy ``dp_k ~ A_k(nu) du_k`` (or ``s A_k(nu) du_k`` with an
 unknown gain ``s`` when ``estimate_scale``: silhouette feedback under-predicts gripper motion,
-method.md section 9). Over a sliding window, per scene::
+docs/method.md section 6, adaptive gain). Over a sliding window, per scene::
 
     nu_hat = argmin_{nu in bounds}  sum_k ||dp_k - s A_k(nu) du_k||^2 / sum_k ||dp_k||^2
                                     + beta (nu - prior)^2

@@ -214,7 +214,7 @@ class ShapeServo(nn.Module):
             gain below 2).
         coarse_to_fine: refine Q when the error stops falling; False keeps ``level``.
         gain: K in ``command = K sat(A du)``. Silhouette feedback under-predicts the needed
-            gripper motion (~2x, method.md section 9): ~2 for contours, ~1 for 3D.
+            gripper motion (~2x, docs/method.md section 6): ~2 for contours, ~1 for 3D.
         max_step: largest command norm per gripper per step (feedback units), or None.
         momentum: beta of a heavy-ball term: each scene's linear command adds beta times its
             previous one (then ``max_step`` again; a scene whose error rose since the last
@@ -230,7 +230,8 @@ class ShapeServo(nn.Module):
             (or give ``bem``); ``nu`` a float (one for all scenes) or (B,) (one per scene:
             the estimator then estimates each scene's).
         hidden: "interpolate" (du interpolated across hidden runs, boundary kept whole: the
-            best policy measured in method.md section 9) or "drop" (hidden elements removed).
+            best policy on the design notes' prototype, docs/method.md section 6) or "drop"
+            (hidden elements removed).
         node_threshold: observed fraction above which a node counts as visible.
         tolerance: convergence threshold on ``info.error`` (feedback units).
         stall_window, stall_ratio: the error must fall by ``stall_ratio`` (relative) over
@@ -247,9 +248,9 @@ class ShapeServo(nn.Module):
         estimator: a :class:`~torch_dwtbem.estimation.PoissonEstimator` (its ``bem`` is set
             to this servo's), True for a default one, or None (fixed nu).
         allow_scale: estimate a scale in the alignment (None: 2D yes, 3D no).
-        adapt_gain: estimate the gain online (method.md section 9: "estimating that scale
-            online from observed motion is the principled fix"): the estimator also fits s in
-            ``dp ~ s A(nu) du`` from the observed boundary and gripper motions, and each
+        adapt_gain: estimate the gain online (the design notes' prototype: "estimating that
+            scale online from observed motion is the principled fix"): the estimator also fits
+            s in ``dp ~ s A(nu) du`` from the observed boundary and gripper motions, and each
             scene's gain becomes s (within ``gain_bounds``) once it has data; ``gain`` is
             the starting value. On by default (it creates an estimator, so nu is estimated
             too); ``adapt_gain=False, estimator=None`` gives the fixed-gain, fixed-nu law.

@@ -1155,6 +1155,7 @@ class BEM(nn.Module):
             "drop" removes the hidden elements from the problem (see the module docstring).
 
     Example:
+        >>> import math
         >>> th = torch.arange(32, dtype=torch.float64) * (2 * math.pi / 32)
         >>> ring = torch.stack([th.cos(), th.sin()], -1)[None] * 40.0
         >>> bem = BEM(nu=0.4)

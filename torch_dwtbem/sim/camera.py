@@ -22,7 +22,7 @@ Conventions:
   mask (True = observed). Values at hidden entries are simulator ground truth and must not be
   used as data (``ShapeSignal`` fills them in); pass ``hidden="nan"`` to blank them instead.
 
-Camera placement used by the method's prototype (``method.md`` section 9): 0.5 m above the
+Camera placement used by the method's prototype (the design notes, not shipped): 0.5 m above the
 tissue, f = 1322 px, so 1 px ~ 0.33 mm at gripper depth; see :func:`default_camera_for`.
 """
 
@@ -521,7 +521,7 @@ def default_camera_for(
 
     The camera sits ``distance`` metres above the mesh's lowest point, over the centre of its
     bounding box, looking down -z with world x to the right and world y up in the image
-    (``method.md`` section 9: 0.5 m, f = 1322 px, ~0.33 mm per px at mid-height of a 14 cm
+    (the design notes' prototype: 0.5 m, f = 1322 px, ~0.33 mm per px at mid-height of a 14 cm
     liver). If the mesh would not fit the image with a ``margin`` (fraction of the image) on
     every side, the camera is raised until it does.
 
