@@ -338,6 +338,20 @@ def contour_plant(p, n=64):
 
 
 @pytest.mark.parametrize("kind", ["fourier", "dwt"])
+def test_feature_servo_takes_the_target_to_the_observations_dtype(kind):
+    """A float64 target with a float32 observation: the error and the command follow the
+    observation (the target's features had made the error float64 beside a float32 command),
+    as ShapeServo takes a target."""
+    target, _ = contour_plant(torch.full((1, 3, 2), 2.0, dtype=torch.float64))
+    current, grip = contour_plant(torch.zeros(1, 3, 2, dtype=torch.float64))
+    current = current.to(dtype=torch.float32)
+    servo = FourierServo(6) if kind == "fourier" else DWTJacServo(3, level=1)
+    cmd, info = servo(current, target, grip.float())
+    assert cmd.dtype == info.error.dtype == torch.float32
+    assert float(info.error[0]) > 0
+
+
+@pytest.mark.parametrize("kind", ["fourier", "dwt"])
 def test_feature_servo_reaches_contour_target(kind):
     torch.manual_seed(4)
     B = 2

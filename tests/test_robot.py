@@ -203,6 +203,17 @@ def test_to_dtype_roundtrip(dtype):
     assert psm.double().float().dtype == torch.float32
 
 
+def test_simulated_arm_readings_are_on_its_device(device):
+    """Every reading of a simulated arm, the jaw's included (it was made on the CPU), is on
+    the arm's device."""
+    arm = SimulatedPSM(PSM.from_urdf().to(device))
+    arm.jaw.move_jp(0.3)
+    jaw, _ = arm.jaw.measured_jp()
+    q, _ = arm.measured_jp()
+    assert jaw.device.type == q.device.type == device.type
+    assert float(jaw) == pytest.approx(0.3)
+
+
 def test_device(device):
     psm = PSM.from_urdf().to(device)
     q = random_q(3).to(device)

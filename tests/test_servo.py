@@ -226,6 +226,19 @@ def test_correspond_recovers_the_start_point():
     torch.testing.assert_close(back.values, tgt.values, rtol=0, atol=1e-6)
 
 
+def test_correspond_takes_a_target_on_another_device():
+    """The target's mask followed the target's device into the correlation: a CPU target
+    with an observation on another device (meta here, CUDA in use) failed."""
+    tgt = contour(bump=0.03)
+    mask = torch.ones_like(tgt.mask)
+    mask[:, :20] = False
+    tgt = ShapeSignal(tgt.values, mask, mask.to(D).mean(1), "contour")
+    rolled = ShapeSignal(torch.roll(tgt.values, 37, -1), torch.ones_like(mask),
+                         torch.ones(1, dtype=D), "contour")
+    out = correspond(rolled.to(device="meta"), tgt)
+    assert out.values.device.type == "meta" and out.mask.device.type == "meta"
+
+
 # ----------------------------------------------------------------------------- rotation
 def test_rotation_from_the_alignment():
     theta = math.radians(10)

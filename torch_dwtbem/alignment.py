@@ -256,7 +256,7 @@ def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weig
     if max_angle is not None and C != 2:
         raise ShapeError(f"current: expected (B, 2, N) with max_angle, got {tuple(current.shape)}")
     wc = torch.ones(B, N, dtype=current.dtype, device=current.device) if weights is None \
-        else weights.to(current.dtype)
+        else weights.to(current)  # (dtype and device: a CPU mask met a CUDA signal)
 
     # every sum runs over the overlap of the two masks at shift k: cyclic correlations
     # r[k] = sum_n a[n + k] b[n] = irfft(A conj(B)); one batched rfft per side
@@ -264,7 +264,7 @@ def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weig
                                    (wc * _channel_sum(current**2))[:, None]], 1), dim=-1)
 
     def target_spectrum():
-        wt = torch.ones_like(wc) if target_weights is None else target_weights.to(wc.dtype)
+        wt = torch.ones_like(wc) if target_weights is None else target_weights.to(wc)
         fb = torch.fft.rfft(torch.cat([wt[:, None], wt[:, None] * target,
                                        (wt * _channel_sum(target**2))[:, None]], 1), dim=-1)
         if not fb.requires_grad:

@@ -679,7 +679,9 @@ class PoissonEstimator:
     @property
     def nu(self) -> Tensor:
         """(B,) latest estimate (the initial nu, broadcast, before any accepted step; the
-        BEM's nu once it is set or loaded from outside)."""
+        BEM's nu once it is set or loaded from outside). Without a BEM the initial nu is a
+        float64 CPU tensor (the estimator has seen no data yet); the estimates are on the
+        data's device and dtype."""
         self._follow_bem()
         if self._nu is None:
             return self._initial.reshape(-1).clone()

@@ -906,7 +906,8 @@ class _Done:
 class _SimJaw:
     def __init__(self, arm: SimulatedPSM):
         self._arm = arm
-        self.position = torch.zeros(arm.batch_size, dtype=arm.psm.dtype)
+        # (on the arm's device: every other reading of a CUDA arm is a CUDA tensor)
+        self.position = torch.zeros(arm.batch_size, dtype=arm.psm.dtype, device=arm.psm.device)
 
     def open(self, angle: float | None = None) -> _Done:
         lo, hi = self._arm.psm.jaw_limits
@@ -920,7 +921,7 @@ class _SimJaw:
 
     def move_jp(self, angle) -> _Done:
         lo, hi = self._arm.psm.jaw_limits
-        self.position = torch.as_tensor(angle, dtype=self.position.dtype).clamp(lo, hi) \
+        self.position = torch.as_tensor(angle).to(self.position).clamp(lo, hi) \
             .expand_as(self.position).clone()
         return _Done()
 

@@ -131,7 +131,8 @@ def correspond(current: ShapeSignal, target: ShapeSignal, *,
         return current
     if shift is None:  # (an Alignment made with the same max_angle already holds it)
         shift, _ = cyclic_correspondence(current.values, target.values.to(current.values),
-                                         current.mask, target.mask, max_angle=max_angle)
+                                         current.mask, target.mask.to(current.mask.device),
+                                         max_angle=max_angle)
     shift = shift.to(current.values.dtype)
     return dataclasses.replace(
         current, values=fourier_shift(current.values, shift),

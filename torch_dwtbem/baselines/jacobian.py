@@ -196,6 +196,9 @@ class DataDrivenServo(nn.Module):
             raise ShapeError(
                 f"feature_fn(target): expected {tuple(f_cur.shape)}, got {tuple(f_tgt.shape)}"
             )
+        # the observation's device and dtype, as ShapeServo takes a target (a CPU target met
+        # a CUDA observation in the error; a float64 one made a float32 loop's error float64)
+        f_tgt, w_tgt = f_tgt.to(f_cur), w_tgt.to(f_cur)
         F = f_cur.shape[1]
         points = gripper_points.to(f_cur.dtype).reshape(B, D)
         if self._prev_points is not None and (

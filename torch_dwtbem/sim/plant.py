@@ -65,7 +65,8 @@ class EquilibriumError(RuntimeError):
 
 class StepInfo(NamedTuple):
     """Diagnostics of the last move: iterations (B,) Newton iterations summed over load steps,
-    load_steps (B,), residual (B,) final ||r_free|| [N], initial_residual (B,) ||r_0|| [N]."""
+    load_steps (B,), residual (B,) final ||r_free|| [N], initial_residual (B,) ||r_0|| [N]
+    (host tensors, on the CPU whatever the plant's device: int64 counts, float64 residuals)."""
 
     iterations: torch.Tensor
     load_steps: torch.Tensor
@@ -488,7 +489,8 @@ class Scene:
             x[:, self._free_nodes] += uf.view(B, -1, 3)
             x[:, self._grip] += ug.view(B, -1, 3)
             one = torch.ones(B, dtype=torch.long)
-            self.last_info = StepInfo(one * 0, one, torch.zeros(B), torch.zeros(B))
+            zero = torch.zeros(B, dtype=torch.float64)  # (float64, as the other materials')
+            self.last_info = StepInfo(one * 0, one, zero, zero.clone())
             self._x, self._pos, self._rot = x, pos, rot
             return self.nodes
         xs, info = [], []
