@@ -123,11 +123,14 @@ def test_slab_model_runs_the_surface_row_per_model(one_thread, tmp_path):
     ("contour", {"robot": "psm"}),
     ("curve3d", {}),
     ("surface", {}),
+    # every baseline on the GPU too (each modality it takes)
+    ("contour", {"methods": ("fft", "dwt-jac", "online-fem")}),
+    ("surface", {"methods": ("dwt-jac", "online-fem")}),
 ])
 def test_run_benchmark_on_cuda_follows_the_cpu_run(modality, options):
-    """`dwtbem bench --device cuda`: DWT-BEM and the plant on the GPU, the camera on the CPU.
-    Its first control step raised before (the camera's z axis and the failed-scene mask were
-    CPU tensors meeting cuda commands; rotated targets mixed the devices too)."""
+    """`dwtbem bench --device cuda`: the controllers and the plant on the GPU, the camera on
+    the CPU. Its first control step raised before (the camera's z axis and the failed-scene
+    mask were CPU tensors meeting cuda commands; rotated targets mixed the devices too)."""
     if not torch.cuda.is_available():
         pytest.skip("no CUDA device")
     kw = dict(mesh="kidney", modality=modality, scenes=2, max_iterations=3, progress=False,
