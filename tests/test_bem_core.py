@@ -760,6 +760,58 @@ def test_learnable_nu_stays_below_half_in_float32():
         bem.jacobian(Boundary.polyline(nodes, True), PTS[None], nu=0.5)  # a caller's 0.5: no
 
 
+def test_the_float32_nu_setter_writes_a_finite_parameter_near_half():
+    """The setter took the logit in float32, where 2 nu rounds to 1 for a nu within ~3e-8 of
+    0.5: raw_nu became inf (and so the state_dict). It now matches the constructor."""
+    bem = BEM(nu=0.3).float()
+    bem.nu = 0.49999999
+    assert bool(torch.isfinite(bem.raw_nu).all())
+    with pytest.warns(UserWarning, match="sigmoid is flat"):  # (so close to 0.5 it is)
+        made = BEM(nu=0.49999999).float()
+    assert float(bem.raw_nu.detach()) == pytest.approx(float(made.raw_nu.detach()))
+
+
+def test_a_learnable_nu_on_the_flat_of_the_sigmoid_warns():
+    """BEM(nu=0) starts raw_nu at -27.6, where d nu / d raw_nu is 1e-12: Adam never moves
+    it. The constructor says so; a fixed nu, or one inside the range, does not warn."""
+    with pytest.warns(UserWarning, match=r"a learnable nu 0 sits where the sigmoid is flat"):
+        BEM(nu=0.0)
+    with pytest.warns(UserWarning, match=r"nu in \[1e-06, 0\.3\]"):
+        BEM(nu=torch.tensor([0.3, 1e-6]))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        BEM(nu=0.0, learnable=False)
+        BEM(nu=0.4999)
+        BEM(nu=1e-4)
+
+
+def test_autocast_leaves_the_bem_in_the_inputs_precision():
+    """Under a bfloat16 autocast the kernels' matmuls and the solve ran in bfloat16: A came
+    back bfloat16, 0.2 % off, and the gradient in nu 1.5 % off."""
+    nodes = blob(32)[None].float()
+    pts = PTS[None].float()
+    u = torch.randn(1, 32, 2, generator=torch.Generator().manual_seed(0)).float()
+
+    def run(autocast: bool):
+        bem = BEM(nu=0.3).float()
+        b = Boundary.polyline(nodes, True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            out = bem(b, u, pts)
+            loss = out.square().sum()
+            A = bem.jacobian(b, pts)
+            with torch.no_grad():
+                A_parts = bem.precompute(b, pts).jacobian(torch.tensor(0.3))
+        loss.backward()  # (outside the region, as torch advises for autocast)
+        return out, bem.raw_nu.grad, A, A_parts
+
+    ref, got = run(False), run(True)
+    for r, g in zip(ref, got, strict=True):
+        assert g.dtype == torch.float32
+        torch.testing.assert_close(g, r, rtol=1e-5, atol=1e-7)
+
+
 def test_nu_shape_and_option_errors_say_what_is_wrong():
     bem = BEM(nu=0.3)
     with pytest.raises(ShapeError, match=r"nu: expected \(\) or \(\) \(the module's nu\), got "

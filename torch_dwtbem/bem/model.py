@@ -65,9 +65,12 @@ geometry and checked at every :meth:`JacobianParts.jacobian` call.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import math
 import numbers
+import warnings
 from typing import Literal
 
 import torch
@@ -87,6 +90,21 @@ __all__ = ["BEM", "JacobianParts", "gap_fill_operator", "jacobian_parts", "local
 Plane = Literal["strain", "stress"]
 Regularizer = Literal["difference", "identity"]
 Occlusion = Literal["fill", "drop"]
+
+
+def _full_precision(fn):
+    """Run ``fn`` with autocast off: the kernels and the solve keep the inputs' float32 or
+    float64 (under a bfloat16 autocast A came back bfloat16, 0.2 % off, and d/dnu 1.5 %)."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        on = [dev for dev in ("cpu", "cuda") if torch.is_autocast_enabled(dev)]
+        if not on:
+            return fn(*args, **kwargs)
+        with contextlib.ExitStack() as stack:
+            for dev in on:
+                stack.enter_context(torch.autocast(dev, enabled=False))
+            return fn(*args, **kwargs)
+    return wrapper
 
 
 def _validate_nu(nu, like: Tensor) -> Tensor:
@@ -352,6 +370,7 @@ class JacobianParts:
             return M
         return Mt.transpose(2, 3).reshape(B, R, -1)
 
+    @_full_precision
     def jacobian(self, nu) -> Tensor:
         """A(nu): (B, M*d, N*d), differentiable in nu; one solve, no quadrature.
 
@@ -519,6 +538,7 @@ class JacobianParts:
         rigid_n, rigid_m = self._rigid_bases(Md, Nd, A)
         return A + ((rigid_m - A @ rigid_n) @ self.mean_row)
 
+    @_full_precision
     def gradient_operator(self, nu) -> Tensor:
         """(B, M*d*d, N*d) maps nodal displacements to du_i/dx_k at the points, rows [m, i, k]."""
         if self.Gda is None:
@@ -679,11 +699,16 @@ def _check_regularization(regularization) -> None:
         raise ValueError(f"regularization: expected None or alpha > 0, got {regularization!r}")
 
 
+# d nu / d raw_nu below this (nu under 5e-5 or within 2.5e-5 of 0.5) warns for a learnable nu
+_SATURATED_SLOPE = 5e-5
+
+
 def _below_half(dtype: torch.dtype) -> float:
     """The largest value below 0.5 in ``dtype``: a learnable nu, 0.5 sigmoid(raw), rounds to
     0.5 itself in float32 once raw passes ~17 (an optimiser step can take it there)."""
     return 0.5 - torch.finfo(dtype).eps / 2
 
+@_full_precision
 def jacobian_parts(
     boundary: Boundary,
     points: Tensor,
@@ -1202,6 +1227,17 @@ class BEM(nn.Module):
         if self.learnable:
             x = (2 * nu_t).clamp(1e-12, 1 - 1e-12)
             self.raw_nu = nn.Parameter(torch.log(x) - torch.log1p(-x))
+            sig = torch.sigmoid(self.raw_nu.detach())
+            slope = float((0.5 * sig * (1 - sig)).min())  # d nu / d raw_nu
+            if slope < _SATURATED_SLOPE:
+                lo, hi = float(nu_t.min()), float(nu_t.max())
+                what = f"{lo:.3g}" if lo == hi else f"in [{lo:.3g}, {hi:.3g}]"
+                warnings.warn(
+                    f"BEM: a learnable nu {what} sits where the sigmoid is flat (d nu / d "
+                    f"raw_nu = {slope:.1e}): gradient "
+                    f"steps barely move it (Adam from nu = 0 never does). Start inside "
+                    f"[1e-4, 0.4999] to fit it by gradient; the nu setter and PoissonEstimator "
+                    f"are not affected", stacklevel=2)
         else:
             self.register_buffer("nu_value", nu_t.clone())
 
@@ -1229,8 +1265,11 @@ class BEM(nn.Module):
                              f"{tuple(value.shape)}; make a new BEM for another shape")
         with torch.no_grad():
             if self.learnable:
-                x = (2 * value).clamp(1e-12, 1 - 1e-12).to(self.raw_nu)
-                self.raw_nu.copy_((torch.log(x) - torch.log1p(-x)).expand_as(self.raw_nu))
+                # the logit in float64, as the constructor takes it (in float32, 2 nu for a
+                # nu within 3e-8 of 0.5 rounded to 1 and wrote raw = inf)
+                x = (2 * value).clamp(1e-12, 1 - 1e-12)
+                raw = (torch.log(x) - torch.log1p(-x)).to(self.raw_nu)
+                self.raw_nu.copy_(raw.expand_as(self.raw_nu))
             else:
                 self.nu_value.copy_(value.to(self.nu_value).expand_as(self.nu_value))
 
@@ -1246,6 +1285,7 @@ class BEM(nn.Module):
         """The module's nu in ``like``'s dtype (below 0.5 there too)."""
         return self.nu.to(like.dtype).clamp(max=_below_half(like.dtype))
 
+    @_full_precision
     def jacobian(self, boundary: Boundary, points: Tensor, *, nu: Tensor | float | None = None
                  ) -> Tensor:
         """A: (B, M*d, N*d), nodal displacement -> interior displacement, point-major
@@ -1334,6 +1374,7 @@ class BEM(nn.Module):
             return parts.jacobian(premix_nu)
         return parts.jacobian((self.nu if nu is None else nu).to(parts.Ga.dtype))
 
+    @_full_precision
     def forward(self, boundary: Boundary, displacement: Tensor, points: Tensor) -> Tensor:
         """Interior displacement (B, M, d) from nodal displacements ``displacement`` (B, N, d)."""
         B, N, d = boundary.nodes.shape
@@ -1343,6 +1384,7 @@ class BEM(nn.Module):
         u = displacement.to(A.dtype).reshape(B, N * d, 1)
         return (A @ u).reshape(B, -1, d)
 
+    @_full_precision
     def displacement_gradient(self, boundary: Boundary, displacement: Tensor, points: Tensor) -> Tensor:
         """du_i/dx_k at the points: (B, M, d, d) from nodal displacements (B, N, d)."""
         B, N, d = boundary.nodes.shape
