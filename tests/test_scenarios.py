@@ -355,6 +355,68 @@ def test_reachable_targets_redraws_only_the_scene_the_plant_cannot_reach():
         reachable_targets(scene, seed=3, redraws=2)
 
 
+class _FragileBatchWholeRetries:
+    """A stand-in plant of 8 scenes, scene b unable to move a gripper further than
+    ``limit[b]`` from rest (moves fail at different load steps): it raises like
+    :class:`~torch_dwtbem.sim.Scene` (the first failing scene of the step). No per-scene
+    outcome: reachable_targets re-runs the whole batch per failure."""
+
+    batch_size, num_grippers = 8, 3
+    limit = torch.tensor([0.03, 0.021, 0.03, 0.018, 0.03, 0.024, 0.022, 0.03], dtype=D)
+
+    def __init__(self):
+        self.gripper_positions = self.rest_gripper_positions = torch.zeros(8, 3, 3, dtype=D)
+        self.batch_moves = 0
+        self.reset()
+
+    def reset(self):
+        self.moved = torch.zeros(8, 3, 3, dtype=D)
+
+    @property
+    def nodes(self):
+        return self.moved.clone()
+
+    def move_grippers(self, delta, rotation):
+        self.batch_moves += 1
+        new = self.moved + delta
+        for b in range(8):
+            if float(new[b].norm(dim=-1).max()) > float(self.limit[b]):
+                raise EquilibriumError(f"scene {b}: elements inverted", scene=b)
+        self.moved = new
+
+
+class _FragileBatch(_FragileBatchWholeRetries):
+    """The same, with :meth:`~torch_dwtbem.sim.Scene.failing_increment`."""
+
+    def failing_increment(self, b, delta, rotation, steps):
+        for k in range(1, steps + 1):
+            if float((self.moved[b] + delta * (k / steps)).norm(dim=-1).max()) > float(self.limit[b]):
+                return k
+        return None
+
+
+def test_reachable_targets_resolves_only_the_redrawn_scenes():
+    """Each unreachable draw re-ran the whole batch (64 kidney scenes: six failures, 245 s).
+    With the plant's per-scene outcome the redraws follow the batch's own order (the first
+    failure by load step, then scene), so the targets are those of the whole-batch retries,
+    with two batch solves in all."""
+    fast, slow = _FragileBatch(), _FragileBatchWholeRetries()
+    first, _ = make_targets(fast, seed=5)
+    failing = [b for b in range(8) if fast.failing_increment(b, first[b], None, 4) is not None]
+    assert len(failing) >= 3  # (several scenes, failing at different load steps)
+    got, ref = reachable_targets(fast, seed=5), reachable_targets(slow, seed=5)
+    torch.testing.assert_close(got.delta, ref.delta, rtol=0, atol=0)
+    assert all(fast.failing_increment(b, got.delta[b], None, 4) is None for b in range(8))
+    kept = [b for b in range(8) if b not in failing]
+    torch.testing.assert_close(got.delta[kept], first[kept], rtol=0, atol=0)
+    assert slow.batch_moves > fast.batch_moves
+    # a scene no draw can serve: its error names it, after `redraws` draws of its own
+    fast.limit = fast.limit.clone()
+    fast.limit[3] = 1e-4
+    with pytest.raises(EquilibriumError, match=r"scene 3: the plant reaches none of its 2"):
+        reachable_targets(fast, seed=5, redraws=2)
+
+
 def test_unreachable_target_ends_bounded(kidney):
     """A target 4 cm closer to the camera (a bigger silhouette) cannot be reached by
     horizontal gripper motion: the loop must end held (stalled or timeout), finite and

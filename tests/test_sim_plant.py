@@ -212,6 +212,26 @@ def test_impossible_step_raises_and_keeps_state(kidney):
     scene.move_grippers(d)  # still usable
 
 
+def test_failing_increment_is_the_scenes_outcome_in_its_batch(kidney):
+    """Scene.failing_increment (reachable_targets' per-scene redraws): the load increment at
+    which the batch's move fails for that scene, None where the batch moves it; the state is
+    left as it was."""
+    scene = Scene(kidney, "neo_hookean", batch_size=2, max_load_steps=2)
+    d = _moves(2, 3, 0.005)
+    d[1, 0] = torch.tensor([-0.2, 0.0, -0.1])  # scene 1 drives a patch through the organ
+    before = scene.nodes.clone()
+    assert scene.failing_increment(0, d[0], torch.zeros(3, 3), 2) is None
+    k = scene.failing_increment(1, d[1], torch.zeros(3, 3), 2)
+    assert k in (1, 2) and torch.equal(scene.nodes, before)
+    for _ in range(k - 1):  # the batch takes the increments before it ...
+        scene.move_grippers(d / 2)
+    with pytest.raises(EquilibriumError, match="scene 1"):  # ... and fails at that one
+        scene.move_grippers(d / 2)
+    scene.reset()
+    scene.move_grippers(d[:1].expand(2, -1, -1) / 2)  # (scene 0's own move goes through)
+    assert Scene(kidney, "linear").failing_increment(0, d[1], torch.zeros(3, 3), 2) is None
+
+
 @pytest.mark.slow
 def test_liver_neo_hookean_large_steps():
     mesh = TetMesh.load(default_mesh_path("liver"))

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
+import sys
 from collections.abc import Callable, Mapping, Sequence
 
 import torch
@@ -386,6 +387,9 @@ def run_benchmark(
                         pixel_noise=pixel_noise, depth_noise=depth_noise,
                         occlusion_mode=occlusion_mode)
     # (a draw the plant cannot reach, e.g. a 3 cm move of a small kidney, is drawn again)
+    if progress:  # (minutes of plant solves on a big batch before the first bar)
+        print(f"drawing {scenes} reachable targets on the {material} plant ...", file=sys.stderr,
+              flush=True)
     targets = reachable_targets(scene, seed=seed, rotation_deg=rotation,
                                 min_rotation_deg=min_rotation)
     threshold = SUCCESS_THRESHOLDS[modality][1 if occlusion > 0 else 0]

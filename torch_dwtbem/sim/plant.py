@@ -507,12 +507,38 @@ class Scene:
         return self.nodes
 
     # ------------------------------------------------------------------ Newton
-    def _move_scene(self, b: int, d: torch.Tensor, w: torch.Tensor):
+    def failing_increment(self, b: int, delta: torch.Tensor, rotation: torch.Tensor,
+                          steps: int) -> int | None:
+        """Scene ``b`` alone, from its current state, moved by ``delta`` and ``rotation``
+        (G, 3) in ``steps`` equal increments (as :func:`~torch_dwtbem.sim.scenarios.
+        reach_targets` moves a batch): the first increment (1-based) with no equilibrium, or
+        None. The scene's state is not changed. The scenes of a batch are solved
+        independently, so this is the scene's outcome inside its batch."""
+        if self.material == "linear":  # (a linear move always has its equilibrium)
+            return None
+        d = torch.as_tensor(delta).to(device=self.device, dtype=torch.float64) / steps
+        w = torch.as_tensor(rotation).to(device=self.device, dtype=torch.float64) / steps
+        x, pos, rot = self._x[b], self._pos[b:b + 1], self._rot[b:b + 1]
+        for k in range(1, steps + 1):
+            try:
+                x, _ = self._move_scene(b, d, w, state=(x, pos, rot))
+            except EquilibriumError:
+                return k
+            pos = pos + d
+            rot = axis_angle_to_matrix(w) @ rot
+        return None
+
+    def _move_scene(self, b: int, d: torch.Tensor, w: torch.Tensor, state=None):
+        """Scene b's equilibrium after the move (d, w) (G, 3) from its state, or ``state``
+        = (nodes (V, 3), positions (1, G, 3), rotations (1, G, 3, 3)); (nodes, StepInfo row)."""
         n = 1
         last = "no attempt"
         while n <= self.max_load_steps:
-            x = self._x[b].clone()
-            pos, rot = self._pos[b:b + 1], self._rot[b:b + 1]
+            if state is None:
+                x = self._x[b].clone()
+                pos, rot = self._pos[b:b + 1], self._rot[b:b + 1]
+            else:
+                x, pos, rot = state[0].clone(), state[1], state[2]
             iters = 0
             try:
                 r_first = r_final = 0.0

@@ -79,7 +79,10 @@ def make_targets(scene, *, seed: int = 0, min_move: float = 0.01, max_move: floa
     return delta, rotation
 
 
-def reach_targets(scene, delta: Tensor, rotation: Tensor, *, steps: int = 4) -> Targets:
+_REACH_STEPS = 4  # load increments of reach_targets
+
+
+def reach_targets(scene, delta: Tensor, rotation: Tensor, *, steps: int = _REACH_STEPS) -> Targets:
     """Move the plant to the targets in ``steps`` increments, record them, reset the plant."""
     scene.reset()
     for _ in range(steps):
@@ -97,23 +100,46 @@ def reachable_targets(scene, *, seed: int = 0, redraws: int = 10, **draw) -> Tar
     gets exactly its first draw.
 
     Args:
-        scene: the plant. seed: the draw. redraws: most new draws in all (then the plant's
-            :class:`~torch_dwtbem.sim.plant.EquilibriumError` propagates).
+        scene: the plant. seed: the draw. redraws: most new draws per scene (then an
+            :class:`~torch_dwtbem.sim.plant.EquilibriumError` naming the scene propagates).
         **draw: :func:`make_targets`'s options (min_move, max_move, rotation_deg, ...).
     """
     delta, rotation = make_targets(scene, seed=seed, **draw)
     k = 0
+    drawn = [0] * scene.batch_size
     while True:
         try:
             return reach_targets(scene, delta, rotation)
         except EquilibriumError as exc:
             scene.reset()
-            k += 1
-            if exc.scene is None or k > redraws:
+            if exc.scene is None or drawn[exc.scene] >= redraws:
                 raise
-            d2, r2 = make_targets(scene, seed=seed + 7919 * k, **draw)
+            if not hasattr(scene, "failing_increment"):  # (a plant without per-scene moves)
+                failing = {exc.scene: 0}
+            else:
+                # every scene's own outcome (the scenes are independent): the batch would
+                # report, attempt by attempt, the first failure in (load step, scene) order;
+                # follow that order here, re-solving only the scene drawn again, instead of the
+                # whole batch once per failure (64 kidney scenes: six full re-runs, 245 s)
+                failing = {b: i for b in range(scene.batch_size) if (i := scene.failing_increment(
+                    b, delta[b], rotation[b], _REACH_STEPS)) is not None}
+                failing.setdefault(exc.scene, 0)  # (the batch's own verdict stands)
             delta, rotation = delta.clone(), rotation.clone()
-            delta[exc.scene], rotation[exc.scene] = d2[exc.scene], r2[exc.scene]
+            while failing:
+                b = min(failing, key=lambda i: (failing[i], i))
+                k += 1
+                drawn[b] += 1
+                if drawn[b] > redraws:
+                    raise EquilibriumError(f"scene {b}: the plant reaches none of its {redraws} "
+                                           f"new target draws either", scene=b) from exc
+                d2, r2 = make_targets(scene, seed=seed + 7919 * k, **draw)
+                delta[b], rotation[b] = d2[b], r2[b]
+                i = scene.failing_increment(b, delta[b], rotation[b], _REACH_STEPS) \
+                    if hasattr(scene, "failing_increment") else None
+                if i is None:
+                    del failing[b]
+                else:
+                    failing[b] = i
 
 
 @dataclasses.dataclass
