@@ -264,3 +264,22 @@ def test_curve_from_pixels_refuses_3d_points():
     mask = np.zeros((5, 3))
     mask[:, 1] = 1.0  # a binary float mask three pixels wide is still a mask
     assert len(curve_from_pixels(mask)) >= 2
+
+
+def test_an_integer_mask_with_grey_values_warns():
+    """Integer masks count every non-zero pixel as inside, so a JPEG-compressed 0/255 mask or
+    a uint8 probability map gave an inflated, ragged outline without a word."""
+    import cv2
+
+    m = np.zeros((120, 160), np.uint8)
+    cv2.circle(m, (80, 60), 30, 255, -1)
+    soft = cv2.GaussianBlur(m, (0, 0), 8)
+    with pytest.warns(UserWarning, match=r"more than one non-zero value .* mask > 127"):
+        grown = contour_from_mask(soft)
+    assert abs(shoelace(grown)) > abs(shoelace(contour_from_mask(soft > 127)))
+    import warnings
+
+    with warnings.catch_warnings():  # one label value (any sign): no warning
+        warnings.simplefilter("error")
+        contour_from_mask(m)
+        contour_from_mask((m > 0).astype(np.int8) * -1)

@@ -55,7 +55,19 @@ def _binary_uint8(mask, name: str = "mask") -> np.ndarray:
     if np.issubdtype(m.dtype, np.floating) and not np.isfinite(m).all():
         raise ShapeError(f"{name}: expected finite values, got NaN or inf")
     # integers: non-zero is inside (a 255 label stored as int8 reads -1); floats: > 0.5
-    inside = m > 0.5 if np.issubdtype(m.dtype, np.floating) else m != 0
+    if np.issubdtype(m.dtype, np.floating):
+        inside = m > 0.5
+    else:
+        inside = m != 0
+        label = m[inside][0] if inside.any() else 0
+        other = int(np.count_nonzero(inside & (m != label)))
+        if other:  # (a binary label mask has one non-zero value; JPEG or a soft map many)
+            top = int(m.max())
+            warnings.warn(
+                f"{name}: an integer mask with more than one non-zero value ({other} pixels "
+                f"differ from {int(label)}; a JPEG-compressed, soft or multi-label mask?): "
+                f"every non-zero pixel counts as inside. Threshold it first, e.g. "
+                f"mask > {top // 2}", stacklevel=3)
     return inside.astype(np.uint8) * 255
 
 
@@ -158,8 +170,9 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
         start: optional (x, y): the end nearest to it comes first. Default: the end with the
             smaller x (then y).
         smooth: Gaussian sigma in points along the result (ends held), 0 = none.
-        radius: link distance; default 1.5 x the median nearest-neighbour distance (for
-            pixels: the 8-neighbourhood, so consecutive output points are <= sqrt(2) apart).
+        radius: link distance; default 1.5 x the median nearest-neighbour distance (for a
+            mostly straight pixel chain 1.5 px: the 4-neighbourhood; a mostly diagonal one
+            has a median of sqrt(2), so its links reach 2.1 px and may skip a pixel).
 
     Returns:
         (L, 2) float64 ordered points, L <= P.
