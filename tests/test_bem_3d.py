@@ -138,7 +138,7 @@ def test_solid_sphere_kelvin_field():
     b = Boundary.mesh(nodes, f)
     for nu in (0.0, 0.3, 0.49):
         field = _kelvin_field(nu)
-        out = BEM(nu=nu)(b, field(nodes), PTS_IN).detach()
+        out = BEM(nu=nu, learnable=False)(b, field(nodes), PTS_IN).detach()
         exact = field(PTS_IN)
         err = (out - exact).norm(dim=-1) / exact.norm(dim=-1)
         assert float(err.max()) < 0.02, (nu, err)
@@ -152,7 +152,7 @@ def test_sphere_interior_translation_exact():
     b = Boundary.mesh(nodes, f)
     t = torch.tensor([1.0, -2.0, 3.0], dtype=F64)
     for nu in (0.0, 0.3, 0.49):
-        bem = BEM(nu=nu)
+        bem = BEM(nu=nu, learnable=False)
         out = bem(b, t.expand_as(nodes), PTS_IN).detach()
         torch.testing.assert_close(out, t.expand_as(out), rtol=0, atol=1e-10)
     g = BEM(nu=0.3).displacement_gradient(b, t.expand_as(nodes), PTS_IN).detach()

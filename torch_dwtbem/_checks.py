@@ -70,7 +70,10 @@ def check_shape(
             bound[want] = got
         if not ok:
             expected = [bound.get(d, d) if isinstance(d, str) and d != "*" else d for d in dims]
-            raise ShapeError(f"{name}: expected {_fmt(expected)}, got {_fmt(shape)}")
+            # (the symbols too where the sizes stand for them: "expected (1, 3, 8, 3)" for a
+            # channels-first (1, 3, 8, 8) grid did not say the 3 belongs last)
+            named = f" (dims {_fmt(dims)})" if expected != dims else ""
+            raise ShapeError(f"{name}: expected {_fmt(expected)}, got {_fmt(shape)}{named}")
     return bound
 
 
