@@ -59,7 +59,7 @@ def _binary_uint8(mask, name: str = "mask") -> np.ndarray:
         inside = m > 0.5
     else:
         inside = m != 0
-        label = m[inside][0] if inside.any() else 0
+        label = m.flat[int(np.argmax(inside))]  # (the first non-zero value; 0 if none)
         other = int(np.count_nonzero(inside & (m != label)))
         if other:  # (a binary label mask has one non-zero value; JPEG or a soft map many)
             top = int(m.max())

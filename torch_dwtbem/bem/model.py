@@ -708,6 +708,7 @@ def _below_half(dtype: torch.dtype) -> float:
     0.5 itself in float32 once raw passes ~17 (an optimiser step can take it there)."""
     return 0.5 - torch.finfo(dtype).eps / 2
 
+
 @_full_precision
 def jacobian_parts(
     boundary: Boundary,
