@@ -3,8 +3,10 @@
 Conventions (method.md section 5): ``r = x - xi`` points from the source (collocation or
 interior) point ``xi`` to the field point ``x`` on the boundary, ``n`` is the outward unit
 normal at ``x``. ``U_ij`` is the displacement in direction ``i`` at ``x`` due to a unit point
-force in direction ``j`` at ``xi``; ``T_ij`` the corresponding traction on a surface with normal
-``n``. Somigliana: ``c u(xi) + int T u dG = int U t dG``.
+force in direction ``j`` at ``xi`` (symmetric). ``T_ij`` is the traction in direction ``j`` at
+``x``, on a surface with normal ``n``, due to a unit point force in direction ``i`` at ``xi``
+(Brebbia and Dominguez's p*_lk, the index order of ``T u`` below). Somigliana:
+``c u(xi) + int T u dG = int U t dG``.
 
 Every kernel is affine in a function of nu once mu = 1 (the **parts** functions):
 

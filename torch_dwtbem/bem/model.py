@@ -1177,7 +1177,9 @@ class BEM(nn.Module):
             hidden nodes' displacements from the visible ones (:func:`gap_fill_operator`:
             least-squares affine field + residual interpolated along the boundary across the
             gap), i.e. ``A_partial = A_full @ kron(F, I)``: hidden nodes get zero columns, and
-            rigid motions and uniform scalings of the visible part are reproduced exactly.
+            rigid motions and uniform scalings of the visible part are filled in exactly (A
+            then carries them as on a whole boundary: translations exactly, rotations and
+            scalings to O(element size)).
             "drop" removes the hidden elements from the problem (see the module docstring).
 
     Example:
