@@ -313,31 +313,9 @@ def test_psm_rig_on_the_grasp_points_device(device):
     torch.testing.assert_close(turned.cpu(), ref_move[1], rtol=0, atol=1e-12)
 
 
-class _FragileScene:
-    """A stand-in plant whose scene 1 cannot take a move longer than 2.5 cm (a small organ
-    whose elements invert): it raises like :class:`~torch_dwtbem.sim.Scene`."""
-
-    batch_size, num_grippers = 3, 3
-
-    def __init__(self):
-        self.gripper_positions = self.rest_gripper_positions = torch.zeros(3, 3, 3, dtype=D)
-        self.reset()
-
-    def reset(self):
-        self.moved = torch.zeros(3, 3, 3, dtype=D)
-
-    @property
-    def nodes(self):
-        return self.moved.clone()
-
-    def move_grippers(self, delta, rotation):
-        if float((self.moved[1] + delta[1]).norm(dim=-1).max()) > 0.025:
-            raise EquilibriumError("scene 1: elements inverted", scene=1)
-        self.moved = self.moved + delta
-
-
 def test_reachable_targets_redraws_only_the_scene_the_plant_cannot_reach():
-    scene = _FragileScene()
+    # scene 1 cannot take a move longer than 2.5 cm (a small organ whose elements invert)
+    scene = _FragileBatchWholeRetries(torch.tensor([math.inf, 0.025, math.inf], dtype=D))
     first, _ = make_targets(scene, seed=3)
     assert float(first[1].norm(dim=-1).max()) > 0.025  # the first draw fails for scene 1
     with pytest.raises(EquilibriumError, match="inverted"):
@@ -355,22 +333,27 @@ def test_reachable_targets_redraws_only_the_scene_the_plant_cannot_reach():
         reachable_targets(scene, seed=3, redraws=2)
 
 
+_LIMITS = torch.tensor([0.03, 0.021, 0.03, 0.018, 0.03, 0.024, 0.022, 0.03], dtype=D)
+
+
 class _FragileBatchWholeRetries:
-    """A stand-in plant of 8 scenes, scene b unable to move a gripper further than
-    ``limit[b]`` from rest (moves fail at different load steps): it raises like
+    """A stand-in plant, scene b unable to move a gripper further than ``limit[b]`` from rest
+    (moves fail at different load steps; default: 8 scenes): it raises like
     :class:`~torch_dwtbem.sim.Scene` (the first failing scene of the step). No per-scene
     outcome: reachable_targets re-runs the whole batch per failure."""
 
-    batch_size, num_grippers = 8, 3
-    limit = torch.tensor([0.03, 0.021, 0.03, 0.018, 0.03, 0.024, 0.022, 0.03], dtype=D)
+    num_grippers = 3
 
-    def __init__(self):
-        self.gripper_positions = self.rest_gripper_positions = torch.zeros(8, 3, 3, dtype=D)
+    def __init__(self, limit=_LIMITS):
+        self.limit = limit
+        self.batch_size = len(limit)
+        self.gripper_positions = self.rest_gripper_positions = torch.zeros(
+            self.batch_size, 3, 3, dtype=D)
         self.batch_moves = 0
         self.reset()
 
     def reset(self):
-        self.moved = torch.zeros(8, 3, 3, dtype=D)
+        self.moved = torch.zeros(self.batch_size, 3, 3, dtype=D)
 
     @property
     def nodes(self):
@@ -379,7 +362,7 @@ class _FragileBatchWholeRetries:
     def move_grippers(self, delta, rotation):
         self.batch_moves += 1
         new = self.moved + delta
-        for b in range(8):
+        for b in range(self.batch_size):
             if float(new[b].norm(dim=-1).max()) > float(self.limit[b]):
                 raise EquilibriumError(f"scene {b}: elements inverted", scene=b)
         self.moved = new

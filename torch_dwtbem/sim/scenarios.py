@@ -114,14 +114,15 @@ def reachable_targets(scene, *, seed: int = 0, redraws: int = 10, **draw) -> Tar
             scene.reset()
             if exc.scene is None or drawn[exc.scene] >= redraws:
                 raise
-            if not hasattr(scene, "failing_increment"):  # (a plant without per-scene moves)
+            alone = getattr(scene, "failing_increment", None)  # (a stand-in may lack it)
+            if alone is None:  # the failing scene only: the next batch run finds the next
                 failing = {exc.scene: 0}
             else:
                 # every scene's own outcome (the scenes are independent): the batch would
                 # report, attempt by attempt, the first failure in (load step, scene) order;
                 # follow that order here, re-solving only the scene drawn again, instead of the
                 # whole batch once per failure (64 kidney scenes: six full re-runs, 245 s)
-                failing = {b: i for b in range(scene.batch_size) if (i := scene.failing_increment(
+                failing = {b: i for b in range(scene.batch_size) if (i := alone(
                     b, delta[b], rotation[b], _REACH_STEPS)) is not None}
                 failing.setdefault(exc.scene, 0)  # (the batch's own verdict stands)
             delta, rotation = delta.clone(), rotation.clone()
@@ -134,8 +135,7 @@ def reachable_targets(scene, *, seed: int = 0, redraws: int = 10, **draw) -> Tar
                                            f"new target draws either", scene=b) from exc
                 d2, r2 = make_targets(scene, seed=seed + 7919 * k, **draw)
                 delta[b], rotation[b] = d2[b], r2[b]
-                i = scene.failing_increment(b, delta[b], rotation[b], _REACH_STEPS) \
-                    if hasattr(scene, "failing_increment") else None
+                i = None if alone is None else alone(b, delta[b], rotation[b], _REACH_STEPS)
                 if i is None:
                     del failing[b]
                 else:
