@@ -261,8 +261,14 @@ def test_curve_from_pixels_refuses_3d_points():
     pts3 = np.stack([0.1 * t, 0.05 * t**2, 0.3 + 0.01 * t], 1)
     with pytest.raises(ShapeError, match=r"\(P, 3\) float64 values look like 3D points"):
         curve_from_pixels(pts3)
+    # integer 3D points (voxel indices) likewise (they were read as a mask, with a warning)
+    with pytest.raises(ShapeError, match=r"\(P, 3\) int64 values look like 3D points"):
+        curve_from_pixels(np.stack([np.arange(10), np.arange(10) // 2, np.full(10, 7)], 1))
     mask = np.zeros((5, 3))
     mask[:, 1] = 1.0  # a binary float mask three pixels wide is still a mask
+    assert len(curve_from_pixels(mask)) >= 2
+    mask = np.zeros((5, 3), np.uint8)
+    mask[:, 1] = 255  # and a 0/255 one
     assert len(curve_from_pixels(mask)) >= 2
 
 

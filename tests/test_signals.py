@@ -69,6 +69,25 @@ def test_contour_orientation_and_duplicate_end():
     assert shoelace(a.points) > 0
 
 
+def test_contour_batch_equals_loop_when_only_some_scenes_repeat_their_first_point():
+    # scene 0 closes itself by repeating its first point, scene 1 does not, so the repeat
+    # stays in the batch; its mask (hidden, while the first point is seen) must count as the
+    # first point's, as it does for scene 0 alone (where the repeat is dropped)
+    th = torch.linspace(0, 2 * math.pi, 41, dtype=torch.float64)[:-1]
+    c = torch.stack([40 * th.cos(), 25 * th.sin()], -1)
+    a = torch.cat([c, c[:1]])
+    b = torch.cat([1.1 * c, 0.55 * (c[5:6] + c[6:7])])
+    for first, last in ((True, False), (False, True)):
+        ma = torch.ones(41, dtype=torch.bool)
+        ma[10:20] = False
+        ma[0], ma[-1] = first, last
+        both = ShapeSignal.contour(torch.stack([a, b]), 64,
+                                   mask=torch.stack([ma, torch.ones_like(ma)]))
+        alone = ShapeSignal.contour(a[None], 64, mask=ma[None])
+        torch.testing.assert_close(both.values[:1], alone.values, rtol=0, atol=1e-12)
+        assert torch.equal(both.mask[:1], alone.mask)
+
+
 def test_contour_spacing_uniform_on_circle():
     th = torch.linspace(0, 2 * math.pi, 2001, dtype=torch.float64)[:-1]
     th = th + 0.002 * torch.sin(7 * th)  # uneven input spacing

@@ -250,6 +250,13 @@ def test_bad_coefficient_lists_raise():
         haar_idwt2d([c2[0], c2[1][:2], c2[2]])
     with pytest.raises(ShapeError, match=r"coeffs\[2\] \(cV\): expected \(2, 4, 4\)"):
         haar_idwt2d([c2[0], c2[1], (c2[2][0], c2[2][1][:, :3], c2[2][2])])
+    # cA_J alone wrong (the details agree among themselves): cA_J is blamed, not cD_J
+    with pytest.raises(ShapeError, match=r"coeffs\[0\]: expected \(3, 4\) .*got \(2, 4\)"):
+        haar_idwt1d([c[0][:2], c[1], c[2]])
+    with pytest.raises(ShapeError, match=r"coeffs\[0\]: expected \(3, 4\) .*got \(3, 5\)"):
+        haar_idwt1d([torch.zeros(3, 5), c[1], c[2]])
+    with pytest.raises(ShapeError, match=r"coeffs\[0\]: expected \(2, 2, 2\) .*got \(3, 2, 2\)"):
+        haar_idwt2d([torch.zeros(3, 2, 2), c2[1], c2[2]])
     nan = [t.clone() for t in c]
     nan[1][0, 0] = float("nan")
     with pytest.raises(ShapeError, match=r"coeffs\[1\]: expected finite values"):

@@ -166,7 +166,8 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
 
     Args:
         pixels: (P, 2) (x, y) points, unordered, or an (H, W) binary mask (non-zero = curve;
-            any 2D array whose second size is not 2, or a bool array, is read as a mask).
+            any 2D array whose second size is not 2, or a bool array, is read as a mask; a
+            (P, 3) array with more than two distinct values is refused as 3D points).
         start: optional (x, y): the end nearest to it comes first. Default: the end with the
             smaller x (then y).
         smooth: Gaussian sigma in points along the result (ends held), 0 = none.
@@ -190,10 +191,11 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
             raise ShapeError(f"pixels: expected numeric values, got dtype {arr.dtype}")
         pts = arr.astype(np.float64)
     elif arr.ndim == 2:
-        if arr.shape[1] == 3 and np.issubdtype(arr.dtype, np.floating) and not np.isin(
-                arr, (0.0, 1.0)).all():
-            # (P, 3) non-binary floats are 3D points, not a 3-pixel-wide mask (they were read
-            # as one and gave a curve of pixel indices)
+        if arr.shape[1] == 3 and np.issubdtype(arr.dtype, np.number) and not np.isin(
+                arr, (0, 1)).all() and len(np.unique(arr)) > 2:
+            # (P, 3) values that are neither 0/1 nor two-valued are 3D points (floats or
+            # integer voxels), not a 3-pixel-wide mask (they were read as one and gave a curve
+            # of pixel indices)
             raise ShapeError(f"pixels: (P, 3) {arr.dtype} values look like 3D points; this "
                              "orders image pixels ((P, 2) points or an (H, W) mask). A 3D "
                              "curve goes to ShapeSignal.curve as it is")

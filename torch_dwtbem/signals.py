@@ -634,6 +634,13 @@ class ShapeSignal:
                     vis = vis[:, :-1]
                 if anchors is not None:
                     anchors = torch.where(anchors == P, torch.zeros_like(anchors), anchors)
+            elif vis is not None and P > 4:
+                # some scenes repeat their first point and others do not, so the point stays:
+                # those scenes' repeat takes the first point's mask, as when it is dropped (a
+                # scene alone then gives the same signal as in the batch)
+                rep = (points[:, -1] == points[:, 0]).all(-1)  # (B,)
+                vis = vis.clone()
+                vis[:, -1] = torch.where(rep, vis[:, 0], vis[:, -1])
             if diff is not None:
                 area = 0.5 * (moments[:, 0, 1] - moments[:, 1, 0])
             else:

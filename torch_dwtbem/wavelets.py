@@ -350,7 +350,15 @@ def _check_coeffs1d(coeffs) -> None:
     if not isinstance(a, Tensor) or a.ndim < 1 or not a.is_floating_point():
         raise ShapeError(f"coeffs[0]: expected a floating tensor (..., n), got {_desc(a)}")
     lead, n = a.shape[:-1], a.shape[-1]
-    for i, d in enumerate(coeffs[1:], start=1):
+    details = coeffs[1:]
+    if len(details) > 1 and all(isinstance(d, Tensor) for d in details) \
+            and a.shape != details[0].shape and all(
+                d.shape[:-1] == details[0].shape[:-1]
+                and d.shape[-1] == details[0].shape[-1] << k for k, d in enumerate(details)):
+        # the details agree among themselves: cA_J is the odd one out
+        raise ShapeError(f"coeffs[0]: expected {tuple(details[0].shape)} (the shape of cD_J, "
+                         f"coeffs[1], and of the other details), got {tuple(a.shape)}")
+    for i, d in enumerate(details, start=1):
         if not isinstance(d, Tensor):
             raise ShapeError(f"coeffs[{i}]: expected a tensor, got {type(d).__name__}")
         if d.shape[:-1] != lead or d.shape[-1] != n:
@@ -464,6 +472,7 @@ def _check_coeffs2d(coeffs) -> None:
     if not isinstance(a, Tensor) or a.ndim < 2 or not a.is_floating_point():
         raise ShapeError(f"coeffs[0]: expected a floating tensor (..., h, w), got {_desc(a)}")
     lead, (h, w) = a.shape[:-2], a.shape[-2:]
+    _check_approximation2d(a, coeffs[1:])
     for i, det in enumerate(coeffs[1:], start=1):
         if not isinstance(det, (tuple, list)) or len(det) != 3:
             raise ShapeError(f"coeffs[{i}]: expected a tuple (cH, cV, cD), got {_desc(det)}")
@@ -477,6 +486,24 @@ def _check_coeffs2d(coeffs) -> None:
                     f"got {b.dtype} on {b.device}"
                 )
         h, w = 2 * h, 2 * w
+
+
+def _check_approximation2d(a: Tensor, details) -> None:
+    """cA_J blamed when it alone disagrees: at least two levels of details whose bands agree
+    among themselves (each level twice the previous size) but not with cA_J."""
+    if len(details) < 2 or not all(
+            isinstance(det, (tuple, list)) and len(det) == 3
+            and all(isinstance(b, Tensor) for b in det) for det in details):
+        return
+    first = details[0][0].shape
+    if a.shape == first:
+        return
+    for k, det in enumerate(details):
+        want = (*first[:-2], first[-2] << k, first[-1] << k)
+        if any(tuple(b.shape) != want for b in det):
+            return
+    raise ShapeError(f"coeffs[0]: expected {tuple(first)} (the shape of the level-J bands, "
+                     f"coeffs[1], and of the other details), got {tuple(a.shape)}")
 
 
 def _idwt2d(coeffs, path: str, weight: Tensor | None) -> Tensor:
