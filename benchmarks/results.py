@@ -70,6 +70,11 @@ RUNS: dict[str, tuple[str, list[str]]] = {
     "methods_contour_occ40": ("methods", ["--modality", "contour", "--occlusion", "0.4",
                                           "--method", "dwt-bem", "--method", "fft",
                                           "--method", "dwt-jac"]),
+    # the same occluders as a camera sees them (each hidden arc closed by its chord)
+    "methods_contour_occ40_modal": ("methods", ["--modality", "contour", "--occlusion", "0.4",
+                                                "--occlusion-mode", "modal", "--method",
+                                                "dwt-bem", "--method", "fft", "--method",
+                                                "dwt-jac"]),
     # the two contour comparisons again on seed 1's targets (another 20 scenes)
     "methods_contour_seed1": ("methods", ["--modality", "contour", "--method", "dwt-bem",
                                           "--method", "fft", "--method", "dwt-jac", "--method",

@@ -514,3 +514,44 @@ def test_fixed_target_caches_follow_in_place_updates():
     reference = sig.completeness_relative_to(
         ShapeSignal(tgt.clone(), target.mask, target.completeness, "contour"))
     assert torch.equal(after, reference) and float(after) < float(before)
+
+
+def test_the_cyclic_helpers_check_their_inputs():
+    """cyclic_correspondence, fourier_shift and shift_mask are public but checked nothing:
+    channels-last contours gave shift 0 silently, NaN gave shift 0, a zero-size batch an MKL
+    error, a length-3 shift against one scene broadcast to three."""
+    from torch_dwtbem.alignment import cyclic_correspondence
+
+    t = torch.arange(16, dtype=torch.float64) * (2 * math.pi / 16)
+    x = bumpy(t).mT[None]  # (1, 2, 16)
+    y = x.roll(3, -1)
+    shift, rms = cyclic_correspondence(x, y)  # (the good call)
+    assert float(shift[0]) == pytest.approx(13.0, abs=1e-6) and float(rms[0]) < 1e-9
+    bad = [
+        (lambda: cyclic_correspondence(x.mT, y.mT), r"current: expected \(B, C, N\) with N >= 4"),
+        (lambda: cyclic_correspondence(x, y[..., :8]), r"target: expected \(1, 2, 16\)"),
+        (lambda: cyclic_correspondence(x[:0], y[:0]), r"current: expected at least one scene"),
+        (lambda: cyclic_correspondence(x.half(), y.half()), r"current: expected float32 or float64"),
+        (lambda: cyclic_correspondence(x.tolist(), y), r"current: expected a torch.Tensor"),
+        (lambda: cyclic_correspondence(x, y.expand(2, -1, -1)), r"target: expected \(1, 2, 16\)"),
+        (lambda: cyclic_correspondence(x * float("nan"), y), r"current: expected finite values"),
+        (lambda: cyclic_correspondence(x, y, -torch.ones(1, 16)), r"weights: expected non-negative"),
+        (lambda: cyclic_correspondence(x, y, torch.ones(1, 8)), r"weights: expected \(1, 16\)"),
+        (lambda: cyclic_correspondence(x, y, torch.zeros(1, 16)), r"weights: expected some observed"),
+        (lambda: cyclic_correspondence(x, y, max_angle=-1.0), r"max_angle: expected None or a number"),
+        (lambda: cyclic_correspondence(x, y, max_angle="1"), r"max_angle: expected None or a number"),
+        (lambda: fourier_shift(x, torch.tensor(1.0, dtype=torch.float64)), r"shift: expected \(B,\) = \(1,\)"),
+        (lambda: fourier_shift(x, torch.zeros(3, dtype=torch.float64)), r"shift: expected \(B,\) = \(1,\)"),
+        (lambda: fourier_shift(x[0], torch.zeros(2)), r"x: expected \(B, C, N\)"),
+        (lambda: fourier_shift(x, torch.zeros(1), order=-1), r"order: expected 0, 1 or 2"),
+        (lambda: fourier_shift(x, torch.tensor([float("nan")])), r"shift: expected finite values"),
+        (lambda: shift_mask(torch.ones(1, 16), torch.zeros(1)), r"mask: expected a bool tensor"),
+        (lambda: shift_mask(torch.ones(1, 16, dtype=torch.bool), 1.0), r"shift: expected a real tensor"),
+    ]
+    for call, message in bad:
+        with pytest.raises(ShapeError, match=message):
+            call()
+    # the checked and the kernels' results agree
+    torch.testing.assert_close(fourier_shift(x, shift), y, rtol=0, atol=1e-9)
+    assert torch.equal(shift_mask(torch.ones(1, 16, dtype=torch.bool), shift),
+                       torch.ones(1, 16, dtype=torch.bool))

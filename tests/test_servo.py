@@ -239,6 +239,25 @@ def test_correspond_takes_a_target_on_another_device():
     assert out.values.device.type == "meta" and out.mask.device.type == "meta"
 
 
+def test_correspond_checks_its_inputs():
+    """correspond checked nothing: a curve target came back as the contour unchanged, a
+    tensor target or a float shift raised AttributeErrors, a NaN shift gave NaN values."""
+    cur, tgt = contour(), contour(bump=0.03)
+    curve = ShapeSignal.curve(cur.values.mT, cur.values.shape[-1])
+    for call, message in [
+        (lambda: correspond(cur, curve), r"target: expected the modality of current"),
+        (lambda: correspond(cur, tgt.values), r"target: expected a ShapeSignal, got Tensor"),
+        (lambda: correspond(cur, ShapeSignal.contour(tgt.values.mT, 64)),
+         r"target.values: expected the shape of current.values"),
+        (lambda: correspond(cur, tgt, shift=1.0), r"shift: expected a real tensor"),
+        (lambda: correspond(cur, tgt, shift=torch.zeros(2, dtype=D)), r"shift: expected \(B,\)"),
+        (lambda: correspond(cur, tgt, shift=torch.tensor([float("nan")], dtype=D)),
+         r"shift: expected finite values"),
+    ]:
+        with pytest.raises(ShapeError, match=message):
+            call()
+
+
 # ----------------------------------------------------------------------------- rotation
 def test_rotation_from_the_alignment():
     theta = math.radians(10)

@@ -86,8 +86,8 @@ def check_scenes(x: torch.Tensor, name: str) -> None:
 
 
 def check_finite(x: torch.Tensor, name: str) -> None:
-    """Raise ShapeError if ``x`` holds NaN or inf."""
-    if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+    """Raise ShapeError if ``x`` holds NaN or inf (meta tensors have no values to check)."""
+    if x.is_floating_point() and not x.is_meta and not bool(torch.isfinite(x).all()):
         raise ShapeError(f"{name}: expected finite values, got NaN or inf")
 
 

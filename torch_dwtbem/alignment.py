@@ -89,13 +89,16 @@ def _weights(weights, like: Tensor, shape: tuple[int, ...], name: str) -> Tensor
         raise ShapeError(f"{name}: expected {tuple(shape)}, got {tuple(weights.shape)}")
     w = weights.to(device=like.device, dtype=like.dtype)
     check_finite(w, name)
-    if bool((w < 0).any()):
+    if not w.is_meta and bool((w < 0).any()):
         raise ShapeError(f"{name}: expected non-negative weights, got negative values")
     return w
 
 
 def _require_mass(w: Tensor, name: str, minimum: float = 0.0) -> None:
-    """Raise if some scene's weights (B, ...) sum to <= minimum (all masked)."""
+    """Raise if some scene's weights (B, ...) sum to <= minimum (all masked); meta tensors
+    have no values to check."""
+    if w.is_meta:
+        return
     mass = w.reshape(w.shape[0], -1).sum(-1)
     bad = mass <= minimum
     if bool(bad.any()):
@@ -207,6 +210,15 @@ def fourier_shift(x: Tensor, shift: Tensor, *, order: int = 0) -> Tensor:
         ...                x[0].roll(-3, -1))
         True
     """
+    sizes = _check_samples(x, "x")
+    shift = _check_shifts(shift, x, sizes["B"])
+    if isinstance(order, bool) or order not in (0, 1, 2):
+        raise ShapeError(f"order: expected 0, 1 or 2, got {order!r}")
+    return _fourier_shift(x, shift, order=order)
+
+
+def _fourier_shift(x: Tensor, shift: Tensor, *, order: int = 0) -> Tensor:
+    """:func:`fourier_shift` without its input checks (for checked signals)."""
     n = x.shape[-1]
     spec = torch.fft.rfft(x, dim=-1)
     omega = _omega(n, x.dtype, x.device)  # (F,)
@@ -244,8 +256,47 @@ def cyclic_correspondence(
         shift (B,) fractional samples (``current[n + shift]`` matches ``target[n]``) and
         the weighted RMS distance (B,) at the best integer shift (rotation kept).
     """
+    sizes = _check_samples(current, "current")
+    _check_samples(target, "target", sizes)
+    B, N = sizes["B"], sizes["N"]
+    weights = None if weights is None else _weights(weights, current, (B, N), "weights")
+    target_weights = None if target_weights is None else _weights(
+        target_weights, current, (B, N), "target_weights")
+    for w, name in ((weights, "weights"), (target_weights, "target_weights")):
+        if w is not None:
+            _require_mass(w, name)
+    if max_angle is not None:
+        check_number(max_angle, "max_angle", "None or a number in (0, pi]",
+                     lambda v: 0 < v <= math.pi)
     return _cyclic_correspondence(current, target, weights, target_weights,
-                                  max_angle=max_angle, centre=centre, rms=True)
+                                  max_angle=max_angle, centre=bool(centre), rms=True)
+
+
+def _check_samples(x, name: str, like: dict | None = None) -> dict:
+    """Sampled closed contours (B, C, N) as the cyclic functions take them: a float32/64
+    tensor with B >= 1 and finite values, of ``like``'s sizes when given (the sizes of the
+    first argument), N >= 4; returns the sizes."""
+    sizes = check_shape(x, ["B", "C", "N"], name, bind=like)
+    if sizes["N"] < 4:  # (also what channels-last (B, N, 2) contours look like)
+        raise ShapeError(f"{name}: expected (B, C, N) with N >= 4 samples along the last "
+                         f"dim (channels first), got {tuple(x.shape)}")
+    check_scenes(x, name)
+    check_solver_dtype(x, name)
+    check_finite(x, name)
+    return sizes
+
+
+def _check_shifts(shift, like: Tensor, B: int) -> Tensor:
+    """Per-scene shifts (B,) as a finite tensor of ``like``'s dtype and device."""
+    if not isinstance(shift, Tensor) or shift.is_complex() or shift.dtype == torch.bool:
+        raise ShapeError(f"shift: expected a real tensor (B,) = ({B},), got "
+                         f"{type(shift).__name__ if not isinstance(shift, Tensor) else shift.dtype}")
+    if tuple(shift.shape) != (B,):
+        raise ShapeError(f"shift: expected (B,) = ({B},), got {tuple(shift.shape)}")
+    shift = shift.to(device=like.device, dtype=like.dtype if like.is_floating_point()
+                     else torch.float64)
+    check_finite(shift, "shift")
+    return shift
 
 
 def _cyclic_correspondence(current: Tensor, target: Tensor, weights, target_weights, *,
@@ -379,6 +430,15 @@ def shift_mask(mask: Tensor, shift: Tensor, *, eps: float = 1e-6) -> Tensor:
     Returns:
         (B, N) bool.
     """
+    check_shape(mask, ["B", "N"], "mask")
+    check_scenes(mask, "mask")
+    if mask.dtype != torch.bool:
+        raise ShapeError(f"mask: expected a bool tensor, got {mask.dtype}")
+    return _shift_mask(mask, _check_shifts(shift, mask, mask.shape[0]), eps=eps)
+
+
+def _shift_mask(mask: Tensor, shift: Tensor, *, eps: float = 1e-6) -> Tensor:
+    """:func:`shift_mask` without its input checks."""
     b, n = mask.shape
     s = shift.detach().to(torch.float64)
     k = torch.floor(s + eps)
@@ -426,7 +486,7 @@ def _newton_terms(xc: Tensor, s: Tensor, w: Tensor, a: Tensor):
     wsum = w.sum(-1, keepdim=True)
 
     def centred(order):
-        y = _complex(fourier_shift(xc, s, order=order))
+        y = _complex(_fourier_shift(xc, s, order=order))
         return y - (w * y).sum(-1, keepdim=True) / wsum
 
     y0, y1, y2 = centred(0), centred(1), centred(2)
@@ -577,7 +637,7 @@ def align_contours(
         w = wt * wc.gather(1, idx)
     s = _refine(xc, xt, w, kf, iterations) if refine else kf
 
-    y = _complex(fourier_shift(xc, s)) if refine else _complex(xc.gather(
+    y = _complex(_fourier_shift(xc, s)) if refine else _complex(xc.gather(
         2, idx[:, None, :].expand(-1, 2, -1)))
     zt_raw = _complex(xt)
     wsum = w.sum(-1)
@@ -951,8 +1011,8 @@ def _align(current, target, *, levels: int = 3, refine: bool = True,
     if current.kind == "contour" and max_angle is not None:
         shift, _ = _cyclic_correspondence(values, tvalues, mc, mt, max_angle=max_angle,
                                           centre=True, rms=False)
-        moved = fourier_shift(values, shift)
-        mask = shift_mask(mc, shift)
+        moved = _fourier_shift(values, shift)
+        mask = _shift_mask(mc, shift)
         both = (mask & mt).to(values.dtype)
         # (the fit refuses fewer than d observed pairs: the overlap's mass test below is
         # implied)
@@ -966,8 +1026,8 @@ def _align(current, target, *, levels: int = 3, refine: bool = True,
             target_weights=mt.to(values.dtype), levels=levels, refine=refine,
             allow_scale=scale_on, min_overlap=min_overlap,
         )
-        moved = fourier_shift(values, tr.shift)
-        mask = shift_mask(mc, tr.shift)
+        moved = _fourier_shift(values, tr.shift)
+        mask = _shift_mask(mc, tr.shift)
         both = mask & mt
     else:
         w = (mc & mt).to(values.dtype)

@@ -41,9 +41,11 @@ from .alignment import (
     Alignment,
     _align,
     _channel_sum,
+    _check_shifts,
+    _check_signals,
+    _fourier_shift,
+    _shift_mask,
     cyclic_correspondence,
-    fourier_shift,
-    shift_mask,
 )
 from .bem import BEM, Boundary, local_rotation
 from .descriptors import WaveletShape
@@ -127,16 +129,23 @@ def correspond(current: ShapeSignal, target: ShapeSignal, *,
     Curves and surfaces already correspond sample by sample. No rotation or scale is removed
     from the values.
     """
+    for name, sig in (("current", current), ("target", target)):
+        if not isinstance(sig, ShapeSignal):
+            raise ShapeError(f"{name}: expected a ShapeSignal, got {type(sig).__name__}")
+    # (the target may come in another dtype or on another device: it is compared as
+    # current's)
+    target = dataclasses.replace(target, values=target.values.to(current.values),
+                                 mask=target.mask.to(current.mask.device))
+    _check_signals(current, target)
     if current.kind != "contour":
         return current
     if shift is None:  # (an Alignment made with the same max_angle already holds it)
-        shift, _ = cyclic_correspondence(current.values, target.values.to(current.values),
-                                         current.mask, target.mask.to(current.mask.device),
-                                         max_angle=max_angle)
-    shift = shift.to(current.values.dtype)
+        shift, _ = cyclic_correspondence(current.values, target.values, current.mask,
+                                         target.mask, max_angle=max_angle)
+    shift = _check_shifts(shift, current.values, current.values.shape[0])
     return dataclasses.replace(
-        current, values=fourier_shift(current.values, shift),
-        mask=shift_mask(current.mask, shift), samples_per_segment=None,
+        current, values=_fourier_shift(current.values, shift),
+        mask=_shift_mask(current.mask, shift), samples_per_segment=None,
     )
 
 

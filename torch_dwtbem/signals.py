@@ -108,8 +108,9 @@ def _derived(tag, tensors: tuple, compute):
 # ----------------------------------------------------------------------------- validation
 def _check_finite_cheap(x: Tensor, name: str) -> None:
     """:func:`check_finite` through one sum: a NaN or inf anywhere reaches the sum, so the
-    full (several-pass) scan only runs when the sum is not finite (or overflowed)."""
-    if x.is_floating_point() and not math.isfinite(float(x.detach().sum())):
+    full (several-pass) scan only runs when the sum is not finite (or overflowed). Meta
+    tensors have no values to check."""
+    if x.is_floating_point() and not x.is_meta and not math.isfinite(float(x.detach().sum())):
         check_finite(x, name)
 
 
