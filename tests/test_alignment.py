@@ -555,3 +555,30 @@ def test_the_cyclic_helpers_check_their_inputs():
     torch.testing.assert_close(fourier_shift(x, shift), y, rtol=0, atol=1e-9)
     assert torch.equal(shift_mask(torch.ones(1, 16, dtype=torch.bool), shift),
                        torch.ones(1, 16, dtype=torch.bool))
+
+
+def test_align_refuses_a_single_overlapping_sample_and_string_flags():
+    """One seen sample gave scale 0 and a collapsed outline (the bounded search refused it);
+    allow_scale="false" (truthy) estimated a scale."""
+    t = torch.arange(32, dtype=torch.float64) * (2 * math.pi / 32)
+    pts = bumpy(t)[None]
+    mask = torch.zeros(1, 32, dtype=torch.bool)
+    mask[0, :2] = True
+    cur = ShapeSignal.contour(pts, 16, mask=mask)
+    tgt = ShapeSignal.contour(1.05 * pts, 16)
+    assert int(cur.mask.sum()) == 1
+    with pytest.raises(ShapeError, match=r"overlap of current and target.*scene\(s\) \[0\]"):
+        align(cur, tgt)
+    w = torch.zeros(1, 32, dtype=torch.float64)
+    w[0, 3] = 1.0
+    with pytest.raises(ShapeError, match="overlap of current and target"):
+        align_contours(pts, 1.05 * pts, w)
+    mask[0, :4] = True  # two seen samples: aligned (no longer collapsed)
+    scale = float(align(ShapeSignal.contour(pts, 16, mask=mask), tgt).scale[0])
+    assert math.isfinite(scale) and scale > 0.5
+    for call in (lambda: align(tgt, tgt, allow_scale="false"),
+                 lambda: align(tgt, tgt, refine="no"),
+                 lambda: align_contours(pts, pts, allow_scale="false"),
+                 lambda: procrustes(pts, pts, allow_scale="false")):
+        with pytest.raises(ShapeError, match="expected True or False"):
+            call()

@@ -824,3 +824,38 @@ def test_nu_shape_and_option_errors_say_what_is_wrong():
     for bad in ("a", float("nan"), -1.0, True):
         with pytest.raises(ValueError, match="regularization: expected None or alpha > 0"):
             BEM(regularization=bad)
+
+
+def test_more_bad_inputs_give_named_errors():
+    """Found by a fuzz of the public API: a boundary with nothing seen gave A = 0 silently
+    (or a torch singular-matrix error with occlusion="drop"); a (3,) nu for 2 scenes of the
+    parts, a string nu, float or out-of-range scene indices and closed="false" (truthy) got
+    torch errors, NaN parts or a closed boundary."""
+    nodes = blob(16)[None].expand(2, -1, -1)
+    pts = PTS[None].expand(2, -1, -1)
+    hidden = torch.ones(2, 16, dtype=torch.bool)
+    hidden[1] = False
+    seen_none = Boundary.polyline(nodes, True, element_mask=hidden)
+    for occlusion in ("fill", "drop"):
+        with pytest.raises(ShapeError, match=r"element_mask: expected at least one active "
+                                             r"element per scene, got none in scene\(s\) \[1\]"):
+            BEM(occlusion=occlusion).jacobian(seen_none, pts)
+    bem = BEM(nu=0.3)
+    parts = bem.precompute(Boundary.polyline(nodes, True), pts)
+    with pytest.raises(ShapeError, match=r"nu: expected a scalar or \(B,\) = \(2,\), got \(3,\)"):
+        parts.jacobian(torch.tensor([0.3, 0.3, 0.3], dtype=F64))
+    with pytest.raises(ShapeError, match="nu: expected a number or a tensor, got str"):
+        parts.jacobian("0.3")
+    with pytest.raises(ShapeError, match="nu: expected a number, a tensor or None, got str"):
+        bem.jacobian(Boundary.polyline(nodes, True), pts, nu="0.3")
+    with pytest.raises(ShapeError, match="nu: expected a number or a tensor, got str"):
+        bem.nu = "0.3"
+    with pytest.raises(ShapeError, match=r"scenes: expected indices in \[0, 2\), got \[5\]"):
+        parts.select(torch.tensor([5]))
+    with pytest.raises(ShapeError, match="scenes: expected integer scene indices"):
+        parts.select(torch.tensor([0.0]))
+    with pytest.raises(ShapeError, match="closed: expected True or False, got 'false'"):
+        Boundary.polyline(nodes, "false")
+    # the good calls still work, and a selected scene is that scene's parts
+    torch.testing.assert_close(parts.select(torch.tensor([1])).jacobian(0.3),
+                               parts.jacobian(0.3)[1:], rtol=0, atol=1e-12)

@@ -258,6 +258,17 @@ def test_correspond_checks_its_inputs():
             call()
 
 
+def test_servo_constructor_refuses_wrong_types():
+    """estimator="yes", level="1" and bem="x" failed with AttributeError / TypeError."""
+    for kw, message in [(dict(estimator="yes"), "estimator: expected a PoissonEstimator"),
+                        (dict(level="1"), "level: expected an int, got '1'"),
+                        (dict(min_level=1.0), "min_level: expected an int, got 1.0"),
+                        (dict(levels=True), "levels: expected an int >= 1, got True"),
+                        (dict(bem="x"), "bem: expected a torch_dwtbem.BEM")]:
+        with pytest.raises(ShapeError, match=message):
+            ShapeServo(**kw)
+
+
 # ----------------------------------------------------------------------------- rotation
 def test_rotation_from_the_alignment():
     theta = math.radians(10)

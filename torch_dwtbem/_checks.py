@@ -127,6 +127,15 @@ def check_number(value, name: str, expected: str, ok: Callable[[float], bool] = 
         raise ShapeError(f"{name}: expected {expected}, got {value!r}")
 
 
+def check_flag(value, name: str, *, allow_none: bool = False) -> None:
+    """Raise ShapeError unless ``value`` is True or False (or None with ``allow_none``): a
+    string such as "false" is truthy, and would silently switch the option on."""
+    if isinstance(value, bool) or (allow_none and value is None):
+        return
+    raise ShapeError(f"{name}: expected True or False{' or None' if allow_none else ''}, "
+                     f"got {value!r}")
+
+
 def check_solver_dtype(x: torch.Tensor, name: str) -> None:
     """Raise ShapeError unless ``x`` is float32 or float64: the solves, FFTs and eigen
     decompositions behind the BEM, the alignment and the servo have no half-precision CPU

@@ -30,6 +30,7 @@ from torch import Tensor, nn
 from ._checks import (
     ShapeError,
     check_finite,
+    check_flag,
     check_number,
     check_scenes,
     check_shape,
@@ -589,6 +590,8 @@ def align_contours(
     sizes = check_shape(current, ["B", "N", 2], "current")
     check_shape(target, ["B", "N", 2], "target", bind=sizes)
     _check_search_options(levels, min_overlap)
+    check_flag(refine, "refine")
+    check_flag(allow_scale, "allow_scale")
     check_number(iterations, "iterations", "an int >= 0", lambda v: v >= 0, integer=True)
     check_solver_dtype(current, "current")
     if current.dtype != target.dtype:
@@ -629,7 +632,9 @@ def align_contours(
         kf = k.to(current.dtype)
         idx = (torch.arange(n, device=k.device)[None, :] + k[:, None]) % n
         w = wt * wc.gather(1, idx)  # overlap weights at the integer shift
-    _require_mass(w, "weights (overlap of current and target)")
+    # the similarity needs two overlapping samples (one gave scale 0 and a collapsed
+    # outline, where the bounded search refused)
+    _require_mass((w > 0).to(w.dtype), "weights (overlap of current and target)", minimum=1.0)
     # gradients flow to the weights too when they require grad
     if (weights is not None and weights.requires_grad) or (
         target_weights is not None and target_weights.requires_grad
@@ -785,6 +790,7 @@ def procrustes(
         >>> torch.allclose(res.scale, torch.full((2,), 2.0, dtype=x.dtype))
         True
     """
+    check_flag(allow_scale, "allow_scale")
     return _similarity(current, target, weights, allow_scale=allow_scale, name="procrustes")
 
 
@@ -983,6 +989,8 @@ def align(
         ShapeError: mismatched modalities or sizes, non-finite values, all-masked scenes.
     """
     _check_search_options(levels, min_overlap)
+    check_flag(refine, "refine")
+    check_flag(allow_scale, "allow_scale", allow_none=True)
     if max_angle is not None:
         check_number(max_angle, "max_angle", "None or a number > 0 [rad]", lambda v: v > 0)
     return _align(current, target, levels=levels, refine=refine, allow_scale=allow_scale,

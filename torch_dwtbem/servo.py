@@ -36,7 +36,13 @@ import torch
 from torch import Tensor, nn
 
 from ._caching import thaw
-from ._checks import ShapeError, check_number, check_power_of_two_divisible, check_shape
+from ._checks import (
+    ShapeError,
+    check_flag,
+    check_number,
+    check_power_of_two_divisible,
+    check_shape,
+)
 from .alignment import (
     Alignment,
     _align,
@@ -339,9 +345,12 @@ class ShapeServo(nn.Module):
         hidden_length: Literal["observed", "target"] = "observed",
     ) -> None:
         super().__init__()
-        if not isinstance(levels, int) or levels < 1:
+        if not isinstance(levels, int) or isinstance(levels, bool) or levels < 1:
             raise ShapeError(f"levels: expected an int >= 1, got {levels!r}")
         level = levels if level is None else level
+        for name, value in (("level", level), ("min_level", min_level)):
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise ShapeError(f"{name}: expected an int, got {value!r}")
         if not 0 <= min_level <= level <= levels:
             raise ShapeError(
                 f"level, min_level: expected 0 <= min_level <= level <= levels = {levels}, "
@@ -385,12 +394,9 @@ class ShapeServo(nn.Module):
         if slab_underside not in ("follow", "fixed"):
             raise ShapeError(f"slab_underside: expected 'follow' or 'fixed', got {slab_underside!r}")
         check_number(gripper_depth, "gripper_depth", "0 < depth < 1", lambda v: 0 < v < 1)
-        # a string ("false") is truthy: flags must be bools (allow_scale: or None)
         for name, value in (("coarse_to_fine", coarse_to_fine), ("learnable_nu", learnable_nu),
                             ("adapt_gain", adapt_gain), ("allow_scale", allow_scale)):
-            if not isinstance(value, bool) and not (name == "allow_scale" and value is None):
-                raise ShapeError(f"{name}: expected True or False"
-                                 f"{' or None' if name == 'allow_scale' else ''}, got {value!r}")
+            check_flag(value, name, allow_none=name == "allow_scale")
         try:
             axis = [float(v) for v in view_axis]
         except (TypeError, ValueError):
@@ -410,6 +416,13 @@ class ShapeServo(nn.Module):
         self.slab_thickness, self.view_axis = slab_thickness, tuple(view_axis)
         self.slab_underside, self.gripper_depth = slab_underside, float(gripper_depth)
         self.max_angle = float(max_angle)
+        if bem is not None and not (isinstance(bem, nn.Module) and hasattr(bem, "jacobian")
+                                    and hasattr(bem, "precompute")):
+            raise ShapeError(f"bem: expected a torch_dwtbem.BEM (a module with jacobian and "
+                             f"precompute) or None, got {type(bem).__name__}")
+        if not (estimator is None or isinstance(estimator, (bool, PoissonEstimator))):
+            raise ShapeError(f"estimator: expected a PoissonEstimator, True, False or None, got "
+                             f"{type(estimator).__name__} {estimator!r}")
         self.bem = bem if bem is not None else BEM(
             nu, learnable=learnable_nu, regularization=regularization, plane=plane
         )

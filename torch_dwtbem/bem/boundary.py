@@ -30,6 +30,7 @@ from .._checks import (
     ShapeError,
     as_float_tensor,
     check_finite,
+    check_flag,
     check_mask,
     check_scenes,
     check_shape,
@@ -96,6 +97,7 @@ class Boundary:
             (32, 2)
         """
         check_shape(nodes, ["B", "N", "2|3"], "nodes")
+        check_flag(closed, "closed")
         check_scenes(nodes, "nodes")
         nodes = as_float_tensor(nodes, "nodes")  # (integers: float64; complex: refused)
         check_finite(nodes, "nodes")

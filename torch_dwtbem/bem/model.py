@@ -107,10 +107,24 @@ def _full_precision(fn):
     return wrapper
 
 
-def _validate_nu(nu, like: Tensor) -> Tensor:
-    nu = torch.as_tensor(nu, dtype=like.dtype, device=like.device) if not isinstance(nu, Tensor) else nu
-    if nu.dim() > 1:
-        raise ShapeError(f"nu: expected a scalar or (B,), got {tuple(nu.shape)}")
+def _validate_nu(nu, like: Tensor, batch: int | None = None) -> Tensor:
+    """nu as a tensor on ``like``'s device, checked: a number or a () / (B,) tensor (B =
+    ``batch`` when given) in [0, 0.5)."""
+    if not isinstance(nu, Tensor):
+        bad = isinstance(nu, (bool, str, bytes))
+        if not bad:
+            try:
+                nu = torch.as_tensor(nu, dtype=like.dtype, device=like.device)
+            except (TypeError, ValueError, RuntimeError):
+                bad = True
+        if bad:
+            raise ShapeError(f"nu: expected a number or a tensor, got {type(nu).__name__} "
+                             f"{nu!r}")
+    if nu.is_complex() or nu.dtype == torch.bool:
+        raise ShapeError(f"nu: expected real values, got {nu.dtype}")
+    if nu.dim() > 1 or (batch is not None and nu.dim() == 1 and nu.shape[0] not in (1, batch)):
+        want = "a scalar or (B,)" if batch is None else f"a scalar or (B,) = ({batch},)"
+        raise ShapeError(f"nu: expected {want}, got {tuple(nu.shape)}")
     v = nu.detach()
     if v.numel() == 1:  # one host read instead of three reductions
         x = float(v)
@@ -272,7 +286,12 @@ class JacobianParts:
         """The parts of scenes ``scenes`` (n,) int64 of this batch (fields shared by the
         batch, of leading size 1, stay shared)."""
         B = self.batch_size
-        scenes = torch.as_tensor(scenes, dtype=torch.long, device=self.Ga.device).reshape(-1)
+        raw = torch.as_tensor(scenes)
+        if raw.is_floating_point() or raw.is_complex() or raw.dtype == torch.bool:
+            raise ShapeError(f"scenes: expected integer scene indices, got {raw.dtype}")
+        scenes = raw.to(dtype=torch.long, device=self.Ga.device).reshape(-1)
+        if scenes.numel() and not bool(((scenes >= 0) & (scenes < B)).all()):
+            raise ShapeError(f"scenes: expected indices in [0, {B}), got {scenes.tolist()}")
         changes = {}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
@@ -377,7 +396,7 @@ class JacobianParts:
         Args:
             nu: scalar or (B,) tensor (or float) in [0, 0.5).
         """
-        nu = _validate_nu(nu, self.Ga)
+        nu = _validate_nu(nu, self.Ga, self.batch_size)
         self._check(nu)
         B = self.batch_size
         if B <= _SOLVE_CHUNK:
@@ -543,7 +562,7 @@ class JacobianParts:
         """(B, M*d*d, N*d) maps nodal displacements to du_i/dx_k at the points, rows [m, i, k]."""
         if self.Gda is None:
             raise ValueError("JacobianParts: built without gradient=True")
-        nu = _validate_nu(nu, self.Ga)
+        nu = _validate_nu(nu, self.Ga, self.batch_size)
         self._check(nu)
         nu_r, f, G, _, _, _ = self._operators(nu)
         Gd = (3 - 4 * nu_r) * self.Gda + self.Gdb  # the common 1/(1-nu) cancels with G's
@@ -787,6 +806,13 @@ def _jacobian_parts(
     P = avg[None]  # (1, E, N)
     nodal = P
     all_active = boundary.all_active()
+    if not all_active:
+        blind = ~boundary.element_mask.any(-1)  # (B,)
+        if bool(blind.any()):  # (filled, A was 0; dropped, G singular)
+            raise ShapeError(
+                "boundary.element_mask: expected at least one active element per scene, got "
+                f"none in scene(s) {torch.nonzero(blind).flatten().tolist()}: nothing is seen "
+                "to compute A from")
     if occlusion == "fill" and not all_active:
         F = gap_fill_operator(boundary)
         full = dataclasses.replace(boundary, element_mask=torch.ones_like(boundary.element_mask))
@@ -1260,8 +1286,7 @@ class BEM(nn.Module):
 
     @nu.setter
     def nu(self, value) -> None:
-        value = torch.as_tensor(value, dtype=torch.float64)
-        _validate_nu(value, value)
+        value = _validate_nu(value, torch.empty((), dtype=torch.float64)).to(torch.float64)
         shape = (self.raw_nu if self.learnable else self.nu_value).shape
         if value.dim() and value.shape != shape:
             raise ShapeError(f"nu: expected () or {tuple(shape)} (the module's nu), got "
@@ -1308,6 +1333,9 @@ class BEM(nn.Module):
         if own:
             nu = self.nu
         elif not isinstance(nu, Tensor):  # a Python number: in the geometry's dtype, exactly
+            if isinstance(nu, (bool, str, bytes)) or not isinstance(nu, numbers.Real):
+                raise ShapeError(f"nu: expected a number, a tensor or None, got "
+                                 f"{type(nu).__name__} {nu!r}")
             nu = torch.tensor(float(nu), dtype=boundary.nodes.dtype, device=boundary.nodes.device)
         if nu.dim() > 1 or (nu.dim() == 1 and nu.shape[0] not in (1, boundary.batch_size)):
             whose = " (the module's nu: make it with one nu or one per scene)" if own else ""
