@@ -111,6 +111,8 @@ NB01 = [
     ax.plot(*obs.points.T, "r-", lw=1, label="outline")
     ax.plot(*obs.points[0], "yo", label="start")
     ax.set_title("liver silhouette from the simulator camera")
+    ax.set_xlabel("x [px]")
+    ax.set_ylabel("y [px]")
     ax.legend(loc="lower right")
     plt.show()
     """),
@@ -168,7 +170,9 @@ NB01 = [
         ax.plot(*signal.points[0].T, "-", color="0.8", lw=3)
         ax.plot(*torch.cat([nodes, nodes[:1]]).T, ".-", ms=4)
         ax.set_title(f"Q = {q}: {len(nodes)} nodes")
+        ax.set_xlabel("x [px]")
         ax.set_aspect("equal")
+    axes[0].set_ylabel("y [px]")
     axes[0].invert_yaxis()   # image coordinates, y down (the axes share y: invert once)
     plt.show()
     """),
@@ -201,7 +205,10 @@ NB01 = [
     axes[1].plot(*p[hidden].T, "r.", ms=3, label="filled in (mask False)")
     axes[1].set_aspect("equal")
     axes[1].invert_yaxis()
-    axes[1].legend(loc="lower right", fontsize=8)
+    axes[1].set_xlabel("x [px]")
+    axes[1].set_ylabel("y [px]")
+    # (outside the axes: inside, it covers part of the outline)
+    axes[1].legend(loc="center left", bbox_to_anchor=(1.02, 0.5), fontsize=8)
     axes[1].set_title("the occluded shape signal")
     plt.show()
     """),
@@ -222,13 +229,20 @@ NB01 = [
     fractions = propagate_mask1d(occluded.mask, LEVELS)      # [f_J, f_J, f_{J-1}, ..., f_1]
     occ_shape = WaveletShape.from_signal(occluded, LEVELS)
     fig, ax = plt.subplots(figsize=(8, 2.6))
+    # each coefficient's value drawn over its block of samples [k 2^j, (k + 1) 2^j); the
+    # levels coincide where the gap's ends fall on their block boundaries, so the coarser
+    # levels are drawn thicker and dashed underneath
+    styles = {LEVELS: ("C0", 5.0, "-"), 2: ("C1", 3.0, "--"), 1: ("C2", 1.5, "-")}
     for j, f in zip(range(LEVELS, 0, -1), fractions[1:], strict=True):
         n = f.shape[-1]
-        ax.step((np.arange(n) + 1) * N_SAMPLES / n, f[0], where="pre", label=f"level {j}")
-    ax.plot(occluded.mask[0].double(), "k:", lw=1, label="sample mask")
+        color, width, line = styles.get(j, (None, 1.5, "-"))
+        edges = np.arange(n + 1) * N_SAMPLES / n
+        ax.stairs(f[0], edges, color=color, lw=width, ls=line, label=f"level {j}")
+    ax.stairs(occluded.mask[0].double(), np.arange(N_SAMPLES + 1), color="k", lw=0.8,
+              ls=":", label="sample mask")
     ax.set_xlabel("sample")
     ax.set_ylabel("observed fraction")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5))
     plt.show()
 
     for q in range(1, LEVELS + 1):
@@ -314,7 +328,7 @@ NB02 = [
     try:
         BEM(nu=0.4).jacobian(Boundary.polyline((nodes - centre) * s, True), (grippers - centre) * s)
     except ValueError as error:
-        print("unit-size geometry:", str(error)[:150], "...")
+        print("unit-size geometry:", error)
     """),
     md("""
     ## The shape of A
@@ -331,14 +345,16 @@ NB02 = [
     print("A", tuple(A.shape), "=", (B, M * d, N * d))
     blocks = A.detach().view(B, M, d, N, d).norm(dim=(2, 4))[0]   # (M, N)
 
-    fig, axes = plt.subplots(1, M, figsize=(4 * M, 2.8))
+    fig, axes = plt.subplots(1, M, figsize=(4.4 * M, 3.0), layout="constrained")
     for m, ax in enumerate(axes):
         sc = ax.scatter(*nodes[0].T, c=blocks[m], cmap="viridis", s=25)
         ax.plot(*grippers[0, m], "r*", ms=12)
         ax.set_aspect("equal")
         ax.invert_yaxis()
-        ax.set_title(f"gripper {m}: |A block| per node")
-        fig.colorbar(sc, ax=ax, shrink=0.7)
+        ax.set_xlabel("x [px]")
+        ax.set_title(f"gripper {m}")
+        fig.colorbar(sc, ax=ax, shrink=0.7, label="|A block| (px per px)")
+    axes[0].set_ylabel("y [px]")
     plt.show()
     """),
     md("""
@@ -350,8 +366,8 @@ NB02 = [
     """),
     code("""
     t = torch.tensor([3.0, -2.0], dtype=torch.float64)
-    for nu in (0.0, 0.3, 0.49):
-        moved = BEM(nu=nu)(boundary, t.expand_as(nodes), grippers)
+    for nu in (0.0, 0.3, 0.49):   # (a fixed nu: a learnable one at 0 sits on the sigmoid's flat)
+        moved = BEM(nu=nu, learnable=False)(boundary, t.expand_as(nodes), grippers)
         print(f"nu = {nu:4.2f}: translation error {(moved - t).abs().max().item():.1e} px")
 
     rel = lambda nodes_or_points: nodes_or_points - centre  # noqa: E731
@@ -414,7 +430,8 @@ NB02 = [
           "| T has no mu argument:", tuple(kelvin_traction(r, n, 0.3).shape))
     stiff = dataclasses.replace(parts, Ga=parts.Ga / mu, Gb=parts.Gb / mu, Gpa=parts.Gpa / mu,
                                 Gpb=parts.Gpb / mu)
-    print("A(mu = 1234.5) - A(mu = 1):", (stiff.jacobian(0.3) - parts.jacobian(0.3)).abs().max().item())
+    print(f"A(mu = 1234.5) - A(mu = 1): "
+          f"{(stiff.jacobian(0.3) - parts.jacobian(0.3)).abs().max().item():.1e}")
 
     move = torch.tensor([[[0.01, 0.005, 0.0], [0.0, -0.01, 0.0], [-0.005, 0.0, 0.0]]],
                         dtype=torch.float64)
@@ -430,6 +447,8 @@ NB02 = [
     """),
     code("""
     nu0 = torch.tensor([0.3], dtype=torch.float64)
+    # (torch.autograd.functional, not torch.func: the library's checks and reused buffers do
+    # not run under torch.func's transforms, see the README)
     dA = torch.autograd.functional.jacobian(lambda v: parts.jacobian(v), nu0)[..., 0]
     h = 1e-6
     fd = (parts.jacobian(nu0 + h) - parts.jacobian(nu0 - h)) / (2 * h)
@@ -488,6 +507,9 @@ NB02 = [
     curve that stays near 1 means that nu changes the fit by less than the model misses it
     anyway, and the estimate is decided by the mismatch, not by nu
     (`benchmarks/nu_identifiability.py` measures this on 20 scenes per feedback and plant).
+    The best nu then often lies on a bound of `[0, 0.5)`. With the test suite's fast settings
+    (`DWTBEM_NB_FAST=1`: 4 iterations) the 8-step window is only half full, so the curves are
+    steeper and less typical than with the defaults.
     """),
     code("""
     from torch_dwtbem.bench import run_benchmark
@@ -503,7 +525,7 @@ NB02 = [
               f"{grid[misfit[:, b].argmin()]:.2f}, estimate {estimator.nu[b]:.2f}")
 
     plt.figure(figsize=(5, 3))
-    plt.plot(grid, misfit / low, alpha=0.6)
+    plt.plot(grid, misfit / low, alpha=0.7, label=[f"scene {b}" for b in range(LOOP_SCENES)])
     plt.axvline(0.3, color="k", ls="--", label="plant's nu")
     plt.xlabel("nu")
     plt.ylabel("misfit / its minimum")
@@ -536,6 +558,7 @@ NB03 = [
     %matplotlib inline
     import matplotlib.pyplot as plt
     import torch
+    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
 
     from torch_dwtbem import ShapeServo
     from torch_dwtbem.sim import Scene, TetMesh, default_mesh_path
@@ -571,7 +594,7 @@ NB03 = [
     code("""
     def make_servo():
         return ShapeServo(levels=3, min_level=2, gain=2.0, max_step=60.0, tolerance=0.3,
-                          max_iterations=ITERS + 1, estimator=True)
+                          estimator=True)
 
     servo = make_servo()
     current = feedback.observe(scene.nodes)
@@ -587,7 +610,7 @@ NB03 = [
     `run_episodes` runs all scenes as one batch until each is held (converged, stalled,
     timed out) or `ITERS` iterations have passed, and records the ground-truth error at the
     best cyclic shift of the true outline (never the occluded observation). The status is the
-    supervisor's last word: "running" when the iterations ran out first (raise `ITERS`). The
+    supervisor's last word, or "timeout" when the iterations ran out first (raise `ITERS`). The
     nu estimate need not approach the plant's 0.4: from silhouettes nu is not identifiable
     (docs/method.md section 7); the online gain is what the estimator contributes.
     """),
@@ -601,7 +624,8 @@ NB03 = [
     print("nu estimate:", log.nu[-1].numpy().round(3))
     """),
     code("""
-    contour = lambda nodes: feedback.truth.contour(nodes, feedback.faces, smooth=2.0).points  # noqa: E731
+    contour = lambda nodes: feedback.truth.contour(  # noqa: E731
+        nodes, feedback.faces, smooth=feedback.contour_smooth).points
     rest = scene.rest_nodes.numpy()
     tips = [feedback.camera.project(t[0])[0] for t in (log.tips[0], log.tips[-1])]
 
@@ -611,6 +635,9 @@ NB03 = [
     axes[0].axhline(2.0, color="k", ls=":", label="2 px")
     axes[0].set_xlabel("iteration")
     axes[0].set_ylabel("contour error [px]")
+    axes[0].yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))   # 1, 2, 5, 10, ... px
+    axes[0].yaxis.set_major_formatter(ScalarFormatter())
+    axes[0].yaxis.set_minor_formatter(NullFormatter())
     axes[0].legend()
     for nodes, style, label in [(rest, "k--", "initial"), (targets.nodes[0].numpy(), "g-", "target"),
                                 (scene.nodes[0].numpy(), "r:", "final")]:
@@ -619,8 +646,11 @@ NB03 = [
     axes[1].plot(*tips[1].T, "r^", label="grippers, end")
     axes[1].set_aspect("equal")
     axes[1].invert_yaxis()
-    axes[1].legend(fontsize=8, loc="lower right")
-    axes[1].set_title("scene 0 (image pixels)")
+    axes[1].set_xlabel("x [px]")
+    axes[1].set_ylabel("y [px]")
+    # (outside the axes: inside, it covered the right lobe, where the shapes differ most)
+    axes[1].legend(fontsize=8, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    axes[1].set_title("scene 0")
     plt.show()
     """),
     md("""
@@ -636,7 +666,7 @@ NB03 = [
     code("""
     def make_corrected_servo():
         return ShapeServo(levels=3, min_level=2, gain=2.0, max_step=60.0, tolerance=0.3,
-                          max_iterations=ITERS + 1, estimator=True, model_update="broyden")
+                          estimator=True, model_update="broyden")
 
     corrected = run_episodes(make_corrected_servo(), scene, feedback, targets, max_iterations=ITERS)
     for name, lg in (("the law", log), ("corrected", corrected)):
@@ -679,6 +709,7 @@ NB04 = [
     %matplotlib inline
     import matplotlib.pyplot as plt
     import torch
+    from matplotlib.patches import Patch
 
     from torch_dwtbem import ShapeServo, WaveletShape
     from torch_dwtbem.sim import Scene, TetMesh, default_mesh_path
@@ -700,16 +731,28 @@ NB04 = [
     print("nodes at Q = 1:", tuple(shape.nodes(1).shape), "visible:",
           shape.node_mask(1).sum(dim=(1, 2)).tolist())
 
-    fig = plt.figure(figsize=(11, 3.6))
+    # grid cells: observed, off the organ at rest (hidden with nothing in the way), or hidden
+    # by the instrument (hidden now but seen at rest)
+    rest_mask = Feedback(mesh, "surface", SCENES, occlusion=0.0, seed=SEED).observe(scene.nodes).mask
+    kind = torch.where(seen.mask[0], 2, torch.where(rest_mask[0], 1, 0))
+    colors = plt.matplotlib.colors.ListedColormap(["0.15", "tab:orange", "0.9"])
+    fig = plt.figure(figsize=(10, 3.6), layout="constrained")
     ax = fig.add_subplot(1, 2, 1)
-    ax.imshow(seen.mask[0], cmap="gray", origin="lower")
-    ax.set_title("observed grid cells (scene 0)")
+    ax.imshow(kind, cmap=colors, vmin=0, vmax=2, origin="lower")
+    ax.set_xlabel("grid column")
+    ax.set_ylabel("grid row")
+    ax.legend(handles=[Patch(color="0.9", label="observed"),
+                       Patch(color="tab:orange", label="hidden by the instrument"),
+                       Patch(color="0.15", label="not seen at rest")],
+              fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=3)
+    ax.set_title("grid cells (scene 0)")
     ax = fig.add_subplot(1, 2, 2, projection="3d")
     p, m = 1e3 * seen.points[0].reshape(-1, 3), seen.mask[0].reshape(-1)
     ax.scatter(*p[m].T, s=6, c="b", label="observed")
     ax.scatter(*p[~m].T, s=6, c="r", label="filled in")
     ax.set_xlabel("x [mm]")
     ax.set_ylabel("y [mm]")
+    ax.set_zlabel("z [mm]")
     ax.legend(fontsize=8)
     plt.show()
     """),
@@ -722,7 +765,7 @@ NB04 = [
     target's, against the benchmark's success line for a 30 % hidden surface (1.5 mm).
     Completeness is the observed fraction of the target's grid: a grid over the organ's
     silhouette has corners off the surface, so it is below 1 even with nothing hidden. The
-    time per iteration of the first run includes warm-up (caches, allocator).
+    time per iteration is the median over the run's iterations.
 
     Occlusion is an observability problem rather than an alignment one: the hidden cells carry
     no information about how the tissue under the instrument moved, the fill-in only
@@ -733,7 +776,7 @@ NB04 = [
     code("""
     def make_servo():
         return ShapeServo(levels=2, level=1, min_level=1, gain=2.0, tolerance=2e-4,
-                          max_step=0.01, max_iterations=ITERS + 1)
+                          max_step=0.01)
 
     logs = {}
     for occlusion in sorted({0.0, OCCLUSION}):
@@ -778,7 +821,6 @@ NB05 = [
     STEPS = setting("STEPS", 8, 4)             # observed motion pairs from the plant
     ADAM_ITERS = setting("ADAM_ITERS", 150, 60)
     BATCH = setting("BATCH", 256, 64)          # scenes in the batched Jacobian
-    DEVICE = "cuda" if __import__("torch").cuda.is_available() else "cpu"
     """),
     code("""
     %matplotlib inline
@@ -797,6 +839,7 @@ NB05 = [
 
     torch.set_num_threads(1)
     gen = torch.Generator().manual_seed(0)
+    DEVICE = "cuda" if torch.cuda.is_available() else "cpu"   # the batching example's device
     """),
     md("""
     ## Observed motion pairs from the plant
@@ -864,7 +907,7 @@ NB05 = [
     for name, (dp_list, history) in runs.items():
         ref = estimate_nu(parts, du_list, dp_list, estimate_scale=True)
         loss, nu, s = history[-1]
-        print(f"{name}: Adam nu = {nu:.3f}, s = {s:.3f}, misfit {loss:.3f} | "
+        print(f"{name}: Adam nu = {nu:.3f}, s = {s:.3f}, misfit {loss:.1e} | "
               f"estimate_nu nu = {ref.nu.item():.3f}, s = {ref.scale.item():.3f}")
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3), layout="constrained")
@@ -874,7 +917,10 @@ NB05 = [
         axes[1].plot(nu)
         axes[2].plot(s)
     axes[0].set_ylabel("normalised misfit")
+    axes[1].axhline(0.3, color="k", ls=":", lw=1, label="synthetic truth")
     axes[1].set_ylabel("nu")
+    axes[1].legend(fontsize=8)
+    axes[2].axhline(1.0, color="k", ls=":", lw=1)
     axes[2].set_ylabel("gain s")
     for ax in axes:
         ax.set_xlabel("Adam iteration")
@@ -882,7 +928,8 @@ NB05 = [
     plt.show()
     """),
     md("""
-    On synthetic data both fits recover `nu = 0.3` and `s = 1`. On the silhouette data the gain
+    On synthetic data the fit recovers `nu = 0.3` and `s = 1` (with the fast test settings,
+    60 Adam iterations, it is still moving: about 0.31). On the silhouette data the gain
     comes out well above 1 (the plane-strain projection bias: the grippers on the top surface
     move more than the outline of the widest belt), while `nu` is poorly identifiable: the
     misfit left by the 2D model of a 3D body is much larger than the effect of `nu`, which is
