@@ -243,6 +243,9 @@ HISTORY = [
     "contour row's 20 scenes and the surface row's 20 scenes as at 354adb6 (every final "
     "error, status and nu; only those iterations differ), checked in full. "
     "noise_contour_1px_hold and contour_hold (ShapeServo hold_margin) are new.",
+    "Session 18, f43d2ad: methods_contour_occ40_modal is new (the baselines with each hidden "
+    "arc closed by its chord, as a camera sees it). Its DWT-BEM episodes repeat "
+    "contour_occ40_modal's exactly (every final error, iteration count and status).",
 ]
 
 # each row with the correction and the row of the law on the same scenes
