@@ -582,3 +582,16 @@ def test_align_refuses_a_single_overlapping_sample_and_string_flags():
                  lambda: procrustes(pts, pts, allow_scale="false")):
         with pytest.raises(ShapeError, match="expected True or False"):
             call()
+
+
+def test_the_point_set_fits_refuse_empty_batches_and_arrays():
+    """A zero-size batch gave torch reshape errors; numpy arrays an AttributeError."""
+    empty = torch.zeros(0, 8, 2, dtype=torch.float64)
+    for call, message in [(lambda: align_contours(empty, empty), "current: expected at least one scene"),
+                          (lambda: procrustes(empty, empty), "current: expected at least one scene"),
+                          (lambda: kabsch(empty, empty), "current: expected at least one scene"),
+                          (lambda: ncc(empty, empty), "a: expected at least one scene"),
+                          (lambda: procrustes(np.zeros((1, 4, 2)), np.zeros((1, 4, 2))),
+                           "current: expected a torch.Tensor, got ndarray")]:
+        with pytest.raises(ShapeError, match=message):
+            call()

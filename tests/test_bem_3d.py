@@ -385,3 +385,24 @@ def test_gradient_in_the_points_alone_survives_later_calls():
     b = cases[2][0]()
     pt = torch.tensor([cases[2][1]], dtype=D, requires_grad=True)
     assert torch.autograd.gradcheck(lambda p: bem.jacobian(b, p), (pt,))
+
+
+def test_mesh_refuses_inconsistent_orientation_and_repeated_faces():
+    """A closed sphere with one face flipped (or a face given twice) was accepted, and A
+    changed by ~20 % without a word."""
+    import pytest
+
+    from torch_dwtbem._checks import ShapeError
+
+    v, f = icosphere(1)
+    nodes = (0.04 * v)[None]
+    flipped = f.clone()
+    flipped[3] = flipped[3].flip(0)
+    with pytest.raises(ShapeError, match=r"faces: expected consistently oriented faces.*"
+                                         r"faces \[[0-9, ]*3[0-9, ]*\]"):
+        Boundary.mesh(nodes, flipped)
+    with pytest.raises(ShapeError, match="consistently oriented"):
+        Boundary.mesh(nodes, torch.cat([f, f[:1]]))
+    with pytest.raises(ShapeError, match="faces: expected \\(F, 3\\) or \\(F, 4\\) integer node ids"):
+        Boundary.mesh(nodes, "abc")
+    assert Boundary.mesh(nodes, f).closed  # the consistent sphere is still fine

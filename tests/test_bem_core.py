@@ -859,3 +859,18 @@ def test_more_bad_inputs_give_named_errors():
     # the good calls still work, and a selected scene is that scene's parts
     torch.testing.assert_close(parts.select(torch.tensor([1])).jacobian(0.3),
                                parts.jacobian(0.3)[1:], rtol=0, atol=1e-12)
+
+
+def test_a_complex_displacement_is_refused():
+    """BEM.forward dropped the imaginary part of a complex displacement with only a torch
+    warning."""
+    b = Boundary.polyline(blob(16)[None], True)
+    u = torch.ones(1, 16, 2, dtype=torch.complex128)
+    for call in (lambda: BEM()(b, u, PTS[None]),
+                 lambda: BEM().displacement_gradient(b, u, PTS[None])):
+        with pytest.raises(ShapeError, match="displacement: expected real values"):
+            call()
+    # arrays are converted as before
+    moved = BEM()(b, [[[1.0, 0.0]] * 16], PTS[None])
+    torch.testing.assert_close(moved, torch.tensor([[[1.0, 0.0]] * 3], dtype=F64),
+                               rtol=0, atol=1e-12)

@@ -628,3 +628,20 @@ def test_estimate_nu_checks_what_the_estimator_checks():
     assert float(PoissonEstimator(initial=0.45, bounds=(0.0, 0.3)).nu[0]) == 0.3
     with pytest.raises(ShapeError, match=r"du: expected \(2, 64\) \(the nodal displacements"):
         est.update(P, du[:, :10], dp)
+
+
+def test_estimator_names_a_bad_prior_or_parts():
+    """A (3,) prior for 2 scenes was accepted and failed at the first update with a torch
+    expand error; parts=None gave "'NoneType' object is not callable"."""
+    from torch_dwtbem.bem import BEM, Boundary
+
+    th = torch.arange(16, dtype=torch.float64) * (2 * math.pi / 16)
+    ring = torch.stack([40 * th.cos(), 30 * th.sin()], -1)[None].expand(2, -1, -1)
+    pts = torch.tensor([[[1.0, 2.0]]], dtype=torch.float64).expand(2, -1, -1)
+    parts = BEM().precompute(Boundary.polyline(ring, True), pts)
+    du, dp = torch.ones(2, 32, dtype=torch.float64), torch.ones(2, 2, dtype=torch.float64)
+    est = PoissonEstimator(BEM(nu=0.4), prior=torch.tensor([0.3, 0.3, 0.3]))
+    with pytest.raises(ShapeError, match=r"prior: expected a float or \(B,\) = \(2,\), got \(3,\)"):
+        est.update(parts, du, dp)
+    with pytest.raises(ShapeError, match="parts: expected JacobianParts"):
+        PoissonEstimator(BEM(nu=0.4)).update(None, du, dp)

@@ -289,3 +289,37 @@ def test_an_integer_mask_with_grey_values_warns():
         warnings.simplefilter("error")
         contour_from_mask(m)
         contour_from_mask((m > 0).astype(np.int8) * -1)
+
+
+def test_perception_parameters_are_checked():
+    """Strings were accepted as numbers (radius="2", fx="100") or failed in numpy/OpenCV
+    (voxel_size="0.01", min_points="4"); a NaN start, complex pixels and complex or bool depth
+    were taken silently."""
+    from torch_dwtbem._checks import ShapeError
+    from torch_dwtbem.perception import (
+        contour_from_mask,
+        curve_from_pixels,
+        depth_to_points,
+        register_point_clouds,
+    )
+
+    pts = np.stack([np.arange(10.0), np.zeros(10)], 1)
+    mask = np.zeros((20, 20), np.uint8)
+    mask[5:15, 5:15] = 1
+    depth = np.ones((4, 4))
+    cloud = np.random.default_rng(0).random((50, 3))
+    for call, message in [
+        (lambda: curve_from_pixels(pts, radius="2"), "radius: expected None or a positive"),
+        (lambda: curve_from_pixels(pts, start=(np.nan, 0)), r"start: expected a finite \(x, y\)"),
+        (lambda: curve_from_pixels(pts, start=(1, 2, 3)), r"start: expected a finite \(x, y\)"),
+        (lambda: curve_from_pixels(pts.astype(complex)), "pixels: expected real values"),
+        (lambda: contour_from_mask(mask, min_points="4"), "min_points: expected an int >= 1"),
+        (lambda: depth_to_points(depth, "100", 100, 2, 2), "fx: expected a finite number"),
+        (lambda: depth_to_points(depth.astype(complex), 100, 100, 2, 2), "depth: expected real"),
+        (lambda: depth_to_points(depth.astype(bool), 100, 100, 2, 2), "depth: expected real"),
+        (lambda: register_point_clouds(cloud, cloud, voxel_size="0.01"),
+         "voxel_size: expected a positive number"),
+    ]:
+        with pytest.raises(ShapeError, match=message):
+            call()
+    assert curve_from_pixels(pts, start=(9, 0))[0].tolist() == [9.0, 0.0]

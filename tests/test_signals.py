@@ -400,3 +400,28 @@ def test_points_one_value_into_a_buffer_resample_like_a_copy():
         torch.testing.assert_close(make(view, 64).values, ref, rtol=0, atol=0)
         tview = torch.from_numpy(flat.copy())[1:].view(1, P, 2)
         torch.testing.assert_close(make(tview, 64).values, ref, rtol=0, atol=0)
+
+
+def test_more_signal_inputs_give_named_errors():
+    """Found by a fuzz of the public API: an empty surface batch was accepted (contours and
+    curves refuse it), a zero-length curve became a constant signal, a string mask or a
+    complex one and a huge n_samples reached torch, a half-precision cloud or a NaN centre
+    failed inside eigh."""
+    th = torch.arange(16, dtype=torch.float64) * (2 * math.pi / 16)
+    ring = torch.stack([40 * th.cos(), 30 * th.sin()], -1)[None]
+    cloud = torch.randn(1, 60, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    for call, message in [
+        (lambda: ShapeSignal.surface(torch.zeros(0, 4, 4, 3)), r"grid: expected at least one scene"),
+        (lambda: ShapeSignal.curve(torch.ones(1, 5, 2), 8), r"expected a curve of non-zero length"),
+        (lambda: ShapeSignal.contour(ring, 16, mask="all"), r"mask: expected a bool tensor or array"),
+        (lambda: ShapeSignal.contour(ring, 16, mask=torch.ones(1, 16, dtype=torch.complex64)),
+         r"mask: expected bool or real values"),
+        (lambda: ShapeSignal.contour(ring, 1 << 40), r"n_samples: expected at most 2\*\*24"),
+        (lambda: ShapeSignal.surface_from_points(cloud.half(), grid_shape=(4, 4)),
+         r"points: expected float32 or float64"),
+        (lambda: ShapeSignal.surface_from_points(cloud, grid_shape=(4, 4),
+                                                 center=torch.full((1, 3), float("nan"))),
+         r"center: expected finite values"),
+    ]:
+        with pytest.raises(ShapeError, match=message):
+            call()

@@ -350,3 +350,13 @@ def test_empty_inputs_give_empty_outputs_on_every_path(path):
 
 def test_python_sequences_become_float64():
     assert haar_dwt1d([1.0, 2.0, 3.0, 4.0], 1)[0].dtype == torch.float64
+
+
+def test_propagate_mask_refuses_a_non_floating_dtype():
+    """dtype="float32" failed as a device string; an integer dtype truncated the fractions
+    to 0 and returned float32 anyway."""
+    m = torch.tensor([[1.0, 0.5, 0.0, 1.0]])
+    for dtype in ("float32", torch.int64):
+        with pytest.raises(ShapeError, match="dtype: expected a floating torch.dtype"):
+            propagate_mask1d(m, 1, dtype=dtype)
+    assert propagate_mask1d(m, 1, dtype=torch.float64)[0].dtype == torch.float64

@@ -96,7 +96,15 @@ def check_mask(mask: torch.Tensor | None, shape: Sequence[int], name: str) -> to
     if mask is None:
         return None
     if not isinstance(mask, torch.Tensor):
-        mask = torch.as_tensor(mask)
+        try:
+            if isinstance(mask, (str, bytes)):
+                raise TypeError
+            mask = torch.as_tensor(mask)
+        except (TypeError, ValueError, RuntimeError):
+            raise ShapeError(f"{name}: expected a bool tensor or array {_fmt(shape)}, got "
+                             f"{type(mask).__name__} {mask!r}"[:200]) from None
+    if mask.is_complex():
+        raise ShapeError(f"{name}: expected bool or real values, got {mask.dtype}")
     if tuple(mask.shape) != tuple(shape):
         raise ShapeError(f"{name}: expected {_fmt(shape)}, got {_fmt(tuple(mask.shape))}")
     if mask.dtype != torch.bool:

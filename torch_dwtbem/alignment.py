@@ -589,6 +589,7 @@ def align_contours(
     """
     sizes = check_shape(current, ["B", "N", 2], "current")
     check_shape(target, ["B", "N", 2], "target", bind=sizes)
+    check_scenes(current, "current")
     _check_search_options(levels, min_overlap)
     check_flag(refine, "refine")
     check_flag(allow_scale, "allow_scale")
@@ -687,6 +688,11 @@ def _similarity(
     """
     if checked:
         return _similarity_fit(current, target, weights, allow_scale, stats, binary=True)
+    for x, arg in ((current, "current"), (target, "target")):
+        if not isinstance(x, Tensor):
+            raise ShapeError(f"{arg}: expected a torch.Tensor, got {type(x).__name__}")
+        if x.dim() and x.shape[0] == 0:
+            check_scenes(x, arg)
     if current.dim() == 4:  # (B, H, W, d) organised grids
         check_shape(current, ["B", "H", "W", "2|3"], "current")
         check_shape(target, list(current.shape), "target")
@@ -829,6 +835,7 @@ def ncc(a: Tensor, b: Tensor, weights: Tensor | None = None) -> Tensor:
         )
     if a.dim() < 3:
         raise ShapeError(f"a: expected (B, N, C) or (B, H, W, C), got {tuple(a.shape)}")
+    check_scenes(a, "a")
     check_finite(a, "a")
     check_finite(b, "b")
     bsz, c = a.shape[0], a.shape[-1]

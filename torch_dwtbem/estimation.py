@@ -413,8 +413,14 @@ def estimate_nu(
     if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
         raise ShapeError(f"iterations: expected an int >= 1, got {iterations!r}")
     check_number(beta, "beta", "a number >= 0", lambda v: v >= 0)
-    init = torch.as_tensor(initial).to(like).expand(b).clone()
-    pri = init if prior is None else torch.as_tensor(prior).to(like).expand(b).clone()
+    def per_scene(value, name: str) -> Tensor:  # a float or (B,) as (B,)
+        v = torch.as_tensor(value).to(like)
+        if v.dim() > 1 or v.numel() not in (1, b):
+            raise ShapeError(f"{name}: expected a float or (B,) = ({b},), got {tuple(v.shape)}")
+        return v.reshape(-1).expand(b).clone()
+
+    init = per_scene(initial, "initial")
+    pri = init if prior is None else per_scene(prior, "prior")
     for name, v in (("initial", init), ("prior", pri)):
         if not bool(((v >= 0) & (v < 0.5)).all()):
             raise ShapeError(f"{name}: expected nu in [0, 0.5), got {v.tolist()}")
@@ -783,6 +789,9 @@ class PoissonEstimator:
     def _add_step(self, parts, du, dp, scenes, batch_size):
         """Validate a step and add it to the window: (accepted (B,), the step's scenes as a
         (B,) mask or None for all, a (B, n) tensor of the batch's dtype and device)."""
+        if not (hasattr(parts, "jacobian") or callable(parts)):
+            raise ShapeError(f"parts: expected JacobianParts (BEM.precompute), an object with "
+                             f".jacobian(nu) or a callable nu -> A, got {type(parts).__name__}")
         du = _flat(du, "du", None)
         if isinstance(parts, JacobianParts):  # motions in the BEM's dtype and device
             du = du.to(parts.Hpa)

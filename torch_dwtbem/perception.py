@@ -128,6 +128,7 @@ def contour_from_mask(mask, *, all: bool = False, smooth: float = 0.0,
     import cv2
 
     sigma = _check_sigma(smooth)
+    check_number(min_points, "min_points", "an int >= 1", lambda v: v >= 1, integer=True)
     img = _binary_uint8(mask)
     found = cv2.findContours(img, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     contours = found[-2]  # OpenCV 3 returns (image, contours, hierarchy), 4 (contours, h.)
@@ -186,6 +187,8 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
 
     sigma = _check_sigma(smooth)
     arr = _to_numpy(pixels, "pixels")
+    if np.iscomplexobj(arr):
+        raise ShapeError(f"pixels: expected real values, got dtype {arr.dtype}")
     if arr.ndim == 2 and arr.shape[1] == 2 and arr.dtype != bool:
         if not np.issubdtype(arr.dtype, np.number):
             raise ShapeError(f"pixels: expected numeric values, got dtype {arr.dtype}")
@@ -214,9 +217,8 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
         nn = tree.query(pts, k=2)[0][:, 1]
         r = 1.5 * float(np.median(nn))  # pixels: 1.5 links the 8-neighbourhood only
     else:
+        check_number(radius, "radius", "None or a positive number", lambda v: v > 0)
         r = float(radius)
-        if not (np.isfinite(r) and r > 0):
-            raise ShapeError(f"radius: expected a positive number, got {radius!r}")
     g = tree.sparse_distance_matrix(tree, r, output_type="coo_matrix").tocsr()
     ncomp, labels = connected_components(g, directed=False)
     if ncomp > 1:
@@ -235,7 +237,9 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
         path.append(int(pred[path[-1]]))
     curve = pts[path[::-1]]
     if start is not None:
-        s = np.asarray(start, dtype=np.float64).reshape(2)
+        s = np.asarray(start, dtype=np.float64) if not isinstance(start, (str, bytes)) else None
+        if s is None or s.shape != (2,) or not np.isfinite(s).all():
+            raise ShapeError(f"start: expected a finite (x, y) or None, got {start!r}")
         if np.linalg.norm(curve[-1] - s) < np.linalg.norm(curve[0] - s):
             curve = curve[::-1]
     elif (curve[-1, 0], curve[-1, 1]) < (curve[0, 0], curve[0, 1]):
@@ -272,13 +276,14 @@ def depth_to_points(depth, fx: float, fy: float, cx: float, cy: float, *, stride
     d = depth if is_tensor else torch.as_tensor(np.ascontiguousarray(depth))
     if d.dim() < 2:
         raise ShapeError(f"depth: expected (..., H, W), got {tuple(d.shape)}")
+    if d.is_complex() or d.dtype == torch.bool:
+        raise ShapeError(f"depth: expected real depths, got {d.dtype}")
     if not d.is_floating_point():
         d = d.to(torch.float64)
     check_number(stride, "stride", "an int >= 1", lambda v: v >= 1, integer=True)
     stride = int(stride)
     for name, val in (("fx", fx), ("fy", fy), ("cx", cx), ("cy", cy)):
-        if not np.isfinite(float(val)):
-            raise ShapeError(f"{name}: expected a finite number, got {val!r}")
+        check_number(val, name, "a finite number")
     if not (float(fx) > 0 and float(fy) > 0):
         raise ShapeError(f"fx, fy: expected positive focal lengths, got {fx!r}, {fy!r}")
     d = d[..., ::stride, ::stride]
@@ -415,8 +420,7 @@ def register_point_clouds(
 
     src = _cloud(source, "source")
     tgt = _cloud(target, "target")
-    if not (np.isfinite(voxel_size) and voxel_size > 0):
-        raise ShapeError(f"voxel_size: expected a positive number, got {voxel_size!r}")
+    check_number(voxel_size, "voxel_size", "a positive number", lambda v: v > 0)
     if prealign not in ("centroid", "pca", "none"):
         raise ShapeError(f"prealign: expected 'centroid', 'pca' or 'none', got {prealign!r}")
     if not 0 <= min_fitness <= 1:

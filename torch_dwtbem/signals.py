@@ -65,6 +65,7 @@ from ._checks import (
     check_mask,
     check_scenes,
     check_shape,
+    check_solver_dtype,
 )
 
 __all__ = ["ShapeSignal", "resample_polyline", "segment_allocation", "fill_missing_1d",
@@ -135,7 +136,12 @@ def _check_n_samples(n_samples, *, minimum: int = 4) -> int:
                          f"got {n_samples!r}") from None
     if n_samples < minimum or n_samples & (n_samples - 1):
         raise ShapeError(f"n_samples: expected a power of two >= {minimum}, got {n_samples}")
+    if n_samples > _MAX_SAMPLES:  # (larger reached the allocator: out of memory)
+        raise ShapeError(f"n_samples: expected at most 2**24 = {_MAX_SAMPLES}, got {n_samples}")
     return n_samples
+
+
+_MAX_SAMPLES = 1 << 24
 
 
 def _as_points(points, name: str, dims) -> Tensor:
@@ -695,6 +701,10 @@ class ShapeSignal:
         values, seg_idx, seg_len, counts = resample_polyline(
             points, n_samples, closed=closed, anchors=anchors, samples_per_segment=spg,
             _diff=diff)
+        if not closed and not bool((seg_len.sum(1) > 0).all()):  # (a contour's area is checked)
+            bad = (seg_len.sum(1) <= 0).nonzero().flatten().tolist()
+            raise ShapeError(f"{name}: expected a curve of non-zero length, got all points "
+                             f"equal in batch element(s) {bad}")
 
         if vis is None:
             smask = torch.ones(B, n_samples, dtype=torch.bool, device=dev)
@@ -784,6 +794,7 @@ class ShapeSignal:
         """
         grid = as_float_tensor(grid, "grid")
         sizes = check_shape(grid, ["B", "H", "W", 3], "grid")
+        check_scenes(grid, "grid")
         B, H, W = sizes["B"], sizes["H"], sizes["W"]
         if H < 2 or W < 2:
             raise ShapeError(f"grid: expected H >= 2 and W >= 2, got {tuple(grid.shape)}")
@@ -837,6 +848,7 @@ class ShapeSignal:
                 mask = torch.as_tensor(mask).unsqueeze(0)
         sizes = check_shape(points, ["B", "P", 3], "points")
         check_scenes(points, "points")
+        check_solver_dtype(points, "points")  # (the frame's eigh has no half kernels)
         B, P = sizes["B"], sizes["P"]
         if (not isinstance(grid_shape, tuple | list) or len(grid_shape) != 2
                 or any(isinstance(g, bool) or not isinstance(g, int) or g < 2
@@ -858,6 +870,7 @@ class ShapeSignal:
         else:
             center = as_float_tensor(center, "center", like=points)
             check_shape(center, [B, 3], "center")
+            check_finite(center, "center")
         rel = (pts - center.unsqueeze(1)) * vw
         if axes is None:
             cov = rel.detach().transpose(1, 2) @ rel.detach() / vw.sum(1, keepdim=True)
@@ -873,6 +886,7 @@ class ShapeSignal:
         else:
             axes = as_float_tensor(axes, "axes", like=points)
             check_shape(axes, [B, 3, 3], "axes")
+            check_finite(axes, "axes")
         uv = (rel @ axes.transpose(1, 2))[..., :2].detach()
         inf = torch.tensor(float("inf"), dtype=points.dtype, device=points.device)
         if extent is None:

@@ -550,6 +550,9 @@ def haar_idwt2d(coeffs: list, *, path: Literal["auto", "conv", "slice"] = "auto"
 
 
 def _as_fraction(mask, name: str, dtype: torch.dtype | None) -> Tensor:
+    if dtype is not None and (not isinstance(dtype, torch.dtype) or not dtype.is_floating_point):
+        # (an integer dtype truncated the fractions to 0; a string failed as a device)
+        raise ShapeError(f"dtype: expected a floating torch.dtype or None, got {dtype!r}")
     if not isinstance(mask, Tensor):
         mask = torch.as_tensor(mask)
     if mask.dtype == torch.bool:

@@ -176,7 +176,13 @@ class Boundary:
         check_scenes(nodes, "nodes")
         nodes = as_float_tensor(nodes, "nodes")  # (integers: float64; complex: refused)
         check_finite(nodes, "nodes")
-        faces = torch.as_tensor(faces)
+        try:
+            if isinstance(faces, (str, bytes)):
+                raise TypeError
+            faces = torch.as_tensor(faces)
+        except (TypeError, ValueError, RuntimeError):
+            raise ShapeError(f"faces: expected (F, 3) or (F, 4) integer node ids, got "
+                             f"{type(faces).__name__}") from None
         check_shape(faces, ["F", "3|4"], "faces")
         if faces.shape[0] == 0:
             raise ShapeError(f"faces: expected at least one face, got {tuple(faces.shape)}")
@@ -192,6 +198,17 @@ class Boundary:
         mask = _element_mask(element_mask, B, F, nodes.device)
         k = faces.shape[1]
         edges = torch.stack([faces, torch.roll(faces, -1, 1)], -1).reshape(-1, 2)
+        # consistently oriented faces traverse a shared edge in opposite directions: a
+        # directed edge met twice is a flipped (or repeated) face, which changed A by ~20 %
+        # on a closed mesh without a word
+        directed, dcounts = torch.unique(edges, dim=0, return_counts=True)
+        if bool((dcounts > 1).any()):
+            a, b_ = directed[dcounts > 1][0].tolist()
+            hits = ((faces == a) & (torch.roll(faces, -1, 1) == b_)).any(1).nonzero().flatten()
+            raise ShapeError(
+                f"faces: expected consistently oriented faces (each shared edge traversed once "
+                f"each way), got edge ({a}, {b_}) traversed the same way by faces "
+                f"{hits.tolist()}: flip one of them, or drop a repeated face")
         edges = torch.sort(edges, -1).values
         _, counts = torch.unique(edges, dim=0, return_counts=True)
         closed = bool((counts == 2).all())

@@ -76,7 +76,14 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from .._checks import ShapeError, check_finite, check_number, check_shape, check_solver_dtype
+from .._checks import (
+    ShapeError,
+    as_float_tensor,
+    check_finite,
+    check_number,
+    check_shape,
+    check_solver_dtype,
+)
 from .._linalg import lu_factor_ex, solve
 from . import segments2d
 from .assembly import integrate_all
@@ -1171,6 +1178,16 @@ def _check_fill_geometry(full: Boundary) -> None:
         )
 
 
+def _checked_displacement(displacement, B: int, N: int, d: int) -> Tensor:
+    """Nodal displacements (B, N, d) as a real floating tensor with finite values (arrays
+    converted; complex refused: a cast would drop the imaginary part with only a warning)."""
+    if not isinstance(displacement, Tensor) or displacement.is_complex():
+        displacement = as_float_tensor(displacement, "displacement")
+    check_shape(displacement, [B, N, d], "displacement")
+    check_finite(displacement, "displacement")
+    return displacement
+
+
 def local_rotation(gradient: Tensor) -> Tensor:
     """Half the curl of a displacement gradient ``du_i/dx_k`` (..., d, d): (...,) in 2D (the
     counter-clockwise angle, rad, for small displacements), (..., 3) in 3D (axis-angle)."""
@@ -1409,8 +1426,7 @@ class BEM(nn.Module):
     def forward(self, boundary: Boundary, displacement: Tensor, points: Tensor) -> Tensor:
         """Interior displacement (B, M, d) from nodal displacements ``displacement`` (B, N, d)."""
         B, N, d = boundary.nodes.shape
-        check_shape(displacement, [B, N, d], "displacement")
-        check_finite(displacement, "displacement")
+        displacement = _checked_displacement(displacement, B, N, d)
         A = self.jacobian(boundary, points)
         u = displacement.to(A.dtype).reshape(B, N * d, 1)
         return (A @ u).reshape(B, -1, d)
@@ -1419,8 +1435,7 @@ class BEM(nn.Module):
     def displacement_gradient(self, boundary: Boundary, displacement: Tensor, points: Tensor) -> Tensor:
         """du_i/dx_k at the points: (B, M, d, d) from nodal displacements (B, N, d)."""
         B, N, d = boundary.nodes.shape
-        check_shape(displacement, [B, N, d], "displacement")
-        check_finite(displacement, "displacement")
+        displacement = _checked_displacement(displacement, B, N, d)
         parts = self.precompute(boundary, points, gradient=True)
         D = parts.gradient_operator(self._nu_for(parts.Ga))
         u = displacement.to(D.dtype).reshape(B, N * d, 1)
