@@ -507,9 +507,9 @@ def test_reused_buffers_do_not_leak_between_calls():
 
 def test_batched_solve_chunks_match_per_scene(monkeypatch):
     """Batches above the solve chunk (per-scene nu, occluded scenes) equal scene-by-scene."""
-    from torch_dwtbem.bem import model
+    from torch_dwtbem.bem import parts
 
-    monkeypatch.setattr(model, "_SOLVE_CHUNK", 16)  # 40 scenes: chunks 16, 16, 8
+    monkeypatch.setattr(parts, "_SOLVE_CHUNK", 16)  # 40 scenes: chunks 16, 16, 8
     B = 40
     g = torch.Generator().manual_seed(3)
     nodes = blob(24)[None] * (1 + 0.2 * torch.rand(B, 1, 1, generator=g, dtype=F64))
@@ -589,7 +589,7 @@ def test_jacobian_nu_override():
 def test_nu_is_checked_where_it_is_and_moved_to_the_geometry():
     """A tensor nu on another device than the parts (a CPU module's nu with cuda geometry)
     met them in the premix factors and raised; it is checked, then moved (autograd kept)."""
-    from torch_dwtbem.bem.model import _validate_nu
+    from torch_dwtbem.bem.parts import _validate_nu
 
     like = torch.empty(1, dtype=F64, device="meta")  # stands for a second device
     x = torch.tensor(0.3, dtype=F64, requires_grad=True)
@@ -626,12 +626,12 @@ def test_nonfinite_jacobian_raises(bad):
     solved in chunks) raises instead of returning NaN/inf."""
     import dataclasses
 
-    from torch_dwtbem.bem import model
+    from torch_dwtbem.bem import parts as parts_module
 
     B = 70  # above the solve chunk: the check sees the concatenated chunks
     nodes = blob(16)[None].expand(B, 16, 2).contiguous()
     p = jacobian_parts(Boundary.polyline(nodes, True), PTS[None].expand(B, 3, 2))
-    assert B > model._SOLVE_CHUNK
+    assert B > parts_module._SOLVE_CHUNK
     gpa = p.Gpa.clone()
     gpa[B - 1, 2, 5] = bad
     with pytest.raises(ValueError, match="NaN/inf"):

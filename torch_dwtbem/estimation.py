@@ -27,7 +27,7 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import ShapeError, check_finite, check_number, check_scenes, check_solver_dtype
-from .bem.model import JacobianParts
+from .bem.parts import JacobianParts
 from .bem.prediction import predict_motion
 
 __all__ = ["ChebyshevPrediction", "NuEstimate", "PoissonEstimator", "estimate_nu"]

@@ -1,6 +1,7 @@
 """Boundary element model: Kelvin kernels, boundaries, quadrature, assembly and A(nu)."""
 
 from .boundary import Boundary
+from .fill import gap_fill_operator
 from .kernels import (
     KelvinDisplacement,
     KelvinTraction,
@@ -14,7 +15,8 @@ from .kernels import (
     kelvin_traction_gradient_parts,
     kelvin_traction_parts,
 )
-from .model import BEM, JacobianParts, gap_fill_operator, jacobian_parts, local_rotation
+from .model import BEM, jacobian_parts, local_rotation
+from .parts import JacobianParts
 
 __all__ = [
     "BEM",

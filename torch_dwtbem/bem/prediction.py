@@ -8,7 +8,7 @@ products per nu; applying A to du instead costs the nu-free products ``H_a x``, 
 
     A(nu) du = G_p(nu) G(nu)^-1 H(nu) x - H_p(nu) x,        x = kron(nodal, I_d) du
 
-with the same affine-in-nu pieces as :class:`~torch_dwtbem.bem.model.JacobianParts` (and its
+with the same affine-in-nu pieces as :class:`~torch_dwtbem.bem.parts.JacobianParts` (and its
 open-boundary translation fix ``A du = A0 (du - 1 t) + 1 t``, t = the boundary's mean
 translation). All values of nu go through one batched LU. Equal to ``parts.jacobian(nu) @
 du`` to round-off (different association of the same products).
@@ -24,7 +24,7 @@ from torch import Tensor
 from .._checks import ShapeError
 from .._linalg import lu_factor, solve
 from .kernels import effective_nu
-from .model import JacobianParts, _validate_nu
+from .parts import JacobianParts, _validate_nu
 
 __all__ = ["predict_motion"]
 

@@ -24,7 +24,7 @@ by their last operation straight into the matrices (no strided interleaving).
 Matrix layouts (``layout=``): ``"point"`` (rows [p, i], columns [e, j], as
 :func:`~torch_dwtbem.bem.assembly.integrate`) and ``"mixed"`` (rows [p, i], columns [j, e]:
 the column permutation that lets every entry be a contiguous (P, E) block; the BEM solve is
-invariant to it, see :class:`~torch_dwtbem.bem.model.JacobianParts`).
+invariant to it, see :class:`~torch_dwtbem.bem.parts.JacobianParts`).
 """
 
 from __future__ import annotations
