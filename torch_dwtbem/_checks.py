@@ -95,14 +95,7 @@ def check_mask(mask: torch.Tensor | None, shape: Sequence[int], name: str) -> to
     """Validate an observation mask of exactly ``shape``; return it as bool (None passes)."""
     if mask is None:
         return None
-    if not isinstance(mask, torch.Tensor):
-        try:
-            if isinstance(mask, (str, bytes)):
-                raise TypeError
-            mask = torch.as_tensor(mask)
-        except (TypeError, ValueError, RuntimeError):
-            raise ShapeError(f"{name}: expected a bool tensor or array {_fmt(shape)}, got "
-                             f"{type(mask).__name__} {mask!r}"[:200]) from None
+    mask = as_tensor_argument(mask, name, f"a bool tensor or array {_fmt(shape)}")
     if mask.is_complex():
         raise ShapeError(f"{name}: expected bool or real values, got {mask.dtype}")
     if tuple(mask.shape) != tuple(shape):
@@ -112,6 +105,20 @@ def check_mask(mask: torch.Tensor | None, shape: Sequence[int], name: str) -> to
             raise ShapeError(f"{name}: expected finite values, got NaN or inf")
         mask = mask > 0.5 if mask.is_floating_point() else mask != 0
     return mask
+
+
+def as_tensor_argument(x, name: str, expected: str) -> torch.Tensor:
+    """``torch.as_tensor(x)`` for an array-like argument; a ShapeError that names it and says
+    what was ``expected`` for anything else (a string, an arbitrary object), where torch's
+    own message would not say which argument was wrong."""
+    if isinstance(x, torch.Tensor):
+        return x
+    try:
+        if isinstance(x, (str, bytes)):
+            raise TypeError
+        return torch.as_tensor(x)
+    except (TypeError, ValueError, RuntimeError):
+        raise ShapeError(f"{name}: expected {expected}, got {type(x).__name__}") from None
 
 
 def check_power_of_two_divisible(n: int, levels: int, name: str) -> None:

@@ -29,6 +29,7 @@ from .._caching import normal_tensors
 from .._checks import (
     ShapeError,
     as_float_tensor,
+    as_tensor_argument,
     check_finite,
     check_flag,
     check_mask,
@@ -176,13 +177,7 @@ class Boundary:
         check_scenes(nodes, "nodes")
         nodes = as_float_tensor(nodes, "nodes")  # (integers: float64; complex: refused)
         check_finite(nodes, "nodes")
-        try:
-            if isinstance(faces, (str, bytes)):
-                raise TypeError
-            faces = torch.as_tensor(faces)
-        except (TypeError, ValueError, RuntimeError):
-            raise ShapeError(f"faces: expected (F, 3) or (F, 4) integer node ids, got "
-                             f"{type(faces).__name__}") from None
+        faces = as_tensor_argument(faces, "faces", "(F, 3) or (F, 4) integer node ids")
         check_shape(faces, ["F", "3|4"], "faces")
         if faces.shape[0] == 0:
             raise ShapeError(f"faces: expected at least one face, got {tuple(faces.shape)}")
