@@ -230,9 +230,17 @@ def test_bad_inputs_raise_shape_error():
         haar_dwt2d(torch.randn(4, 4), 1, path="matrix")
     with pytest.raises(ShapeError, match="x: expected a real floating tensor"):
         haar_dwt1d(torch.randn(4, dtype=torch.complex64), 1)
-    # huge but finite values are not mistaken for NaN by the cheap finiteness check
+    # huge but finite values are not mistaken for NaN by the cheap finiteness check: they
+    # are named as an overflow (inf used to come back), in a detail band too
     big = torch.full((4,), 1e308, dtype=torch.float64)
-    assert torch.isinf(haar_dwt1d(big, 2)[0]).all()
+    with pytest.raises(ShapeError, match="x: the Haar transform overflowed torch.float64"):
+        haar_dwt1d(big, 2, path="slice")
+    with pytest.raises(ShapeError, match="overflowed torch.float32"):
+        haar_dwt1d(torch.tensor([3e38, -3e38, 0.0, 0.0]), 1)  # cA finite, cD inf
+    with pytest.raises(ShapeError, match="overflowed torch.float32"):
+        haar_dwt2d(torch.full((2, 2), 3e38), 1)
+    large = haar_dwt1d(torch.full((4,), 1e307, dtype=torch.float64), 2)  # no overflow
+    assert bool(torch.isfinite(large[0]).all())
 
 
 def test_bad_coefficient_lists_raise():

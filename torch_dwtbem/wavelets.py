@@ -150,11 +150,21 @@ def _check_path(path: str, allowed=_PATHS) -> None:
         raise ShapeError(f"path: expected one of {allowed}, got {path!r}")
 
 
-def _check_output_finite(x: Tensor, approx: Tensor, name: str) -> None:
-    # Cheap finiteness check: a NaN or inf anywhere in x reaches the sum of the coarsest
-    # approximation. Only when that sum is not finite (or overflowed) scan x itself.
-    if not math.isfinite(float(approx.detach().sum())):
-        check_finite(x, name)
+def _check_output_finite(x: Tensor, out: list, name: str) -> None:
+    """Cheap finiteness check of a transform ``out`` ([cA_J, details...], 2D details as
+    tuples) of ``x``: a NaN or inf anywhere in x reaches every band's sum, so only a band
+    whose sum is not finite (or overflowed) makes x itself be scanned; a finite x whose
+    coefficients are not finite overflowed (values near the dtype's largest: a sum or a
+    difference of two of them) and is refused too, where inf used to come back."""
+    bands = [out[0]] + [b for level in out[1:]
+                        for b in (level if isinstance(level, (tuple, list)) else (level,))]
+    if all(math.isfinite(float(b.detach().sum())) for b in bands):
+        return
+    check_finite(x, name)
+    if any(b.is_floating_point() and not bool(torch.isfinite(b).all()) for b in bands):
+        wider = "" if x.dtype == torch.float64 else " or use float64"
+        raise ShapeError(f"{name}: the Haar transform overflowed {x.dtype} (values near "
+                         f"{torch.finfo(x.dtype).max:.3g}); scale the input down{wider}")
 
 
 def _resolve_path(path: str, device: torch.device, work: int, n: int, dim: int,
@@ -298,7 +308,7 @@ def _dwt1d(x, levels, path: str, weight: Tensor | None, name: str = "x") -> list
     else:
         w = _pick_weight(weight, 1, x)
         out = _dwt1d_conv(x, levels, w)
-    _check_output_finite(x, out[0], name)
+    _check_output_finite(x, out, name)
     return out
 
 
@@ -434,7 +444,7 @@ def _dwt2d(x, levels, path: str, weight: Tensor | None, name: str = "x") -> list
     else:
         wt = _pick_weight(weight, 2, x)
         out = _dwt2d_conv(x, levels, wt)
-    _check_output_finite(x, out[0], name)
+    _check_output_finite(x, out, name)
     return out
 
 
