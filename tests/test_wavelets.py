@@ -239,6 +239,10 @@ def test_bad_inputs_raise_shape_error():
         haar_dwt1d(torch.tensor([3e38, -3e38, 0.0, 0.0]), 1)  # cA finite, cD inf
     with pytest.raises(ShapeError, match="overflowed torch.float32"):
         haar_dwt2d(torch.full((2, 2), 3e38), 1)
+    with pytest.raises(ShapeError, match="coeffs: the Haar transform overflowed"):
+        haar_idwt1d([torch.full((2,), 3e38), torch.full((2,), -3e38)])
+    with pytest.raises(ShapeError, match="coeffs: the Haar transform overflowed"):
+        haar_idwt2d([torch.full((1, 1), 3e38), (torch.full((1, 1), 3e38),) * 3])
     large = haar_dwt1d(torch.full((4,), 1e307, dtype=torch.float64), 2)  # no overflow
     assert bool(torch.isfinite(large[0]).all())
 

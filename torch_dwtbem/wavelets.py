@@ -161,10 +161,17 @@ def _check_output_finite(x: Tensor, out: list, name: str) -> None:
     if all(math.isfinite(float(b.detach().sum())) for b in bands):
         return
     check_finite(x, name)
-    if any(b.is_floating_point() and not bool(torch.isfinite(b).all()) for b in bands):
-        wider = "" if x.dtype == torch.float64 else " or use float64"
-        raise ShapeError(f"{name}: the Haar transform overflowed {x.dtype} (values near "
-                         f"{torch.finfo(x.dtype).max:.3g}); scale the input down{wider}")
+    for b in bands:
+        _refuse_overflow(b, name)
+
+
+def _refuse_overflow(out: Tensor, name: str) -> None:
+    """Raise if ``out``, computed from finite values, holds inf or NaN: the transform
+    overflowed (values near the dtype's largest: a sum or a difference of two of them)."""
+    if out.is_floating_point() and not bool(torch.isfinite(out).all()):
+        wider = "" if out.dtype == torch.float64 else " or use float64"
+        raise ShapeError(f"{name}: the Haar transform overflowed {out.dtype} (values near "
+                         f"{torch.finfo(out.dtype).max:.3g}); scale the input down{wider}")
 
 
 def _resolve_path(path: str, device: torch.device, work: int, n: int, dim: int,
@@ -404,6 +411,7 @@ def _idwt1d(coeffs, path: str, weight: Tensor | None) -> Tensor:
     if not math.isfinite(float(x.detach().sum())):
         for i, c in enumerate(coeffs):
             check_finite(c, f"coeffs[{i}]")
+        _refuse_overflow(x, "coeffs")
     return x
 
 
@@ -531,6 +539,7 @@ def _idwt2d(coeffs, path: str, weight: Tensor | None) -> Tensor:
         for i, det in enumerate(coeffs[1:], start=1):
             for b in det:
                 check_finite(b, f"coeffs[{i}]")
+        _refuse_overflow(x, "coeffs")
     return x
 
 
