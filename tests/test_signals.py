@@ -417,6 +417,7 @@ def test_more_signal_inputs_give_named_errors():
         (lambda: ShapeSignal.contour(ring, 16, mask=torch.ones(1, 16, dtype=torch.complex64)),
          r"mask: expected bool or real values"),
         (lambda: ShapeSignal.contour(ring, 1 << 40), r"n_samples: expected at most 2\*\*24"),
+        (lambda: ShapeSignal.contour(ring * 1e200, 16), r"points: the arc length overflowed"),
         (lambda: ShapeSignal.surface_from_points(cloud.half(), grid_shape=(4, 4)),
          r"points: expected float32 or float64"),
         (lambda: ShapeSignal.surface_from_points(cloud, grid_shape=(4, 4),

@@ -701,8 +701,12 @@ class ShapeSignal:
         values, seg_idx, seg_len, counts = resample_polyline(
             points, n_samples, closed=closed, anchors=anchors, samples_per_segment=spg,
             _diff=diff)
-        if not closed and not bool((seg_len.sum(1) > 0).all()):  # (a contour's area is checked)
-            bad = (seg_len.sum(1) <= 0).nonzero().flatten().tolist()
+        total = seg_len.sum(1)
+        if not math.isfinite(float(total.detach().sum())):  # finite points: an overflow
+            raise ShapeError(f"{name}: the arc length overflowed {points.dtype} (coordinates "
+                             f"up to {float(points.detach().abs().max()):.3g}); rescale them")
+        if not closed and not bool((total > 0).all()):  # (a contour's area is checked)
+            bad = (total <= 0).nonzero().flatten().tolist()
             raise ShapeError(f"{name}: expected a curve of non-zero length, got all points "
                              f"equal in batch element(s) {bad}")
 
