@@ -643,5 +643,6 @@ def test_estimator_names_a_bad_prior_or_parts():
     est = PoissonEstimator(BEM(nu=0.4), prior=torch.tensor([0.3, 0.3, 0.3]))
     with pytest.raises(ShapeError, match=r"prior: expected a float or \(B,\) = \(2,\), got \(3,\)"):
         est.update(parts, du, dp)
+    assert not est._entries  # the refused step did not enter the window
     with pytest.raises(ShapeError, match="parts: expected JacobianParts"):
         PoissonEstimator(BEM(nu=0.4)).update(None, du, dp)

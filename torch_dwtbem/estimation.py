@@ -828,6 +828,11 @@ class PoissonEstimator:
                 f"du: expected batch {self._entries[0][1].shape[0]} (as before; reset() to "
                 f"change it), got {b}"
             )
+        prior = self._prior
+        if isinstance(prior, Tensor) and prior.numel() not in (1, b):  # (before the window
+            # takes the step: the re-estimate would refuse it after)
+            raise ShapeError(f"prior: expected a float or (B,) = ({b},), got "
+                             f"{tuple(prior.shape)}")
         ndu, ndp = torch.linalg.vector_norm(du, dim=-1), torch.linalg.vector_norm(dp, dim=-1)
         largest = torch.stack([e[2].norm(dim=-1) * (e[3] > 0) for e in self._entries]
                               + [ndp]).amax(0)
