@@ -121,3 +121,33 @@ def test_servo_episode_steps_in_and_out_of_inference_mode():
             torch.testing.assert_close(cmd.linear.clone(), ref.linear, rtol=0, atol=0)
             cur = cur + 0.3 * (outline(8.0) - cur)
             grip = grip + ref.linear
+
+
+def test_gradient_rows_and_kept_boundaries_under_inference_mode():
+    """The BEM's displacement gradient (and so the servo's "bem" rotation) failed under
+    inference_mode: its forward-mode derivatives got no tangents there. And a Boundary first
+    used under inference_mode kept inference coefficients, so a later call through it that
+    autograd records failed ("Inference tensors cannot be saved for backward")."""
+    import math
+
+    import torch
+
+    from torch_dwtbem import BEM
+    from torch_dwtbem.bem import Boundary
+
+    th = torch.arange(32, dtype=torch.float64) * (2 * math.pi / 32)
+    nodes = torch.stack([40 * th.cos(), 25 * th.sin()], -1)[None]
+    pts = torch.tensor([[[0.0, 0.0], [10.0, 5.0]]], dtype=torch.float64)
+    u = torch.randn(1, 32, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    bem = BEM(nu=0.3)
+    with torch.no_grad():
+        ref = bem.displacement_gradient(Boundary.polyline(nodes, True), u, pts)
+    bnd = Boundary.polyline(nodes, True)
+    with torch.inference_mode():
+        got = bem.displacement_gradient(bnd, u, pts)
+        bem.jacobian(bnd, pts)
+    torch.testing.assert_close(got.clone(), ref, rtol=0, atol=0)
+    p = pts.clone().requires_grad_()
+    (g,) = torch.autograd.grad(bem(bnd, u, p).sum(), p)  # through the kept boundary
+    (g_ref,) = torch.autograd.grad(bem(Boundary.polyline(nodes, True), u, p).sum(), p)
+    torch.testing.assert_close(g, g_ref, rtol=0, atol=0)

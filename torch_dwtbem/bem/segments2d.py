@@ -133,7 +133,9 @@ def _kept_coefficients(bnd: Boundary, X: Tensor, orient: Tensor) -> Tensor:
         return hit[3]
     cf = _coefficients(X, orient, bnd._segment_geometry()[:2])  # (kept from the validation)
     kept = bnd.__dict__.get("_element_nodes")
-    if kept is not None and kept[1] is X and not orient.is_inference():
+    # (not kept when made in inference mode: an inference tensor on the boundary broke a
+    # later call through it that autograd records)
+    if kept is not None and kept[1] is X and not orient.is_inference() and not cf.is_inference():
         bnd.__dict__["_segment_coefficients"] = (X, orient, orient._version, cf)
     return cf
 
@@ -391,6 +393,13 @@ def segment_integrals_gradient(points: Tensor, X: Tensor, orient: Tensor, *,
     """Source-point derivatives of the closed forms (forward mode): four (B, P*4, E*2) with
     rows [p, i, k] (k the derivative direction), columns [e, j] ("point") or [j, e]
     ("mixed")."""
+    if torch.is_inference_mode_enabled():
+        # forward-mode AD records no tangents in inference mode: run outside it, on normal
+        # copies of the inputs (the results are normal tensors, usable either way)
+        with torch.inference_mode(False):
+            return segment_integrals_gradient(
+                points.clone(), X.clone(), orient.clone(), layout=layout,
+                elements=None if elements is None else elements.clone())
     B, P, d = points.shape
     E = X.shape[1]
     import torch.autograd.forward_ad as fwad
