@@ -8,6 +8,7 @@ import pytest
 import torch
 from conftest import tolerance
 
+from torch_dwtbem import ShapeServo
 from torch_dwtbem._checks import ShapeError
 from torch_dwtbem.bem import (
     BEM,
@@ -874,3 +875,25 @@ def test_a_complex_displacement_is_refused():
     moved = BEM()(b, [[[1.0, 0.0]] * 16], PTS[None])
     torch.testing.assert_close(moved, torch.tensor([[[1.0, 0.0]] * 3], dtype=F64),
                                rtol=0, atol=1e-12)
+
+
+def test_module_moves_and_state_dicts_keep_nu_valid():
+    """Found by an ML user's audit: .half() / .bfloat16() were accepted (a bfloat16 nu of
+    0.4999 became 0.496, A 1.2 % off); load_state_dict took a fixed nu of 0.7 (then clamped
+    below 0.5 without a word); repr of a meta BEM raised."""
+    for move in (lambda m: m.half(), lambda m: m.bfloat16(), lambda m: m.to(torch.float16)):
+        bem = BEM(nu=0.4999)
+        with pytest.raises(ShapeError, match="BEM: expected float32 or float64 parameters"):
+            move(bem)
+        assert bem.nu.dtype == torch.float64  # refused before anything moved
+    with pytest.raises(ShapeError, match="float32 or float64"):
+        ShapeServo().half()
+    assert BEM(nu=0.3).float().nu.dtype == torch.float32
+    fixed = BEM(nu=0.1, learnable=False)
+    with pytest.raises(RuntimeError, match=r"nu_value: expected Poisson's ratio in \[0, 0.5\), got 0.7"):
+        fixed.load_state_dict({"nu_value": torch.tensor(0.7, dtype=F64)})
+    with pytest.raises(RuntimeError, match="raw_nu: expected finite values"):
+        BEM().load_state_dict({"raw_nu": torch.tensor(float("nan"), dtype=F64)})
+    fixed.load_state_dict(BEM(nu=0.3, learnable=False).state_dict())
+    assert float(fixed.nu) == pytest.approx(0.3, abs=1e-15)
+    assert "nu=meta" in repr(BEM().to("meta"))

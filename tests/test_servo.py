@@ -1169,3 +1169,18 @@ def test_hidden_length_target_respaces_a_chord_closed_outline():
     a, _ = ShapeServo(levels=3, hidden_length="target")(tgt, tgt, grip)
     b, _ = ShapeServo(levels=3)(tgt, tgt, grip)
     torch.testing.assert_close(a.linear, b.linear, rtol=0, atol=0)
+
+
+def test_a_dtype_change_within_an_episode_warns_that_it_restarts():
+    """float64 then float32 observations silently restarted the episode (the adapted gain,
+    the estimator's window and the level dropped, the iteration count back to 1)."""
+    servo = ShapeServo(levels=3, gain=2.0)
+    cur, tgt = contour(), contour(bump=0.03)
+    for _ in range(2):
+        _, info = servo(cur, tgt, grippers())
+    assert int(info.iteration) == 2
+    f32 = ShapeSignal(cur.values.float(), cur.mask, cur.completeness.float(), "contour")
+    t32 = ShapeSignal(tgt.values.float(), tgt.mask, tgt.completeness.float(), "contour")
+    with pytest.warns(UserWarning, match="changed from torch.float64 on cpu to torch.float32"):
+        _, info = servo(f32, t32, grippers().float())
+    assert int(info.iteration) == 1

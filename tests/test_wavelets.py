@@ -372,3 +372,11 @@ def test_propagate_mask_refuses_a_non_floating_dtype():
         with pytest.raises(ShapeError, match="dtype: expected a floating torch.dtype"):
             propagate_mask1d(m, 1, dtype=dtype)
     assert propagate_mask1d(m, 1, dtype=torch.float64)[0].dtype == torch.float64
+
+
+def test_transforms_run_on_meta_tensors():
+    """Shape-only (meta) runs of the modules and inverses failed in the finiteness checks."""
+    x = torch.zeros(2, 8, device="meta")
+    assert [c.shape for c in HaarDWT1d(2)(x)] == [(2, 2), (2, 2), (2, 4)]
+    assert haar_idwt1d(haar_dwt1d(x, 2)).shape == (2, 8)
+    assert haar_idwt2d(haar_dwt2d(torch.zeros(1, 4, 4, device="meta"), 1)).shape == (1, 4, 4)

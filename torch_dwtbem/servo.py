@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import warnings
 from typing import Literal
 
 import torch
@@ -508,6 +509,10 @@ class ShapeServo(nn.Module):
         point it cannot keep inside) holds with status "invalid" and the model's message as
         its reason; the other scenes of the batch go on as if alone.
 
+        A step whose batch size, sampling, modality or gripper count differs from the last
+        one starts a new episode (:meth:`reset`); so does a change of the observations'
+        dtype or device, with a warning.
+
         Raises:
             ShapeError: mismatched modalities or sizes, non-finite gripper points.
         """
@@ -536,6 +541,12 @@ class ShapeServo(nn.Module):
         # histories of the old one do not fit it)
         signature = (B, current.kind, tuple(current.values.shape[1:]), G, dtype, dev)
         if self._signature is not None and self._signature != signature:
+            if self._signature[:4] == signature[:4]:  # only the dtype or device changed
+                warnings.warn(
+                    f"ShapeServo: the observations changed from {self._signature[4]} on "
+                    f"{self._signature[5]} to {dtype} on {dev} within an episode, so it "
+                    "starts again (reset(): the adapted gain, the estimator's window and the "
+                    "level are dropped); convert the observations to keep it", stacklevel=2)
             self.reset()
         self._signature = signature
         if self._level is None:

@@ -156,6 +156,8 @@ def _check_output_finite(x: Tensor, out: list, name: str) -> None:
     whose sum is not finite (or overflowed) makes x itself be scanned; a finite x whose
     coefficients are not finite overflowed (values near the dtype's largest: a sum or a
     difference of two of them) and is refused too, where inf used to come back."""
+    if x.is_meta:  # (no values to check)
+        return
     bands = [out[0]] + [b for level in out[1:]
                         for b in (level if isinstance(level, (tuple, list)) else (level,))]
     if all(math.isfinite(float(b.detach().sum())) for b in bands):
@@ -408,7 +410,7 @@ def _idwt1d(coeffs, path: str, weight: Tensor | None) -> Tensor:
     else:
         w = _pick_weight(weight, 1, a)
         x = _idwt1d_conv(coeffs, w)
-    if not math.isfinite(float(x.detach().sum())):
+    if not x.is_meta and not math.isfinite(float(x.detach().sum())):
         for i, c in enumerate(coeffs):
             check_finite(c, f"coeffs[{i}]")
         _refuse_overflow(x, "coeffs")
@@ -534,7 +536,7 @@ def _idwt2d(coeffs, path: str, weight: Tensor | None) -> Tensor:
     else:
         wt = _pick_weight(weight, 2, a)
         x = _idwt2d_conv(coeffs, wt)
-    if not math.isfinite(float(x.detach().sum())):
+    if not x.is_meta and not math.isfinite(float(x.detach().sum())):
         check_finite(a, "coeffs[0]")
         for i, det in enumerate(coeffs[1:], start=1):
             for b in det:

@@ -54,6 +54,11 @@ class Boundary:
         kind: "polyline" or "mesh".
         element_loop: (E,) int64 loop index of each element (all 0 for meshes).
         orientation: (B, E) +1 / -1 normal sign per scene (see the module docstring).
+
+    A Boundary keeps what it derives from its nodes and mask (element geometry, the closed
+    forms' coefficients), keyed on their tensors' version counters: an in-place write that
+    bypasses them (through ``.data``, or to a NumPy array shared with ``torch.from_numpy``)
+    is not seen. Make a new Boundary after such a write.
     """
 
     nodes: Tensor

@@ -680,6 +680,33 @@ class BEM(nn.Module):
         state.pop("_workspace", None)
         return state
 
+    def _apply(self, fn, recurse=True):
+        # .half() / .bfloat16() (or .to() a half dtype): refused before anything moves. The
+        # BEM computes in float32 or float64; a bfloat16 nu of 0.4999 became 0.496 and A
+        # 1.2 % off without a word
+        probe = fn(torch.zeros((), dtype=torch.float64))
+        if isinstance(probe, Tensor) and probe.dtype in (torch.float16, torch.bfloat16):
+            raise ShapeError(f"BEM: expected float32 or float64 parameters, got a move to "
+                             f"{probe.dtype} (the BEM computes in float32 or float64: use "
+                             ".float() or .double())")
+        return super()._apply(fn, recurse)
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
+                              unexpected_keys, error_msgs):
+        # a fixed nu is stored as is: one outside [0, 0.5) was loaded and clamped without a
+        # word (a learnable raw_nu maps into (0, 0.5) whatever its value, unless non-finite)
+        for name in ("nu_value", "raw_nu"):
+            value = state_dict.get(prefix + name)
+            if not isinstance(value, Tensor) or value.is_meta:
+                continue
+            v = value.detach().double()
+            bad = ~torch.isfinite(v) if name == "raw_nu" else ~((v >= 0) & (v < 0.5))
+            if bool(bad.any()):
+                want = "finite values" if name == "raw_nu" else "Poisson's ratio in [0, 0.5)"
+                error_msgs.append(f"{prefix}{name}: expected {want}, got {v.tolist()}")
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
+                                      unexpected_keys, error_msgs)
+
     @property
     def nu(self) -> Tensor:
         """Poisson's ratio, shape () or (B,), in (0, 0.5)."""
@@ -834,7 +861,10 @@ class BEM(nn.Module):
 
     def extra_repr(self) -> str:
         nu = self.nu.detach()
-        nu_s = f"{float(nu):.4g}" if nu.dim() == 0 else f"shape {tuple(nu.shape)}"
+        if nu.is_meta:  # (no value to print)
+            nu_s = "meta" if nu.dim() == 0 else f"shape {tuple(nu.shape)}, meta"
+        else:
+            nu_s = f"{float(nu):.4g}" if nu.dim() == 0 else f"shape {tuple(nu.shape)}"
         return (
             f"nu={nu_s}, learnable={self.learnable}, regularization={self.regularization}, "
             f"regularizer={self.regularizer!r}, plane={self.plane!r}, occlusion={self.occlusion!r}"
