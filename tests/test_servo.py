@@ -1184,3 +1184,19 @@ def test_a_dtype_change_within_an_episode_warns_that_it_restarts():
     with pytest.warns(UserWarning, match="changed from torch.float64 on cpu to torch.float32"):
         _, info = servo(f32, t32, grippers().float())
     assert int(info.iteration) == 1
+
+
+def test_a_scene_that_sees_too_little_holds_as_occluded_even_when_its_model_fails():
+    """5 % of an outline seen, hidden="drop": the BEM has no element left (or the grippers
+    fall outside the seen part) and the scene held as "invalid" with the model's message,
+    where the supervisor's reason is that it sees too little."""
+    t = torch.arange(512, dtype=D) * (2 * math.pi / 512)
+    pts = torch.stack([150 * t.cos() + 400, 100 * t.sin() + 300], -1)[None]
+    seen = torch.zeros(1, 512, dtype=torch.bool)
+    seen[0, :30] = True
+    cur = ShapeSignal.contour(pts, 256, mask=seen)
+    tgt = ShapeSignal.contour(1.02 * pts, 256)
+    g = torch.tensor([[[400.0, 300.0], [450.0, 320.0], [350.0, 280.0]]], dtype=D)
+    cmd, info = ShapeServo(levels=3, hidden="drop", coarse_to_fine=False)(cur, tgt, g)
+    assert info.status == ("occluded",) and "completeness" in info.reason[0]
+    assert bool((cmd.linear == 0).all())

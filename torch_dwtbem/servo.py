@@ -763,6 +763,9 @@ class ShapeServo(nn.Module):
         if failed and blind is not None:  # (a stand-in's model failing says nothing)
             failed = {b: m for b, m in failed.items() if not bool(blind[b])}
         if failed:  # the model could not be built for these scenes: they hold, and say why
+            # (a scene that sees too little holds as "occluded" first: that is why its model
+            # failed, e.g. no element left to build it from)
+            failed = {b: m for b, m in failed.items() if status[b] != "occluded"}
             status = tuple("invalid" if b in failed else st for b, st in enumerate(status))
             reason = tuple(f"model: {failed[b]}; holding" if b in failed else r
                            for b, r in enumerate(reason))
