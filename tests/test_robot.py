@@ -924,3 +924,71 @@ def test_non_rigid_poses_and_non_finite_twists_are_refused(psm):
     mirrored[:, :3, 0] *= -1  # orthonormal but det -1
     with pytest.raises(ShapeError, match="pose: expected rigid"):
         psm.inverse_kinematics(mirrored, q)
+
+
+def test_servo_cv_never_turns_against_the_command_when_joints_lock(psm):
+    """Joints landing on their limits within one long step kept their landing velocities,
+    and with three wrist joints locked the tool turned against the commanded rotation
+    (scaled cosine -0.55 here; 223 of 20,000 random large steps opposed the command)."""
+    q = torch.tensor([[-0.8981, 0.6069, 0.0409, -3.4397, -1.3179, 1.2815]], dtype=torch.float64)
+    tw = torch.tensor([[0.0219, 0.0012, -0.0251, -0.4292, -0.0281, -0.1023]], dtype=torch.float64)
+    gen = torch.Generator().manual_seed(9)
+    qs = torch.cat([q, random_q(2000, gen=gen, insertion=(0.03, 0.24))])
+    tws = torch.cat([tw, torch.randn(2000, 6, generator=gen, dtype=torch.float64)
+                     * torch.tensor([1.0] * 3 + [10.0] * 3, dtype=torch.float64)])
+    scale = torch.tensor([10.0] * 3 + [1.0] * 3, dtype=torch.float64)  # length_scale 0.1
+    for dt, opts in ((0.5, dict(max_linear_speed=0.05, max_angular_speed=1.0)), (0.1, {})):
+        res = psm.joint_velocity(qs, tws, dt, **opts)
+        got = (psm.jacobian(qs) @ res.qdot[..., None]).squeeze(-1)
+        assert bool((((got * scale) * (tws * scale)).sum(1) >= -1e-12).all())
+        qn = psm.servo_cv(qs, tws, dt, **opts)
+        assert bool(((qn >= psm.lower - 1e-12) & (qn <= psm.upper + 1e-12)).all())
+        assert bool((res.qdot.abs() <= psm.velocity_limits * (1 + 1e-9)).all())
+
+
+def test_adapter_brings_a_joint_read_outside_its_range_back_gradually(psm):
+    """A roll read past its limit was clamped onto the limit in one 1 ms servo command: a
+    jump of 0.062 rad, about 20x its speed limit."""
+    q0 = np.array([0.1, -0.1, 0.12, 4.6, 0.0, 0.0])  # roll past +4.53786
+    fake = FakeDVRKArm(q0)
+    arm = DVRKArmAdapter(fake, psm, clock=FakeClock())
+    stream_twist(arm, torch.zeros(6, dtype=torch.float64), 0.001)
+    step = np.abs(fake.sent[-1] - q0)
+    assert step[3] <= float(psm.velocity_limits[3]) * 0.001 * (1 + 1e-9) and step[3] > 0
+    assert fake.sent[-1][3] < q0[3]  # on its way back
+
+
+def test_adapter_checks_joint_state_reads_and_jaw_angles(psm):
+    """measured_js readings of the wrong length, NaN or None went through (a stack error
+    later, for two arms of different lengths); jaw.open(60) sent 60 rad."""
+    class Arm(FakeDVRKArm):
+        def __init__(self, q, js):
+            super().__init__(q)
+            self.js = js
+            self.jaw = self.Jaw()
+
+        def measured_js(self):
+            return self.js
+
+        class Jaw:
+            angle = None
+
+            def open(self, angle=None):
+                self.angle = angle
+
+            def measured_jp(self):
+                return np.array([0.3]), 1.0
+
+    q0 = psm_nominal_joints(0.1).numpy()
+    for js, message in [((np.zeros(7), np.zeros(6), np.zeros(6)), "arm 0's position: expected 6"),
+                        ((q0, np.full(6, np.nan), np.zeros(6)), "velocity: expected 6 finite values"),
+                        (None, "measured_js: arm 0 returned NoneType")]:
+        with pytest.raises(ShapeError, match=message):
+            DVRKArmAdapter(Arm(q0, js), psm).measured_js()
+    fake = Arm(q0, (q0, np.zeros(6), np.zeros(6)))
+    arm = DVRKArmAdapter(fake, psm)
+    arm.jaw.open(60)
+    assert fake.jaw.angle == pytest.approx(psm.jaw_limits[1])
+    assert arm.jaw.measured_jp() == (pytest.approx(0.3), 1.0)
+    with pytest.raises(ShapeError, match="angle: expected a finite jaw angle"):
+        arm.jaw.open(float("nan"))

@@ -40,7 +40,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from ._checks import ShapeError, as_float_tensor, check_finite, check_shape, check_solver_dtype
+from ._checks import (
+    ShapeError,
+    as_float_tensor,
+    check_finite,
+    check_number,
+    check_shape,
+    check_solver_dtype,
+)
 
 __all__ = [
     "PSM_JOINT_NAMES",
@@ -234,6 +241,40 @@ def _positive_option(name: str, value, *, none: bool = False) -> float | None:
     if not (math.isfinite(val) and val > 0):
         raise ValueError(f"{name}: expected a positive finite number, got {value!r}")
     return val
+
+
+def _never_opposed(qd, locked, Js, x, col, lam2, eye, q, lo, hi, dt):
+    """Joint velocities (B, n) whose achieved scaled twist ``Js qd`` does not oppose the
+    scaled command ``x`` (B, 6) because of joints landing on their limits.
+
+    Where :meth:`RobotKinematics.joint_velocity`'s locked joints made it oppose the command
+    (the tool turned against a commanded rotation when three wrist joints locked within one
+    long step), the joints that landed on a limit are held still instead (those outside
+    their range keep moving back into it) and the free ones take the damped least-squares
+    step of the rest of the command, scaled (direction kept) so that none crosses a limit
+    within ``dt``. That step is used where it agrees better with the command. Without a
+    joint outside its range its scaled twist ``Jf (Jf^T Jf + lambda^2)^-1 Jf^T x`` has a
+    non-negative product with ``x``."""
+    got = (Js @ (qd / col)[..., None]).squeeze(-1)
+    agree = (got * x).sum(-1)  # (B,)
+    opposed = agree < 0
+    if not bool(opposed.any()):
+        return qd
+    back = locked & ((q < lo) | (q > hi))  # joints returning into their range: kept
+    qd_back = torch.where(back, qd, torch.zeros_like(qd))
+    free = (~locked).to(qd.dtype)
+    Jf = Js * free[:, None, :]
+    resid = x - (Js @ (qd_back / col)[..., None]).squeeze(-1)
+    A = Jf.transpose(1, 2) @ Jf + torch.diag_embed(1.0 - free) + lam2[:, None, None] * eye
+    step = torch.linalg.solve(A, (Jf.transpose(1, 2) @ resid[..., None]).squeeze(-1)) * col * free
+    # the largest fraction of the free joints' step that keeps each within its range (one
+    # outside it and moving further out: no step)
+    room = torch.where(step > 0, hi - q, lo - q) / dt
+    frac = torch.where(step != 0, room / step, torch.ones_like(step)).clamp(0.0, 1.0)
+    cand = qd_back + step * frac.amin(dim=1, keepdim=True)
+    agree_c = ((Js @ (cand / col)[..., None]).squeeze(-1) * x).sum(-1)
+    use = opposed & (agree_c > agree)
+    return torch.where(use[:, None], cand, qd)
 
 
 class JointVelocity(NamedTuple):
@@ -539,7 +580,10 @@ class RobotKinematics(nn.Module):
         pushed outward; a joint outside its range moves back at most at its speed limit) and
         the others re-solve for the remaining twist; repeated until no joint crosses. The twist
         is first scaled by one factor (v and w together: the screw is kept) to the Cartesian
-        speed limits; then all joint velocities are scaled by
+        speed limits. Where the locked joints' landing velocities would make the achieved twist
+        oppose the command, those joints are held still instead and the free ones take the
+        command alone, kept within the limits (the step never turns the tool against the
+        command because of a limit). Then all joint velocities are scaled by
         one factor (direction kept) so that the achieved twist ``J qdot`` meets the Cartesian
         limits and every joint its speed limit.
 
@@ -641,6 +685,8 @@ class RobotKinematics(nn.Module):
             back = torch.where(outside, torch.maximum(torch.minimum(back, vmax), -vmax), back)
             qd_locked = torch.where(hit, back, qd_locked)
             locked = locked | hit
+        if bool(locked.any()):
+            qd = _never_opposed(qd, locked, Js, x, col, lam2, eye, q, lo, hi, dt)
         # the damped solution contracts the scaled twist (v / L, w) as a whole, not v and w
         # apart: near a singularity the achieved |w| exceeded its limit by up to 7 % (in ~5 %
         # of random configurations), so the achieved twist J qdot is checked and the joint
@@ -1092,8 +1138,19 @@ def _value(read):
 
 
 class _AdapterJaw:
-    def __init__(self, arms):
+    """Every arm's jaw as one: ``open(angle)``, ``close()``, ``move_jp(angle)`` (angles in
+    rad, clamped to the URDF jaw limits as :class:`SimulatedPSM`'s are) and
+    ``measured_jp()``."""
+
+    def __init__(self, arms, limits: tuple[float, float], batched: bool):
         self._arms = arms
+        self._limits = limits
+        self._batched = batched
+
+    def _clamped(self, angle) -> float:
+        lo, hi = self._limits
+        check_number(angle, "angle", "a finite jaw angle [rad]")
+        return min(max(float(angle), lo), hi)
 
     def _call(self, name, *args):
         """Every arm's jaw; one handle whose ``wait()`` waits for all of them (the last
@@ -1103,11 +1160,26 @@ class _AdapterJaw:
             raise AttributeError(f"arm: its jaw has no {name}()")
         return _AdapterMove([getattr(j, name)(*args) for j in jaws])
 
-    def open(self, *args):
-        return self._call("open", *args)
+    def open(self, angle: float | None = None):
+        # (an angle of 60 was sent as 60 rad: the dVRK client takes radians)
+        return self._call("open") if angle is None else self._call("open", self._clamped(angle))
 
     def close(self):
         return self._call("close")
+
+    def move_jp(self, angle):
+        return self._call("move_jp", np.array([self._clamped(angle)]))
+
+    def measured_jp(self):
+        jaws = [getattr(a, "jaw", None) for a in self._arms]
+        if any(j is None or not callable(getattr(j, "measured_jp", None)) for j in jaws):
+            raise AttributeError("arm: its jaw has no measured_jp()")
+        reads = [j.measured_jp() for j in jaws]
+        values = [r[0] if isinstance(r, tuple) else r for r in reads]
+        t = reads[0][1] if isinstance(reads[0], tuple) and len(reads[0]) > 1 else None
+        q = torch.as_tensor(np.array([np.asarray(v, dtype=np.float64).reshape(-1)[0]
+                                      for v in values]))
+        return (q if self._batched else q[0]), t
 
 
 class _AdapterMove:
@@ -1164,7 +1236,15 @@ class DVRKArmAdapter:
     :func:`stream_twist` called every millisecond with ``dt=1.0``), as is a ``servo_cp`` to
     a pose 5 cm away. ``move_jp`` / ``move_cp`` (the arm's own trajectory generator) make
     large moves. Targets outside the joint limits are clamped to them before the check (as
-    :class:`SimulatedPSM` does); a refusal says so.
+    :class:`SimulatedPSM` does; a joint whose setpoint is already outside them keeps the room
+    between the two, so it comes back gradually); a refusal says so.
+
+    The setpoint is read from the arm at every relative command. An arm that publishes its
+    setpoint less often than the stream runs (or lags) makes the stream integrate from a
+    stale position, so the achieved speed falls short of the commanded one without an
+    error; stream at the rate the arm publishes, or give the adapter arm objects without
+    ``setpoint_jp`` (then it integrates from what it sent). ``jaw`` angles are in rad,
+    clamped to the URDF jaw limits.
 
     Args:
         arm: a dVRK Python client arm (``dvrk.psm``/crtk-style) or a list of them.
@@ -1187,7 +1267,7 @@ class DVRKArmAdapter:
                                     f"{type(a).__name__}")
         self.psm = psm if psm is not None else PSM.from_urdf()
         self.batch_size = len(self._arms)
-        self.jaw = _AdapterJaw(self._arms)
+        self.jaw = _AdapterJaw(self._arms, self.psm.jaw_limits, self.batched)
         self.spatial = _JacobianView(lambda: self._out(self.psm.jacobian(self._q())))
         self.body = _JacobianView(self._body_jacobian)
         self._sent = None  # (B, 6) the last joint positions servoed to (None: unknown)
@@ -1222,11 +1302,21 @@ class DVRKArmAdapter:
     def measured_js(self):
         if all(callable(getattr(a, "measured_js", None)) for a in self._arms):
             pos, vel, eff, ts = [], [], [], []
-            for a in self._arms:
+            n = self.psm.n_joints
+            for i, a in enumerate(self._arms):
                 r = a.measured_js()
-                pos.append(np.asarray(r[0], dtype=np.float64))
-                vel.append(np.asarray(r[1], dtype=np.float64))
-                eff.append(np.asarray(r[2], dtype=np.float64))
+                if not isinstance(r, (tuple, list)) or len(r) < 3:
+                    raise ShapeError(f"measured_js: arm {i} returned {type(r).__name__}, "
+                                     "expected (position, velocity, effort[, t])")
+                for part, what, into in zip(r[:3], ("position", "velocity", "effort"),
+                                            (pos, vel, eff), strict=True):
+                    v = np.asarray(part, dtype=np.float64) if part is not None else None
+                    if v is None or v.shape != (n,) or not np.isfinite(v).all():
+                        raise ShapeError(
+                            f"measured_js: arm {i}'s {what}: expected {n} finite values, got "
+                            f"{'None' if v is None else f'shape {v.shape}'}"
+                            f"{'' if v is None or v.shape != (n,) else ' with NaN or inf'}")
+                    into.append(v)
                 ts.append(r[3] if len(r) > 3 else None)
             as_t = lambda xs: torch.as_tensor(np.stack(xs)).to(self.psm.dtype)  # noqa: E731
             return self._out(as_t(pos)), self._out(as_t(vel)), self._out(as_t(eff)), ts[0]
@@ -1268,8 +1358,16 @@ class DVRKArmAdapter:
         q = as_float_tensor(q, "q").to(self.psm.dtype)
         q = self.psm._check_q(_arm_rows(q, self.batch_size, self.psm.n_joints, "q"), "q")
         asked = q
-        q = torch.minimum(torch.maximum(q, self.psm.lower.to(q)), self.psm.upper.to(q))
         servo = name == "servo_jp"
+        lo, hi = self.psm.lower.to(q), self.psm.upper.to(q)
+        if servo:
+            # a joint whose setpoint is already outside its range keeps the room between the
+            # two: clamping it onto the range in one command was a jump of up to 20x its
+            # speed limit (servo_cv brings such a joint back at its speed limit)
+            ref = self.setpoint_jp()[0]
+            ref = (ref if self.batched else ref[None]).to(q)
+            lo, hi = torch.minimum(lo, ref), torch.maximum(hi, ref)
+        q = torch.minimum(torch.maximum(q, lo), hi)
         if servo:
             self._check_servo_step(q, asked)
         arr = q.detach().cpu().numpy()
