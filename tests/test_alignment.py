@@ -595,3 +595,19 @@ def test_the_point_set_fits_refuse_empty_batches_and_arrays():
                            "current: expected a torch.Tensor, got ndarray")]:
         with pytest.raises(ShapeError, match=message):
             call()
+
+
+def test_flags_and_shifts_take_numpy_and_tensor_values():
+    """check_flag first refused numpy and 0-d tensor bools, the cyclic helpers numpy shifts
+    and angles above pi (which the bounded search handles, as align does)."""
+    from torch_dwtbem.alignment import cyclic_correspondence
+
+    t = torch.arange(16, dtype=torch.float64) * (2 * math.pi / 16)
+    x = bumpy(t).mT[None]
+    torch.testing.assert_close(fourier_shift(x, np.array([1.0])),
+                               fourier_shift(x, torch.tensor([1.0], dtype=torch.float64)))
+    assert float(cyclic_correspondence(x, x, max_angle=4.0)[0]) == 0.0
+    p = bumpy(t)[None]
+    assert float(procrustes(p, 1.1 * p, allow_scale=np.False_).scale) == 1.0
+    assert float(procrustes(p, 1.1 * p, allow_scale=torch.tensor(True)).scale) == \
+        pytest.approx(1.1)

@@ -897,3 +897,16 @@ def test_module_moves_and_state_dicts_keep_nu_valid():
     fixed.load_state_dict(BEM(nu=0.3, learnable=False).state_dict())
     assert float(fixed.nu) == pytest.approx(0.3, abs=1e-15)
     assert "nu=meta" in repr(BEM().to("meta"))
+
+
+def test_nu_and_closed_take_numpy_values():
+    """BEM.jacobian(nu=np.array(0.3)) and Boundary.polyline(nodes, np.True_) were refused by
+    the first version of the new checks (the old code took them)."""
+    import numpy as np
+
+    b = Boundary.polyline(blob(16)[None], np.True_)
+    ref = BEM().jacobian(b, PTS[None], nu=0.3)
+    torch.testing.assert_close(BEM().jacobian(b, PTS[None], nu=np.array(0.3)), ref,
+                               rtol=0, atol=0)
+    torch.testing.assert_close(BEM().jacobian(b, PTS[None], nu=np.float64(0.3)), ref,
+                               rtol=0, atol=0)

@@ -313,7 +313,7 @@ def test_perception_parameters_are_checked():
         (lambda: curve_from_pixels(pts, start=(np.nan, 0)), r"start: expected a finite \(x, y\)"),
         (lambda: curve_from_pixels(pts, start=(1, 2, 3)), r"start: expected a finite \(x, y\)"),
         (lambda: curve_from_pixels(pts.astype(complex)), "pixels: expected real values"),
-        (lambda: contour_from_mask(mask, min_points="4"), "min_points: expected an int >= 1"),
+        (lambda: contour_from_mask(mask, min_points="4"), "min_points: expected a number >= 1"),
         (lambda: depth_to_points(depth, "100", 100, 2, 2), "fx: expected a finite number"),
         (lambda: depth_to_points(depth.astype(complex), 100, 100, 2, 2), "depth: expected real"),
         (lambda: depth_to_points(depth.astype(bool), 100, 100, 2, 2), "depth: expected real"),
@@ -323,3 +323,20 @@ def test_perception_parameters_are_checked():
         with pytest.raises(ShapeError, match=message):
             call()
     assert curve_from_pixels(pts, start=(9, 0))[0].tolist() == [9.0, 0.0]
+
+
+def test_perception_numbers_may_be_0d_tensors_or_arrays():
+    """The new checks first refused what float() had taken: intrinsics read from a tensor
+    matrix, a tensor radius or voxel size, a float min_points, a (1, 2) start."""
+    from torch_dwtbem.perception import contour_from_mask, curve_from_pixels, depth_to_points
+
+    K = torch.tensor([[100.0, 0.0, 2.0], [0.0, 100.0, 2.0], [0.0, 0.0, 1.0]])
+    a = depth_to_points(np.ones((4, 4)), K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    b = depth_to_points(np.ones((4, 4)), 100.0, 100.0, 2.0, 2.0)
+    np.testing.assert_array_equal(np.asarray(a[0]), np.asarray(b[0]))
+    pts = np.stack([np.arange(10.0), np.zeros(10)], 1)
+    got = curve_from_pixels(pts, radius=torch.tensor(2.0), start=np.array([[9.0, 0.0]]))
+    assert got[0].tolist() == [9.0, 0.0]
+    mask = np.zeros((20, 20), np.uint8)
+    mask[5:15, 5:15] = 1
+    assert contour_from_mask(mask, min_points=3.0).shape[1] == 2

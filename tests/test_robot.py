@@ -937,12 +937,28 @@ def test_servo_cv_never_turns_against_the_command_when_joints_lock(psm):
     tws = torch.cat([tw, torch.randn(2000, 6, generator=gen, dtype=torch.float64)
                      * torch.tensor([1.0] * 3 + [10.0] * 3, dtype=torch.float64)])
     scale = torch.tensor([10.0] * 3 + [1.0] * 3, dtype=torch.float64)  # length_scale 0.1
+    # and rows with a joint outside its range (brought back, never pushed further)
+    out = random_q(300, gen=gen, insertion=(0.03, 0.24))
+    out[:100, 3] = psm.upper[3] + 0.05
+    out[100:200, 4] = psm.lower[4] - 0.05
+    out[200:, 2] = -0.002
+    tws_out = torch.randn(300, 6, generator=gen, dtype=torch.float64) * torch.tensor(
+        [1.0] * 3 + [10.0] * 3, dtype=torch.float64)
+    lo, hi = psm.lower, psm.upper
     for dt, opts in ((0.5, dict(max_linear_speed=0.05, max_angular_speed=1.0)), (0.1, {})):
         res = psm.joint_velocity(qs, tws, dt, **opts)
         got = (psm.jacobian(qs) @ res.qdot[..., None]).squeeze(-1)
         assert bool((((got * scale) * (tws * scale)).sum(1) >= -1e-12).all())
-        qn = psm.servo_cv(qs, tws, dt, **opts)
-        assert bool(((qn >= psm.lower - 1e-12) & (qn <= psm.upper + 1e-12)).all())
+        step = qs + res.qdot * dt  # (before servo_cv's own clamp against rounding)
+        assert bool(((step >= lo - 1e-9) & (step <= hi + 1e-9)).all())
+        assert bool((res.qdot.abs() <= psm.velocity_limits * (1 + 1e-9)).all())
+        res = psm.joint_velocity(out, tws_out, dt, **opts)
+        step = out + res.qdot * dt
+        below, above = out < lo, out > hi
+        assert bool((step[below] >= out[below] - 1e-12).all())
+        assert bool((step[above] <= out[above] + 1e-12).all())
+        inside = ~(below | above)
+        assert bool(((step >= lo - 1e-9) | ~inside).all() and ((step <= hi + 1e-9) | ~inside).all())
         assert bool((res.qdot.abs() <= psm.velocity_limits * (1 + 1e-9)).all())
 
 
@@ -992,3 +1008,20 @@ def test_adapter_checks_joint_state_reads_and_jaw_angles(psm):
     assert arm.jaw.measured_jp() == (pytest.approx(0.3), 1.0)
     with pytest.raises(ShapeError, match="angle: expected a finite jaw angle"):
         arm.jaw.open(float("nan"))
+
+
+def test_adapter_reads_unpublished_velocities_as_nan_and_takes_tensor_jaw_angles(psm):
+    """Some CRTK clients publish empty velocity and effort arrays: refused by the first
+    version of the measured_js check. A 0-d tensor jaw angle was refused too."""
+    q0 = psm_nominal_joints(0.1).numpy()
+
+    class Arm(FakeDVRKArm):
+        def measured_js(self):
+            return self.q.copy(), np.array([]), np.array([]), 2.0
+
+    arm = DVRKArmAdapter(Arm(q0), psm)
+    q, v, e, t = arm.measured_js()
+    assert torch.equal(q, torch.as_tensor(q0)) and bool(torch.isnan(v).all()) and t == 2.0
+    fake = FakeDVRKArm(q0)
+    DVRKArmAdapter(fake, psm).jaw.open(torch.tensor(0.5))
+    assert fake.opened

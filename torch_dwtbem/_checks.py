@@ -11,6 +11,7 @@ import math
 import numbers
 from collections.abc import Callable, Sequence
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -131,6 +132,19 @@ def check_power_of_two_divisible(n: int, levels: int, name: str) -> None:
         )
 
 
+def as_scalar(value):
+    """A 0-d tensor or numpy array (or numpy scalar) as the Python number it holds (for
+    arguments the old code read with ``float()``, e.g. an intrinsic from a tensor matrix);
+    anything else unchanged (a bool tensor stays a tensor: not a number)."""
+    if isinstance(value, torch.Tensor):
+        if value.dim() == 0 and value.dtype != torch.bool and not value.is_complex():
+            return value.item()
+    elif isinstance(value, (np.ndarray, np.generic)):
+        if value.ndim == 0 and value.dtype.kind in "iuf":
+            return value.item()
+    return value
+
+
 def check_number(value, name: str, expected: str, ok: Callable[[float], bool] = lambda v: True,
                  *, integer: bool = False) -> None:
     """Raise ShapeError unless ``value`` is a finite real number (an integer if ``integer``;
@@ -143,9 +157,12 @@ def check_number(value, name: str, expected: str, ok: Callable[[float], bool] = 
 
 
 def check_flag(value, name: str, *, allow_none: bool = False) -> None:
-    """Raise ShapeError unless ``value`` is True or False (or None with ``allow_none``): a
-    string such as "false" is truthy, and would silently switch the option on."""
-    if isinstance(value, bool) or (allow_none and value is None):
+    """Raise ShapeError unless ``value`` is True or False (a numpy or 0-d tensor bool
+    included; or None with ``allow_none``): a string such as "false" is truthy, and would
+    silently switch the option on."""
+    if isinstance(value, (bool, np.bool_)) or (allow_none and value is None):
+        return
+    if isinstance(value, torch.Tensor) and value.dim() == 0 and value.dtype == torch.bool:
         return
     raise ShapeError(f"{name}: expected True or False{' or None' if allow_none else ''}, "
                      f"got {value!r}")

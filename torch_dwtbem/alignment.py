@@ -24,11 +24,14 @@ import dataclasses
 import math
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from ._checks import (
     ShapeError,
+    as_scalar,
+    as_tensor_argument,
     check_finite,
     check_flag,
     check_number,
@@ -199,7 +202,7 @@ def fourier_shift(x: Tensor, shift: Tensor, *, order: int = 0) -> Tensor:
 
     Args:
         x: (B, C, N) real.
-        shift: (B,) samples (any real value).
+        shift: (B,) samples (any real value; cast to x's dtype and device).
         order: derivative order (0, 1, 2).
 
     Returns:
@@ -267,8 +270,8 @@ def cyclic_correspondence(
         if w is not None:
             _require_mass(w, name)
     if max_angle is not None:
-        check_number(max_angle, "max_angle", "None or a number in (0, pi]",
-                     lambda v: 0 < v <= math.pi)
+        max_angle = as_scalar(max_angle)
+        check_number(max_angle, "max_angle", "None or a number > 0 [rad]", lambda v: v > 0)
     return _cyclic_correspondence(current, target, weights, target_weights,
                                   max_angle=max_angle, centre=bool(centre), rms=True)
 
@@ -288,7 +291,10 @@ def _check_samples(x, name: str, like: dict | None = None) -> dict:
 
 
 def _check_shifts(shift, like: Tensor, B: int) -> Tensor:
-    """Per-scene shifts (B,) as a finite tensor of ``like``'s dtype and device."""
+    """Per-scene shifts (B,) as a finite tensor of ``like``'s dtype and device (arrays and
+    lists converted)."""
+    if isinstance(shift, (np.ndarray, list, tuple)):
+        shift = as_tensor_argument(shift, "shift", f"a real tensor (B,) = ({B},)")
     if not isinstance(shift, Tensor) or shift.is_complex() or shift.dtype == torch.bool:
         raise ShapeError(f"shift: expected a real tensor (B,) = ({B},), got "
                          f"{type(shift).__name__ if not isinstance(shift, Tensor) else shift.dtype}")

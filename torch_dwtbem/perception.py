@@ -22,7 +22,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from ._checks import ShapeError, check_number
+from ._checks import ShapeError, as_scalar, check_number
 
 __all__ = [
     "contour_from_mask",
@@ -128,7 +128,8 @@ def contour_from_mask(mask, *, all: bool = False, smooth: float = 0.0,
     import cv2
 
     sigma = _check_sigma(smooth)
-    check_number(min_points, "min_points", "an int >= 1", lambda v: v >= 1, integer=True)
+    min_points = as_scalar(min_points)
+    check_number(min_points, "min_points", "a number >= 1", lambda v: v >= 1)
     img = _binary_uint8(mask)
     found = cv2.findContours(img, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     contours = found[-2]  # OpenCV 3 returns (image, contours, hierarchy), 4 (contours, h.)
@@ -217,6 +218,7 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
         nn = tree.query(pts, k=2)[0][:, 1]
         r = 1.5 * float(np.median(nn))  # pixels: 1.5 links the 8-neighbourhood only
     else:
+        radius = as_scalar(radius)
         check_number(radius, "radius", "None or a positive number", lambda v: v > 0)
         r = float(radius)
     g = tree.sparse_distance_matrix(tree, r, output_type="coo_matrix").tocsr()
@@ -237,7 +239,11 @@ def curve_from_pixels(pixels, *, start=None, smooth: float = 0.0,
         path.append(int(pred[path[-1]]))
     curve = pts[path[::-1]]
     if start is not None:
-        s = np.asarray(start, dtype=np.float64) if not isinstance(start, (str, bytes)) else None
+        try:
+            s = None if isinstance(start, (str, bytes)) else np.asarray(
+                start, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            s = None
         if s is None or s.shape != (2,) or not np.isfinite(s).all():
             raise ShapeError(f"start: expected a finite (x, y) or None, got {start!r}")
         if np.linalg.norm(curve[-1] - s) < np.linalg.norm(curve[0] - s):
@@ -282,6 +288,7 @@ def depth_to_points(depth, fx: float, fy: float, cx: float, cy: float, *, stride
         d = d.to(torch.float64)
     check_number(stride, "stride", "an int >= 1", lambda v: v >= 1, integer=True)
     stride = int(stride)
+    fx, fy, cx, cy = (as_scalar(v) for v in (fx, fy, cx, cy))
     for name, val in (("fx", fx), ("fy", fy), ("cx", cx), ("cy", cy)):
         check_number(val, name, "a finite number")
     if not (float(fx) > 0 and float(fy) > 0):
@@ -420,6 +427,7 @@ def register_point_clouds(
 
     src = _cloud(source, "source")
     tgt = _cloud(target, "target")
+    voxel_size = as_scalar(voxel_size)
     check_number(voxel_size, "voxel_size", "a positive number", lambda v: v > 0)
     if prealign not in ("centroid", "pca", "none"):
         raise ShapeError(f"prealign: expected 'centroid', 'pca' or 'none', got {prealign!r}")

@@ -43,6 +43,7 @@ from torch import nn
 from ._checks import (
     ShapeError,
     as_float_tensor,
+    as_scalar,
     check_finite,
     check_number,
     check_shape,
@@ -252,12 +253,15 @@ def _never_opposed(qd, locked, Js, x, col, lam2, eye, q, lo, hi, dt):
     long step), the joints that landed on a limit are held still instead (those outside
     their range keep moving back into it) and the free ones take the damped least-squares
     step of the rest of the command, scaled (direction kept) so that none crosses a limit
-    within ``dt``. That step is used where it agrees better with the command. Without a
-    joint outside its range its scaled twist ``Jf (Jf^T Jf + lambda^2)^-1 Jf^T x`` has a
-    non-negative product with ``x``."""
+    within ``dt``. That step is used where its direction agrees better with the command
+    (cosines, which the common speed scale after this keeps). Without a joint outside its
+    range its scaled twist ``Jf (Jf^T Jf + lambda^2)^-1 Jf^T x`` has a non-negative product
+    with ``x``; a joint being brought back into its range can still make a step oppose the
+    command."""
     got = (Js @ (qd / col)[..., None]).squeeze(-1)
     agree = (got * x).sum(-1)  # (B,)
     opposed = agree < 0
+    tiny = torch.finfo(qd.dtype).tiny
     if not bool(opposed.any()):
         return qd
     back = locked & ((q < lo) | (q > hi))  # joints returning into their range: kept
@@ -272,8 +276,11 @@ def _never_opposed(qd, locked, Js, x, col, lam2, eye, q, lo, hi, dt):
     room = torch.where(step > 0, hi - q, lo - q) / dt
     frac = torch.where(step != 0, room / step, torch.ones_like(step)).clamp(0.0, 1.0)
     cand = qd_back + step * frac.amin(dim=1, keepdim=True)
-    agree_c = ((Js @ (cand / col)[..., None]).squeeze(-1) * x).sum(-1)
-    use = opposed & (agree_c > agree)
+    got_c = (Js @ (cand / col)[..., None]).squeeze(-1)
+    # compared as cosines: the common speed scale applied after this keeps them
+    cos = agree / got.norm(dim=-1).clamp_min(tiny)
+    cos_c = (got_c * x).sum(-1) / got_c.norm(dim=-1).clamp_min(tiny)
+    use = opposed & (cos_c > cos)
     return torch.where(use[:, None], cand, qd)
 
 
@@ -583,7 +590,8 @@ class RobotKinematics(nn.Module):
         speed limits. Where the locked joints' landing velocities would make the achieved twist
         oppose the command, those joints are held still instead and the free ones take the
         command alone, kept within the limits (the step never turns the tool against the
-        command because of a limit). Then all joint velocities are scaled by
+        command because a joint lands on a limit; one brought back into its range from
+        outside it still can). Then all joint velocities are scaled by
         one factor (direction kept) so that the achieved twist ``J qdot`` meets the Cartesian
         limits and every joint its speed limit.
 
@@ -1149,6 +1157,7 @@ class _AdapterJaw:
 
     def _clamped(self, angle) -> float:
         lo, hi = self._limits
+        angle = as_scalar(angle)
         check_number(angle, "angle", "a finite jaw angle [rad]")
         return min(max(float(angle), lo), hi)
 
@@ -1300,6 +1309,8 @@ class DVRKArmAdapter:
         return self._out(torch.cat([Rt @ J[:, :3], Rt @ J[:, 3:]], 1))
 
     def measured_js(self):
+        """(positions, velocities, efforts (B?, 6) each, t) from the arms' ``measured_js()``
+        (checked per arm; velocities or efforts an arm does not publish, empty, read NaN)."""
         if all(callable(getattr(a, "measured_js", None)) for a in self._arms):
             pos, vel, eff, ts = [], [], [], []
             n = self.psm.n_joints
@@ -1311,9 +1322,12 @@ class DVRKArmAdapter:
                 for part, what, into in zip(r[:3], ("position", "velocity", "effort"),
                                             (pos, vel, eff), strict=True):
                     v = np.asarray(part, dtype=np.float64) if part is not None else None
-                    if v is None or v.shape != (n,) or not np.isfinite(v).all():
+                    if what != "position" and v is not None and v.size == 0:
+                        v = np.full(n, np.nan)  # (not published by some CRTK clients: unknown)
+                    elif v is None or v.shape != (n,) or not np.isfinite(v).all():
                         raise ShapeError(
-                            f"measured_js: arm {i}'s {what}: expected {n} finite values, got "
+                            f"measured_js: arm {i}'s {what}: expected {n} finite values"
+                            f"{'' if what == 'position' else ' (or none)'}, got "
                             f"{'None' if v is None else f'shape {v.shape}'}"
                             f"{'' if v is None or v.shape != (n,) else ' with NaN or inf'}")
                     into.append(v)
@@ -1360,16 +1374,18 @@ class DVRKArmAdapter:
         asked = q
         servo = name == "servo_jp"
         lo, hi = self.psm.lower.to(q), self.psm.upper.to(q)
+        ref = None
         if servo:
             # a joint whose setpoint is already outside its range keeps the room between the
             # two: clamping it onto the range in one command was a jump of up to 20x its
-            # speed limit (servo_cv brings such a joint back at its speed limit)
+            # speed limit (servo_cv brings such a joint back at its speed limit). One read
+            # of the setpoint serves this and the step check
             ref = self.setpoint_jp()[0]
             ref = (ref if self.batched else ref[None]).to(q)
             lo, hi = torch.minimum(lo, ref), torch.maximum(hi, ref)
         q = torch.minimum(torch.maximum(q, lo), hi)
         if servo:
-            self._check_servo_step(q, asked)
+            self._check_servo_step(q, asked, ref)
         arr = q.detach().cpu().numpy()
         out = []
         try:
@@ -1395,16 +1411,15 @@ class DVRKArmAdapter:
         self._sent = None
         self._last_servo = None
 
-    def _check_servo_step(self, q: torch.Tensor, asked: torch.Tensor) -> None:
+    def _check_servo_step(self, q: torch.Tensor, asked: torch.Tensor, ref: torch.Tensor) -> None:
         """Refuse servo positions q (B, n) (asked: before clamping to the limits) too far
-        from the setpoint (see the class docstring), before anything is sent."""
+        from the setpoint ``ref`` (B, n) (see the class docstring), before anything is
+        sent."""
         if self.max_servo_interval is None:
             return
         window = self.max_servo_interval
         if self._last_servo is not None:
             window = min(window, _SERVO_SLACK * max(self._clock() - self._last_servo, 0.0))
-        ref = self.setpoint_jp()[0]
-        ref = ref if self.batched else ref[None]
         step = (q - ref.to(q)).abs()
         limit = self.psm.velocity_limits.to(q) * window
         over = step > limit

@@ -702,10 +702,12 @@ class ShapeSignal:
             points, n_samples, closed=closed, anchors=anchors, samples_per_segment=spg,
             _diff=diff)
         total = seg_len.sum(1)
-        if not math.isfinite(float(total.detach().sum())):  # finite points: an overflow
+        t = total.detach()
+        shortest, whole = torch.stack([t.min(), t.sum()]).tolist()  # (one host read)
+        if not math.isfinite(whole):  # finite points: an overflow
             raise ShapeError(f"{name}: the arc length overflowed {points.dtype} (coordinates "
                              f"up to {float(points.detach().abs().max()):.3g}); rescale them")
-        if not closed and not bool((total > 0).all()):  # (a contour's area is checked)
+        if not closed and not shortest > 0:  # (a contour's area is checked)
             bad = (total <= 0).nonzero().flatten().tolist()
             raise ShapeError(f"{name}: expected a curve of non-zero length, got all points "
                              f"equal in batch element(s) {bad}")

@@ -160,7 +160,8 @@ def _check_output_finite(x: Tensor, out: list, name: str) -> None:
         return
     bands = [out[0]] + [b for level in out[1:]
                         for b in (level if isinstance(level, (tuple, list)) else (level,))]
-    if all(math.isfinite(float(b.detach().sum())) for b in bands):
+    # one host read for all bands (a NaN or inf in any reaches the total)
+    if math.isfinite(float(torch.stack([b.detach().sum() for b in bands]).sum())):
         return
     check_finite(x, name)
     for b in bands:

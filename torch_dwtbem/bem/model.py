@@ -77,6 +77,7 @@ from torch import Tensor, nn
 from .._checks import (
     ShapeError,
     as_float_tensor,
+    as_tensor_argument,
     check_finite,
     check_number,
     check_shape,
@@ -762,11 +763,15 @@ class BEM(nn.Module):
         own = nu is None
         if own:
             nu = self.nu
-        elif not isinstance(nu, Tensor):  # a Python number: in the geometry's dtype, exactly
-            if isinstance(nu, (bool, str, bytes)) or not isinstance(nu, numbers.Real):
+        elif isinstance(nu, numbers.Real) and not isinstance(nu, bool):
+            # a Python number: in the geometry's dtype, exactly
+            nu = torch.tensor(float(nu), dtype=boundary.nodes.dtype, device=boundary.nodes.device)
+        elif not isinstance(nu, Tensor):  # an array (a string or a bool: refused)
+            if isinstance(nu, (bool, str, bytes)):
                 raise ShapeError(f"nu: expected a number, a tensor or None, got "
                                  f"{type(nu).__name__} {nu!r}")
-            nu = torch.tensor(float(nu), dtype=boundary.nodes.dtype, device=boundary.nodes.device)
+            nu = as_tensor_argument(nu, "nu", "a number, a tensor or None").to(
+                dtype=boundary.nodes.dtype, device=boundary.nodes.device)
         if nu.dim() > 1 or (nu.dim() == 1 and nu.shape[0] not in (1, boundary.batch_size)):
             whose = " (the module's nu: make it with one nu or one per scene)" if own else ""
             raise ShapeError(f"nu: expected () or ({boundary.batch_size},){whose}, got "
