@@ -245,7 +245,14 @@ HISTORY = [
     "noise_contour_1px_hold and contour_hold (ShapeServo hold_margin) are new.",
     "Session 18, f43d2ad: methods_contour_occ40_modal is new (the baselines with each hidden "
     "arc closed by its chord, as a camera sees it). Its DWT-BEM episodes repeat "
-    "contour_occ40_modal's exactly (every final error, iteration count and status).",
+    "contour_occ40_modal's exactly (every final error, iteration count and status). "
+    "correction_contour_psm re-run: its session-12 record no longer matched the code (final "
+    "errors up to 0.053 px off at 59a0cb7 and at this session's code, which agree exactly; "
+    "the change was not traced: session 15 changed the robot's Cartesian limits on the "
+    "achieved twist, and session 16 checked that on the other three PSM rows only). The "
+    "other three PSM rows equal "
+    "their records (to 5e-13 px and 2e-14 mm; contour_psm with the documented iteration and "
+    "status differences).",
 ]
 
 # each row with the correction and the row of the law on the same scenes
