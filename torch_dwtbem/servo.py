@@ -50,9 +50,10 @@ from .alignment import (
     _channel_sum,
     _check_shifts,
     _check_signals,
+    _cyclic_correspondence,
     _fourier_shift,
+    _require_mass,
     _shift_mask,
-    cyclic_correspondence,
 )
 from .bem import BEM, Boundary, local_rotation
 from .descriptors import WaveletShape
@@ -147,8 +148,13 @@ def correspond(current: ShapeSignal, target: ShapeSignal, *,
     if current.kind != "contour":
         return current
     if shift is None:  # (an Alignment made with the same max_angle already holds it)
-        shift, _ = cyclic_correspondence(current.values, target.values, current.mask,
-                                         target.mask, max_angle=max_angle)
+        # (the signals are checked: the kernel, with the masks' mass and the angle checked)
+        check_number(max_angle, "max_angle", "a number > 0 [rad]", lambda v: v > 0)
+        _require_mass(current.mask, "current.mask")
+        _require_mass(target.mask, "target.mask")
+        shift, _ = _cyclic_correspondence(current.values, target.values, current.mask,
+                                          target.mask, max_angle=max_angle, centre=True,
+                                          rms=False)
     shift = _check_shifts(shift, current.values, current.values.shape[0])
     return dataclasses.replace(
         current, values=_fourier_shift(current.values, shift),
@@ -760,11 +766,10 @@ class ShapeServo(nn.Module):
 
         level_used = self._level.clone()
         status, reason = self._supervise(error, completeness)
-        if failed and blind is not None:  # (a stand-in's model failing says nothing)
-            failed = {b: m for b, m in failed.items() if not bool(blind[b])}
         if failed:  # the model could not be built for these scenes: they hold, and say why
             # (a scene that sees too little holds as "occluded" first: that is why its model
-            # failed, e.g. no element left to build it from)
+            # failed, e.g. no element left to build it from; a blind scene's stand-in is
+            # one of them, and its model failing says nothing)
             failed = {b: m for b, m in failed.items() if status[b] != "occluded"}
             status = tuple("invalid" if b in failed else st for b, st in enumerate(status))
             reason = tuple(f"model: {failed[b]}; holding" if b in failed else r
