@@ -606,10 +606,12 @@ class ShapeSignal:
                              f"got {P} in shape {tuple(points.shape)}")
         n_samples = _check_n_samples(n_samples)
         diff = None
+        # (B,) the scenes that close themselves by repeating their first point; that point is
+        # dropped only if every batch element repeats it (a NaN never compares equal, so
+        # every non-finite point stays in)
+        repeats = (points[:, -1] == points[:, 0]).all(-1) if closed else None
+        dup = closed and P > 4 and bool(repeats.all())
         if closed and not points.requires_grad:
-            # a duplicated end point is dropped (only if every batch element repeats it; a
-            # NaN never compares equal, so every non-finite point stays in)
-            dup = P > 4 and bool((points[:, -1] == points[:, 0]).all())
             used = points[:, :-1] if dup else points
             # the segment vectors (reused for the arc lengths) and one (B, 2, 2) product:
             # M = [[sum x dx, sum x dy], [sum y dx, sum y dy]]; the shoelace area is
@@ -629,12 +631,7 @@ class ShapeSignal:
         dev = points.device
 
         if closed:
-            # drop a duplicated end point (only if every batch element repeats it)
-            if diff is not None:
-                dup_end = dup
-            else:
-                dup_end = P > 4 and bool((points[:, -1] == points[:, 0]).all())
-            if dup_end:
+            if dup:  # drop the duplicated end point
                 points = points[:, :-1]
                 P -= 1
                 if vis is not None:
@@ -645,9 +642,8 @@ class ShapeSignal:
                 # some scenes repeat their first point and others do not, so the point stays:
                 # those scenes' repeat takes the first point's mask, as when it is dropped (a
                 # scene alone then gives the same signal as in the batch)
-                rep = (points[:, -1] == points[:, 0]).all(-1)  # (B,)
                 vis = vis.clone()
-                vis[:, -1] = torch.where(rep, vis[:, 0], vis[:, -1])
+                vis[:, -1] = torch.where(repeats, vis[:, 0], vis[:, -1])
             if diff is not None:
                 area = 0.5 * (moments[:, 0, 1] - moments[:, 1, 0])
             else:
