@@ -244,6 +244,16 @@ def _positive_option(name: str, value, *, none: bool = False) -> float | None:
     return val
 
 
+def _held_joints_step(Js, free, resid, lam2, eye):
+    """The damped least-squares step (B, n), in scaled joint units, of the scaled twist
+    ``resid`` (B, 6) with the joints where ``free`` (B, n) is 0 held: their columns are
+    removed and they get a unit diagonal, so they decouple (and come out 0)."""
+    Jf = Js * free[:, None, :]
+    A = Jf.transpose(1, 2) @ Jf + torch.diag_embed(1.0 - free)
+    rhs = (Jf.transpose(1, 2) @ resid[..., None]).squeeze(-1)
+    return torch.linalg.solve(A + lam2[:, None, None] * eye, rhs)
+
+
 def _never_opposed(qd, locked, Js, x, col, lam2, eye, q, lo, hi, dt):
     """Joint velocities (B, n) whose achieved scaled twist ``Js qd`` does not oppose the
     scaled command ``x`` (B, 6) because of joints landing on their limits.
@@ -261,16 +271,13 @@ def _never_opposed(qd, locked, Js, x, col, lam2, eye, q, lo, hi, dt):
     got = (Js @ (qd / col)[..., None]).squeeze(-1)
     agree = (got * x).sum(-1)  # (B,)
     opposed = agree < 0
-    tiny = torch.finfo(qd.dtype).tiny
     if not bool(opposed.any()):
         return qd
     back = locked & ((q < lo) | (q > hi))  # joints returning into their range: kept
     qd_back = torch.where(back, qd, torch.zeros_like(qd))
     free = (~locked).to(qd.dtype)
-    Jf = Js * free[:, None, :]
     resid = x - (Js @ (qd_back / col)[..., None]).squeeze(-1)
-    A = Jf.transpose(1, 2) @ Jf + torch.diag_embed(1.0 - free) + lam2[:, None, None] * eye
-    step = torch.linalg.solve(A, (Jf.transpose(1, 2) @ resid[..., None]).squeeze(-1)) * col * free
+    step = _held_joints_step(Js, free, resid, lam2, eye) * col * free
     # the largest fraction of the free joints' step that keeps each within its range (one
     # outside it and moving further out: no step)
     room = torch.where(step > 0, hi - q, lo - q) / dt
@@ -278,6 +285,7 @@ def _never_opposed(qd, locked, Js, x, col, lam2, eye, q, lo, hi, dt):
     cand = qd_back + step * frac.amin(dim=1, keepdim=True)
     got_c = (Js @ (cand / col)[..., None]).squeeze(-1)
     # compared as cosines: the common speed scale applied after this keeps them
+    tiny = torch.finfo(qd.dtype).tiny
     cos = agree / got.norm(dim=-1).clamp_min(tiny)
     cos_c = (got_c * x).sum(-1) / got_c.norm(dim=-1).clamp_min(tiny)
     use = opposed & (cos_c > cos)
@@ -666,17 +674,11 @@ class RobotKinematics(nn.Module):
         lam2 = damping**2 * (1.0 - ratio**2)
         for it in range(n + 1):
             if it == 0:
-                A, resid = A_full, x
+                rhs = (Js.transpose(1, 2) @ x[..., None]).squeeze(-1)
+                qds = torch.linalg.solve(A_full + lam2[:, None, None] * eye, rhs)
             else:
-                free = (~locked).to(q.dtype)
-                Jf = Js * free[:, None, :]
                 resid = x - (Js @ (qd_locked / col)[..., None]).squeeze(-1)
-                # locked joints get a unit diagonal (their columns are zero): they decouple
-                A = Jf.transpose(1, 2) @ Jf + torch.diag_embed(1.0 - free)
-            Areg = A + lam2[:, None, None] * eye
-            Jt = Js if it == 0 else Jf
-            rhs = (Jt.transpose(1, 2) @ resid[..., None]).squeeze(-1)
-            qds = torch.linalg.solve(Areg, rhs)
+                qds = _held_joints_step(Js, (~locked).to(q.dtype), resid, lam2, eye)
             qd = torch.where(locked, qd_locked, qds * col)
             q_pred = q + qd * dt
             over = (q_pred > hi) & ~locked
