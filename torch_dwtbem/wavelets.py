@@ -371,13 +371,8 @@ def _check_coeffs1d(coeffs) -> None:
         raise ShapeError(f"coeffs[0]: expected a floating tensor (..., n), got {_desc(a)}")
     lead, n = a.shape[:-1], a.shape[-1]
     details = coeffs[1:]
-    if len(details) > 1 and all(isinstance(d, Tensor) for d in details) \
-            and a.shape != details[0].shape and all(
-                d.shape[:-1] == details[0].shape[:-1]
-                and d.shape[-1] == details[0].shape[-1] << k for k, d in enumerate(details)):
-        # the details agree among themselves: cA_J is the odd one out
-        raise ShapeError(f"coeffs[0]: expected {tuple(details[0].shape)} (the shape of cD_J, "
-                         f"coeffs[1], and of the other details), got {tuple(a.shape)}")
+    if all(isinstance(d, Tensor) for d in details):
+        _check_approximation(a, [[d.shape] for d in details], 1)
     for i, d in enumerate(details, start=1):
         if not isinstance(d, Tensor):
             raise ShapeError(f"coeffs[{i}]: expected a tensor, got {type(d).__name__}")
@@ -493,7 +488,9 @@ def _check_coeffs2d(coeffs) -> None:
     if not isinstance(a, Tensor) or a.ndim < 2 or not a.is_floating_point():
         raise ShapeError(f"coeffs[0]: expected a floating tensor (..., h, w), got {_desc(a)}")
     lead, (h, w) = a.shape[:-2], a.shape[-2:]
-    _check_approximation2d(a, coeffs[1:])
+    if all(isinstance(det, (tuple, list)) and len(det) == 3
+           and all(isinstance(b, Tensor) for b in det) for det in coeffs[1:]):
+        _check_approximation(a, [[b.shape for b in det] for det in coeffs[1:]], 2)
     for i, det in enumerate(coeffs[1:], start=1):
         if not isinstance(det, (tuple, list)) or len(det) != 3:
             raise ShapeError(f"coeffs[{i}]: expected a tuple (cH, cV, cD), got {_desc(det)}")
@@ -509,22 +506,21 @@ def _check_coeffs2d(coeffs) -> None:
         h, w = 2 * h, 2 * w
 
 
-def _check_approximation2d(a: Tensor, details) -> None:
-    """cA_J blamed when it alone disagrees: at least two levels of details whose bands agree
-    among themselves (each level twice the previous size) but not with cA_J."""
-    if len(details) < 2 or not all(
-            isinstance(det, (tuple, list)) and len(det) == 3
-            and all(isinstance(b, Tensor) for b in det) for det in details):
+def _check_approximation(a: Tensor, levels: list, dims: int) -> None:
+    """cA_J blamed when it alone disagrees: at least two levels of details whose band shapes
+    (``levels``: per level, its bands' shapes) agree among themselves, each level twice the
+    previous size in the last ``dims`` dims, but not with cA_J."""
+    if len(levels) < 2:
         return
-    first = details[0][0].shape
-    if a.shape == first:
+    first = tuple(levels[0][0])
+    if tuple(a.shape) == first:
         return
-    for k, det in enumerate(details):
-        want = (*first[:-2], first[-2] << k, first[-1] << k)
-        if any(tuple(b.shape) != want for b in det):
+    for k, shapes in enumerate(levels):
+        want = (*first[:-dims], *(size << k for size in first[-dims:]))
+        if any(tuple(shape) != want for shape in shapes):
             return
-    raise ShapeError(f"coeffs[0]: expected {tuple(first)} (the shape of the level-J bands, "
-                     f"coeffs[1], and of the other details), got {tuple(a.shape)}")
+    raise ShapeError(f"coeffs[0]: expected {first} (the shape of the level-J details, "
+                     f"coeffs[1], and of the other levels' details), got {tuple(a.shape)}")
 
 
 def _idwt2d(coeffs, path: str, weight: Tensor | None) -> Tensor:
