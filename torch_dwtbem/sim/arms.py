@@ -17,14 +17,8 @@ import torch
 from torch import Tensor
 
 from .._checks import ShapeError, as_float_tensor, check_finite, check_shape
-from ..robot import (
-    PSM,
-    _positive_option,
-    psm_base_pose_for,
-    psm_nominal_joints,
-    rotation_log,
-    twist_world_to_base,
-)
+from ..robot import PSM, psm_base_pose_for, psm_nominal_joints, rotation_log, twist_world_to_base
+from ..robot.kinematics import _positive_option
 
 __all__ = ["PSMRig"]
 
