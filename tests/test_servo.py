@@ -789,7 +789,7 @@ def test_keep_inside_reaches_the_margin_on_concave_outlines():
     the margin (half a mean segment length) from every segment. One pass moves a point
     outside towards the centroid, which is not the normal: it can stay closer than the
     margin (or land by another element); the repeated test must fix every point."""
-    from torch_dwtbem.servo import _keep_inside
+    from torch_dwtbem.interior import _keep_inside
 
     g = torch.Generator().manual_seed(0)
     B, N, M = 500, 32, 6
@@ -823,7 +823,7 @@ def test_keep_inside_retests_moved_points_without_their_round_off():
     them round again: the repeated test allows 1e-9 of h. What it flags then is closer by
     far more than round-off (near a corner, h from one edge is closer to the next), and the
     strict test flags those plus the round-off ones."""
-    from torch_dwtbem.servo import _closest_on_segments, _keep_inside_once
+    from torch_dwtbem.interior import _closest_on_segments, _keep_inside_once
 
     g = torch.Generator().manual_seed(1)
     B, N, M = 64, 32, 8
@@ -937,7 +937,7 @@ def test_keep_inside_leaves_no_point_outside_a_u_shape():
     an arm's inner wall, outside, stepped towards the centroid stays outside at every pass
     (the BEM then refused it). The fallback steps in along the inward normal instead."""
     from torch_dwtbem.bem import BEM, Boundary
-    from torch_dwtbem.servo import _inside_polygon, _keep_inside
+    from torch_dwtbem.interior import _inside_polygon, _keep_inside
 
     def densify(corners, n=8):  # counter-clockwise corners -> n nodes per edge
         c = torch.tensor(corners, dtype=D)
@@ -962,7 +962,7 @@ def test_keep_inside_grid_clears_the_side_walls_of_a_tilted_slab():
     tilted 40 degrees to the view, where the grid's own plane is the wrong one to test in."""
     from torch_dwtbem.bem import Boundary
     from torch_dwtbem.bem.distance import point_element_distance
-    from torch_dwtbem.servo import _keep_inside_grid
+    from torch_dwtbem.interior import _keep_inside_grid
 
     g = torch.Generator().manual_seed(1)
     n, B, M = 8, 50, 6
