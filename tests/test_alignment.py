@@ -18,7 +18,6 @@ from torch_dwtbem._checks import ShapeError
 from torch_dwtbem.alignment import (
     Aligner,
     Alignment,
-    _shift_scores,
     align,
     align_contours,
     fourier_shift,
@@ -27,6 +26,7 @@ from torch_dwtbem.alignment import (
     procrustes,
     shift_mask,
 )
+from torch_dwtbem.alignment.contours import _shift_scores
 
 try:
     from torch_dwtbem.signals import ShapeSignal

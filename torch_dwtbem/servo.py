@@ -44,17 +44,10 @@ from ._checks import (
     check_power_of_two_divisible,
     check_shape,
 )
-from .alignment import (
-    Alignment,
-    _align,
-    _channel_sum,
-    _check_shifts,
-    _check_signals,
-    _cyclic_correspondence,
-    _fourier_shift,
-    _require_mass,
-    _shift_mask,
-)
+from .alignment import Alignment
+from .alignment._common import _channel_sum, _require_mass
+from .alignment.cyclic import _check_shifts, _cyclic_correspondence, _fourier_shift, _shift_mask
+from .alignment.signal import _align, _check_signals
 from .bem import BEM, Boundary, local_rotation
 from .descriptors import WaveletShape
 from .estimation import PoissonEstimator
