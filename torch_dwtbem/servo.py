@@ -47,7 +47,7 @@ from ._checks import (
 from .alignment import Alignment
 from .alignment._common import _channel_sum, _require_mass
 from .alignment.cyclic import _check_shifts, _cyclic_correspondence, _fourier_shift, _shift_mask
-from .alignment.signal import _align, _check_signals
+from .alignment.hierarchical import _align, _check_signals
 from .bem import BEM, Boundary, local_rotation
 from .descriptors import WaveletShape
 from .estimation import PoissonEstimator

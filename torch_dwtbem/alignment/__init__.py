@@ -19,15 +19,15 @@ similarity), :func:`kabsch` (rigid, 3D curves and surfaces), :func:`ncc`. Signal
 
 Modules: :mod:`.cyclic` (fractional cyclic shifts and the FFT correspondence of contours),
 :mod:`.contours` (:func:`align_contours`), :mod:`.rigid` (:func:`procrustes`, :func:`kabsch`,
-:func:`ncc`), :mod:`.signal` (:func:`align`, :class:`Aligner`); :mod:`._common` holds the
+:func:`ncc`), :mod:`.hierarchical` (:func:`align`, :class:`Aligner`); :mod:`._common` holds the
 :class:`Transform` record and shared helpers.
 """
 
 from ._common import Transform
 from .contours import align_contours
 from .cyclic import cyclic_correspondence, fourier_shift, shift_mask
+from .hierarchical import Aligner, Alignment, align
 from .rigid import kabsch, ncc, procrustes
-from .signal import Aligner, Alignment, align
 
 __all__ = [
     "Alignment",
