@@ -9,8 +9,8 @@ One control step (method.md section 6), batched over B scenes::
         command = gain * sat(A(nu) du)        per-gripper displacement for this step
 
 Directions: the alignment maps current onto target (:mod:`torch_dwtbem.alignment`), so the
-alignment angle is the rotation the tissue still has to make and ``du`` is the motion the boundary has to
-make. Rigid rotations and scalings are *not* removed from ``du``: A reproduces rigid motions
+alignment angle is the rotation the tissue still has to make and ``du`` is the motion the
+boundary has to make. Rigid rotations and scalings are *not* removed from ``du``: A reproduces rigid motions
 exactly, so the BEM turns a rotated target into the gripper translations that rotate the
 tissue. The alignment angle (2D) / rotation (3D) additionally drives each gripper's own
 rotation when ``rotation_gain > 0`` (or the local rotation of the BEM field at the gripper,
