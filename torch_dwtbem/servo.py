@@ -10,10 +10,10 @@ One control step (method.md section 6), batched over B scenes::
 
 Directions: the alignment maps current onto target (:mod:`torch_dwtbem.alignment`), so the
 alignment angle is the rotation the tissue still has to make and ``du`` is the motion the
-boundary has to make. Rigid rotations and scalings are *not* removed from ``du``: A reproduces rigid motions
-exactly, so the BEM turns a rotated target into the gripper translations that rotate the
-tissue. The alignment angle (2D) / rotation (3D) additionally drives each gripper's own
-rotation when ``rotation_gain > 0`` (or the local rotation of the BEM field at the gripper,
+boundary has to make. Rigid rotations and scalings are *not* removed from ``du``: A reproduces
+rigid motions exactly, so the BEM turns a rotated target into the gripper translations that
+rotate the tissue. The alignment angle (2D) / rotation (3D) additionally drives each gripper's
+own rotation when ``rotation_gain > 0`` (or the local rotation of the BEM field at the gripper,
 ``rotation_source="bem"``); for image feedback a Procrustes scale != 1 gives a relative motion
 along the viewing axis (``ServoCommand.approach``; the caller multiplies it by the gripper's
 depth).
