@@ -1,6 +1,6 @@
 """One full DWT-BEM control step for a contour, beside the plant step and the render.
 
-    python benchmarks/bench_servo.py [--threads 1] [--repeats 30]
+    python benchmarks/bench_servo.py [--threads 1] [--batch-threads N] [--repeats 30]
 
 Observation to command (Q fixed at J: no coarse-to-fine refinement during the timing):
 the outline points (P, 2) in pixels -> ShapeSignal (N = 256) ->
@@ -9,6 +9,8 @@ points -> command, float64 on the CPU. Measured for one scene (target: at most 2
 and a batch of B = 256 (target: at least 5,000 steps per second), with the fixed law
 (``adapt_gain=False``, no estimator), with the default online gain + nu estimation, and with
 the fixed law's boundary response corrected online (``model_update="broyden"``).
+The B = 256 rows are timed again with ``--batch-threads`` torch threads (default: every CPU
+core; a batched evaluation on a CPU would use them), beside the ``--threads`` ones.
 In the same run: one linear plant step (B = 256), one Neo-Hookean step (one scene) and one
 silhouette render + contour of the liver, so the ratios say where a loop spends its time.
 """
@@ -16,6 +18,7 @@ silhouette render + contour of the liver, so the ratios say where a loop spends 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -38,9 +41,19 @@ def median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
+def _cores() -> int:
+    """CPU cores this process may run on (the affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--batch-threads", type=int, default=_cores(),
+                        help="threads for the second timing of the B = 256 rows "
+                             "(default: the CPU count; <= --threads skips it)")
     parser.add_argument("--repeats", type=int, default=30)
     a = parser.parse_args()
     torch.set_num_threads(a.threads)
@@ -59,30 +72,40 @@ def main() -> None:
 
     print(f"control step, contour N=256, J=3, G=3, float64, {a.threads} thread(s)")
     results = {}
-    for label, kw in (("fixed law", dict(adapt_gain=False, estimator=None)),
-                      ("online gain + nu", {}),
-                      ("fixed + broyden", dict(adapt_gain=False, estimator=None,
-                                               model_update="broyden"))):
+    configs = (("fixed law", dict(adapt_gain=False, estimator=None)),
+               ("online gain + nu", {}),
+               ("fixed + broyden", dict(adapt_gain=False, estimator=None,
+                                        model_update="broyden")))
+
+    def time_step(kw: dict, B: int) -> float:
+        servo = ShapeServo(levels=3, gain=2.0, max_step=60.0, coarse_to_fine=False, **kw)
+        obs = obs1.expand(B, -1, -1).contiguous()
+        tgt = ShapeSignal(target1.values.expand(B, -1, -1), target1.mask.expand(B, -1),
+                          target1.completeness.expand(B), "contour")
+        pts = grip_px.expand(B, -1, -1).contiguous()
+
+        # a slightly different observation each call, as in a loop (prepared outside the
+        # timing: shifting 256 x 2079 points is the camera's work, not the step's)
+        frames = [obs + 0.01 * k for k in range(1, 5)]
+
+        def step(servo=servo, frames=frames, tgt=tgt, pts=pts, calls=[0]):  # noqa: B006
+            calls[0] += 1
+            cur = ShapeSignal.contour(frames[calls[0] % len(frames)], 256)
+            servo(cur, tgt, pts)
+
+        return median_time(step, a.repeats if B == 1 else max(3, a.repeats // 5))
+
+    for label, kw in configs:
         for B in (1, 256):
-            servo = ShapeServo(levels=3, gain=2.0, max_step=60.0, coarse_to_fine=False, **kw)
-            obs = obs1.expand(B, -1, -1).contiguous()
-            tgt = ShapeSignal(target1.values.expand(B, -1, -1), target1.mask.expand(B, -1),
-                              target1.completeness.expand(B), "contour")
-            pts = grip_px.expand(B, -1, -1).contiguous()
-
-            # a slightly different observation each call, as in a loop (prepared outside the
-            # timing: shifting 256 x 2079 points is the camera's work, not the step's)
-            frames = [obs + 0.01 * k for k in range(1, 5)]
-
-            def step(servo=servo, frames=frames, tgt=tgt, pts=pts, calls=[0]):  # noqa: B006
-                calls[0] += 1
-                cur = ShapeSignal.contour(frames[calls[0] % len(frames)], 256)
-                servo(cur, tgt, pts)
-
-            t = median_time(step, a.repeats if B == 1 else max(3, a.repeats // 5))
-            results[(label, B)] = t
-            rate = B / t
-            print(f"  {label:17s} B={B:4d}: {1e3 * t:8.2f} ms per call, {rate:9.0f} steps/s")
+            t = results[(label, B)] = time_step(kw, B)
+            print(f"  {label:17s} B={B:4d}: {1e3 * t:8.2f} ms per call, {B / t:9.0f} steps/s")
+    if a.batch_threads > a.threads:
+        torch.set_num_threads(a.batch_threads)
+        for label, kw in configs[:2]:
+            t = results[(label, 256, "batch")] = time_step(kw, 256)
+            print(f"  {label:17s} B= 256: {1e3 * t:8.2f} ms per call, {256 / t:9.0f} steps/s "
+                  f"({torch.get_num_threads()} threads)")
+        torch.set_num_threads(a.threads)
 
     lin = Scene(mesh, "linear", batch_size=256)
     d = torch.full((256, 3, 3), 1e-3, dtype=torch.float64)
@@ -101,8 +124,12 @@ def main() -> None:
     print("targets: single scene <= 2 ms median ->",
           "met" if single <= 2e-3 else f"NOT met ({1e3 * single:.2f} ms)")
     rate = 256 / results[("fixed law", 256)]
-    print("         B=256 >= 5,000 steps/s      ->",
+    print(f"         B=256 >= 5,000 steps/s      -> {a.threads} thread(s):",
           "met" if rate >= 5000 else f"NOT met ({rate:.0f} steps/s)")
+    if ("fixed law", 256, "batch") in results:
+        rate = 256 / results[("fixed law", 256, "batch")]
+        print(f"                                        {a.batch_threads} threads:",
+              f"met ({rate:.0f} steps/s)" if rate >= 5000 else f"NOT met ({rate:.0f} steps/s)")
     np.set_printoptions(precision=3)
 
 
