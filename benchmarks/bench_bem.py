@@ -14,13 +14,16 @@ Gauss-Legendre points, the 2D self term in closed form, a Duffy-type rule for th
 term), as ratios. Median of repeats after a warm-up. The reference is not the library's code:
 it is what a direct implementation would do.
 
-Usage: ``python benchmarks/bench_bem.py [--threads 1] [--repeats 15]``
+The B = 256 batch is timed again with ``--batch-threads`` threads (default: every CPU core).
+
+Usage: ``python benchmarks/bench_bem.py [--threads 1] [--batch-threads N] [--repeats 15]``
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
 
 import numpy as np
@@ -195,9 +198,19 @@ POINTS_3D = torch.tensor([[0.03, 0.04, -0.02], [0.05, 0.05, -0.03], [0.07, 0.06,
                          dtype=torch.float64)
 
 
+def _cores() -> int:
+    """CPU cores this process may run on (the affinity mask where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--batch-threads", type=int, default=_cores(),
+                    help="threads for a second timing of the B = 256 batch (default: the "
+                         "CPU count; <= --threads skips it)")
     ap.add_argument("--repeats", type=int, default=15)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -243,6 +256,12 @@ def main() -> None:
           f"x{t_np_b / t_parts:7.1f}")
     print(f"  parts.jacobian(nu) only           {t_nu * 1e3:8.2f} ms = {B / t_nu:9.0f} /s")
     print(f"  NumPy reference (B x one scene)   {t_np_b * 1e3:8.1f} ms = {1 / t_np:9.0f} /s")
+    if args.batch_threads > args.threads:  # the batch on every core (restored after)
+        torch.set_num_threads(args.batch_threads)
+        t_bt = median_time(lambda: bem.jacobian(Boundary.polyline(nb, True), pb), max(3, R // 3))
+        torch.set_num_threads(args.threads)
+        print(f"  BEM.jacobian, {args.batch_threads} threads          {t_bt * 1e3:8.2f} ms = "
+              f"{B / t_bt:9.0f} /s")
 
     # 3D surface grid
     sn, sf = surface_grid()
