@@ -100,7 +100,7 @@ def test_stacked_surrogate_window_equals_step_by_step(scale, beta):
     # a window of surrogates on the same nodes is evaluated in one fused pass: the objective,
     # residuals and gain equal the step-by-step evaluation to round-off (the fused reduction
     # over the Chebyshev nodes may add in another order)
-    from torch_dwtbem.estimation import _golden, _Problem
+    from torch_dwtbem.estimation.fit import _golden, _Problem
 
     gen = torch.Generator().manual_seed(11)
     parts, dus, dps = make_steps(TRUE, k=5, gen=gen, noise=0.05, gain=1.7)
