@@ -29,3 +29,37 @@ def test_check_shape_binds_and_reports():
         check_shape([1, 2], ["N"], "x")
     with pytest.raises(ShapeError, match=r"d: expected \(5, 2\|3\), got \(5, 4\)"):
         check_shape(torch.zeros(5, 4), ["N", "2|3"], "d")
+
+
+# modules split into packages (sessions 18-19) keep their import paths: every name of each
+# module's __all__ resolves, and is the object its new home defines
+_SPLIT = {
+    "torch_dwtbem.robot": ("urdf", "kinematics", "frames", "simulated", "dvrk"),
+    "torch_dwtbem.sim.camera": ("pinhole", "occluders", "render", "observe", "sensor"),
+    "torch_dwtbem.alignment": ("_common", "cyclic", "contours", "rigid", "hierarchical"),
+    "torch_dwtbem.estimation": ("fit", "online"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(_SPLIT))
+def test_split_modules_keep_their_public_names(name):
+    import importlib
+
+    module = importlib.import_module(name)
+    homes = [importlib.import_module(f"{name}.{sub}") for sub in _SPLIT[name]]
+    assert module.__all__, name
+    for public in module.__all__:
+        obj = getattr(module, public)
+        owners = [h for h in homes if getattr(h, public, None) is obj]
+        assert owners, f"{name}.{public} is defined in none of {_SPLIT[name]}"
+
+
+def test_contract_names_resolve_from_their_documented_modules():
+    """The names architecture.md's contract calls, from the modules it names."""
+    from torch_dwtbem import BEM, ShapeSignal, haar_dwt1d  # noqa: F401
+    from torch_dwtbem.bem import Boundary  # noqa: F401
+    from torch_dwtbem.perception import contour_from_mask  # noqa: F401
+    from torch_dwtbem.robot import PSM
+    from torch_dwtbem.sim import Scene, TetMesh  # noqa: F401
+
+    assert callable(PSM.from_urdf) and callable(PSM.servo_cv)
