@@ -48,10 +48,11 @@ def test_split_modules_keep_their_public_names(name):
     module = importlib.import_module(name)
     homes = [importlib.import_module(f"{name}.{sub}") for sub in _SPLIT[name]]
     assert module.__all__, name
+    missing = object()
     for public in module.__all__:
         obj = getattr(module, public)
-        owners = [h for h in homes if getattr(h, public, None) is obj]
-        assert owners, f"{name}.{public} is defined in none of {_SPLIT[name]}"
+        owners = [h for h in homes if getattr(h, public, missing) is obj]
+        assert obj is not None and owners, f"{name}.{public} is defined in none of {_SPLIT[name]}"
 
 
 def test_contract_names_resolve_from_their_documented_modules():
