@@ -210,7 +210,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch-threads", type=int, default=_cores(),
                     help="threads for a second timing of the B = 256 batch (default: the "
-                         "CPU count; <= --threads skips it)")
+                         "cores this process may use; <= --threads skips it)")
     ap.add_argument("--repeats", type=int, default=15)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

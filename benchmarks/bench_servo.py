@@ -53,7 +53,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--batch-threads", type=int, default=_cores(),
                         help="threads for the second timing of the B = 256 rows "
-                             "(default: the CPU count; <= --threads skips it)")
+                             "(default: the cores this process may use; <= --threads skips it)")
     parser.add_argument("--repeats", type=int, default=30)
     a = parser.parse_args()
     torch.set_num_threads(a.threads)
