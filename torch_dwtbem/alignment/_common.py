@@ -9,7 +9,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from .._checks import ShapeError, check_finite, check_number
+from .._checks import ShapeError, check_finite, check_number, check_solver_dtype
 
 
 class Transform(NamedTuple):
@@ -149,3 +149,14 @@ def _check_search_options(levels, min_overlap) -> None:
     check_number(levels, "levels", "an int >= 0 (0: a search over every shift)", lambda v: v >= 0,
                  integer=True)
     check_number(min_overlap, "min_overlap", "a fraction in [0, 1]", lambda v: 0 <= v <= 1)
+
+
+def _check_pair(current: Tensor, target: Tensor) -> None:
+    """Current and target point sets: solver dtypes (float32 / float64), one dtype, finite."""
+    check_solver_dtype(current, "current")
+    if current.dtype != target.dtype:
+        raise ShapeError(
+            f"target: expected floating tensors of one dtype, got {current.dtype} and {target.dtype}"
+        )
+    check_finite(current, "current")
+    check_finite(target, "target")

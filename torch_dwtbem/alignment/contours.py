@@ -8,16 +8,15 @@ from torch import Tensor
 
 from .._checks import (
     ShapeError,
-    check_finite,
     check_flag,
     check_number,
     check_scenes,
     check_shape,
-    check_solver_dtype,
 )
 from ._common import (
     Transform,
     _block_mean,
+    _check_pair,
     _check_search_options,
     _corr,
     _levels_for,
@@ -168,13 +167,7 @@ def align_contours(
     check_flag(refine, "refine")
     check_flag(allow_scale, "allow_scale")
     check_number(iterations, "iterations", "an int >= 0", lambda v: v >= 0, integer=True)
-    check_solver_dtype(current, "current")
-    if current.dtype != target.dtype:
-        raise ShapeError(
-            f"target: expected floating tensors of one dtype, got {current.dtype} and {target.dtype}"
-        )
-    check_finite(current, "current")
-    check_finite(target, "target")
+    _check_pair(current, target)
     b, n = sizes["B"], sizes["N"]
     if n < 4:
         raise ShapeError(f"current: expected at least 4 samples, got {n}")

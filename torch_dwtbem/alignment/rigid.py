@@ -12,9 +12,8 @@ from .._checks import (
     check_flag,
     check_scenes,
     check_shape,
-    check_solver_dtype,
 )
-from ._common import Transform, _last_sum, _require_mass, _rot2, _weights
+from ._common import Transform, _check_pair, _last_sum, _require_mass, _rot2, _weights
 
 
 def _similarity(
@@ -44,13 +43,7 @@ def _similarity(
         target = target.reshape(target.shape[0], -1, target.shape[-1])
     sizes = check_shape(current, ["B", "N", "2|3"], "current")
     check_shape(target, ["B", "N", sizes.get("2|3", current.shape[-1])], "target", bind=sizes)
-    check_solver_dtype(current, "current")
-    if current.dtype != target.dtype:
-        raise ShapeError(
-            f"target: expected floating tensors of one dtype, got {current.dtype} and {target.dtype}"
-        )
-    check_finite(current, "current")
-    check_finite(target, "target")
+    _check_pair(current, target)
     b, n, d = current.shape
     w = _weights(weights, current, (b, n), "weights")
     return _similarity_fit(current, target, w, allow_scale, stats)
