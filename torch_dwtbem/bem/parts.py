@@ -4,8 +4,8 @@
 affine in a function of nu (``G = [(3 - 4nu) G_a + G_b] / (1 - nu)`` and likewise ``H``, the
 interior rows ``G_p``, ``H_p`` and optional gradient rows), so that
 ``A(nu) = G_p G^-1 H - H_p`` (in nodal columns) costs one batched solve and no quadrature,
-and autograd gives dA/dnu. :func:`~torch_dwtbem.bem.model.jacobian_parts` builds them; the
-model's documentation (:mod:`torch_dwtbem.bem.model`) explains the pieces.
+and autograd gives dA/dnu. :func:`~torch_dwtbem.bem.system.jacobian_parts` builds them; the
+system's documentation (:mod:`torch_dwtbem.bem.system`) explains the pieces.
 """
 
 from __future__ import annotations
