@@ -31,13 +31,14 @@ def test_check_shape_binds_and_reports():
         check_shape(torch.zeros(5, 4), ["N", "2|3"], "d")
 
 
-# modules split into packages (sessions 18-19) keep their import paths: every name of each
+# modules split into packages (session 19) keep their import paths: every name of each
 # module's __all__ resolves, and is the object its new home defines
 _SPLIT = {
     "torch_dwtbem.robot": ("urdf", "kinematics", "frames", "simulated", "dvrk"),
     "torch_dwtbem.sim.camera": ("pinhole", "occluders", "render", "observe", "sensor"),
     "torch_dwtbem.alignment": ("_common", "cyclic", "contours", "rigid", "hierarchical"),
     "torch_dwtbem.estimation": ("fit", "online"),
+    "torch_dwtbem.signals": ("resample", "fill", "shape_signal"),
 }
 
 

@@ -53,7 +53,8 @@ from .descriptors import WaveletShape
 from .estimation import PoissonEstimator
 from .interior import _keep_inside, _keep_inside_grid
 from .secant import SecantCorrection
-from .signals import ShapeSignal, _interp_at, fill_missing_1d, fill_missing_grid
+from .signals import ShapeSignal, fill_missing_1d, fill_missing_grid
+from .signals.resample import _interp_at
 from .wavelets import propagate_mask1d
 
 __all__ = ["ServoCommand", "ServoInfo", "ShapeServo", "correspond"]

@@ -19,7 +19,7 @@ from .._checks import (
     check_shape,
     check_solver_dtype,
 )
-from ..signals import _derived
+from ..signals._common import _derived
 from ._common import _arange, _channel_sum, _neighbours, _omega, _require_mass, _weights
 
 

@@ -16,7 +16,7 @@ from .._checks import (
     check_shape,
     check_solver_dtype,
 )
-from ..signals import _check_finite_cheap
+from ..signals._common import _check_finite_cheap
 from ._common import _block_mean, _channel_sum, _check_search_options, _levels_for, _require_mass
 from .contours import align_contours
 from .cyclic import _cyclic_correspondence, _fourier_shift, _shift_mask
