@@ -14,7 +14,8 @@ Gauss-Legendre points, the 2D self term in closed form, a Duffy-type rule for th
 term), as ratios. Median of repeats after a warm-up. The reference is not the library's code:
 it is what a direct implementation would do.
 
-The B = 256 batch is timed again with ``--batch-threads`` threads (default: every CPU core).
+The B = 256 batch is timed again with ``--batch-threads`` threads (default: torch's own thread
+count, one per core).
 
 Usage: ``python benchmarks/bench_bem.py [--threads 1] [--batch-threads N] [--repeats 15]``
 """
@@ -23,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import time
 
 import numpy as np
@@ -198,19 +198,12 @@ POINTS_3D = torch.tensor([[0.03, 0.04, -0.02], [0.05, 0.05, -0.03], [0.07, 0.06,
                          dtype=torch.float64)
 
 
-def _cores() -> int:
-    """CPU cores this process may run on (the affinity mask where the OS has one)."""
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0))
-    return os.cpu_count() or 1
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--batch-threads", type=int, default=_cores(),
-                    help="threads for a second timing of the B = 256 batch (default: the "
-                         "cores this process may use; <= --threads skips it)")
+    ap.add_argument("--batch-threads", type=int, default=torch.get_num_threads(),
+                    help="threads for a second timing of the B = 256 batch (default: torch's "
+                         "own thread count, one per core; <= --threads skips it)")
     ap.add_argument("--repeats", type=int, default=15)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

@@ -9,8 +9,9 @@ points -> command, float64 on the CPU. Measured for one scene (target: at most 2
 and a batch of B = 256 (target: at least 5,000 steps per second), with the fixed law
 (``adapt_gain=False``, no estimator), with the default online gain + nu estimation, and with
 the fixed law's boundary response corrected online (``model_update="broyden"``).
-The B = 256 rows are timed again with ``--batch-threads`` torch threads (default: every CPU
-core; a batched evaluation on a CPU would use them), beside the ``--threads`` ones.
+The B = 256 rows are timed again with ``--batch-threads`` torch threads (default: torch's own
+thread count, one per core, as a batched evaluation on a CPU would run), beside the
+``--threads`` ones.
 In the same run: one linear plant step (B = 256), one Neo-Hookean step (one scene) and one
 silhouette render + contour of the liver, so the ratios say where a loop spends its time.
 """
@@ -18,7 +19,6 @@ silhouette render + contour of the liver, so the ratios say where a loop spends 
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
 
@@ -41,19 +41,12 @@ def median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def _cores() -> int:
-    """CPU cores this process may run on (the affinity mask where the OS has one)."""
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0))
-    return os.cpu_count() or 1
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--batch-threads", type=int, default=_cores(),
-                        help="threads for the second timing of the B = 256 rows "
-                             "(default: the cores this process may use; <= --threads skips it)")
+    parser.add_argument("--batch-threads", type=int, default=torch.get_num_threads(),
+                        help="threads for the second timing of the B = 256 rows (default: "
+                             "torch's own thread count, one per core; <= --threads skips it)")
     parser.add_argument("--repeats", type=int, default=30)
     a = parser.parse_args()
     torch.set_num_threads(a.threads)
