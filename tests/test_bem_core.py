@@ -899,6 +899,37 @@ def test_module_moves_and_state_dicts_keep_nu_valid():
     assert "nu=meta" in repr(BEM().to("meta"))
 
 
+def test_state_dicts_load_across_learnable_and_fixed_nu():
+    """Fit nu with a learnable BEM, deploy it fixed (and back): the checkpoint's raw_nu or
+    nu_value is converted instead of failing as a missing and an unexpected key."""
+    nus = torch.tensor([0.2, 0.3, 0.4999], dtype=F64)
+    fixed = BEM(nu=torch.full((3,), 0.1, dtype=F64), learnable=False)
+    fixed.load_state_dict(BEM(nu=nus).state_dict())
+    torch.testing.assert_close(fixed.nu, nus, rtol=0, atol=1e-12)
+    learnable = BEM(nu=torch.full((3,), 0.1, dtype=F64))
+    learnable.load_state_dict(BEM(nu=nus, learnable=False).state_dict())
+    torch.testing.assert_close(learnable.nu.detach(), nus, rtol=0, atol=1e-12)
+    assert learnable.raw_nu.requires_grad and set(learnable.state_dict()) == {"raw_nu"}
+    # nested (a servo's BEM under its prefix), float32, and A equals the source model's
+    servo = ShapeServo(nu=0.1, learnable_nu=False).float()
+    servo.load_state_dict(ShapeServo(nu=0.35).float().state_dict())
+    assert servo.bem.nu.dtype == torch.float32
+    assert float(servo.bem.nu) == pytest.approx(0.35, abs=1e-7)
+    th = torch.linspace(0, 2 * math.pi, 17, dtype=F64)[:-1]
+    b = Boundary.polyline(torch.stack([th.cos(), th.sin()], -1)[None] * 50, True)
+    b3 = Boundary.polyline(b.nodes.expand(3, -1, -1), True)
+    A_fixed = fixed.jacobian(b3, PTS[None].expand(3, -1, -1))
+    A_src = torch.cat([BEM(nu=float(v), learnable=False).jacobian(b, PTS[None]) for v in nus])
+    torch.testing.assert_close(A_fixed, A_src, rtol=1e-10, atol=0)
+    # the checks still apply to a converted entry, under its own name
+    with pytest.raises(RuntimeError, match=r"nu_value: expected Poisson's ratio in \[0, 0.5\)"):
+        BEM().load_state_dict({"nu_value": torch.tensor(0.7, dtype=F64)})
+    with pytest.raises(RuntimeError, match="raw_nu: expected finite values"):
+        BEM(learnable=False).load_state_dict({"raw_nu": torch.tensor(float("inf"), dtype=F64)})
+    with pytest.raises(RuntimeError, match="size mismatch"):
+        BEM(learnable=False).load_state_dict(BEM(nu=nus).state_dict())
+
+
 def test_nu_and_closed_take_numpy_values():
     """BEM.jacobian(nu=np.array(0.3)) and Boundary.polyline(nodes, np.True_) were refused by
     the first version of the new checks (the old code took them)."""

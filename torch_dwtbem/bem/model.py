@@ -93,6 +93,29 @@ def _below_half(dtype: torch.dtype) -> float:
     return 0.5 - torch.finfo(dtype).eps / 2
 
 
+def _translate_nu_entry(state_dict: dict, prefix: str, learnable: bool) -> None:
+    """Let a learnable BEM load a fixed one's ``nu_value`` and a fixed BEM a learnable one's
+    ``raw_nu`` (fit nu by gradient, then deploy it fixed): the entry is replaced in place by
+    the other form, converted as the constructor and the ``nu`` property do (in float64; a
+    value that fails the checks is left as is, so they report it under its own name)."""
+    have, want = ("nu_value", "raw_nu") if learnable else ("raw_nu", "nu_value")
+    value = state_dict.get(prefix + have)
+    if prefix + want in state_dict or not isinstance(value, Tensor) or value.is_meta:
+        return
+    v = value.detach().to(torch.float64)
+    if learnable:
+        if not bool(((v >= 0) & (v < 0.5)).all()):
+            return
+        x = (2 * v).clamp(1e-12, 1 - 1e-12)
+        converted = torch.log(x) - torch.log1p(-x)
+    else:
+        if not bool(torch.isfinite(v).all()):
+            return
+        converted = (0.5 * torch.sigmoid(v)).clamp(max=_below_half(value.dtype))
+    del state_dict[prefix + have]
+    state_dict[prefix + want] = converted.to(value.dtype)
+
+
 def _checked_displacement(displacement, B: int, N: int, d: int) -> Tensor:
     """Nodal displacements (B, N, d) as a real floating tensor with finite values (arrays
     converted; complex refused: a cast would drop the imaginary part with only a warning)."""
@@ -121,7 +144,8 @@ class BEM(nn.Module):
         nu: initial Poisson's ratio in [0, 0.5): a float (one for all scenes, parameter shape
             ()) or a (B,) tensor (one per scene).
         learnable: nu = 0.5 sigmoid(raw) with raw an ``nn.Parameter``; False stores nu as a
-            buffer.
+            buffer. Either loads the other's state dict (``raw_nu`` and ``nu_value`` are
+            converted).
         regularization: None (plain Dirichlet solve) or alpha > 0 (lambda = alpha
             sigma_max(G)^2).
         regularizer: "difference" (traction differences between neighbouring elements) or
@@ -224,6 +248,7 @@ class BEM(nn.Module):
                               unexpected_keys, error_msgs):
         # a fixed nu is stored as is: one outside [0, 0.5) was loaded and clamped without a
         # word (a learnable raw_nu maps into (0, 0.5) whatever its value, unless non-finite)
+        _translate_nu_entry(state_dict, prefix, self.learnable)
         for name in ("nu_value", "raw_nu"):
             value = state_dict.get(prefix + name)
             if not isinstance(value, Tensor) or value.is_meta:
