@@ -5,7 +5,8 @@
 Prints: the linear fast path for B = 64 scenes (target <= 5 ms a step); one Neo-Hookean Newton
 iteration for one scene (target <= 100 ms) beside a reference iteration of the same size measured
 in the same run (scikit-fem's assembly of the linear-elastic stiffness + condense + SciPy's
-sparse solve), as a ratio; a Neo-Hookean 1 cm step per scene and its Newton iterations.
+sparse solve), as a ratio; the sparse LU of that iteration's tangent with the plant's symmetric
+ordering against SciPy's default; a Neo-Hookean 1 cm step per scene and its Newton iterations.
 """
 
 from __future__ import annotations
@@ -93,6 +94,19 @@ def main() -> None:
     print(f"neo_hookean: one Newton iteration {t_it * 1e3:.1f} ms (target <= 100 ms); "
           f"scikit-fem assembly + SciPy solve of the same size {t_ref * 1e3:.1f} ms; "
           f"ratio ours / reference = {t_it / t_ref:.2f}")
+
+    if nh.solver == "sparse":  # the factorisation alone: the plant's order against SciPy's
+        import scipy.sparse.linalg as spla
+
+        from torch_dwtbem._sparse import symmetric_splu
+
+        _, _, Ke = nh._element_terms(x, mu, lam, tangent=True, clamp=False)
+        K = nh._assemble_ff(Ke).tocsc()
+        t_sym = _median_time(lambda: symmetric_splu(K), args.repeats)
+        t_def = _median_time(lambda: spla.splu(K), args.repeats)
+        print(f"sparse LU of that tangent ({K.shape[0]} free DOFs): symmetric order "
+              f"{t_sym * 1e3:.1f} ms, SciPy's default (COLAMD) {t_def * 1e3:.1f} ms; "
+              f"ratio {t_def / t_sym:.2f}")
 
     move = torch.zeros(1, 3, 3, dtype=torch.float64, device=dev)
     move[..., 2] = 0.01

@@ -85,3 +85,33 @@ def test_3d_bem_batch_with_two_threads_equals_one_thread():
         torch.set_num_threads(n)
     assert 3 * f.shape[0] > _linalg._BATCHED_MAX_N
     torch.testing.assert_close(A2, A1, rtol=1e-10, atol=1e-12)
+
+
+def test_symmetric_splu_solves_the_plant_tangent_as_scipy_default_does():
+    """The plant's and the online-FEM baseline's sparse LU (a symmetric ordering): the same
+    solution as SciPy's default order on the liver's neo-Hookean tangent and on an
+    indefinite shift of it, with less fill."""
+    import numpy as np
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from torch_dwtbem._sparse import symmetric_splu
+    from torch_dwtbem.sim import Scene, TetMesh, default_mesh_path
+
+    scene = Scene(TetMesh.load(default_mesh_path("liver")), "neo_hookean")
+    x = scene._x[0].clone()
+    x[scene.free_nodes] += 1e-3 * torch.randn(len(scene.free_nodes), 3,
+                                              generator=torch.Generator().manual_seed(0),
+                                              dtype=torch.float64)
+    _, _, Ke = scene._element_terms(x, float(scene.mu[0]), float(scene.lam[0]), tangent=True,
+                                    clamp=False)
+    K = scene._assemble_ff(Ke).tocsc()
+    rhs = np.random.default_rng(0).standard_normal((K.shape[0], 3))
+    for M in (K, (K - 50.0 * sp.identity(K.shape[0])).tocsc()):  # SPD, then indefinite
+        lu, ref = symmetric_splu(M), spla.splu(M)
+        xs, xr = lu.solve(rhs), ref.solve(rhs)
+        backward = np.abs(M @ xs - rhs).max() / (abs(M).sum(1).max() * np.abs(xs).max())
+        assert backward < 1e-14  # (threshold 0 with no ordering: 1.6e-13)
+        assert np.abs(xs - xr).max() / np.abs(xr).max() < 1e-10
+    lu, ref = symmetric_splu(K), spla.splu(K)
+    assert lu.L.nnz + lu.U.nnz < 0.85 * (ref.L.nnz + ref.U.nnz)

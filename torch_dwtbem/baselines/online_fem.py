@@ -30,6 +30,7 @@ from torch import nn
 
 from .._checks import ShapeError, check_finite, check_number, check_shape
 from .._linalg import solve
+from .._sparse import symmetric_splu
 from ..secant import damped_solve
 from ._common import BaselineInfo, check_pair, check_signal, saturate
 
@@ -123,7 +124,7 @@ def gripper_responses(
     Args:
         nodes: (B, V, 3) linearisation configuration.
         tets: (T, 4); fixed: (K,) node ids; gripped: G index tensors of node ids.
-        solver: ``"sparse"`` (SciPy LU on the host), ``"dense"`` (torch, any device),
+        solver: ``"sparse"`` (SciPy LU on the host, as the plant's), ``"dense"`` (torch, any device),
             ``"auto"``: sparse on CPU, dense elsewhere.
 
     Returns:
@@ -164,7 +165,6 @@ def gripper_responses(
         out[:, free] = solve(kff, rhs)
     elif solver == "sparse":
         import scipy.sparse as sp
-        import scipy.sparse.linalg as spla
 
         ke = linear_tet_stiffness(nodes, tets, mu=mu, nu=nu).detach().cpu().numpy()
         dof = _dof_index(tets).cpu().numpy()
@@ -178,7 +178,7 @@ def gripper_responses(
             )
             kf = K[free_np]
             rhs = -(kf[:, dirs_np] @ ud_d)
-            sol = spla.splu(kf[:, free_np].tocsc()).solve(rhs)
+            sol = symmetric_splu(kf[:, free_np]).solve(rhs)
             out[b, free] = torch.as_tensor(sol, dtype=dt, device=dev)
     else:
         raise ValueError(f"solver: expected 'auto', 'sparse' or 'dense', got {solver!r}")

@@ -14,9 +14,10 @@ Solvers:
   linear prediction S(nu) du, PSD-clamped element tangents for the first iterations then the true
   tangent, a backtracking line search (energy Armijo or residual decrease, every element kept at
   det F > 0) and load steps (the move split in 2, 4, ... parts when a step fails). Global
-  assembly: scipy.sparse CSR + SuperLU on CPU (``solver="sparse"``, default on CPU: ~2,300 free
-  DOFs of the liver factor in a few tens of ms), dense torch solves on the scene's device
-  (``solver="dense"``, default on CUDA). Convergence: ||r_free|| <= rtol * ||r_0|| with r_0 the
+  assembly: scipy.sparse CSR + SuperLU on CPU with a symmetric ordering
+  (:mod:`torch_dwtbem._sparse`; ``solver="sparse"``, default on CPU: the liver's ~2,000 free
+  DOFs factor in ~20-30 ms), dense torch solves on the scene's device (``solver="dense"``,
+  default on CUDA). Convergence: ||r_free|| <= rtol * ||r_0|| with r_0 the
   residual of the step's load (gripped nodes moved, free nodes held at the previous
   equilibrium; the warm start's residual when that state is inverted), rtol = 1e-10.
 
@@ -34,6 +35,7 @@ import torch
 
 from .._checks import ShapeError, check_finite, check_number, check_shape
 from .._linalg import solve
+from .._sparse import symmetric_splu
 from .materials import (
     MATERIALS,
     MaterialName,
@@ -329,9 +331,7 @@ class Scene:
 
     def _solve(self, K, rhs: torch.Tensor) -> torch.Tensor:
         if self.solver == "sparse":
-            import scipy.sparse.linalg as spla
-
-            out = spla.splu(K.tocsc()).solve(rhs.detach().cpu().numpy())
+            out = symmetric_splu(K).solve(rhs.detach().cpu().numpy())
             return torch.as_tensor(out, dtype=torch.float64, device=rhs.device)
         return solve(K, rhs)
 
