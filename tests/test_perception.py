@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import cv2
 import numpy as np
@@ -64,12 +65,20 @@ def test_contour_from_mask_inputs_and_all():
     mask = np.zeros((100, 200), bool)
     mask[10:40, 10:50] = True  # 30 x 40
     mask[60:90, 100:190] = True  # 30 x 90, the largest
-    big = contour_from_mask(mask)
+    with pytest.warns(UserWarning, match=r"kept the largest of 2 regions .* \(44% of it\)"):
+        big = contour_from_mask(mask)  # a second region that large: is the organ split?
     assert big[:, 0].min() == 100 and big[:, 0].max() == 189 and shoelace(big) > 0
     both = contour_from_mask(mask.astype(np.uint8) * 7, all=True)
     assert len(both) == 2 and np.array_equal(both[0], big)
     assert abs(shoelace(both[1])) < abs(shoelace(both[0]))
-    np.testing.assert_array_equal(contour_from_mask(torch.from_numpy(mask).float()), big)
+    with pytest.warns(UserWarning, match="kept the largest"):
+        np.testing.assert_array_equal(contour_from_mask(torch.from_numpy(mask).float()), big)
+    speck = mask.copy()
+    speck[10:40, 10:50] = False
+    speck[10:20, 10:20] = True  # 100 px^2 against 2,581: dropped without a word
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_array_equal(contour_from_mask(speck), big)
     # outline points are pixel centres of the region's boundary, each step 1 px (8-connected)
     steps = np.abs(np.diff(np.vstack([big, big[:1]]), axis=0)).max(1)
     assert set(np.unique(steps)) == {1.0}

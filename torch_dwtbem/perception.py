@@ -89,6 +89,9 @@ def _check_sigma(smooth) -> float:
 
 
 # ----------------------------------------------------------------------------- contours
+_SPLIT_WARNING = 0.25  # a dropped region this large against the kept one warns
+
+
 def contour_from_mask(mask, *, all: bool = False, smooth: float = 0.0,
                       min_points: int = 4) -> np.ndarray | list[np.ndarray]:
     """Outer outline(s) of a binary mask as (x, y) pixel coordinates.
@@ -98,7 +101,8 @@ def contour_from_mask(mask, *, all: bool = False, smooth: float = 0.0,
     area in (x, y) image coordinates (counter-clockwise in a y-up view) keeping OpenCV's first
     point as the start, and is not closed (no repeated end point).
 
-    Outer outlines only: holes are ignored. Where the mask touches the image border the outline
+    Outer outlines only: holes are ignored. Without ``all``, dropping a region at least a
+    quarter the size of the one kept warns (an instrument across the organ splits its mask). Where the mask touches the image border the outline
     runs along the border (the organ is cut by the frame there; those samples are not its
     boundary: mask them out of the signal). A part thinner than about 2 px is traced there
     and back, with no area.
@@ -147,7 +151,17 @@ def contour_from_mask(mask, *, all: bool = False, smooth: float = 0.0,
         raise ShapeError(f"mask: expected a region with an outline of at least {min_points} "
                          f"pixels, got {'an empty mask' if not img.any() else 'none'} "
                          f"(shape {img.shape})")
-    outlines.sort(key=lambda p: -abs(_shoelace(p)))
+    areas = [abs(_shoelace(p)) for p in outlines]
+    order = np.argsort([-a for a in areas], kind="stable")
+    outlines = [outlines[i] for i in order]
+    if not all and len(outlines) > 1 and areas[order[1]] >= _SPLIT_WARNING * areas[order[0]]:
+        # a tool across the organ splits its mask: the largest piece alone is then half the
+        # organ, seen whole (completeness 1), and the servo chases a wrong outline
+        warnings.warn(
+            f"contour_from_mask: kept the largest of {len(outlines)} regions ({areas[order[0]]:.0f} px^2) "
+            f"and dropped one of {areas[order[1]]:.0f} px^2 ({areas[order[1]] / areas[order[0]]:.0%} "
+            f"of it): is the organ split by an instrument? all=True returns every region "
+            f"(join them, or mark the gap as hidden)", stacklevel=2)
     return outlines if all else outlines[0]
 
 
