@@ -926,6 +926,66 @@ def test_non_rigid_poses_and_non_finite_twists_are_refused(psm):
         psm.inverse_kinematics(mirrored, q)
 
 
+def test_calibrated_poses_to_six_decimals_or_in_float32_pass_the_rigid_check(psm):
+    """Found by a robotics user's audit: a hand-eye calibration rounded to 6 decimals or
+    given in float32 was refused as not rigid (a 1e-8 test after the cast to float64), with
+    a message that gave no numbers."""
+    T = psm_base_pose_for(torch.tensor([0.01, 0.02, 0.15], dtype=torch.float64),
+                          approach=(0.3, 0.2, 1.0))
+    tw = torch.tensor([[0.01, 0.0, 0.0, 0.0, 0.02, 0.0]], dtype=torch.float64)
+    want = twist_world_to_base(tw, T)
+    for given in (T.float(), torch.tensor(np.round(T.numpy(), 6))):
+        torch.testing.assert_close(twist_world_to_base(tw, given), want, rtol=0, atol=1e-8)
+    q = psm_nominal_joints(0.12).reshape(1, 6)
+    pose = psm.forward_kinematics(q)
+    rounded = torch.tensor(np.round(pose.numpy(), 6))
+    psm.inverse_kinematics(rounded, q + 0.01, reach_tolerance=(1e-5, 1e-5))
+    with pytest.raises(ShapeError, match=r"got \|R\^T R - I\| = 0.02, det R = 1.03.*"
+                                         r"transform 1.*torch.linalg.svd"):
+        twist_world_to_base(tw.expand(2, 6), torch.stack([T, 1.01 * T]))
+
+
+def test_cartesian_moves_to_unreachable_poses_raise_and_send_nothing(psm):
+    """Found by a robotics user's audit: move_cp to a pose given in mm sent the IK's
+    closest joints (insertion at its 0.24 m limit, 12 cm deeper) without a word."""
+    q0 = psm_nominal_joints(0.1).numpy() + 0.05
+    fake = FakeDVRKArm(q0)
+    adapter = DVRKArmAdapter(fake, psm, clock=FakeClock())
+    pose = adapter.measured_cp()[0]
+    in_mm = pose.clone()
+    in_mm[:3, 3] *= 1000
+    sim = SimulatedPSM(psm, psm_nominal_joints(0.1) + 0.05)
+    for command in (adapter.move_cp, adapter.servo_cp, sim.move_cp, sim.servo_cp):
+        with pytest.raises(ValueError, match=r"pose: not reached for arm 0.*check the units"):
+            command(in_mm)
+    assert fake.sent == [] and np.array_equal(fake.q, q0)  # nothing sent, nothing moved
+    torch.testing.assert_close(sim.measured_jp()[0], psm_nominal_joints(0.1) + 0.05)
+    near = pose.clone()
+    near[:3, 3] += torch.tensor([0.01, 0.005, -0.01], dtype=near.dtype)
+    adapter.move_cp(near).wait()
+    torch.testing.assert_close(adapter.measured_cp()[0], near, rtol=0, atol=1e-9)
+    # the IK alone keeps returning the closest joints unless asked to check
+    q = psm.inverse_kinematics(in_mm[None], torch.as_tensor(q0)[None])
+    assert float(q[0, 2]) == pytest.approx(float(psm.upper[2]))
+    with pytest.raises(ValueError, match="reach_tolerance: expected None or"):
+        psm.inverse_kinematics(pose[None], torch.as_tensor(q0)[None], reach_tolerance=(0, 1))
+
+
+def test_adapter_refuses_joint_readings_in_mm_or_degrees(psm):
+    """An arm reporting insertion in mm (120 for 0.12 m) was streamed from as is."""
+    q = psm_nominal_joints(0.12).numpy()
+    in_mm = q.copy()
+    in_mm[2] *= 1000
+    in_deg = np.degrees(q + 0.3)
+    for reading, joint in ((in_mm, "insertion"), (in_deg, "yaw")):
+        adapter = DVRKArmAdapter(FakeDVRKArm(reading), psm, clock=FakeClock())
+        with pytest.raises(ValueError, match=f"joint {joint} reads .*degrees or mm"):
+            adapter.measured_jp()
+        with pytest.raises(ValueError, match="degrees or mm"):
+            stream_twist(adapter, torch.zeros(6, dtype=torch.float64), 0.001)
+    assert DVRKArmAdapter(FakeDVRKArm(q), psm).measured_jp()[0].shape == (6,)
+
+
 def test_servo_cv_never_turns_against_the_command_when_joints_lock(psm):
     """Joints landing on their limits within one long step kept their landing velocities,
     and with three wrist joints locked the tool turned against the commanded rotation

@@ -17,7 +17,7 @@ from .._checks import (
     check_number,
 )
 from .kinematics import PSM, _positive_option
-from .simulated import _arm_rows, _JacobianView, _pose_rows
+from .simulated import REACH_TOLERANCE, _arm_rows, _JacobianView, _pose_rows
 
 # a servo command may cover twice the time since the previous one (DVRKArmAdapter)
 _SERVO_SLACK = 2.0
@@ -182,7 +182,23 @@ class DVRKArmAdapter:
             ts.append(r[1] if isinstance(r, tuple) and len(r) > 1 else None)
             vals.append(torch.as_tensor(np.asarray(_value(r), dtype=np.float64)))
         q = torch.stack(vals).to(dtype=self.psm.dtype, device=self.psm.device)
+        if q.dim() == 2 and q.shape[1] == self.psm.n_joints and bool(torch.isfinite(q).all()):
+            self._check_units(q, name)
         return q, ts[0]
+
+    def _check_units(self, q: torch.Tensor, name: str) -> None:
+        """Raise on joint readings (B, n) beyond a joint's limits by more than its whole
+        range: mm or degrees, not m and rad (streaming from them would command the same)."""
+        lo, hi = self.psm.lower.to(q), self.psm.upper.to(q)
+        width = hi - lo
+        far = (q < lo - width) | (q > hi + width)
+        if bool(far.any()):
+            b, j = [int(v) for v in torch.nonzero(far)[0]]
+            raise ValueError(
+                f"{name}: arm {b}'s joint {self.psm.joint_names[j]} reads {float(q[b, j]):.6g}, "
+                f"more than its whole range beyond its limits [{float(lo[j]):.4g}, "
+                f"{float(hi[j]):.4g}]: the adapter expects rad and m (is the arm reporting "
+                f"degrees or mm?)")
 
     def _q(self) -> torch.Tensor:
         q, _ = self._read("measured_jp")
@@ -337,8 +353,11 @@ class DVRKArmAdapter:
 
     def servo_cp(self, pose, **options: Any) -> None:
         """Cartesian servo command: this library's IK from the measured joints, then
-        :meth:`servo_jp` (refused like it when the pose is far)."""
+        :meth:`servo_jp` (refused like it when the pose is far; an unreachable pose raises
+        ValueError and sends nothing: ``options`` go to the IK, ``reach_tolerance`` (1e-4 m,
+        1e-3 rad) among them)."""
         q = self._q()
+        options.setdefault("reach_tolerance", REACH_TOLERANCE)
         self.servo_jp(self.psm.inverse_kinematics(_pose_rows(pose, q), q, **options))
 
     def move_jp(self, q) -> _AdapterMove:
@@ -348,8 +367,10 @@ class DVRKArmAdapter:
 
     def move_cp(self, pose, **options: Any) -> _AdapterMove:
         """Large Cartesian move: this library's IK from the measured joints, then
-        :meth:`move_jp` (the arms' own trajectory generator)."""
+        :meth:`move_jp` (the arms' own trajectory generator). An unreachable pose (or one in
+        mm, or in another frame) raises ValueError and sends nothing (see :meth:`servo_cp`)."""
         q = self._q()
+        options.setdefault("reach_tolerance", REACH_TOLERANCE)
         return self.move_jp(self.psm.inverse_kinematics(_pose_rows(pose, q), q, **options))
 
     def _each(self, name: str, *args):

@@ -79,15 +79,25 @@ def _check_rigid(T: torch.Tensor, name: str) -> None:
     right-handed rotation; last row 0 0 0 1): a scaled or sheared pose would silently scale
     twists or be chased by the IK."""
     check_finite(T, name)
-    tol = 1e-4 if T.dtype == torch.float32 else 1e-8
+    # loose enough for a calibration printed to 6 decimals (|R^T R - I| ~ 1e-6) or cast
+    # from float32 (~5e-8); a scale or shear that large changes a twist by 1e-5 at most
+    tol = 1e-4 if T.dtype == torch.float32 else 1e-5
     R = T[..., :3, :3]
     eye = torch.eye(3, dtype=T.dtype, device=T.device)
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=T.dtype, device=T.device)
-    ok = ((R.transpose(-1, -2) @ R - eye).abs().amax((-1, -2)) < tol) & (
-        torch.linalg.det(R) > 0) & ((T[..., 3, :] - bottom).abs().amax(-1) < tol)
+    ortho = (R.transpose(-1, -2) @ R - eye).abs().amax((-1, -2))
+    det = torch.linalg.det(R)
+    row = (T[..., 3, :] - bottom).abs().amax(-1)
+    ok = (ortho < tol) & (det > 0) & (row < tol)
     if not bool(ok.all()):
-        raise ShapeError(f"{name}: expected rigid transforms (orthonormal rotation, det +1, "
-                         f"last row 0 0 0 1)")
+        i = tuple(int(v) for v in torch.nonzero(~ok)[0]) if ok.dim() else ()
+        where = f" (transform {i[0] if len(i) == 1 else i})" if i else ""
+        raise ShapeError(
+            f"{name}: expected rigid transforms (orthonormal rotation, det +1, last row "
+            f"0 0 0 1, each to {tol:g}), got |R^T R - I| = {float(ortho[i]):.2g}, det R = "
+            f"{float(det[i]):.4g}, last row off by {float(row[i]):.2g}{where}. A calibrated "
+            f"rotation that is nearly orthonormal can be projected back: U, _, Vh = "
+            f"torch.linalg.svd(R); R = U @ Vh")
 
 
 def _positive_option(name: str, value, *, none: bool = False) -> float | None:
@@ -599,7 +609,9 @@ class RobotKinematics(nn.Module):
         return torch.minimum(torch.maximum(q + res.qdot * float(dt), lo), hi)
 
     def inverse_kinematics(self, pose: torch.Tensor, q0: torch.Tensor, *, iterations: int = 100,
-                           tolerance: float = 1e-12, **options: Any) -> torch.Tensor:
+                           tolerance: float = 1e-12,
+                           reach_tolerance: tuple[float, float] | None = None,
+                           **options: Any) -> torch.Tensor:
         """Joint positions reaching ``pose``: repeated limited DLS steps from ``q0``.
 
         Args:
@@ -607,14 +619,28 @@ class RobotKinematics(nn.Module):
             q0: (B, n) start configuration (the result stays in its branch).
             iterations: maximum number of DLS steps.
             tolerance: stop when every pose error (m and rad) is below it.
+            reach_tolerance: None, or (metres, radians): raise ValueError when the pose found
+                is farther than that from ``pose`` (an unreachable pose, or one in mm or in
+                another frame) instead of returning the closest joints found. The Cartesian
+                commands of :class:`SimulatedPSM` and :class:`DVRKArmAdapter` use
+                (1e-4, 1e-3).
 
         Returns:
-            (B, n) joint positions within limits (the closest found if unreachable).
+            (B, n) joint positions within limits (the closest found if unreachable and
+            ``reach_tolerance`` is None).
         """
         q = self._check_q(q0, "q0").clone()
         pose = as_float_tensor(pose, "pose").to(dtype=q.dtype, device=q.device)
         check_shape(pose, [q.shape[0], 4, 4], "pose")
         _check_rigid(pose, "pose")
+        if reach_tolerance is not None:
+            try:
+                reach_m, reach_rad = (float(v) for v in reach_tolerance)
+            except (TypeError, ValueError):
+                reach_m = reach_rad = math.nan
+            if not (reach_m > 0 and reach_rad > 0):  # (NaN fails too)
+                raise ValueError(f"reach_tolerance: expected None or (metres, radians) > 0, "
+                                 f"got {reach_tolerance!r}")
         # bounded steps (m, rad per iteration) keep far starts from jumping branches
         options.setdefault("max_joint_velocity", math.inf)
         options.setdefault("max_linear_speed", 0.02)
@@ -627,6 +653,22 @@ class RobotKinematics(nn.Module):
             if err.numel() == 0 or float(err.abs().max()) < tolerance:  # B = 0: nothing to do
                 break
             q = self.servo_cv(q, err, 1.0, **options)
+        if reach_tolerance is not None:
+            T = self._frames(q)[1]
+            dp = (pose[:, :3, 3] - T[:, :3, 3]).norm(dim=1)
+            dr = rotation_log(pose[:, :3, :3] @ T[:, :3, :3].transpose(1, 2)).norm(dim=1)
+            far = (dp > reach_m) | (dr > reach_rad)
+            if bool(far.any()):
+                b = int(torch.nonzero(far)[0, 0])
+                raise ValueError(
+                    f"pose: not reached for arm {b}: after {int(iterations)} IK steps the "
+                    f"closest joint positions found leave the tool tip "
+                    f"{float(dp[b]) * 1e3:.3g} mm and {float(dr[b]):.3g} rad from it "
+                    f"(reach_tolerance {reach_m:g} m, {reach_rad:g} rad). Poses are in metres, "
+                    f"in the arm's base frame (the remote centre of motion): check the units "
+                    f"and the frame, and that the pose lies within the joint limits; a "
+                    f"reachable pose far from the start (or near the RCM) may need more "
+                    f"iterations")
         return q
 
 

@@ -167,7 +167,10 @@ class SimulatedPSM:
         self.servo_jp(self._q + self._in_q(dq, "dq"))
 
     def servo_cp(self, pose, **options: Any) -> None:
-        """Cartesian command through IK (a few DLS iterations from the current joints)."""
+        """Cartesian command through IK (a few DLS iterations from the current joints); an
+        unreachable pose raises ValueError (``options`` go to the IK, ``reach_tolerance``
+        (1e-4 m, 1e-3 rad) among them)."""
+        options.setdefault("reach_tolerance", REACH_TOLERANCE)
         self.servo_jp(self.psm.inverse_kinematics(_pose_rows(pose, self._q), self._q,
                                                   **options))
 
@@ -178,8 +181,15 @@ class SimulatedPSM:
         self._qd = torch.zeros_like(self._q)
         return _Done()
 
-    def move_cp(self, pose) -> _Done:
-        return self.move_jp(self.psm.inverse_kinematics(_pose_rows(pose, self._q), self._q))
+    def move_cp(self, pose, **options: Any) -> _Done:
+        """Move to a pose through IK (as :meth:`servo_cp`: an unreachable pose raises)."""
+        options.setdefault("reach_tolerance", REACH_TOLERANCE)
+        return self.move_jp(self.psm.inverse_kinematics(_pose_rows(pose, self._q), self._q,
+                                                        **options))
+
+
+# (m, rad): how far the IK's pose may end from a Cartesian command's before it is refused
+REACH_TOLERANCE = (1e-4, 1e-3)
 
 
 def _arm_rows(q: torch.Tensor, batch_size: int, n: int, name: str) -> torch.Tensor:
