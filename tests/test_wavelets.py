@@ -21,7 +21,7 @@ from torch_dwtbem import (
     propagate_mask1d,
     propagate_mask2d,
 )
-from torch_dwtbem.wavelets import Detail2d
+from torch_dwtbem.wavelets import Detail2d, haar_filters2d
 
 PATHS_1D = ["slice", "conv", "matrix"]
 PATHS_2D = ["slice", "conv"]
@@ -245,6 +245,52 @@ def test_bad_inputs_raise_shape_error():
         haar_idwt2d([torch.full((1, 1), 3e38), (torch.full((1, 1), 3e38),) * 3])
     large = haar_dwt1d(torch.full((4,), 1e307, dtype=torch.float64), 2)  # no overflow
     assert bool(torch.isfinite(large[0]).all())
+
+
+def test_modules_cast_to_float64_keep_float64_filters():
+    """Found by an ML user's audit: ``.double()`` cast the float32-rounded sqrt(1/2) buffer
+    up, and the 1D conv path then ran at float32 accuracy (round trip 2.8e-7)."""
+    x = torch.randn(4, 2, 64, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    ref = pywt.wavedec(x.numpy(), "haar", level=3)
+    loaded = HaarDWT1d(3, path="conv").double()
+    loaded.load_state_dict(HaarDWT1d(3).state_dict())  # a float32 checkpoint
+    for fwd in (HaarDWT1d(3, path="conv").double(), HaarDWT1d(3, path="conv").to(torch.float64),
+                loaded):
+        assert fwd.weight.dtype == torch.float64
+        for got, want in zip(fwd(x), ref, strict=True):
+            np.testing.assert_allclose(got.numpy(), want, rtol=0, atol=1e-13)
+        inv = HaarIDWT1d(path="conv").double()
+        assert float((inv(fwd(x)) - x).abs().max()) < 1e-13
+    for two in (HaarDWT2d(2, path="conv").double(), HaarIDWT2d(path="conv").double()):
+        assert torch.equal(two.weight, haar_filters2d(torch.float64))
+    assert torch.equal(HaarDWT1d(2).double().float().weight, HaarDWT1d(2).weight)
+
+
+def test_slice_path_does_not_overflow_where_the_coefficients_fit():
+    """Its unscaled block sums reach 2^J |x| (the coefficients 2^(J/2) |x|): 64 float16
+    contours at ~1,100 px with J = 6 raised an overflow that 2 contours (matrix path) did
+    not."""
+    y = torch.full((1, 8), 20000.0, dtype=torch.float16)
+    for path in ("slice", "conv", "matrix"):
+        assert float(haar_dwt1d(y, 2, path=path)[0][0, 0]) == 40000.0
+    big = torch.full((1, 8), 1.2e38)
+    torch.testing.assert_close(haar_dwt1d(big, 3, path="slice")[0], haar_dwt1d(big, 3, path="conv")[0])
+    x = (1100 + 10 * torch.randn(64, 2, 256, generator=torch.Generator().manual_seed(0))).half()
+    few, many = HaarDWT1d(6)(x[:2]), HaarDWT1d(6)(x)  # matrix, then slice
+    for a, b in zip(few, many, strict=True):
+        torch.testing.assert_close(a.float(), b[:2].float(), rtol=2e-3, atol=8.0)
+
+
+def test_auto_path_follows_autocast_whatever_the_input_size():
+    """Under autocast the slicing path (elementwise ops) kept float32 while the conv and matrix
+    paths cast: the output dtype changed with the batch size."""
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        for x in (torch.randn(4, 2, 64), torch.randn(64, 2, 1024)):
+            c = HaarDWT1d(2)(x)
+            assert c[0].dtype == torch.bfloat16 and HaarIDWT1d()(c).dtype == torch.bfloat16
+        c2 = HaarDWT2d(2)(torch.randn(2, 3, 16, 16))
+        assert c2[0].dtype == torch.bfloat16 and HaarIDWT2d()(c2).dtype == torch.bfloat16
+    assert HaarDWT1d(2)(torch.randn(64, 2, 1024))[0].dtype == torch.float32
 
 
 def test_bad_coefficient_lists_raise():

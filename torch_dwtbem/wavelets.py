@@ -150,22 +150,31 @@ def _check_path(path: str, allowed=_PATHS) -> None:
         raise ShapeError(f"path: expected one of {allowed}, got {path!r}")
 
 
-def _check_output_finite(x: Tensor, out: list, name: str) -> None:
+def _bands(out: list) -> list[Tensor]:
+    return [out[0]] + [b for level in out[1:]
+                       for b in (level if isinstance(level, (tuple, list)) else (level,))]
+
+
+def _check_output_finite(x: Tensor, out: list, name: str, rescaled=None) -> list:
     """Cheap finiteness check of a transform ``out`` ([cA_J, details...], 2D details as
-    tuples) of ``x``: a NaN or inf anywhere in x reaches every band's sum, so only a band
-    whose sum is not finite (or overflowed) makes x itself be scanned; a finite x whose
+    tuples) of ``x``, returned: a NaN or inf anywhere in x reaches every band's sum, so only
+    a band whose sum is not finite (or overflowed) makes x itself be scanned; a finite x whose
     coefficients are not finite overflowed (values near the dtype's largest: a sum or a
-    difference of two of them) and is refused too, where inf used to come back."""
+    difference of two of them) and is refused too, where inf used to come back.
+    ``rescaled``: a callable recomputing ``out`` with every level scaled, tried first when
+    a finite x overflowed (the 1D slicing path's unscaled sums reach 2^J |x|, the
+    coefficients only 2^(J/2) |x|)."""
     if x.is_meta:  # (no values to check)
-        return
-    bands = [out[0]] + [b for level in out[1:]
-                        for b in (level if isinstance(level, (tuple, list)) else (level,))]
+        return out
     # one host read for all bands (a NaN or inf in any reaches the total)
-    if math.isfinite(float(torch.stack([b.detach().sum() for b in bands]).sum())):
-        return
+    if math.isfinite(float(torch.stack([b.detach().sum() for b in _bands(out)]).sum())):
+        return out
     check_finite(x, name)
-    for b in bands:
+    if rescaled is not None:
+        out = rescaled()
+    for b in _bands(out):
         _refuse_overflow(b, name)
+    return out
 
 
 def _refuse_overflow(out: Tensor, name: str) -> None:
@@ -178,7 +187,7 @@ def _refuse_overflow(out: Tensor, name: str) -> None:
 
 
 def _resolve_path(path: str, device: torch.device, work: int, n: int, dim: int,
-                  empty: bool = False) -> str:
+                  empty: bool = False, follow_autocast: bool = True) -> str:
     if empty:  # no values: the slicing path gives the empty outputs (conv cannot reshape them)
         return "slice"
     if path != "auto":
@@ -187,6 +196,10 @@ def _resolve_path(path: str, device: torch.device, work: int, n: int, dim: int,
         return "conv"
     if dim == 1 and n <= _MATRIX_MAX_N and work <= _MATRIX_MAX_WORK:
         return "matrix"
+    # under autocast the slicing path (elementwise ops) kept the input's dtype where conv and
+    # matmul cast: the output dtype changed with the input's size. "auto" follows autocast
+    if follow_autocast and torch.is_autocast_enabled(device.type):
+        return "conv"
     return "slice"
 
 
@@ -204,6 +217,20 @@ def _dwt1d_slice(x: Tensor, levels: int) -> list[Tensor]:
         details.append((even - odd).mul_(2.0 ** (-j / 2)))
         a = even + odd
     details.append(a.mul_(2.0 ** (-levels / 2)))
+    return details[::-1]
+
+
+def _dwt1d_slice_scaled(x: Tensor, levels: int) -> list[Tensor]:
+    # every level scaled by 1/sqrt(2): no intermediate exceeds the coefficients (used only
+    # where the unscaled sums overflowed: its last bits differ from _dwt1d_slice's)
+    details = []
+    a = x
+    for _ in range(levels):
+        v = a.unflatten(-1, (-1, 2))
+        even, odd = v[..., 0] * _S, v[..., 1] * _S
+        details.append(even - odd)
+        a = even + odd
+    details.append(a)
     return details[::-1]
 
 
@@ -311,22 +338,24 @@ def _dwt1d(x, levels, path: str, weight: Tensor | None, name: str = "x") -> list
     check_power_of_two_divisible(n, levels, name)
     _check_path(path)
     p = _resolve_path(path, x.device, x.numel() * n, n, 1, x.numel() == 0)
+    rescaled = None
     if p == "slice":
         out = _dwt1d_slice(x, levels)
+        rescaled = lambda: _dwt1d_slice_scaled(x, levels)  # noqa: E731
     elif p == "matrix":
         out = _dwt1d_matrix(x, levels)
     else:
         w = _pick_weight(weight, 1, x)
         out = _dwt1d_conv(x, levels, w)
-    _check_output_finite(x, out, name)
-    return out
+    return _check_output_finite(x, out, name, rescaled)
 
 
 def _dwt1d_unchecked(x: Tensor, levels: int) -> list[Tensor]:
     """:func:`_dwt1d` with path "auto" for a validated finite real (..., N) tensor and
     levels (internal hot paths: no checks, no finiteness scan)."""
     n = x.shape[-1]
-    p = _resolve_path("auto", x.device, x.numel() * n, n, 1, x.numel() == 0)
+    p = _resolve_path("auto", x.device, x.numel() * n, n, 1, x.numel() == 0,
+                      follow_autocast=False)
     if p == "slice":
         return _dwt1d_slice(x, levels)
     if p == "matrix":
@@ -658,7 +687,10 @@ def propagate_mask2d(mask: Tensor, levels: int, *, dtype: torch.dtype | None = N
 class _HaarBase(nn.Module):
     """Holds the conv filters as the buffer ``weight``; it is used when it matches the input's
     dtype and device (e.g. after ``.to(torch.float64)``), otherwise exact filters are built in
-    the input's dtype, so a float64 input never sees float32-rounded filters."""
+    the input's dtype, so a float64 input never sees float32-rounded filters. A cast
+    (``.double()``, ``.to(dtype)``) or a loaded state dict rebuilds the buffer exactly in
+    its new dtype: casting float32's rounded sqrt(1/2) up left the 1D conv path at float32
+    accuracy in float64."""
 
     weight: Tensor
 
@@ -666,8 +698,25 @@ class _HaarBase(nn.Module):
         super().__init__()
         _check_path(path, allowed)
         self.path = path
+        self._dim = dim
         w = haar_filters1d() if dim == 1 else haar_filters2d()
         self.register_buffer("weight", w)
+
+    def _exact_weight(self) -> None:
+        w = self._buffers.get("weight")
+        if isinstance(w, Tensor) and w.is_floating_point() and not w.is_meta:
+            with torch.no_grad():
+                w.copy_((haar_filters1d if self._dim == 1 else haar_filters2d)(
+                    torch.float64, w.device).to(w.dtype))
+
+    def _apply(self, fn, recurse=True):
+        out = super()._apply(fn, recurse)
+        self._exact_weight()
+        return out
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        super()._load_from_state_dict(*args, **kwargs)
+        self._exact_weight()
 
 
 class HaarDWT1d(_HaarBase):
