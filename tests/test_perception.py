@@ -18,6 +18,7 @@ from torch_dwtbem.perception import (
     contour_from_mask,
     curve_from_pixels,
     depth_to_points,
+    on_image_border,
     register_point_clouds,
 )
 from torch_dwtbem.signals import ShapeSignal
@@ -88,6 +89,26 @@ def test_contour_from_mask_inputs_and_all():
         contour_from_mask(np.zeros((2, 10, 10), bool))
     with pytest.raises(ShapeError, match="smooth"):
         contour_from_mask(mask, smooth=-1)
+
+
+def test_on_image_border_marks_the_outline_along_the_frame():
+    """An organ cut by the image's edge: the outline's run along the frame is not its
+    boundary; on_image_border finds exactly those points, as a visibility mask."""
+    m = np.zeros((80, 120), np.uint8)
+    cv2.ellipse(m, (100, 40), (40, 25), 0, 0, 360, 1, -1)  # cut at x = 119
+    c = contour_from_mask(m)
+    edge = on_image_border(c, m.shape)
+    assert set(c[edge, 0]) == {119.0} and edge.sum() == int(m[:, 119].sum())
+    assert not on_image_border(c + [-5, 0], m.shape).any()
+    assert on_image_border(c + [-5, 0], (80, 120, 3), margin=6).sum() >= edge.sum()
+    sig = ShapeSignal.contour(torch.as_tensor(c)[None], 64, torch.as_tensor(~edge)[None])
+    assert 0.6 < float(sig.completeness[0]) < 0.95
+    with pytest.raises(ShapeError, match=r"points: expected \(P, 2\)"):
+        on_image_border(np.zeros((4, 3)), m.shape)
+    with pytest.raises(ShapeError, match="image_shape"):
+        on_image_border(c, (80,))
+    with pytest.raises(ShapeError, match="margin"):
+        on_image_border(c, m.shape, margin=-1)
 
 
 def test_curve_from_pixels_orders_a_drawn_curve():

@@ -26,6 +26,7 @@ from ._checks import ShapeError, as_scalar, check_number
 
 __all__ = [
     "contour_from_mask",
+    "on_image_border",
     "curve_from_pixels",
     "depth_to_points",
     "register_point_clouds",
@@ -102,10 +103,11 @@ def contour_from_mask(mask, *, all: bool = False, smooth: float = 0.0,
     point as the start, and is not closed (no repeated end point).
 
     Outer outlines only: holes are ignored. Without ``all``, dropping a region at least a
-    quarter the size of the one kept warns (an instrument across the organ splits its mask). Where the mask touches the image border the outline
-    runs along the border (the organ is cut by the frame there; those samples are not its
-    boundary: mask them out of the signal). A part thinner than about 2 px is traced there
-    and back, with no area.
+    quarter the size of the one kept warns (an instrument across the organ splits its mask).
+    Where the mask touches the image border the outline runs along the border (the organ is
+    cut by the frame there; those samples are not its boundary: mask them out of the signal
+    with ``~on_image_border(points, mask.shape)``). A part thinner than about 2 px is traced
+    there and back, with no area.
 
     Args:
         mask: (H, W) bool, integer (non-zero = inside) or float (> 0.5 = inside) array/tensor.
@@ -163,6 +165,32 @@ def contour_from_mask(mask, *, all: bool = False, smooth: float = 0.0,
             f"of it): is the organ split by an instrument? all=True returns every region "
             f"(join them, or mark the gap as hidden)", stacklevel=2)
     return outlines if all else outlines[0]
+
+
+def on_image_border(points, image_shape, *, margin: float = 0.5) -> np.ndarray:
+    """(P,) bool: the (x, y) pixel ``points`` (P, 2) within ``margin`` px of the first or last
+    pixel centre of an image of shape (H, W[, C]): where :func:`contour_from_mask` runs along
+    the frame, not along the organ. Use ``~on_image_border(...)`` as the visibility mask of
+    :meth:`torch_dwtbem.signals.ShapeSignal.contour` (raise ``margin`` to about ``smooth``
+    for a smoothed outline, which leaves the frame gradually).
+
+    Example:
+        >>> m = np.zeros((40, 60), bool); m[10:30, 30:] = True  # cut by the right edge
+        >>> c = contour_from_mask(m)
+        >>> int(on_image_border(c, m.shape).sum())  # the 20 outline pixels on column 59
+        20
+    """
+    pts = _to_numpy(points, "points")
+    if pts.ndim != 2 or pts.shape[1] != 2 or not np.issubdtype(pts.dtype, np.number):
+        raise ShapeError(f"points: expected (P, 2) (x, y) pixel coordinates, got shape "
+                         f"{pts.shape}")
+    if len(image_shape) not in (2, 3) or any(int(v) < 1 for v in image_shape[:2]):
+        raise ShapeError(f"image_shape: expected (H, W) or (H, W, C), got {tuple(image_shape)}")
+    check_number(margin, "margin", "a number >= 0 [px]", lambda v: v >= 0)
+    H, W = int(image_shape[0]), int(image_shape[1])
+    x, y = pts[:, 0].astype(np.float64), pts[:, 1].astype(np.float64)
+    m = float(margin)
+    return (x <= m) | (y <= m) | (x >= W - 1 - m) | (y >= H - 1 - m)
 
 
 # ----------------------------------------------------------------------------- curves
