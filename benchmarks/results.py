@@ -8,6 +8,8 @@
 
 Each run writes docs/results/<name>.json, .md and .png; the script then rebuilds
 docs/results.md from all JSON files present (runs missing a file are listed as not run).
+Runs with other settings (``--scenes``, ``--max-iters``) need ``--out DIR``: their records
+and a results.md of their own go there, and the published ones are left alone.
 """
 
 from __future__ import annotations
@@ -20,7 +22,9 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-OUT = ROOT / "docs" / "results"
+PUBLISHED = ROOT / "docs" / "results"
+OUT = PUBLISHED  # where the records are read and written (main's --out)
+SCENES, MAX_ITERS = 20, 60  # the published rows' settings
 
 # name -> (section, bench arguments)
 BROYDEN = ["--servo-option", "model_update=broyden"]
@@ -270,6 +274,7 @@ def _correction_summary() -> list[str]:
     """DWT-BEM's success, final error and iterations with and without the correction, and
     the scenes paired (torch_dwtbem.compare), from the rows' JSON records (rows not run yet
     are left out)."""
+    from torch_dwtbem._checks import ShapeError
     from torch_dwtbem.compare import compare_records, format_number, format_scenes
 
     rows = []
@@ -284,7 +289,12 @@ def _correction_summary() -> list[str]:
             unit = rec["config"]["error_unit"]
             cells.append(f"{100 * m['success_rate']:.0f} %, {m['final_error_mean']:.3g} {unit}, "
                          f"{m['iterations_mean']:.1f} it")
-        r = compare_records(plain, corrected, methods=["dwt-bem"])["methods"]["dwt-bem"]
+        try:
+            r = compare_records(plain, corrected, methods=["dwt-bem"])["methods"]["dwt-bem"]
+        except ShapeError as e:  # (records of different runs, e.g. other scene counts)
+            rows.append(f"| {name} | {law} | {cells[0]} | {cells[1]} | not paired: {e} "
+                        "| | | |")
+            continue
         rows.append(f"| {name} | {law} | {cells[0]} | {cells[1]} | "
                     f"{format_scenes(r['gained'])} | {format_scenes(r['lost'])} | "
                     f"{r['lower']} / {r['higher']} | "
@@ -335,8 +345,17 @@ def _nu_spread(rec: dict) -> str:
     return line + "."
 
 
-def write_markdown() -> None:
+def write_markdown(scenes: int = SCENES, max_iters: int = MAX_ITERS) -> pathlib.Path:
+    """Rebuild the results page from the records in OUT: docs/results.md for the published
+    records, OUT/results.md for any other folder. Returns its path."""
+    published = OUT.resolve() == PUBLISHED.resolve()
+    page = ROOT / "docs" / "results.md" if published else OUT / "results.md"
+    figures = "results/" if published else ""  # figure links, relative to the page
+    shown = "docs/results/" if published else f"{OUT}/"
     lines = ["# Results", "", INTRO, ""]
+    if (scenes, max_iters) != (SCENES, MAX_ITERS):
+        lines += [f"**These rows were run with {scenes} scenes and at most {max_iters} "
+                  "iterations, not the published settings.**", ""]
     for section, title in SECTIONS.items():
         lines += [f"## {title}", ""]
         if section == "correction":
@@ -350,9 +369,10 @@ def write_markdown() -> None:
             lines.append(f"### {name}")
             lines.append("")
             # (the command as run() runs it, --json included: the option is required)
-            lines.append("`dwtbem bench " + " ".join([*args, "--scenes", "20", *_seed(args),
-                                                      "--threads", "1", "--json",
-                                                      f"docs/results/{name}.json"]) + "`")
+            extra = [] if max_iters == MAX_ITERS else ["--max-iters", str(max_iters)]
+            lines.append("`dwtbem bench " + " ".join([*args, "--scenes", str(scenes), *extra,
+                                                      *_seed(args), "--threads", "1", "--json",
+                                                      f"{shown}{name}.json"]) + "`")
             lines.append("")
             if not path.exists():
                 lines += ["(not run)", ""]
@@ -366,14 +386,16 @@ def write_markdown() -> None:
                          f"{_made_by(cfg)}")
             if section == "nu":
                 lines += ["", _nu_spread(rec)]
-            lines.append(f"![{name}](results/{name}.png)")
+            lines.append(f"![{name}]({figures}{name}.png)")
             lines.append("")
-        if section == "nu":
+        if section == "nu" and published:
             lines += _identifiability()
-    lines += _slab_models()
-    lines += ["## How these rows were made", "", HISTORY_TEXT, "",
-              *[f"- {item}" for item in HISTORY], ""]
-    (ROOT / "docs" / "results.md").write_text("\n".join(lines) + "\n")
+    if published:
+        lines += _slab_models()
+        lines += ["## How these rows were made", "", HISTORY_TEXT, "",
+                  *[f"- {item}" for item in HISTORY], ""]
+    page.write_text("\n".join(lines) + "\n")
+    return page
 
 
 def _noise(cfg: dict) -> str:
@@ -437,10 +459,18 @@ def main() -> int:
     parser.add_argument("--only", default="", help="run rows whose name contains this")
     parser.add_argument("--rows", default="", help="comma-separated row names to run")
     parser.add_argument("--jobs", type=int, default=1)
-    parser.add_argument("--scenes", type=int, default=20)
-    parser.add_argument("--max-iters", type=int, default=60)
+    parser.add_argument("--scenes", type=int, default=SCENES)
+    parser.add_argument("--max-iters", type=int, default=MAX_ITERS)
+    parser.add_argument("--out", type=pathlib.Path, default=PUBLISHED,
+                        help="folder of the records (default: the published docs/results; "
+                             "required for other --scenes / --max-iters)")
     parser.add_argument("--markdown-only", action="store_true")
     a = parser.parse_args()
+    global OUT
+    OUT = a.out.resolve()
+    if (a.scenes, a.max_iters) != (SCENES, MAX_ITERS) and OUT == PUBLISHED.resolve():
+        parser.error(f"--scenes {a.scenes} --max-iters {a.max_iters} would overwrite the "
+                     f"published records (made with {SCENES} and {MAX_ITERS}): pass --out DIR")
     failed = False
     if not a.markdown_only:
         rows = [r for r in a.rows.split(",") if r]
@@ -454,7 +484,8 @@ def main() -> int:
         failed = any(codes)
         if failed:
             print("some runs failed:", [n for (n, _), c in zip(todo, codes, strict=True) if c])
-    write_markdown()
+    page = write_markdown(a.scenes, a.max_iters)
+    print("wrote", page)
     return 1 if failed else 0  # (the table is rebuilt either way, from the files present)
 
 

@@ -216,3 +216,33 @@ def test_occlusion_views_draws_each_scene_with_the_requested_share_hidden(tmp_pa
         assert 35.0 <= hidden <= 45.0, ln
         assert "of 3 grippers outside" in ln
     assert (tmp_path / "occlusion_views.png").stat().st_size > 1000
+
+
+def test_results_script_keeps_quick_runs_away_from_the_published_records(tmp_path):
+    """Found by a CLI user's audit: `results.py --scenes 2` overwrote docs/results/<row>.json
+    and rebuilt results.md under a command that still said --scenes 20."""
+    import shutil
+    import subprocess
+    import sys
+
+    script = ROOT / "benchmarks" / "results.py"
+    published = (ROOT / "docs" / "results" / "contour.json").read_bytes()
+    quick = subprocess.run([sys.executable, str(script), "--rows", "contour", "--scenes", "2"],
+                           capture_output=True, text=True, cwd=tmp_path)
+    assert quick.returncode == 2 and "pass --out DIR" in quick.stderr
+    assert (ROOT / "docs" / "results" / "contour.json").read_bytes() == published
+    # another folder: its own page, the settings in the commands, unpaired rows named
+    for name in ("contour", "correction_contour"):
+        for ext in ("json", "md", "png"):
+            shutil.copy(ROOT / "docs" / "results" / f"{name}.{ext}", tmp_path)
+    rec = json.loads((tmp_path / "correction_contour.json").read_text())
+    rec["config"]["scenes"] = 2
+    (tmp_path / "correction_contour.json").write_text(json.dumps(rec))
+    out = subprocess.run([sys.executable, str(script), "--markdown-only", "--out", str(tmp_path),
+                          "--scenes", "2", "--max-iters", "3"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    page = (tmp_path / "results.md").read_text()
+    assert "run with 2 scenes and at most 3 iterations" in page
+    assert f"--scenes 2 --max-iters 3 --seed 0 --threads 1 --json {tmp_path}/contour.json" in page
+    assert "| correction_contour | contour |" in page and "not paired" in page
+    assert "![contour](contour.png)" in page
