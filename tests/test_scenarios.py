@@ -320,7 +320,10 @@ def test_reachable_targets_redraws_only_the_scene_the_plant_cannot_reach():
     assert float(first[1].norm(dim=-1).max()) > 0.025  # the first draw fails for scene 1
     with pytest.raises(EquilibriumError, match="inverted"):
         reach_targets(scene, *make_targets(scene, seed=3))
-    targets = reachable_targets(scene, seed=3)
+    told = []
+    targets = reachable_targets(scene, seed=3, on_redraw=lambda *a: told.append(a))
+    assert told and all(b == 1 and most == 10 for b, _, most in told)  # each draw reported
+    assert [k for _, k, _ in told] == list(range(1, len(told) + 1))
     torch.testing.assert_close(targets.delta[[0, 2]], first[[0, 2]], rtol=0, atol=0)
     assert float(targets.delta[1].norm(dim=-1).max()) <= 0.025  # a new, reachable draw
     torch.testing.assert_close(targets.nodes, targets.delta)  # (the stand-in's state)

@@ -390,8 +390,13 @@ def run_benchmark(
     if progress:  # (minutes of plant solves on a big batch before the first bar)
         print(f"drawing {scenes} reachable targets on the {material} plant ...", file=sys.stderr,
               flush=True)
+    def redrawn(b: int, k: int, most: int) -> None:  # (else a long silence: seconds a draw)
+        print(f"  scene {b}: the plant cannot reach its target draw; drawing again "
+              f"({k} of at most {most})", file=sys.stderr, flush=True)
+
     targets = reachable_targets(scene, seed=seed, rotation_deg=rotation,
-                                min_rotation_deg=min_rotation)
+                                min_rotation_deg=min_rotation,
+                                on_redraw=redrawn if progress else None)
     threshold = SUCCESS_THRESHOLDS[modality][1 if occlusion > 0 else 0]
     scale = 1.0 if feedback.dim == 2 else 1e3  # report 3D errors in mm
     unit = "px" if feedback.dim == 2 else "mm"

@@ -92,7 +92,8 @@ def reach_targets(scene, delta: Tensor, rotation: Tensor, *, steps: int = _REACH
     return Targets(delta, rotation, nodes)
 
 
-def reachable_targets(scene, *, seed: int = 0, redraws: int = 10, **draw) -> Targets:
+def reachable_targets(scene, *, seed: int = 0, redraws: int = 10, on_redraw=None,
+                      **draw) -> Targets:
     """:func:`make_targets` then :func:`reach_targets`, drawing again for a scene whose draw the
     plant cannot bring to equilibrium (a move too large for a small organ inverts elements):
     its k-th new draw is that scene's row of ``make_targets(scene, seed=seed + 7919 k)``, the
@@ -102,6 +103,8 @@ def reachable_targets(scene, *, seed: int = 0, redraws: int = 10, **draw) -> Tar
     Args:
         scene: the plant. seed: the draw. redraws: most new draws per scene (then an
             :class:`~torch_dwtbem.sim.plant.EquilibriumError` naming the scene propagates).
+        on_redraw: optional ``f(scene_index, draw, redraws)`` called before each new draw
+            (each failed draw costs the plant's load-step splits: seconds per scene).
         **draw: :func:`make_targets`'s options (min_move, max_move, rotation_deg, ...).
     """
     delta, rotation = make_targets(scene, seed=seed, **draw)
@@ -130,6 +133,8 @@ def reachable_targets(scene, *, seed: int = 0, redraws: int = 10, **draw) -> Tar
                 b = min(failing, key=lambda i: (failing[i], i))
                 k += 1
                 drawn[b] += 1
+                if on_redraw is not None and drawn[b] <= redraws:
+                    on_redraw(b, drawn[b], redraws)
                 if drawn[b] > redraws:
                     raise EquilibriumError(f"scene {b}: the plant reaches none of its {redraws} "
                                            f"new target draws either", scene=b) from exc
