@@ -75,6 +75,35 @@ def test_a_missing_final_error_is_left_out_of_the_counts():
     assert "no final error in a or b for scenes 1" in comparison_table(compare_records(a, b))
 
 
+def test_scenes_in_one_record_only_are_named():
+    """A record missing an episode was paired over fewer scenes without a word."""
+    a = _record([1.0, 2.0, 3.0], [True, False, False], [10, 60, 60], scenes=3)
+    b = _record([0.5, 2.0, 3.0], [True, False, False], [10, 60, 60], scenes=3)
+    b["episodes"].pop(1)
+    r = compare_records(a, b)
+    assert r["methods"]["dwt-bem"]["scenes"] == 2 and r["methods"]["dwt-bem"]["one_sided"] == [1]
+    assert "scenes 1 have an episode in one record only (left out: 2 scenes compared)" in \
+        comparison_table(r)
+    assert "one record only" not in comparison_table(compare_records(a, a))
+
+
+def test_cli_compare_checks_its_output_paths_first(tmp_path, capsys):
+    """--json and --png on one path let the figure replace the comparison; a --png the
+    plotting library cannot write failed after the JSON was written."""
+    pa, pb = tmp_path / "a.json", tmp_path / "b.json"
+    pa.write_text(json.dumps(_record([1.0, 3.0], [True, False], [10, 60], scenes=2)))
+    pb.write_text(json.dumps(_record([0.5, 1.5], [True, True], [10, 30], scenes=2)))
+    same = tmp_path / "z.png"
+    assert main(["compare", str(pa), str(pb), "--json", str(same), "--png", str(same)]) == 2
+    assert "the same file" in capsys.readouterr().err and not same.exists()
+    for bad in ("o.txt", "o"):
+        out = tmp_path / "c.json"
+        assert main(["compare", str(pa), str(pb), "--json", str(out), "--png",
+                     str(tmp_path / bad)]) == 2
+        assert "expected a figure file" in capsys.readouterr().err and not out.exists()
+    assert main(["compare", str(pa), str(pb), "--png", str(tmp_path / "ok.svg")]) == 0
+
+
 def test_the_same_scene_settings_give_the_same_scenes(one_thread):
     # the premise of pairing: two runs with the same scene keys start every scene from the
     # same target (a controller option changes the path, not the scene)

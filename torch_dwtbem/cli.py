@@ -72,6 +72,18 @@ def _prepare_output(path: pathlib.Path, option: str, *, folder: bool) -> None:
         raise ValueError(f"{option} {path}: cannot write there ({exc.strerror or exc})") from None
 
 
+def _check_figure_format(path: pathlib.Path, option: str) -> None:
+    """Refuse a figure path whose extension matplotlib cannot write, before any work (the
+    comparison's JSON was written, then the figure failed)."""
+    from matplotlib.figure import Figure
+
+    formats = Figure().canvas.get_supported_filetypes()
+    ext = path.suffix.lower().lstrip(".")
+    if ext not in formats:
+        raise ValueError(f"{option} {path}: expected a figure file ({', '.join('.' + f for f in sorted(formats))}), "
+                         f"got {'no extension' if not ext else '.' + ext}")
+
+
 # spellings of True / False / None a shell user writes (Python's literals also parse)
 _WORDS = {"true": True, "yes": True, "on": True, "false": False, "no": False, "off": False,
           "none": None, "null": None}
@@ -275,6 +287,12 @@ def _compare(args) -> int:
             raise ValueError(f"{name} ({path}): not a JSON record: {exc}") from None
         except UnicodeDecodeError:
             raise ValueError(f"{name} ({path}): not a JSON record (binary file)") from None
+    if args.json and args.png and pathlib.Path(args.json).resolve() == pathlib.Path(
+            args.png).resolve():
+        raise ValueError(f"--json {args.json} and --png {args.png}: the same file (the figure "
+                         "would replace the comparison)")
+    if args.png:
+        _check_figure_format(pathlib.Path(args.png), "--png")
     for out, option in ((args.json, "--json"), (args.png, "--png")):
         if out:
             for path in (a, b):  # the comparison would replace the record it reads

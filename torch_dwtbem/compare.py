@@ -96,7 +96,8 @@ def compare_records(a: dict, b: dict, methods: list[str] | None = None,
         "ties" (how often b's final error is below / above / equal to a's), "sign_test_p",
         "final_error_mean_a", "final_error_mean_b" (over the scenes with a final error in
         both: the same scenes on both sides), "unpaired" (scenes whose final error is
-        missing, null, in either record), "median_error_ratio" (median over the scenes of
+        missing, null, in either record), "one_sided" (scenes with an episode in one record
+        only, left out of everything), "median_error_ratio" (median over the scenes of
         b's final error over a's), "iterations_mean_a", "iterations_mean_b",
         "seconds_per_iteration_a", "seconds_per_iteration_b", "pairs" ([scene, a's final
         error, b's] per paired scene)}}, "threshold" (a's success threshold or None),
@@ -148,6 +149,7 @@ def compare_records(a: dict, b: dict, methods: list[str] | None = None,
             "final_error_mean_a": _mean(ea[s]["final_error"] for s in paired),
             "final_error_mean_b": _mean(eb[s]["final_error"] for s in paired),
             "unpaired": [s for s in scenes if s not in paired],
+            "one_sided": sorted(set(ea) ^ set(eb)),
             "median_error_ratio": median(ratios) if ratios else None,
             "iterations_mean_a": _mean(ea[s]["iterations"] for s in scenes),
             "iterations_mean_b": _mean(eb[s]["iterations"] for s in scenes),
@@ -191,6 +193,9 @@ def comparison_table(result: dict, label_a: str = "a", label_b: str = "b") -> st
             f"{num(r['iterations_mean_b'], '.1f')} | {num(r['seconds_per_iteration_a'])} -> "
             f"{num(r['seconds_per_iteration_b'])} |")
     for m, r in result["methods"].items():
+        if r.get("one_sided"):
+            rows.append(f"\n{m}: scenes {format_scenes(r['one_sided'])} have an episode in "
+                        f"one record only (left out: {r['scenes']} scenes compared)")
         if r.get("unpaired"):
             rows.append(f"\n{m}: no final error in a or b for scenes "
                         f"{format_scenes(r['unpaired'])} (left out of the final errors, the "
