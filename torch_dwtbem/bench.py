@@ -31,7 +31,7 @@ from .sim.arms import PSMRig
 from .sim.feedback import MODALITIES, Feedback, check_occlusion_mode
 from .sim.mesh import TetMesh, default_mesh_path
 from .sim.plant import Scene
-from .sim.scenarios import EpisodeLog, reachable_targets, run_episodes, summarize
+from .sim.scenarios import EpisodeLog, _nan_median, reachable_targets, run_episodes, summarize
 
 __all__ = ["METHODS", "SUCCESS_THRESHOLDS", "make_controller", "run_benchmark", "BenchmarkRun"]
 
@@ -467,22 +467,6 @@ def run_benchmark(
 def _nan_mean(x: torch.Tensor) -> float:
     x = x[torch.isfinite(x)]
     return float(x.mean()) if x.numel() else float("nan")
-
-
-def _nan_median(x: torch.Tensor) -> float:
-    """Median of the non-NaN entries of ``x`` (any shape), NaN if none.
-
-    inf counts (a rank-deficient Jacobian's condition number is a value, not a gap). The
-    np.median convention that summarize and the figure use: the mean of the two middle
-    values (not Tensor.median's lower one; not torch.quantile, whose interpolation gives NaN
-    as soon as a middle value is inf).
-    """
-    x = x.detach().double().flatten()
-    x = x[~torch.isnan(x)].sort().values
-    n = x.numel()
-    if n == 0:
-        return float("nan")
-    return float(x[n // 2]) if n % 2 else float((x[n // 2 - 1] + x[n // 2]) / 2)
 
 
 def _progress(enabled: bool, total: int, desc: str):

@@ -193,6 +193,22 @@ def _controller_call(controller, current, target, points, scene):
 _ACTIVE = ("running", "refining", "exploring", "servoing")
 
 
+def _nan_median(x: torch.Tensor) -> float:
+    """Median of the non-NaN entries of ``x`` (any shape), NaN if none.
+
+    inf counts (a rank-deficient Jacobian's condition number is a value, not a gap). The
+    np.median convention that summarize and the figure use: the mean of the two middle
+    values (not Tensor.median's lower one; not torch.quantile, whose interpolation gives NaN
+    as soon as a middle value is inf).
+    """
+    x = x.detach().double().flatten()
+    x = x[~torch.isnan(x)].sort().values
+    n = x.numel()
+    if n == 0:
+        return float("nan")
+    return float(x[n // 2]) if n % 2 else float((x[n // 2 - 1] + x[n // 2]) / 2)
+
+
 def run_episodes(
     controller,
     scene,
@@ -291,8 +307,8 @@ def run_episodes(
         if progress is not None:
             progress.update(1)
             progress.set_postfix_str(
-                f"error {float(errors[-1].median()):.3g} {feedback.unit}" if feedback.unit == "px"
-                else f"error {1e3 * float(errors[-1].median()):.3g} mm")
+                f"error {_nan_median(errors[-1]):.3g} {feedback.unit}" if feedback.unit == "px"
+                else f"error {1e3 * _nan_median(errors[-1]):.3g} mm")
         if stop_when_held and bool(held.all()):
             break
     K = len(seconds)
