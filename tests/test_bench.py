@@ -95,7 +95,10 @@ def test_feature_curves_run_the_online_correction_by_default(one_thread):
 def test_bad_servo_options():
     with pytest.raises(ShapeError, match="servo_options: unknown ShapeServo keywords.*gian"):
         run_benchmark(scenes=1, servo_options={"gian": 2.0}, progress=False)
-    with pytest.raises(ShapeError, match="servo_options: unknown.*'nu'"):
+    # (nu is a ShapeServo keyword: the message named it unknown and pointed to nu_model,
+    # which had no command-line flag)
+    with pytest.raises(ShapeError, match=r"servo_options: \['nu'\] are set by the benchmark"
+                                         r".*--nu-model"):
         run_benchmark(scenes=1, servo_options={"nu": 0.3}, progress=False)
     with pytest.raises(ShapeError, match="servo_options: expected a mapping"):
         run_benchmark(scenes=1, servo_options=[("gain", 2.0)], progress=False)

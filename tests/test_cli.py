@@ -134,6 +134,18 @@ def test_bench_json_is_strict_with_null_for_missing_values(tmp_path, one_thread)
     assert isinstance(rec["summary"]["dwt-bem"]["nu_estimate_mean"], float)
 
 
+def test_bench_nu_model_sets_the_controllers_starting_nu(tmp_path, one_thread):
+    """--nu-model: the CLI had no way to set the controllers' nu (the servo-option error
+    pointed to nu_model)."""
+    out = tmp_path / "run.json"
+    assert main(["bench", "--mesh", "kidney", "--scenes", "1", "--max-iters", "1",
+                 "--material", "linear", "--no-estimate-nu", "--nu-model", "0.3",
+                 "--json", str(out), "--no-progress"]) == 0
+    rec = json.loads(out.read_text())
+    assert rec["config"]["nu_model"] == 0.3
+    assert rec["episodes"][0]["nu_estimate"] == pytest.approx(0.3)
+
+
 @pytest.mark.parametrize("extra, word", [(["--mesh", "heart"], "heart"),
                                          (["--mesh", "{tmp}/nope.npz"], "nope.npz"),
                                          (["--mesh", "{tmp}/x.json"], "x.json"),

@@ -216,12 +216,15 @@ def _checked_servo_options(options: Mapping | None) -> dict:
         raise ShapeError(f"servo_options: expected a mapping of ShapeServo keywords, got "
                          f"{type(options).__name__}")
     known = set(inspect.signature(ShapeServo.__init__).parameters) - {"self", *_SERVO_OWN}
+    own = sorted(str(k) for k in options if k in _SERVO_OWN)
+    if own:
+        raise ShapeError(f"servo_options: {own} are set by the benchmark itself: the starting "
+                         f"nu by nu_model (dwtbem bench --nu-model), the estimator and "
+                         f"adapt_gain by estimate_nu (--estimate-nu / --no-estimate-nu)")
     unknown = sorted(str(k) for k in options if k not in known)
     if unknown:
-        raise ShapeError(f"servo_options: unknown ShapeServo keywords {unknown} (nu, "
-                         f"estimator and adapt_gain are the benchmark's: its nu_model and "
-                         f"estimate_nu, --estimate-nu / --no-estimate-nu); expected some of "
-                         f"{sorted(known)}")
+        raise ShapeError(f"servo_options: unknown ShapeServo keywords {unknown}; expected "
+                         f"some of {sorted(known)}")
     return dict(options)
 
 

@@ -187,6 +187,9 @@ def _build_parser() -> argparse.ArgumentParser:
                        default="neo_hookean", help="the plant's energy")
     bench.add_argument("--nu", type=_float_in(0, 0.5, hi_open=True), default=0.4,
                        help="the plant's true Poisson's ratio")
+    bench.add_argument("--nu-model", type=_float_in(0, 0.5, hi_open=True), default=0.4,
+                       help="the controllers' starting Poisson's ratio (DWT-BEM's BEM; "
+                            "the fixed one with --no-estimate-nu)")
     bench.add_argument("--rotation", type=_float_in(0, 180), default=0.0,
                        help="largest rigid rotation of the targets [deg]")
     bench.add_argument("--min-rotation", type=_float_in(0, 180), default=0.0,
@@ -254,7 +257,7 @@ def _bench(args) -> int:
         mesh=args.mesh, modality=args.modality, methods=args.methods or ["dwt-bem"],
         scenes=args.scenes, seed=args.seed, occlusion=args.occlusion,
         max_iterations=args.max_iters, device=args.device, material=args.material, nu=args.nu,
-        rotation=args.rotation, min_rotation=args.min_rotation, robot=args.robot,
+        nu_model=args.nu_model, rotation=args.rotation, min_rotation=args.min_rotation, robot=args.robot,
         estimate_nu=args.estimate_nu, servo_options=dict(args.servo_options) or None,
         pixel_noise=args.pixel_noise, depth_noise=args.depth_noise,
         occlusion_mode=args.occlusion_mode, progress=not args.no_progress, on_method=save,
