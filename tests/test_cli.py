@@ -372,3 +372,36 @@ def test_each_finished_method_is_saved_before_the_next(tmp_path, one_thread, mon
     assert rec["config"]["incomplete"] == ["dwt-jac"]
     assert list(rec["summary"]) == ["dwt-bem"] and len(rec["episodes"]) == 1
     assert not list(tmp_path.glob(".*.tmp"))  # the atomic writes left no temporary file
+
+
+@pytest.mark.parametrize("at", [1, 2])
+def test_ctrl_c_is_one_line_and_says_what_was_saved(tmp_path, one_thread, monkeypatch,
+                                                     capsys, at):
+    """Ctrl-C printed a traceback; an interrupted run left the previous run's table and
+    figure beside its partial JSON."""
+    import torch_dwtbem.bench as bench
+
+    real = bench.run_episodes
+    calls = []
+
+    def interrupt(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == at:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    out = tmp_path / "x.json"
+    for old in ("x.md", "x.png"):  # an earlier run's
+        (tmp_path / old).write_text("old")
+    monkeypatch.setattr(bench, "run_episodes", interrupt)
+    code = main(["bench", "--mesh", "kidney", "--scenes", "1", "--max-iters", "1", "--json",
+                 str(out), "--no-progress", "--method", "dwt-bem", "--method", "dwt-jac"])
+    err = capsys.readouterr().err
+    assert code == 130 and "Traceback" not in err
+    if at == 1:
+        assert "interrupted (nothing saved)" in err and not out.exists()
+        assert (tmp_path / "x.md").exists()  # nothing of this run replaced them
+    else:
+        assert f"interrupted (the methods finished are saved in {out})" in err
+        assert json.loads(out.read_text())["config"]["incomplete"] == ["dwt-jac"]
+        assert not (tmp_path / "x.md").exists() and not (tmp_path / "x.png").exists()

@@ -250,6 +250,10 @@ def _bench(args) -> int:
     def save(partial: dict) -> None:  # after each method: a later crash loses only its own
         partial["config"]["wall_seconds"] = time.perf_counter() - t0
         _json.write_atomic(out, _json.dumps(partial, indent=1))
+        args.saved = True
+        for stale in (out.with_suffix(".md"), out.with_suffix(".png")):
+            # an earlier run's table and figure no longer match the JSON (ours come at the end)
+            stale.unlink(missing_ok=True)
         print(f"saved {out} (still to run: {', '.join(partial['config']['incomplete'])})",
               file=sys.stderr)
 
@@ -384,6 +388,13 @@ def main(argv: list[str] | None = None) -> int:
         # cannot take the benchmark's moves even after redraws): say what, no traceback
         print(f"dwtbem {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: one line (the methods finished were saved), 128 + 2
+        kept = ""
+        if args.command == "bench":
+            kept = (f" (the methods finished are saved in {args.json})"
+                    if getattr(args, "saved", False) else " (nothing saved)")
+        print(f"\ndwtbem {args.command}: interrupted{kept}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover
