@@ -87,6 +87,23 @@ def test_scenes_in_one_record_only_are_named():
     assert "one record only" not in comparison_table(compare_records(a, a))
 
 
+def test_a_bundled_mesh_by_name_or_by_path_is_the_same_scenes(tmp_path):
+    """`--mesh liver` and `--mesh .../liver.npz` were refused as different scenes."""
+    from torch_dwtbem.sim import default_mesh_path
+
+    a = _record([1.0], [True], [10], scenes=1)
+    for path in (default_mesh_path("liver"), tmp_path / "liver.npz"):
+        if path.parent == tmp_path:
+            path.write_bytes(default_mesh_path("liver").read_bytes())  # a copy: same bytes
+        b = _record([0.5], [True], [10], scenes=1, mesh=str(path))
+        assert compare_records(a, b)["methods"]["dwt-bem"]["scenes"] == 1
+    other = tmp_path / "other" / "liver.npz"  # the name, not the model
+    other.parent.mkdir()
+    other.write_bytes(default_mesh_path("kidney").read_bytes())
+    with pytest.raises(ShapeError, match="not on the same scenes .mesh"):
+        compare_records(a, _record([0.5], [True], [10], scenes=1, mesh=str(other)))
+
+
 def test_cli_compare_checks_its_output_paths_first(tmp_path, capsys):
     """--json and --png on one path let the figure replace the comparison; a --png the
     plotting library cannot write failed after the JSON was written."""

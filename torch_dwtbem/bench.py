@@ -383,7 +383,7 @@ def run_benchmark(
             raise ShapeError(f"servo_options {servo_options}: {exc}") from None
     if device == "cuda" and not torch.cuda.is_available():
         raise ShapeError("device: 'cuda' requested but no CUDA device is available")
-    path = mesh if str(mesh).endswith(".npz") else default_mesh_path(mesh)
+    path = mesh if str(mesh).lower().endswith(".npz") else default_mesh_path(mesh)
     tet = TetMesh.load(path)
     scene = Scene(tet, material, nu=nu, batch_size=scenes, device=device)
     feedback = Feedback(tet, modality, scenes, occlusion=occlusion, seed=seed,

@@ -70,7 +70,9 @@ def _check_records(a: dict, b: dict) -> None:
                 raise ShapeError(f"record {name}: method {e['method']!r} has scene "
                                  f"{e['scene']} twice")
             seen.add((e["method"], e["scene"]))
-    differ = [k for k in SCENE_KEYS if a["config"].get(k) != b["config"].get(k)]
+    same = {"mesh": _mesh_identity}
+    differ = [k for k in SCENE_KEYS if same.get(k, _as_is)(a["config"].get(k))
+              != same.get(k, _as_is)(b["config"].get(k))]
     if differ:
         pairs = ", ".join(f"{k}: {a['config'].get(k)!r} vs {b['config'].get(k)!r}"
                           for k in differ)
@@ -78,6 +80,30 @@ def _check_records(a: dict, b: dict) -> None:
                          f"comparison needs the same scene settings")
     if a["config"].get("error_unit") != b["config"].get("error_unit"):
         raise ShapeError("the records measure errors in different units")
+
+
+def _as_is(value):
+    return value
+
+
+def _mesh_identity(value):
+    """A bundled model given by its path is its name: ``--mesh liver`` and ``--mesh
+    .../liver.npz`` (either shipped copy) are the same scenes."""
+    import filecmp
+    import pathlib
+
+    from .sim.mesh import MODEL_NAMES, default_mesh_path
+
+    if not isinstance(value, str) or not value.lower().endswith(".npz"):
+        return value
+    path, name = pathlib.Path(value), pathlib.Path(value).stem.lower()
+    try:
+        if name in MODEL_NAMES and path.is_file() and filecmp.cmp(
+                path, default_mesh_path(name), shallow=False):
+            return name
+    except OSError:
+        pass
+    return value
 
 
 def compare_records(a: dict, b: dict, methods: list[str] | None = None,
