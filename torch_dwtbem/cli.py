@@ -298,15 +298,17 @@ def _compare(args) -> int:
             args.png).resolve():
         raise ValueError(f"--json {args.json} and --png {args.png}: the same file (the figure "
                          "would replace the comparison)")
+    outputs = [(out, option) for out, option in ((args.json, "--json"), (args.png, "--png"))
+               if out]
+    for out, option in outputs:
+        for path in (a, b):  # the comparison would replace the record it reads
+            if pathlib.Path(out).resolve() == path.resolve():
+                raise ValueError(f"{option} {out}: that is one of the records compared; "
+                                 "write the comparison elsewhere")
     if args.png:
         _check_figure_format(pathlib.Path(args.png), "--png")
-    for out, option in ((args.json, "--json"), (args.png, "--png")):
-        if out:
-            for path in (a, b):  # the comparison would replace the record it reads
-                if pathlib.Path(out).resolve() == path.resolve():
-                    raise ValueError(f"{option} {out}: that is one of the records compared; "
-                                     "write the comparison elsewhere")
-            _prepare_output(pathlib.Path(out), option, folder=False)
+    for out, option in outputs:
+        _prepare_output(pathlib.Path(out), option, folder=False)
     result = compare_records(*records, methods=args.methods)
     print(f"a: {a}\nb: {b}\n")
     print(comparison_table(result))
