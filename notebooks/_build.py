@@ -619,7 +619,7 @@ NB03 = [
     stats = summarize(log, 2.0)
     print(f"success (<= 2 px) {stats['success_rate']:.0%}, final error "
           f"{stats['final_error_mean']:.2f} +- {stats['final_error_std']:.2f} px, "
-          f"{stats['seconds_per_iteration_median'] * 1e3:.1f} ms per iteration (batch)")
+          f"{stats['seconds_per_iteration_median'] * 1e3:.1f} ms per iteration and scene")
     print("status:", log.status)
     print("nu estimate:", log.nu[-1].numpy().round(3))
     """),
