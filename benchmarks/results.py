@@ -257,6 +257,14 @@ HISTORY = [
     "other three PSM rows equal "
     "their records (to 5e-13 px and 2e-14 mm; contour_psm with the documented iteration and "
     "status differences).",
+    "Session 20, 9a1997b: the plant and the online-FEM baseline factor their sparse "
+    "stiffness with a symmetric ordering (torch_dwtbem/_sparse.py; solutions change by "
+    "~1e-15). Re-run, because online FEM's times changed: methods_contour and "
+    "methods_contour_fixed. Their final errors equal the earlier records to 3e-12 "
+    "(relative); the iteration counts of 3 and 4 DWT-BEM scenes follow the final-hold "
+    "convention of e54b20e. The other rows were not re-run: the "
+    "contour row, run at 91734d9 and at the new plant, has bit-identical final errors and "
+    "iterations (surface errors within 3e-15), and equals its record to 2e-12 px.",
 ]
 
 # each row with the correction and the row of the law on the same scenes
