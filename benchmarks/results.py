@@ -259,10 +259,11 @@ HISTORY = [
     "status differences).",
     "Session 20, 9a1997b: the plant and the online-FEM baseline factor their sparse "
     "stiffness with a symmetric ordering (torch_dwtbem/_sparse.py; solutions change by "
-    "~1e-15). Re-run, because online FEM's times changed: methods_contour and "
-    "methods_contour_fixed. Their final errors equal the earlier records to 3e-12 "
-    "(relative); the iteration counts of 3 and 4 DWT-BEM scenes follow the final-hold "
-    "convention of e54b20e. The other rows were not re-run: the "
+    "~1e-15). Re-run, because online FEM's times changed: methods_contour, "
+    "methods_contour_fixed, methods_contour_seed1 and methods_surface (72cb68a). Their "
+    "final errors equal the earlier records to 4e-12 (contours) and 1e-8 (surfaces, "
+    "relative); the iteration counts of 3, 4 and 9 DWT-BEM contour scenes follow the "
+    "final-hold convention of e54b20e. The other rows were not re-run: the "
     "contour row, run at 91734d9 and at the new plant, has bit-identical final errors and "
     "iterations (surface errors within 3e-15), and equals its record to 2e-12 px.",
 ]
