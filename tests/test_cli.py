@@ -160,6 +160,14 @@ def test_bench_bad_argument_is_one_line_not_a_traceback(tmp_path, capsys, extra,
     err = capsys.readouterr().err
     assert code == 2 and not out.exists()
     assert err.startswith("dwtbem bench: error: ") and word in err and err.count("\n") == 1
+    # a folder made for the output is removed again (a refused run left it behind)
+    nested = tmp_path / "new" / "sub" / "x.json"
+    (tmp_path / "keep").mkdir()
+    (tmp_path / "keep" / "other.txt").write_text("")
+    for path in (nested, tmp_path / "keep" / "x.json"):
+        assert main(["bench", "--mesh", "kidney", "--scenes", "1", "--json", str(path),
+                     "--no-progress", *(a.format(tmp=tmp_path) for a in extra)]) == 2
+    assert not (tmp_path / "new").exists() and (tmp_path / "keep" / "other.txt").exists()
 
 
 @pytest.mark.parametrize("command", ["bench", "demo"])

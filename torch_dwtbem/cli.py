@@ -56,6 +56,10 @@ def _float_in(lo: float, hi: float, *, hi_open: bool = False):
     return parse
 
 
+# folders _prepare_output made in this call of main (removed again if left empty by an error)
+_CREATED: list[pathlib.Path] = []
+
+
 def _prepare_output(path: pathlib.Path, option: str, *, folder: bool) -> None:
     """Create the output folder (``folder``) or the file's folder and make sure a file can be
     written there, before any work: a long run is not lost to a bad path at its end."""
@@ -63,7 +67,9 @@ def _prepare_output(path: pathlib.Path, option: str, *, folder: bool) -> None:
     try:
         if folder and path.exists() and not path.is_dir():
             raise NotADirectoryError(20, "is a file, expected a folder")
+        new = [p for p in (where, *where.parents) if not p.exists()]
         where.mkdir(parents=True, exist_ok=True)
+        _CREATED.extend(new)  # (deepest first)
         if not folder and path.is_dir():
             raise IsADirectoryError(21, "is a folder, expected a file path")
         with tempfile.TemporaryFile(dir=where):
@@ -82,6 +88,16 @@ def _check_figure_format(path: pathlib.Path, option: str) -> None:
     if ext not in formats:
         raise ValueError(f"{option} {path}: expected a figure file ({', '.join('.' + f for f in sorted(formats))}), "
                          f"got {'no extension' if not ext else '.' + ext}")
+
+
+def _remove_empty(folders: list[pathlib.Path]) -> None:
+    """Remove the folders a refused run made, deepest first, where they are still empty (a
+    refused run left them behind)."""
+    for folder in folders:
+        try:
+            folder.rmdir()  # (only an empty folder goes)
+        except OSError:
+            pass
 
 
 # spellings of True / False / None a shell user writes (Python's literals also parse)
@@ -380,6 +396,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from .sim.plant import EquilibriumError  # (after parsing: --help needs no torch)
 
+    _CREATED.clear()
     try:
         if args.command == "demo":
             return _demo(args)
@@ -389,6 +406,7 @@ def main(argv: list[str] | None = None) -> int:
     except (*_USER_ERRORS, EquilibriumError) as exc:  # bad input (or a mesh whose plant
         # cannot take the benchmark's moves even after redraws): say what, no traceback
         print(f"dwtbem {args.command}: error: {exc}", file=sys.stderr)
+        _remove_empty(_CREATED)
         return 2
     except KeyboardInterrupt:  # Ctrl-C: one line (the methods finished were saved), 128 + 2
         kept = ""
