@@ -413,3 +413,20 @@ def test_ctrl_c_is_one_line_and_says_what_was_saved(tmp_path, one_thread, monkey
         assert f"interrupted (the methods finished are saved in {out})" in err
         assert json.loads(out.read_text())["config"]["incomplete"] == ["dwt-jac"]
         assert not (tmp_path / "x.md").exists() and not (tmp_path / "x.png").exists()
+
+
+def test_help_builds_the_parser_without_torch():
+    """`dwtbem --help` took 2.5-3 s: the parser's choices came from modules that load torch."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from torch_dwtbem.cli import _build_parser; _build_parser(); "
+            "print(sorted(m for m in ('torch', 'numpy', 'scipy') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]"
+    from torch_dwtbem._choices import METHODS, MODALITIES
+    from torch_dwtbem.bench import METHODS as bench_methods
+    from torch_dwtbem.sim.feedback import MODALITIES as feedback_modalities
+
+    assert METHODS is bench_methods and MODALITIES is feedback_modalities

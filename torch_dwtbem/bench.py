@@ -25,6 +25,7 @@ from collections.abc import Callable, Mapping, Sequence
 import torch
 
 from ._checks import ShapeError
+from ._choices import METHODS
 from .provenance import provenance
 from .servo import ShapeServo, correspond
 from .sim.arms import PSMRig
@@ -35,7 +36,6 @@ from .sim.scenarios import EpisodeLog, _nan_median, reachable_targets, run_episo
 
 __all__ = ["METHODS", "SUCCESS_THRESHOLDS", "make_controller", "run_benchmark", "BenchmarkRun"]
 
-METHODS: tuple[str, ...] = ("dwt-bem", "fft", "dwt-jac", "online-fem")
 
 #: success thresholds per modality (px for image feedback, mm for 3D), the issue's table;
 #: (complete, occluded)

@@ -151,8 +151,7 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    from .bench import METHODS
-    from .sim.feedback import MODALITIES
+    from ._choices import METHODS, MODALITIES  # (no torch: --help stays fast)
 
     parser = argparse.ArgumentParser(
         prog="dwtbem",

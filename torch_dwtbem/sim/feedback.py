@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 
 from .._checks import ShapeError, check_shape
+from .._choices import MODALITIES
 from ..alignment import cyclic_correspondence, fourier_shift
 from ..signals import ShapeSignal
 from .camera import (
@@ -42,7 +43,6 @@ from .camera import (
 __all__ = ["Feedback", "Modality", "MODALITIES", "best_shift_rms", "top_surface_points"]
 
 Modality = Literal["contour", "curve2d", "curve3d", "surface"]
-MODALITIES: tuple[str, ...] = ("contour", "curve2d", "curve3d", "surface")
 
 
 def best_shift_rms(current: Tensor, target: Tensor) -> Tensor:
