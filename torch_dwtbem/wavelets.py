@@ -698,16 +698,17 @@ class _HaarBase(nn.Module):
         super().__init__()
         _check_path(path, allowed)
         self.path = path
-        self._dim = dim
         w = haar_filters1d() if dim == 1 else haar_filters2d()
         self.register_buffer("weight", w)
 
     def _exact_weight(self) -> None:
         w = self._buffers.get("weight")
-        if isinstance(w, Tensor) and w.is_floating_point() and not w.is_meta:
+        if isinstance(w, Tensor) and w.is_floating_point() and not w.is_meta and w.dim() in (3, 4):
+            # (2, 1, 2) filters in 1D, (4, 1, 2, 2) in 2D (from the shape: modules pickled
+            # before this method existed have no other record of it)
+            exact = (haar_filters1d if w.dim() == 3 else haar_filters2d)(torch.float64, w.device)
             with torch.no_grad():
-                w.copy_((haar_filters1d if self._dim == 1 else haar_filters2d)(
-                    torch.float64, w.device).to(w.dtype))
+                w.copy_(exact.to(w.dtype))
 
     def _apply(self, fn, recurse=True):
         out = super()._apply(fn, recurse)
