@@ -406,3 +406,46 @@ def test_mesh_refuses_inconsistent_orientation_and_repeated_faces():
     with pytest.raises(ShapeError, match="faces: expected \\(F, 3\\) or \\(F, 4\\) integer node ids"):
         Boundary.mesh(nodes, "abc")
     assert Boundary.mesh(nodes, f).closed  # the consistent sphere is still fine
+
+
+def test_fill_gradients_stay_finite_for_a_symmetric_visible_set():
+    """Found by a depth-camera user's audit: a square grid with a central hole (visible
+    spread equal along two axes) gave NaN node gradients through eigh's backward, in every
+    scene of the batch; the fill's pseudo-inverse now differentiates without it."""
+    from torch_dwtbem.bem import gap_fill_operator
+
+    y, x = torch.meshgrid(torch.linspace(-1, 1, 6, dtype=torch.float64),
+                          torch.linspace(-1, 1, 6, dtype=torch.float64), indexing="ij")
+    grid = torch.stack([x, y, torch.zeros_like(x)], -1)[None]
+    b = Boundary.slab(grid, torch.tensor([[0, 0, 0.4]], dtype=torch.float64))
+    c = b.nodes[0][b.elements].mean(1)
+    hidden = (c[:, 0].abs() < 0.5) & (c[:, 1].abs() < 0.5) & (c[:, 2] < 0.01)
+    pts = torch.tensor([[[0.1, 0.2, 0.2]]], dtype=torch.float64)
+    nodes = b.nodes.clone().requires_grad_()
+
+    def jac(n):
+        return BEM(nu=0.3, learnable=False).jacobian(
+            Boundary.mesh(n, b.elements, element_mask=~hidden[None]), pts)
+
+    A = jac(nodes)
+    A.square().sum().backward()
+    assert bool(torch.isfinite(nodes.grad).all()) and float(nodes.grad.abs().max()) > 0
+    # the fill operator's derivative equals finite differences (a flat visible top: rank 3
+    # only through the slab's depth), and its value does not depend on tracking gradients
+    bm = Boundary.mesh(b.nodes, b.elements, element_mask=~hidden[None])
+    with torch.no_grad():
+        F0 = gap_fill_operator(bm)
+    n = b.nodes.clone().requires_grad_()
+    F = gap_fill_operator(Boundary.mesh(n, b.elements, element_mask=~hidden[None]))
+    assert torch.equal(F.detach(), F0)
+    w = torch.randn(F.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    (g,) = torch.autograd.grad((F * w).sum(), n)
+    dn = torch.randn(n.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    h = 1e-6
+    fd = []
+    for sgn in (1, -1):
+        with torch.no_grad():
+            fd.append((gap_fill_operator(Boundary.mesh(b.nodes + sgn * h * dn, b.elements,
+                                                       element_mask=~hidden[None])) * w).sum())
+    numeric = float((fd[0] - fd[1]) / (2 * h))
+    assert abs(float((g * dn).sum()) - numeric) <= 1e-6 * max(1.0, abs(numeric))

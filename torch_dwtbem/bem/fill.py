@@ -28,6 +28,17 @@ def _visible_nodes(bnd: Boundary) -> Tensor:
     return cnt > 0
 
 
+def _pinv_differential(P: Tensor, C: Tensor) -> Tensor:
+    """Exactly zero in value, with the derivative of the pseudo-inverse P (B, d, d) of the
+    symmetric C (B, d, d) at constant rank (Golub and Pereyra, 1973):
+    dP = -P dC P + P P dC (I - C P) + (I - P C) dC P P, with dC = C - C.detach() (zero)."""
+    E = C - C.detach()
+    C0 = C.detach()
+    eye = torch.eye(C.shape[-1], dtype=C.dtype, device=C.device)
+    PP = P @ P
+    return -P @ E @ P + PP @ E @ (eye - C0 @ P) + (eye - P @ C0) @ E @ PP
+
+
 def gap_fill_operator(bnd: Boundary, *, rcond: float = 1e-4) -> Tensor:
     """(B, N, N) linear map from nodal values to nodal values filled across occlusion gaps.
 
@@ -49,10 +60,15 @@ def gap_fill_operator(bnd: Boundary, *, rcond: float = 1e-4) -> Tensor:
     xbar = (vis[..., None] * nodes).sum(1, keepdim=True) / cnt[..., None]
     xc = nodes - xbar
     C = torch.einsum("bn,bni,bnj->bij", vis, xc, xc) / cnt[..., None]
-    lam, V = torch.linalg.eigh(C)
+    # the pseudo-inverse from eigh without differentiating eigh: its backward divides by
+    # lam_i - lam_j, NaN for a visible set spread equally along two axes (a square grid
+    # with a central hole, a sphere). The gradient comes from _pinv_differential instead
+    lam, V = torch.linalg.eigh(C.detach())
     keep = lam > rcond * lam[:, -1:].clamp_min(torch.finfo(dtype).tiny)
     inv = torch.where(keep, 1 / torch.where(keep, lam, 1.0), 0.0)
     Cp = (V * inv[:, None, :]) @ V.transpose(-1, -2)
+    if C.requires_grad:
+        Cp = Cp + _pinv_differential(Cp, C)
     # alpha[h, v] = vis_v / cnt (1 + (x_v - xbar)^T C^+ (x_h - xbar))
     aff = (vis / cnt)[:, None, :] * (1 + xc @ Cp @ xc.transpose(-1, -2))
     # harmonic extension of the residual over the hidden nodes
