@@ -1200,3 +1200,24 @@ def test_a_scene_that_sees_too_little_holds_as_occluded_even_when_its_model_fail
     cmd, info = ShapeServo(levels=3, hidden="drop", coarse_to_fine=False)(cur, tgt, g)
     assert info.status == ("occluded",) and "completeness" in info.reason[0]
     assert bool((cmd.linear == 0).all())
+
+
+def test_a_new_target_restarts_what_is_measured_against_it():
+    """Found by a control user's audit: a new target without reset() kept the old target's
+    error history, so the servo held the scene "stalled" for good (59 px, zero command)."""
+    servo = ShapeServo(levels=3, level=2, gain=2.0, estimator=True)
+    current, a = contour(), contour(shift=(4.0, 0.0))
+    for _ in range(12):  # the observation never moves: the error stays flat and stalls
+        _, info = servo(current, a, grippers())
+    assert info.status == ("stalled",)
+    history = len(servo.estimator.history)
+    cmd, info = servo(current, contour(shift=(-30.0, 10.0)), grippers())
+    assert info.status == ("running",) and info.iteration == 1
+    assert float(cmd.linear.abs().sum()) > 0
+    assert len(servo.estimator.history) >= history  # the tissue's state is kept
+    # the same target again, even as a copy in a new object, is not a new target
+    b = contour(shift=(-30.0, 10.0))
+    for k in range(2, 4):
+        _, info = servo(current, ShapeSignal(b.values.clone(), b.mask.clone(),
+                                             b.completeness.clone(), b.kind), grippers())
+        assert info.iteration == k

@@ -457,12 +457,40 @@ class ShapeServo(nn.Module):
         self._step_factor: Tensor | None = None
         self._last_linear: Tensor | None = None  # (B, G, d) the last linear command sent
         self._signature: tuple | None = None
+        self._target: tuple[Tensor, Tensor] | None = None  # the last target (values, mask)
         # per scene: (status, the error it is held against, reason) of a lasting hold
         self._holds: list[tuple[str, float, str] | None] = []
         if getattr(self, "estimator", None) is not None:
             self.estimator.reset()
         if getattr(self, "_secant", None) is not None:
             self._secant.reset()
+
+    def _new_target(self, target) -> bool:
+        """True when ``target`` differs from the last step's (values or mask; kept as a copy:
+        an in-place edit counts too). The first step of an episode is not a change."""
+        last = getattr(self, "_target", None)
+        self._target = (target.values.detach().clone(), target.mask.detach().clone())
+        if last is None:
+            return False
+        values, mask = last
+        if values.shape != target.values.shape or not torch.equal(mask, target.mask):
+            return True
+        new = target.values.detach()
+        return not bool(((values == new) | (values.isnan() & new.isnan())).all())
+
+    def _restart_for_target(self) -> None:
+        """A new target within an episode: what is measured against the target starts again
+        (iteration count, error history and holds, the level, the step damping, momentum);
+        what describes the tissue stays (the estimator's window, the adapted gain and nu,
+        the model correction, the last observation). The error history of the old target
+        had held the scene "stalled" for good."""
+        self.iteration = 0
+        self._history = []
+        self._holds = []
+        self._level = None
+        self._since_refine = None
+        self._step_factor = None
+        self._last_linear = None
 
     # ------------------------------------------------------------------ helpers
     def _nu(self, B: int, like: Tensor) -> Tensor:
@@ -512,7 +540,10 @@ class ShapeServo(nn.Module):
 
         A step whose batch size, sampling, modality or gripper count differs from the last
         one starts a new episode (:meth:`reset`); so does a change of the observations'
-        dtype or device, with a warning.
+        dtype or device, with a warning. A new target (other values or mask) restarts what
+        is measured against it (iterations, error history and holds, the level, step
+        damping, momentum) and keeps what describes the tissue (the estimator's window,
+        the adapted gain and nu, the model correction).
 
         Raises:
             ShapeError: mismatched modalities or sizes, non-finite gripper points.
@@ -550,6 +581,8 @@ class ShapeServo(nn.Module):
                     "level are dropped); convert the observations to keep it", stacklevel=2)
             self.reset()
         self._signature = signature
+        if self._new_target(target):
+            self._restart_for_target()
         if self._level is None:
             self._level = torch.full((B,), self.start_level, dtype=torch.long, device=dev)
             self._since_refine = torch.zeros(B, dtype=torch.long, device=dev)
