@@ -646,3 +646,18 @@ def test_estimator_names_a_bad_prior_or_parts():
     assert not est._entries  # the refused step did not enter the window
     with pytest.raises(ShapeError, match="parts: expected JacobianParts"):
         PoissonEstimator(BEM(nu=0.4)).update(None, du, dp)
+
+
+def test_a_servo_given_its_own_estimator_keeps_its_nu():
+    """Found by a control user's audit: ShapeServo(nu=0.2, estimator=PoissonEstimator(...))
+    started the estimator (and its prior) from `initial`'s 0.4, and the first step without
+    information on nu wrote 0.4 into the BEM."""
+    from torch_dwtbem import BEM, ShapeServo
+
+    servo = ShapeServo(nu=0.2, estimator=PoissonEstimator(estimate_scale=True))
+    assert float(servo.estimator.nu[0]) == pytest.approx(0.2)
+    # an estimator that has seen data keeps its own state when attached elsewhere
+    used = PoissonEstimator(BEM(nu=0.3, learnable=False))
+    used.attach(BEM(nu=0.1, learnable=False))
+    assert float(used.nu[0]) == pytest.approx(0.1)  # (it follows a BEM's outside change)
+    assert float(PoissonEstimator(initial=0.35).nu[0]) == pytest.approx(0.35)

@@ -433,7 +433,10 @@ class ShapeServo(nn.Module):
         if estimator is True:
             estimator = PoissonEstimator(self.bem, estimate_scale=adapt_gain)
         elif estimator is not None and estimator is not False:
-            estimator.bem = self.bem
+            if callable(getattr(estimator, "attach", None)):
+                estimator.attach(self.bem)  # (a fresh one starts from this BEM's nu)
+            else:
+                estimator.bem = self.bem
         if adapt_gain and not estimator.estimate_scale:
             raise ShapeError("adapt_gain: expected an estimator with estimate_scale=True")
         self.estimator = estimator or None

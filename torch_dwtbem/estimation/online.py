@@ -195,6 +195,16 @@ class PoissonEstimator:
         self._prior = prior
         self.reset()
 
+    def attach(self, bem: nn.Module) -> None:
+        """Use ``bem`` from now on. An estimator made without a BEM that has seen no step yet
+        takes its nu as the initial one, as if given at construction (:class:`ShapeServo`
+        attaches its BEM so: its ``nu`` had been replaced by ``initial``'s 0.4)."""
+        fresh = self.bem is None and self._nu is None and not self._entries
+        self.bem = bem
+        if fresh:
+            self._initial = _current_nu(bem)
+            self._seen = self._initial.reshape(-1).clone()
+
     def _follow_bem(self) -> None:
         """Adopt the BEM's nu where it was changed from outside (``bem.nu = ...``,
         ``load_state_dict``) since this estimator last wrote or read it: a set or loaded nu
