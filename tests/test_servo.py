@@ -1221,3 +1221,23 @@ def test_a_new_target_restarts_what_is_measured_against_it():
         _, info = servo(current, ShapeSignal(b.values.clone(), b.mask.clone(),
                                              b.completeness.clone(), b.kind), grippers())
         assert info.iteration == k
+
+
+def test_options_that_could_not_work_are_refused_or_explained():
+    """Found by a control user's audit: node_threshold=1.0 was accepted (no node can be
+    above it); levels=1 failed on the default min_level=2; min_completeness=0 with a blank
+    scene raised about the alignment's internal weights."""
+    with pytest.raises(ShapeError, match=r"node_threshold: expected a number in \[0, 1\)"):
+        ShapeServo(levels=3, node_threshold=1.0)
+    one = ShapeServo(levels=1)
+    assert (one.start_level, one.min_level) == (1, 1)
+    with pytest.raises(ShapeError, match="level, min_level"):
+        ShapeServo(levels=1, min_level=3)  # (an explicit one is still checked)
+    a, b = contour(), contour(shift=(3.0, 0.0))
+    blank = ShapeSignal(a.values.clone(), torch.zeros_like(a.mask),
+                        torch.zeros_like(a.completeness), a.kind)
+    with pytest.raises(ShapeError, match=r"scene\(s\) \[1\] show nothing of the target.*"
+                                         r"raise min_completeness above 0"):
+        ShapeServo(levels=3, min_completeness=0.0)(cat(a, blank), cat(b, b), grippers(2))
+    _, info = ShapeServo(levels=3)(cat(a, blank), cat(b, b), grippers(2))
+    assert info.status == ("running", "occluded")

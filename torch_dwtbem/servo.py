@@ -92,12 +92,14 @@ class ServoInfo:
         completeness: (B,) observed fraction of the target's domain.
         nu: (B,) Poisson's ratio used for A.
         level: (B,) reconstruction level Q used.
-        status: per scene, one of running, refining, converged, stalled, timeout, occluded.
+        status: per scene, one of running, refining, converged, stalled, timeout, occluded,
+            invalid (the BEM cannot take the observation; the reason says why).
         reason: per scene, a sentence saying why (empty while running).
         iteration: calls since :meth:`ShapeServo.reset`.
         alignment: the :class:`~torch_dwtbem.alignment.Alignment` of current onto target.
         predicted: (B, G, d) A(nu) du before gain and saturation.
-        jacobian_condition: (B,) 2-norm condition number of A (NaN for held scenes).
+        jacobian_condition: (B,) 2-norm condition number of A (NaN for invalid scenes; a
+            held scene reports its A's).
     """
 
     error: Tensor
@@ -231,8 +233,11 @@ class ShapeServo(nn.Module):
         min_level: finest Q that coarse-to-fine refinement goes to (the paper finds little
             gain below 2).
         coarse_to_fine: refine Q when the error stops falling; False keeps ``level``.
-        gain: K in ``command = K sat(A du)``. Silhouette feedback under-predicts the needed
-            gripper motion (~2x, docs/method.md section 6): ~2 for contours, ~1 for 3D.
+        gain: K in ``command = sat(f K A du)``. Silhouette feedback under-predicts the
+            needed gripper motion (~2x, docs/method.md section 6): ~2 for contours, ~1 for
+            3D. ``f`` in [1/16, 1] is a step-size safeguard per scene: halved when the
+            scene's error rose more than 2 % since the last step, regrown by 25 % a step
+            (so the gain applied can be below K for a few steps; ``info.predicted`` is A du).
         max_step: largest command norm per gripper per step (feedback units), or None.
         momentum: beta of a heavy-ball term: each scene's linear command adds beta times its
             previous one (then ``max_step`` again; a scene whose error rose since the last
@@ -249,7 +254,8 @@ class ShapeServo(nn.Module):
             the estimator then estimates each scene's).
         hidden: "interpolate" (du interpolated across hidden runs, boundary kept whole: the
             best policy on the design notes' prototype, docs/method.md section 6) or "drop"
-            (hidden elements removed).
+            (hidden elements removed). Surfaces always interpolate: their slab needs every
+            grid node.
         node_threshold: observed fraction above which a node counts as visible.
         tolerance: convergence threshold on ``info.error`` (feedback units).
         stall_window, stall_ratio: the error must fall by ``stall_ratio`` (relative) over
@@ -350,6 +356,8 @@ class ShapeServo(nn.Module):
         if not isinstance(levels, int) or isinstance(levels, bool) or levels < 1:
             raise ShapeError(f"levels: expected an int >= 1, got {levels!r}")
         level = levels if level is None else level
+        if min_level == 2 and levels < 2:  # (the default: no finer level to refine to)
+            min_level = min(min_level, level)
         for name, value in (("level", level), ("min_level", min_level)):
             if not isinstance(value, int) or isinstance(value, bool):
                 raise ShapeError(f"{name}: expected an int, got {value!r}")
@@ -375,8 +383,9 @@ class ShapeServo(nn.Module):
         for name, value in (("rotation_gain", rotation_gain), ("scale_gain", scale_gain),
                             ("tolerance", tolerance)):
             check_number(value, name, "a number >= 0", lambda v: v >= 0)
-        check_number(node_threshold, "node_threshold", "a number in [0, 1]",
-                     lambda v: 0 <= v <= 1)
+        check_number(node_threshold, "node_threshold",
+                     "a number in [0, 1) (a node counts as visible above it: at 1 none would)",
+                     lambda v: 0 <= v < 1)
         check_number(min_completeness, "min_completeness", "a number in [0, 1]",
                      lambda v: 0 <= v <= 1)
         check_number(stall_ratio, "stall_ratio", "a number >= 0", lambda v: v >= 0)
@@ -608,6 +617,13 @@ class ShapeServo(nn.Module):
             seen_fraction = current.completeness.to(dtype)
             blind = seen_fraction < self.min_completeness
             if not bool(blind.any()):
+                empty = torch.nonzero(seen_fraction <= 0).flatten().tolist()
+                if empty:  # (else the message named the alignment's internal weights)
+                    raise ShapeError(
+                        f"current: scene(s) {empty} show nothing of the target (completeness "
+                        f"0) and min_completeness = {self.min_completeness:g} does not hold "
+                        "them: raise min_completeness above 0 to hold such scenes as "
+                        "occluded while the others go on") from None
                 raise
             current = _substitute(current, target, blind)
             alignment, moved, moved_mask = _align(
