@@ -426,3 +426,15 @@ def test_more_signal_inputs_give_named_errors():
     ]:
         with pytest.raises(ShapeError, match=message):
             call()
+
+
+def test_nan_at_hidden_points_is_explained():
+    """A depth camera's hidden curve points have no depth (NaN): the refusal now says why
+    (the polyline runs through them) and what to do."""
+    s = torch.linspace(0, 1, 200, dtype=torch.float64)
+    pts = torch.stack([0.1 * s - 0.05, 0.01 * torch.sin(6 * s), 0.25 + 0 * s], -1)[None]
+    pts[0, 80:110] = float("nan")
+    with pytest.raises(ShapeError, match="at 30 hidden points .*plausible positions"):
+        ShapeSignal.curve(pts, 64, mask=torch.isfinite(pts).all(-1))
+    with pytest.raises(ShapeError, match=r"points: expected finite values, got NaN or inf$"):
+        ShapeSignal.curve(pts, 64)  # (visible NaN: the plain message)

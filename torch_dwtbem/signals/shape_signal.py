@@ -51,6 +51,21 @@ def _length_weights(values: Tensor, closed: bool) -> Tensor:
     return 0.5 * (torch.cat([chord, z], 1) + torch.cat([z, chord], 1))
 
 
+def _explain_hidden_nan(points: Tensor, mask, name: str, exc: ShapeError) -> None:
+    """Re-raise a finiteness error with what to do when every non-finite point is hidden
+    (a depth camera's points without depth): the polyline still needs their positions
+    (its arc length runs through them)."""
+    if mask is None or not isinstance(mask, Tensor) or mask.shape != points.shape[:2]:
+        return
+    bad = ~torch.isfinite(points).all(-1)
+    if bool(bad.any()) and not bool((bad & mask.to(torch.bool).to(bad.device)).any()):
+        raise ShapeError(
+            f"{name}: expected finite values, got NaN or inf at {int(bad.sum())} hidden "
+            "points (mask False): the polyline runs through every point, hidden ones too; "
+            "give them plausible positions (e.g. interpolated along the curve) or leave "
+            "them out") from exc
+
+
 @dataclass(frozen=True, eq=False)
 class ShapeSignal:
     """A resampled, masked shape signal (method.md section 1).
@@ -152,19 +167,23 @@ class ShapeSignal:
         # every non-finite point stays in)
         repeats = (points[:, -1] == points[:, 0]).all(-1) if closed else None
         dup = closed and P > 4 and bool(repeats.all())
-        if closed and not points.requires_grad:
-            used = points[:, :-1] if dup else points
-            # the segment vectors (reused for the arc lengths) and one (B, 2, 2) product:
-            # M = [[sum x dx, sum x dy], [sum y dx, sum y dy]]; the shoelace area is
-            # (M01 - M10) / 2 (x_i y_i+1 - x_i+1 y_i = x_i dy_i - y_i dx_i). A NaN or inf
-            # point makes its term, so M, non-finite: the full finiteness scan runs only
-            # then (or on overflow), as in _check_finite_cheap
-            diff = _closed_diff(used)
-            moments = used.mT @ diff
-            if not math.isfinite(float(moments.sum())):
-                check_finite(points, name)
-        else:
-            _check_finite_cheap(points, name)
+        try:
+            if closed and not points.requires_grad:
+                used = points[:, :-1] if dup else points
+                # the segment vectors (reused for the arc lengths) and one (B, 2, 2) product:
+                # M = [[sum x dx, sum x dy], [sum y dx, sum y dy]]; the shoelace area is
+                # (M01 - M10) / 2 (x_i y_i+1 - x_i+1 y_i = x_i dy_i - y_i dx_i). A NaN or inf
+                # point makes its term, so M, non-finite: the full finiteness scan runs only
+                # then (or on overflow), as in _check_finite_cheap
+                diff = _closed_diff(used)
+                moments = used.mT @ diff
+                if not math.isfinite(float(moments.sum())):
+                    check_finite(points, name)
+            else:
+                _check_finite_cheap(points, name)
+        except ShapeError as exc:
+            _explain_hidden_nan(points, mask, name, exc)
+            raise
         vis = check_mask(mask, (B, P), "mask")
         if vis is not None:
             vis = vis.to(points.device)
