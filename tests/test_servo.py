@@ -1241,3 +1241,17 @@ def test_options_that_could_not_work_are_refused_or_explained():
         ShapeServo(levels=3, min_completeness=0.0)(cat(a, blank), cat(b, b), grippers(2))
     _, info = ShapeServo(levels=3)(cat(a, blank), cat(b, b), grippers(2))
     assert info.status == ("running", "occluded")
+
+
+def test_an_invalid_scenes_reason_names_it_in_the_batch():
+    """The model's message about scene 0 of a one-scene retry is renumbered to the batch's
+    scene: "scene(s) [0]" forms were missed and named scene 0 for scene 1."""
+    a, b = contour(), contour(shift=(3.0, 0.0))
+    m = a.mask.clone()
+    m[:, ::2] = False  # every node half seen: none above node_threshold 0.99
+    half = ShapeSignal(a.values.clone(), m, torch.full_like(a.completeness, 0.5), a.kind)
+    servo = ShapeServo(levels=3, hidden="drop", node_threshold=0.99, estimator=None,
+                       adapt_gain=False)
+    _, info = servo(cat(a, half), cat(b, b), grippers(2))
+    assert info.status == ("running", "invalid")
+    assert "scene(s) [1]" in info.reason[1] and "[0]" not in info.reason[1]

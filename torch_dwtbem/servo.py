@@ -760,7 +760,9 @@ class ShapeServo(nn.Module):
                         pred, cond, rot, _ = model(q, one, B == 1)
                         groups.append((one, pred, cond, rot))
                     except ValueError as exc:  # (its "scene 0" is scene i of the batch)
-                        failed[i] = re.sub(r"\bscene 0\b", f"scene {i}", str(exc))
+                        failed[i] = re.sub(r"\bscene(\(s\))? (\[)?0\b",
+                                           lambda m, i=i: f"scene{m[1] or ''} {m[2] or ''}{i}",
+                                           str(exc))
         # (the BEM rotation is read only with rotation_source "bem"; with a zero gain it has
         # no rows and stays zero)
         omega_bem = None
