@@ -70,9 +70,11 @@ def _check_records(a: dict, b: dict) -> None:
                 raise ShapeError(f"record {name}: method {e['method']!r} has scene "
                                  f"{e['scene']} twice")
             seen.add((e["method"], e["scene"]))
-    same = {"mesh": _mesh_identity}
-    differ = [k for k in SCENE_KEYS if same.get(k, _as_is)(a["config"].get(k))
-              != same.get(k, _as_is)(b["config"].get(k))]
+    def key(rec, k):  # (a bundled mesh by name or by path is one mesh)
+        v = rec["config"].get(k)
+        return _mesh_identity(v) if k == "mesh" else v
+
+    differ = [k for k in SCENE_KEYS if key(a, k) != key(b, k)]
     if differ:
         pairs = ", ".join(f"{k}: {a['config'].get(k)!r} vs {b['config'].get(k)!r}"
                           for k in differ)
@@ -80,10 +82,6 @@ def _check_records(a: dict, b: dict) -> None:
                          f"comparison needs the same scene settings")
     if a["config"].get("error_unit") != b["config"].get("error_unit"):
         raise ShapeError("the records measure errors in different units")
-
-
-def _as_is(value):
-    return value
 
 
 def _mesh_identity(value):

@@ -460,18 +460,11 @@ class ShapeServo(nn.Module):
 
     def reset(self) -> None:
         """Forget the episode: iteration count, error history, levels, estimator window."""
-        self.iteration = 0
-        self._history: list[Tensor] = []
-        self._level: Tensor | None = None
-        self._since_refine: Tensor | None = None
+        self._restart_for_target()
         self._previous: dict | None = None
         self._has_motion: Tensor | None = None
-        self._step_factor: Tensor | None = None
-        self._last_linear: Tensor | None = None  # (B, G, d) the last linear command sent
         self._signature: tuple | None = None
         self._target: tuple[Tensor, Tensor] | None = None  # the last target (values, mask)
-        # per scene: (status, the error it is held against, reason) of a lasting hold
-        self._holds: list[tuple[str, float, str] | None] = []
         if getattr(self, "estimator", None) is not None:
             self.estimator.reset()
         if getattr(self, "_secant", None) is not None:
@@ -497,12 +490,13 @@ class ShapeServo(nn.Module):
         the model correction, the last observation). The error history of the old target
         had held the scene "stalled" for good."""
         self.iteration = 0
-        self._history = []
-        self._holds = []
-        self._level = None
-        self._since_refine = None
-        self._step_factor = None
-        self._last_linear = None
+        self._history: list[Tensor] = []
+        # per scene: (status, the error it is held against, reason) of a lasting hold
+        self._holds: list[tuple[str, float, str] | None] = []
+        self._level: Tensor | None = None
+        self._since_refine: Tensor | None = None
+        self._step_factor: Tensor | None = None
+        self._last_linear: Tensor | None = None  # (B, G, d) the last linear command sent
 
     # ------------------------------------------------------------------ helpers
     def _nu(self, B: int, like: Tensor) -> Tensor:

@@ -93,6 +93,18 @@ def _below_half(dtype: torch.dtype) -> float:
     return 0.5 - torch.finfo(dtype).eps / 2
 
 
+def _raw_of_nu(nu: Tensor) -> Tensor:
+    """The learnable parameter of a Poisson's ratio: logit(2 nu), in nu's dtype (take it
+    in float64: in float32 2 nu within 3e-8 of 0.5 rounds to 1, and raw to inf)."""
+    x = (2 * nu).clamp(1e-12, 1 - 1e-12)
+    return torch.log(x) - torch.log1p(-x)
+
+
+def _nu_of_raw(raw: Tensor) -> Tensor:
+    """0.5 sigmoid(raw), kept below 0.5 in raw's dtype (differentiable)."""
+    return (0.5 * torch.sigmoid(raw)).clamp(max=_below_half(raw.dtype))
+
+
 def _translate_nu_entry(state_dict: dict, prefix: str, learnable: bool) -> None:
     """Let a learnable BEM load a fixed one's ``nu_value`` and a fixed BEM a learnable one's
     ``raw_nu`` (fit nu by gradient, then deploy it fixed): the entry is replaced in place by
@@ -106,12 +118,11 @@ def _translate_nu_entry(state_dict: dict, prefix: str, learnable: bool) -> None:
     if learnable:
         if not bool(((v >= 0) & (v < 0.5)).all()):
             return
-        x = (2 * v).clamp(1e-12, 1 - 1e-12)
-        converted = torch.log(x) - torch.log1p(-x)
+        converted = _raw_of_nu(v)
     else:
         if not bool(torch.isfinite(v).all()):
             return
-        converted = (0.5 * torch.sigmoid(v)).clamp(max=_below_half(value.dtype))
+        converted = _nu_of_raw(v.to(value.dtype))
     del state_dict[prefix + have]
     state_dict[prefix + want] = converted.to(value.dtype)
 
@@ -210,8 +221,7 @@ class BEM(nn.Module):
         self.curve_radius = curve_radius
         self.check_conditioning = check_conditioning
         if self.learnable:
-            x = (2 * nu_t).clamp(1e-12, 1 - 1e-12)
-            self.raw_nu = nn.Parameter(torch.log(x) - torch.log1p(-x))
+            self.raw_nu = nn.Parameter(_raw_of_nu(nu_t))
             sig = torch.sigmoid(self.raw_nu.detach())
             slope = float((0.5 * sig * (1 - sig)).min())  # d nu / d raw_nu
             if slope < _SATURATED_SLOPE:
@@ -265,7 +275,7 @@ class BEM(nn.Module):
     def nu(self) -> Tensor:
         """Poisson's ratio, shape () or (B,), in (0, 0.5)."""
         if self.learnable:
-            return (0.5 * torch.sigmoid(self.raw_nu)).clamp(max=_below_half(self.raw_nu.dtype))
+            return _nu_of_raw(self.raw_nu)
         return self.nu_value
 
     @nu.setter
@@ -277,10 +287,7 @@ class BEM(nn.Module):
                              f"{tuple(value.shape)}; make a new BEM for another shape")
         with torch.no_grad():
             if self.learnable:
-                # the logit in float64, as the constructor takes it (in float32, 2 nu for a
-                # nu within 3e-8 of 0.5 rounded to 1 and wrote raw = inf)
-                x = (2 * value).clamp(1e-12, 1 - 1e-12)
-                raw = (torch.log(x) - torch.log1p(-x)).to(self.raw_nu)
+                raw = _raw_of_nu(value).to(self.raw_nu)  # (value is float64)
                 self.raw_nu.copy_(raw.expand_as(self.raw_nu))
             else:
                 self.nu_value.copy_(value.to(self.nu_value).expand_as(self.nu_value))
